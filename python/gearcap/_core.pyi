@@ -1,0 +1,23 @@
+# Hand-written stubs for the Rust extension module gearcap._core.
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+class GearcapError(ValueError): ...
+
+def acceleration_capacity(
+    mm: npt.NDArray[np.float64],
+    jtwj: npt.NDArray[np.float64],
+    rotor_inertia: npt.NDArray[np.float64],
+    a: npt.NDArray[np.float64],
+    w_phi: npt.NDArray[np.float64] | None = None,
+    log: bool = False,
+) -> npt.NDArray[np.float64]: ...
+def capacity_bound(
+    mm: npt.NDArray[np.float64],
+    jtwj: npt.NDArray[np.float64],
+    rotor_inertia: npt.NDArray[np.float64],
+    w_phi: npt.NDArray[np.float64] | None = None,
+    log: bool = False,
+) -> npt.NDArray[np.float64]: ...

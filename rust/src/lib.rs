@@ -1,0 +1,19 @@
+//! gearcap: acceleration capacity and optimal gear ratios of geared robotic mechanisms
+//! (Chen & Tsai, the generalized principle of inertia match).
+//!
+//! The kernels are plain Rust over nalgebra matrices and slices, testable with `cargo test`; the
+//! Python binding is a thin layer in `python_api`, compiled only with the `python` feature.
+
+pub mod broadcast;
+pub mod capacity;
+pub mod dispatch;
+pub mod error;
+pub mod linalg;
+pub mod mechanism;
+pub mod patterns;
+pub mod shapes;
+
+#[cfg(feature = "python")]
+mod python_api;
+
+pub use error::{Error, ErrorKind, Result};

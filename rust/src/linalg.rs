@@ -1,0 +1,327 @@
+//! Small dense factorizations on nalgebra matrices, generic over the dimension so that one code path
+//! serves fixed-size `SMatrix<f64, N, N>` (unrolled, on the stack) and the dynamic fallback for large n.
+//! Nothing here allocates: callers own the storage.
+
+use nalgebra::{allocator::Allocator, Const, DefaultAllocator, Dim, Dyn, OMatrix};
+
+pub type Mat<D> = OMatrix<f64, D, D>;
+
+/// Dimensions that the kernels run on. `Const<N>` for n <= 8, `Dyn` above.
+pub trait Size: Dim + Copy + Send + Sync {}
+impl<const N: usize> Size for Const<N> {}
+impl Size for Dyn {}
+
+pub fn zeros<D: Size>(d: D) -> Mat<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    Mat::<D>::zeros_generic(d, d)
+}
+
+/// Copies a row-major n x n block into `m`.
+#[inline(always)]
+pub fn load_row_major<D: Size>(m: &mut Mat<D>, src: &[f64])
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = m.nrows();
+    for i in 0..n {
+        for j in 0..n {
+            m[(i, j)] = src[i * n + j];
+        }
+    }
+}
+
+/// Writes `m` as a row-major block.
+#[inline(always)]
+pub fn store_row_major<D: Size>(m: &Mat<D>, dst: &mut [f64])
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = m.nrows();
+    for i in 0..n {
+        for j in 0..n {
+            dst[i * n + j] = m[(i, j)];
+        }
+    }
+}
+
+/// A positive number kept as `m * exp(e)`, so that products of many pivots neither overflow nor
+/// underflow. `e` stays 0 in the common case, which keeps the hot path free of logarithms.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Scaled {
+    pub m: f64,
+    pub e: f64,
+}
+
+const RENORM_HI: f64 = 1e150;
+const RENORM_LO: f64 = 1e-150;
+
+impl Scaled {
+    pub const ONE: Scaled = Scaled { m: 1.0, e: 0.0 };
+    pub const ZERO: Scaled = Scaled { m: 0.0, e: 0.0 };
+
+    #[inline(always)]
+    pub fn mul(&mut self, x: f64) {
+        self.m *= x;
+        if !(self.m <= RENORM_HI && self.m >= RENORM_LO) && self.m != 0.0 {
+            self.renorm();
+        }
+    }
+
+    #[cold]
+    fn renorm(&mut self) {
+        if self.m.is_finite() && self.m > 0.0 {
+            self.e += self.m.ln();
+            self.m = 1.0;
+        }
+    }
+
+    #[inline(always)]
+    pub fn div(self, other: Scaled) -> Scaled {
+        let mut r = Scaled { m: self.m, e: self.e - other.e };
+        r.mul(1.0 / other.m);
+        r
+    }
+
+    #[inline(always)]
+    pub fn times(self, other: Scaled) -> Scaled {
+        let mut r = Scaled { m: self.m, e: self.e + other.e };
+        r.mul(other.m);
+        r
+    }
+
+    /// Natural log (-inf for zero).
+    #[inline(always)]
+    pub fn ln(self) -> f64 {
+        self.m.ln() + self.e
+    }
+
+    /// The value as an f64 (may over- or underflow, which is then the honest answer).
+    #[inline(always)]
+    pub fn value(self) -> f64 {
+        if self.e == 0.0 {
+            self.m
+        } else {
+            (self.m.ln() + self.e).exp()
+        }
+    }
+
+    pub fn from_ln(l: f64) -> Scaled {
+        Scaled { m: 1.0, e: l }
+    }
+}
+
+/// |det| of a general square matrix by LU with partial pivoting, destroying `a`. Exactly singular
+/// matrices give zero.
+#[inline(always)]
+pub fn lu_abs_det<D: Size>(a: &mut Mat<D>) -> Scaled
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = a.nrows();
+    let mut det = Scaled::ONE;
+    for k in 0..n {
+        let mut p = k;
+        let mut best = a[(k, k)].abs();
+        for i in k + 1..n {
+            let v = a[(i, k)].abs();
+            if v > best {
+                best = v;
+                p = i;
+            }
+        }
+        if best == 0.0 {
+            return Scaled::ZERO;
+        }
+        if p != k {
+            a.swap_rows(p, k);
+        }
+        let piv = a[(k, k)];
+        det.mul(best);
+        let inv = 1.0 / piv;
+        for i in k + 1..n {
+            let l = a[(i, k)] * inv;
+            if l != 0.0 {
+                for j in k + 1..n {
+                    a[(i, j)] -= l * a[(k, j)];
+                }
+            }
+        }
+    }
+    det
+}
+
+/// det of a symmetric positive-definite matrix by LDL^T (no square roots), reading only the lower
+/// triangle and overwriting it with the factor. Returns `None` when a pivot is not safely positive:
+/// below `rel_floor` times the original diagonal entry, where cancellation would make it inaccurate.
+#[inline(always)]
+pub fn ldl_det<D: Size>(m: &mut Mat<D>, rel_floor: f64) -> Option<Scaled>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = m.nrows();
+    let mut det = Scaled::ONE;
+    for j in 0..n {
+        let orig = m[(j, j)];
+        let mut d = orig;
+        for k in 0..j {
+            let l = m[(j, k)];
+            d -= l * l * m[(k, k)];
+        }
+        if !(d > rel_floor * orig) || !d.is_finite() {
+            return None;
+        }
+        m[(j, j)] = d;
+        det.mul(d);
+        let inv = 1.0 / d;
+        for i in j + 1..n {
+            let mut s = m[(i, j)];
+            for k in 0..j {
+                s -= m[(i, k)] * m[(j, k)] * m[(k, k)];
+            }
+            m[(i, j)] = s * inv;
+        }
+    }
+    Some(det)
+}
+
+/// Lower Cholesky factor L (L L^T = m) into `l`, reading the lower triangle of `m`.
+/// `None` when a pivot is not above `rel_floor` times its diagonal entry (not numerically SPD).
+pub fn cholesky_into<D: Size>(m: &Mat<D>, l: &mut Mat<D>, rel_floor: f64) -> Option<()>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = m.nrows();
+    l.fill(0.0);
+    for j in 0..n {
+        let mut d = m[(j, j)];
+        for k in 0..j {
+            d -= l[(j, k)] * l[(j, k)];
+        }
+        if !(d > rel_floor * m[(j, j)]) || !d.is_finite() {
+            return None;
+        }
+        let ljj = d.sqrt();
+        l[(j, j)] = ljj;
+        for i in j + 1..n {
+            let mut s = m[(i, j)];
+            for k in 0..j {
+                s -= l[(i, k)] * l[(j, k)];
+            }
+            l[(i, j)] = s / ljj;
+        }
+    }
+    Some(())
+}
+
+/// log det of an SPD matrix from its Cholesky factor.
+pub fn chol_logdet<D: Size>(l: &Mat<D>) -> f64
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    2.0 * (0..l.nrows()).map(|i| l[(i, i)].ln()).sum::<f64>()
+}
+
+/// Solves L X = B in place (B := L^{-1} B) for lower-triangular L.
+#[inline(always)]
+pub fn forward_solve_in_place<D: Size>(l: &Mat<D>, b: &mut Mat<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = l.nrows();
+    for c in 0..n {
+        for i in 0..n {
+            let mut s = b[(i, c)];
+            for k in 0..i {
+                s -= l[(i, k)] * b[(k, c)];
+            }
+            b[(i, c)] = s / l[(i, i)];
+        }
+    }
+}
+
+/// Inverse of an SPD matrix from its lower Cholesky factor: out = (L L^T)^{-1}. `tmp` is scratch.
+pub fn spd_inverse_from_chol<D: Size>(l: &Mat<D>, out: &mut Mat<D>, tmp: &mut Mat<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = l.nrows();
+    // tmp = L^{-1}
+    tmp.fill(0.0);
+    for c in 0..n {
+        for i in c..n {
+            let mut s = if i == c { 1.0 } else { 0.0 };
+            for k in c..i {
+                s -= l[(i, k)] * tmp[(k, c)];
+            }
+            tmp[(i, c)] = s / l[(i, i)];
+        }
+    }
+    // out = L^{-T} L^{-1}
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = 0.0;
+            for k in i..n {
+                s += tmp[(k, i)] * tmp[(k, j)];
+            }
+            out[(i, j)] = s;
+            out[(j, i)] = s;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, Matrix3};
+
+    #[test]
+    fn lu_det_matches_nalgebra() {
+        let a = Matrix3::new(0.0, 2.0, 1.0, 3.0, -1.0, 4.0, 1.0, 1.0, 1.0);
+        let want = a.determinant().abs();
+        let mut w = a;
+        assert!((lu_abs_det(&mut w).value() - want).abs() < 1e-12 * want);
+    }
+
+    #[test]
+    fn singular_is_zero() {
+        let mut a = Matrix3::new(1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.0, 1.0, 1.0);
+        assert_eq!(lu_abs_det(&mut a).value(), 0.0);
+    }
+
+    #[test]
+    fn scaled_survives_overflow() {
+        let mut s = Scaled::ONE;
+        for _ in 0..100 {
+            s.mul(1e100);
+        }
+        assert!((s.ln() - 100.0 * 1e100f64.ln()).abs() < 1e-9 * s.ln());
+    }
+
+    #[test]
+    fn ldl_and_cholesky_agree() {
+        let m = DMatrix::from_row_slice(3, 3, &[4.0, 1.0, 0.5, 1.0, 3.0, 0.2, 0.5, 0.2, 2.0]);
+        let mut w = m.clone();
+        let d = ldl_det(&mut w, 1e-12).unwrap().value();
+        let mut l = DMatrix::zeros(3, 3);
+        cholesky_into(&m, &mut l, 1e-14).unwrap();
+        assert!((chol_logdet(&l) - d.ln()).abs() < 1e-12);
+        assert!((d - m.determinant()).abs() < 1e-12 * d);
+        let mut inv = DMatrix::zeros(3, 3);
+        let mut tmp = DMatrix::zeros(3, 3);
+        spd_inverse_from_chol(&l, &mut inv, &mut tmp);
+        let id = &m * &inv;
+        assert!((id - DMatrix::identity(3, 3)).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn not_pd_is_none() {
+        let mut m = DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]);
+        assert!(ldl_det(&mut m.clone(), 0.0).is_none());
+        let mut l = DMatrix::zeros(2, 2);
+        assert!(cholesky_into(&m, &mut l, 0.0).is_none());
+        m[(0, 0)] = f64::NAN;
+        assert!(ldl_det(&mut m, 0.0).is_none());
+    }
+}

@@ -1,0 +1,153 @@
+//! Validation and per-element precomputation of the mechanism operands (M_m, J^T W_x J, rotor
+//! inertias, W_phi). Done once per element of each operand's own batch, never per broadcast output,
+//! so one mechanism against 10^6 structure matrices is checked and factored once.
+
+use nalgebra::{allocator::Allocator, DefaultAllocator};
+use rayon::prelude::*;
+
+use crate::broadcast::Operand;
+use crate::error::{Error, ErrorKind, Result};
+use crate::linalg::{chol_logdet, cholesky_into, load_row_major, zeros, Mat, Scaled, Size};
+
+/// Relative asymmetry tolerated in M_m and J^T W J: |a_ij - a_ji| <= SYM_RTOL sqrt(|a_ii a_jj|).
+pub const SYM_RTOL: f64 = 1e-8;
+/// A Cholesky pivot below this fraction of its diagonal entry means "numerically singular".
+pub const SPD_FLOOR: f64 = 1e-14;
+
+/// Maps `f` over `0..count` in parallel and returns the results in order, or the error of the
+/// lowest failing index (deterministic whatever the thread count).
+pub fn par_map_first_err<T: Send>(count: usize, f: impl Fn(usize) -> Result<T> + Sync + Send) -> Result<Vec<T>> {
+    let results: Vec<Result<T>> = (0..count).into_par_iter().with_min_len(64).map(f).collect();
+    let mut out = Vec::with_capacity(count);
+    for r in results {
+        out.push(r?);
+    }
+    Ok(out)
+}
+
+pub fn check_finite(op: &Operand, k: usize) -> Result<()> {
+    if let Some(j) = op.item(k).iter().position(|x| !x.is_finite()) {
+        return Err(Error::new(
+            ErrorKind::NonFinite,
+            op.name,
+            format!("entry {} is {}; all entries must be finite", j, op.item(k)[j]),
+        )
+        .at(op.unravel(k)));
+    }
+    Ok(())
+}
+
+/// A validated symmetric positive-definite matrix: symmetrized, with its Cholesky factor.
+pub struct Spd<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub m: Mat<D>,
+    pub l: Mat<D>,
+    pub logdet: f64,
+}
+
+pub fn spd_item<D: Size>(d: D, op: &Operand, k: usize) -> Result<Spd<D>>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    check_finite(op, k)?;
+    let mut m = zeros(d);
+    load_row_major(&mut m, op.item(k));
+    let n = m.nrows();
+    for i in 0..n {
+        for j in 0..i {
+            let scale = (m[(i, i)] * m[(j, j)]).abs().sqrt();
+            let (a, b) = (m[(i, j)], m[(j, i)]);
+            if (a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE) {
+                return Err(Error::new(
+                    ErrorKind::NotSymmetric,
+                    op.name,
+                    format!(
+                        "expected a symmetric positive-definite ({n}, {n}) matrix; entries ({i}, {j}) = {a} and ({j}, {i}) = {b} differ beyond the relative tolerance {SYM_RTOL:e}"
+                    ),
+                )
+                .at(op.unravel(k)));
+            }
+            let s = 0.5 * (a + b);
+            m[(i, j)] = s;
+            m[(j, i)] = s;
+        }
+    }
+    let mut l = zeros(d);
+    if cholesky_into(&m, &mut l, SPD_FLOOR).is_none() {
+        return Err(Error::new(
+            ErrorKind::NotPositiveDefinite,
+            op.name,
+            format!("expected a symmetric positive-definite ({n}, {n}) matrix; it is not positive definite (or is numerically singular)"),
+        )
+        .at(op.unravel(k)));
+    }
+    let logdet = chol_logdet(&l);
+    Ok(Spd { m, l, logdet })
+}
+
+pub fn spd_batch<D: Size>(d: D, op: &Operand) -> Result<Vec<Spd<D>>>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    par_map_first_err(op.count(), |k| spd_item(d, op, k))
+}
+
+/// Strictly positive, finite vectors (rotor inertias, W_phi weights). Returns per item the square
+/// roots (n numbers, concatenated) and the sum of logs.
+pub struct PositiveVec {
+    pub sqrt: Vec<f64>,
+    pub sum_log: Vec<f64>,
+    pub n: usize,
+}
+
+impl PositiveVec {
+    pub fn sqrt_item(&self, k: usize) -> &[f64] {
+        &self.sqrt[k * self.n..(k + 1) * self.n]
+    }
+}
+
+pub fn positive_batch(op: &Operand, what: &str) -> Result<PositiveVec> {
+    let n = op.item_len;
+    let per = par_map_first_err(op.count(), |k| {
+        check_finite(op, k)?;
+        let v = op.item(k);
+        if let Some(j) = v.iter().position(|&x| !(x > 0.0)) {
+            return Err(Error::new(
+                ErrorKind::NotPositive,
+                op.name,
+                format!("expected {what} > 0 (shape (..., {n})); entry {j} is {}", v[j]),
+            )
+            .at(op.unravel(k)));
+        }
+        let s: Vec<f64> = v.iter().map(|x| x.sqrt()).collect();
+        Ok((s, v.iter().map(|x| x.ln()).sum::<f64>()))
+    })?;
+    let mut sqrt = Vec::with_capacity(n * per.len());
+    let mut sum_log = Vec::with_capacity(per.len());
+    for (s, l) in per {
+        sqrt.extend_from_slice(&s);
+        sum_log.push(l);
+    }
+    Ok(PositiveVec { sqrt, sum_log, n })
+}
+
+/// All-ones weights for an omitted W_phi.
+pub fn unit_weights(n: usize) -> PositiveVec {
+    PositiveVec { sqrt: vec![1.0; n], sum_log: vec![0.0], n }
+}
+
+/// The mechanism part of A.C. that does not depend on A: 0.5 (log det J^T W J + sum log w).
+/// Kept split so that the linear path can use precomputed exponentials.
+pub fn half_exp(l: f64) -> Scaled {
+    let v = (0.5 * l).exp();
+    if v.is_normal() {
+        Scaled { m: v, e: 0.0 }
+    } else {
+        Scaled { m: 1.0, e: 0.5 * l }
+    }
+}

@@ -1,0 +1,1 @@
+//! Gearing patterns (which entries of the structure matrix may be non-zero): enumeration and ids.
