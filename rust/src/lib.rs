@@ -10,6 +10,7 @@ pub mod dispatch;
 pub mod error;
 pub mod linalg;
 pub mod mechanism;
+pub mod optimize;
 pub mod patterns;
 pub mod shapes;
 

@@ -79,14 +79,20 @@ impl Scaled {
 
     #[inline(always)]
     pub fn div(self, other: Scaled) -> Scaled {
-        let mut r = Scaled { m: self.m, e: self.e - other.e };
+        let mut r = Scaled {
+            m: self.m,
+            e: self.e - other.e,
+        };
         r.mul(1.0 / other.m);
         r
     }
 
     #[inline(always)]
     pub fn times(self, other: Scaled) -> Scaled {
-        let mut r = Scaled { m: self.m, e: self.e + other.e };
+        let mut r = Scaled {
+            m: self.m,
+            e: self.e + other.e,
+        };
         r.mul(other.m);
         r
     }
@@ -271,6 +277,58 @@ where
     }
 }
 
+/// Inverse by Gauss-Jordan elimination with partial pivoting: `inv` := a^{-1}, `work` is scratch.
+/// Returns |det a|, or `None` when a pivot is exactly zero (singular).
+#[inline(always)]
+pub fn gj_inverse<D: Size>(a: &Mat<D>, work: &mut Mat<D>, inv: &mut Mat<D>) -> Option<Scaled>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = a.nrows();
+    work.copy_from(a);
+    inv.fill(0.0);
+    for i in 0..n {
+        inv[(i, i)] = 1.0;
+    }
+    let mut det = Scaled::ONE;
+    for k in 0..n {
+        let mut p = k;
+        let mut best = work[(k, k)].abs();
+        for i in k + 1..n {
+            let v = work[(i, k)].abs();
+            if v > best {
+                best = v;
+                p = i;
+            }
+        }
+        if best == 0.0 || !best.is_finite() {
+            return None;
+        }
+        if p != k {
+            work.swap_rows(p, k);
+            inv.swap_rows(p, k);
+        }
+        det.mul(best);
+        let ip = 1.0 / work[(k, k)];
+        for j in 0..n {
+            work[(k, j)] *= ip;
+            inv[(k, j)] *= ip;
+        }
+        for i in 0..n {
+            if i != k {
+                let f = work[(i, k)];
+                if f != 0.0 {
+                    for j in 0..n {
+                        work[(i, j)] -= f * work[(k, j)];
+                        inv[(i, j)] -= f * inv[(k, j)];
+                    }
+                }
+            }
+        }
+    }
+    Some(det)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -282,6 +340,17 @@ mod tests {
         let want = a.determinant().abs();
         let mut w = a;
         assert!((lu_abs_det(&mut w).value() - want).abs() < 1e-12 * want);
+    }
+
+    #[test]
+    fn gauss_jordan_inverse() {
+        let a = Matrix3::new(0.0, 2.0, 1.0, 3.0, -1.0, 4.0, 1.0, 1.0, 1.0);
+        let (mut w, mut inv) = (Matrix3::zeros(), Matrix3::zeros());
+        let d = gj_inverse(&a, &mut w, &mut inv).unwrap();
+        assert!(((a * inv) - Matrix3::identity()).abs().max() < 1e-12);
+        assert!((d.value() - a.determinant().abs()).abs() < 1e-12);
+        let s = Matrix3::new(1.0, 2.0, 3.0, 2.0, 4.0, 6.0, 0.0, 1.0, 1.0);
+        assert!(gj_inverse(&s, &mut w, &mut inv).is_none());
     }
 
     #[test]

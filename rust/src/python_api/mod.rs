@@ -13,9 +13,15 @@ use pyo3::prelude::*;
 use crate::error::Error;
 
 mod capacity;
+mod optimize;
 mod patterns;
 
-create_exception!(_core, GearcapError, PyValueError, "Invalid input to a gearcap function (a ValueError).");
+create_exception!(
+    _core,
+    GearcapError,
+    PyValueError,
+    "Invalid input to a gearcap function (a ValueError)."
+);
 
 pub(crate) fn to_py(e: Error) -> PyErr {
     GearcapError::new_err(e.to_string())
@@ -30,7 +36,11 @@ pub(crate) fn buf<'a>(a: &'a PyReadonlyArrayDyn<'_, f64>) -> (Cow<'a, [f64]>, Ve
     }
 }
 
-pub(crate) fn out_array<'py>(py: Python<'py>, shape: Vec<usize>, data: Vec<f64>) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+pub(crate) fn out_array<'py>(
+    py: Python<'py>,
+    shape: Vec<usize>,
+    data: Vec<f64>,
+) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
     data.into_pyarray(py).reshape(shape)
 }
 
@@ -39,6 +49,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("GearcapError", m.py().get_type::<GearcapError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     capacity::register(m)?;
+    optimize::register(m)?;
     patterns::register(m)?;
     Ok(())
 }

@@ -1,0 +1,202 @@
+//! The individual-joint-drive optimum (one free entry per row and column), generalising eq. (50)
+//! to any n. With x_i = Y_{i,sigma(i)}^2 the problem is
+//!     max G(x) = 1/2 sum log x_i - log det(C + diag(x)),
+//! strictly concave (ERRATA), with optimality x_i (M^{-1})_ii = 1/2, M = C + diag(x).
+//! Newton with a positivity-keeping Armijo search from x_i = (C^{-1})_ii^{-1/2}, which is exact
+//! for n = 2 and for uncorrelated joints.
+
+use nalgebra::{allocator::Allocator, DefaultAllocator};
+
+use crate::linalg::{chol_logdet, cholesky_into, spd_inverse_from_chol, Mat, Size};
+
+use super::newton::Stop;
+use super::objective::YWork;
+
+pub struct DiagOutcome {
+    pub f: f64,
+    pub iterations: u32,
+    /// Infinity norm of the gradient in the scaled gear ratios y_i = sqrt(x_i).
+    pub grad_norm: f64,
+    pub stop: Stop,
+}
+
+fn g_value<D: Size>(c: &Mat<D>, x: &[f64], w: &mut YWork<D>) -> Option<f64>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = c.nrows();
+    w.m.copy_from(c);
+    let mut s = 0.0;
+    for i in 0..n {
+        if !(x[i] > 0.0) {
+            return None;
+        }
+        w.m[(i, i)] += x[i];
+        s += x[i].ln();
+    }
+    cholesky_into(&w.m, &mut w.l, 0.0)?;
+    Some(0.5 * s - chol_logdet(&w.l))
+}
+
+/// Solves for x (length n, written into `x`), starting from `x0 = 1/sqrt(diag(C^{-1}))`.
+pub fn solve<D: Size>(
+    c: &Mat<D>,
+    cinv_diag: &[f64],
+    x: &mut [f64],
+    tol: f64,
+    max_iter: u32,
+    w: &mut YWork<D>,
+) -> DiagOutcome
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = c.nrows();
+    for i in 0..n {
+        x[i] = 1.0 / cinv_diag[i].sqrt();
+    }
+    let mut g = [0.0f64; 64];
+    let mut p = [0.0f64; 64];
+    let mut xt = [0.0f64; 64];
+    let big = n > 64;
+    let mut gv = vec![0.0; if big { n } else { 0 }];
+    let mut pv = vec![0.0; if big { n } else { 0 }];
+    let mut xv = vec![0.0; if big { n } else { 0 }];
+    let (g, p, xt): (&mut [f64], &mut [f64], &mut [f64]) = if big {
+        (&mut gv, &mut pv, &mut xv)
+    } else {
+        (&mut g[..n], &mut p[..n], &mut xt[..n])
+    };
+    let mut f = match g_value(c, x, w) {
+        Some(v) => v,
+        None => {
+            return DiagOutcome {
+                f: f64::NEG_INFINITY,
+                iterations: 0,
+                grad_norm: f64::NAN,
+                stop: Stop::Infeasible,
+            }
+        }
+    };
+    let mut it = 0;
+    loop {
+        // w.l holds the Cholesky factor of C + diag(x) from g_value
+        spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
+        let mut rel = 0.0f64;
+        let mut gn = 0.0f64;
+        for i in 0..n {
+            g[i] = 0.5 / x[i] - w.p[(i, i)];
+            rel = rel.max((x[i] * g[i]).abs());
+            gn = gn.max((2.0 * x[i].sqrt() * g[i]).abs());
+        }
+        if rel <= tol {
+            return DiagOutcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::Converged,
+            };
+        }
+        if it >= max_iter {
+            return DiagOutcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::MaxIter,
+            };
+        }
+        it += 1;
+        // -H = diag(1/(2 x^2)) - P∘P, positive definite by strict concavity; damp if roundoff says otherwise
+        let mut mu = 0.0;
+        let mut solved = false;
+        for _ in 0..30 {
+            for i in 0..n {
+                for j in 0..n {
+                    let pij = w.p[(i, j)];
+                    w.s[(i, j)] = -pij * pij
+                        + if i == j {
+                            0.5 / (x[i] * x[i]) + mu
+                        } else {
+                            0.0
+                        };
+                }
+            }
+            if cholesky_into(&w.s, &mut w.r, 1e-14).is_some() {
+                solved = true;
+                break;
+            }
+            mu = if mu == 0.0 {
+                1e-8 * w.s[(0, 0)].abs().max(1.0)
+            } else {
+                mu * 10.0
+            };
+        }
+        if !solved {
+            return DiagOutcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::LineSearch,
+            };
+        }
+        // p = (-H)^{-1} g with the factor in w.r
+        for i in 0..n {
+            let mut s = g[i];
+            for k in 0..i {
+                s -= w.r[(i, k)] * p[k];
+            }
+            p[i] = s / w.r[(i, i)];
+        }
+        for i in (0..n).rev() {
+            let mut s = p[i];
+            for k in i + 1..n {
+                s -= w.r[(k, i)] * p[k];
+            }
+            p[i] = s / w.r[(i, i)];
+        }
+        let dd: f64 = (0..n).map(|i| g[i] * p[i]).sum();
+        let mut t: f64 = 1.0;
+        for i in 0..n {
+            if p[i] < 0.0 {
+                t = t.min(-0.95 * x[i] / p[i]);
+            }
+        }
+        let noise = 1e-14 * (1.0 + f.abs());
+        let mut accepted = false;
+        for _ in 0..50 {
+            for i in 0..n {
+                xt[i] = x[i] + t * p[i];
+            }
+            if let Some(ft) = g_value(c, xt, w) {
+                let good = if t * dd < noise {
+                    ft >= f - noise
+                } else {
+                    ft >= f + 1e-4 * t * dd
+                };
+                if good {
+                    f = ft;
+                    accepted = true;
+                    break;
+                }
+            }
+            t *= 0.5;
+        }
+        if !accepted {
+            // restore the factor at x for the caller and judge the stall
+            f = g_value(c, x, w).unwrap_or(f);
+            let stop = if rel <= 1e-8 {
+                Stop::Converged
+            } else {
+                Stop::LineSearch
+            };
+            return DiagOutcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop,
+            };
+        }
+        x.copy_from_slice(xt);
+    }
+}

@@ -1,0 +1,226 @@
+//! A globalised Newton maximiser for smooth objectives of a few dozen variables.
+//!
+//! Step: solve (-H + mu I) p = g by Cholesky, mu = 0 when -H is safely positive definite, else the
+//! smallest of a growing sequence that makes it so (a modified Hessian where H is indefinite, and a
+//! Levenberg-Marquardt damping where it is singular, as on a whole family of optima). Then an Armijo
+//! backtracking line search, which cannot diverge: every accepted step increases the objective.
+
+/// What the maximiser needs from an objective.
+pub trait Smooth {
+    fn nv(&self) -> usize;
+    /// The objective, or `None` outside its domain.
+    fn value(&mut self, x: &[f64]) -> Option<f64>;
+    /// Objective, gradient and Hessian (row-major); also the scale of the gradient's terms against
+    /// which convergence is judged.
+    fn derivs(&mut self, x: &[f64], g: &mut [f64], h: &mut [f64]) -> Option<(f64, f64)>;
+}
+
+/// Scratch vectors, sized once per thread for the largest problem.
+pub struct NewtonWork {
+    pub g: Vec<f64>,
+    pub h: Vec<f64>,
+    pub chol: Vec<f64>,
+    p: Vec<f64>,
+    xt: Vec<f64>,
+}
+
+impl NewtonWork {
+    pub fn new(max_nv: usize) -> Self {
+        NewtonWork {
+            g: vec![0.0; max_nv],
+            h: vec![0.0; max_nv * max_nv],
+            chol: vec![0.0; max_nv * max_nv],
+            p: vec![0.0; max_nv],
+            xt: vec![0.0; max_nv],
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stop {
+    Converged,
+    MaxIter,
+    LineSearch,
+    Infeasible,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Outcome {
+    pub f: f64,
+    pub iterations: u32,
+    pub grad_norm: f64,
+    pub stop: Stop,
+}
+
+/// Solves L L^T x = b in place.
+pub fn cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= l[i * n + k] * b[k];
+        }
+        b[i] = s / l[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for k in i + 1..n {
+            s -= l[k * n + i] * b[k];
+        }
+        b[i] = s / l[i * n + i];
+    }
+}
+
+/// Is -H (row-major n x n) positive definite with every Cholesky pivot above `rel` times the
+/// largest diagonal entry? False at a singular Hessian, i.e. on a family of optima.
+pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool {
+    for (d, s) in scratch[..n * n].iter_mut().zip(&h[..n * n]) {
+        *d = -*s;
+    }
+    chol_in_place(&mut scratch[..n * n], n, 0.0, rel)
+}
+
+/// Maximises `obj` from `x` (updated in place).
+pub fn maximize(
+    obj: &mut impl Smooth,
+    x: &mut [f64],
+    tol: f64,
+    max_iter: u32,
+    w: &mut NewtonWork,
+) -> Outcome {
+    let n = obj.nv();
+    let (g, h) = (&mut w.g[..n], &mut w.h[..n * n]);
+    let Some((mut f, mut scale)) = obj.derivs(x, g, h) else {
+        return Outcome {
+            f: f64::NEG_INFINITY,
+            iterations: 0,
+            grad_norm: f64::NAN,
+            stop: Stop::Infeasible,
+        };
+    };
+    let mut it = 0u32;
+    loop {
+        let gn = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        if gn <= tol * scale.max(1.0) {
+            return Outcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::Converged,
+            };
+        }
+        if it >= max_iter {
+            return Outcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::MaxIter,
+            };
+        }
+        it += 1;
+        // factor -H + mu I (a fresh copy per attempt: a failed attempt leaves it half overwritten)
+        let neg_h: &mut [f64] = &mut w.chol[..n * n];
+        let hmax = h.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-300);
+        let mut mu = 0.0;
+        let mut ok = false;
+        for _ in 0..40 {
+            for (dst, src) in neg_h.iter_mut().zip(h.iter()) {
+                *dst = -*src;
+            }
+            if chol_in_place(neg_h, n, mu, 1e-13) {
+                ok = true;
+                break;
+            }
+            mu = if mu == 0.0 {
+                (1e-10 * hmax).max(1e-3 * gn.min(1.0) * hmax)
+            } else {
+                mu * 10.0
+            };
+        }
+        if !ok {
+            return Outcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::LineSearch,
+            };
+        }
+        let p = &mut w.p[..n];
+        p.copy_from_slice(g);
+        cholesky_solve(neg_h, n, p);
+        let dd: f64 = g.iter().zip(p.iter()).map(|(a, b)| a * b).sum();
+        let noise = 1e-14 * (1.0 + f.abs());
+        let xt = &mut w.xt[..n];
+        let mut t = 1.0;
+        let mut accepted = false;
+        for _ in 0..50 {
+            for k in 0..n {
+                xt[k] = x[k] + t * p[k];
+            }
+            if let Some(ft) = obj.value(xt) {
+                let good = if t * dd < noise {
+                    ft >= f - noise
+                } else {
+                    ft >= f + 1e-4 * t * dd
+                };
+                if good {
+                    accepted = true;
+                    break;
+                }
+            }
+            t *= 0.5;
+        }
+        if !accepted {
+            let stop = if gn <= 1e-8 * scale.max(1.0) {
+                Stop::Converged
+            } else {
+                Stop::LineSearch
+            };
+            return Outcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop,
+            };
+        }
+        x.copy_from_slice(xt);
+        match obj.derivs(x, g, h) {
+            Some((fv, sc)) => {
+                f = fv;
+                scale = sc;
+            }
+            None => {
+                return Outcome {
+                    f,
+                    iterations: it,
+                    grad_norm: gn,
+                    stop: Stop::Infeasible,
+                }
+            }
+        }
+    }
+}
+
+/// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L).
+fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
+    let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max) + mu;
+    let floor = rel * dmax.max(f64::MIN_POSITIVE);
+    for j in 0..n {
+        let mut d = a[j * n + j] + mu;
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        if !(d > floor) || !d.is_finite() {
+            return false;
+        }
+        let ljj = d.sqrt();
+        a[j * n + j] = ljj;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / ljj;
+        }
+    }
+    true
+}

@@ -1,0 +1,233 @@
+//! The optimization problem in well-scaled variables.
+//!
+//! With s_i = sqrt(M_m,ii) and A = diag(s) Y diag(I)^{-1/2}, log A.C. equals, up to a constant,
+//!     F(Y) = log|det Y| - log det(C + Y Y^T),      C = diag(s)^-1 M_m diag(s)^-1 (unit diagonal),
+//! so rotor inertias, units and the diagonal scale of M_m drop out (ERRATA: the ratio to the bound
+//! depends only on the correlation matrix of M_m). The pattern of Y is that of A. The bound is
+//! F_max = -n log 2 - log det(C) / 2, reached iff Y Y^T = C.
+//!
+//! Derivatives over the free entries (P = M^{-1}, M = C + Y Y^T, R = P Y, S = Y^T R, Z = Y^{-1}):
+//!     dF/dY_ij          = Z_ji - 2 R_ij
+//!     d2F/dY_ij dY_kl   = -Z_jk Z_li - 2 (P_ik (delta_jl - S_lj) - R_il R_kj)
+//! (derived in docs/solver.md, checked against finite differences in the tests).
+
+use nalgebra::{allocator::Allocator, DefaultAllocator};
+
+use crate::linalg::{
+    cholesky_into, gj_inverse, ldl_det, lu_abs_det, spd_inverse_from_chol, zeros, Mat, Size,
+};
+
+/// Scratch matrices for one thread, reused for every instance of a chunk.
+pub struct YWork<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub y: Mat<D>,
+    pub m: Mat<D>,
+    pub l: Mat<D>,
+    pub p: Mat<D>,
+    pub z: Mat<D>,
+    pub r: Mat<D>,
+    pub s: Mat<D>,
+    pub t: Mat<D>,
+}
+
+impl<D: Size> YWork<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub fn new(d: D) -> Self {
+        YWork {
+            y: zeros(d),
+            m: zeros(d),
+            l: zeros(d),
+            p: zeros(d),
+            z: zeros(d),
+            r: zeros(d),
+            s: zeros(d),
+            t: zeros(d),
+        }
+    }
+}
+
+#[inline(always)]
+pub fn fill_y<D: Size>(free: &[(usize, usize)], vars: &[f64], y: &mut Mat<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    y.fill(0.0);
+    for (k, &(i, j)) in free.iter().enumerate() {
+        y[(i, j)] = vars[k];
+    }
+}
+
+/// m := C + Y Y^T (full symmetric).
+#[inline(always)]
+fn c_plus_yyt<D: Size>(c: &Mat<D>, y: &Mat<D>, m: &mut Mat<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = c.nrows();
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = c[(i, j)];
+            for k in 0..n {
+                s += y[(i, k)] * y[(j, k)];
+            }
+            m[(i, j)] = s;
+            m[(j, i)] = s;
+        }
+    }
+}
+
+/// F at `vars`, or `None` where Y is singular (F = -inf).
+#[inline]
+pub fn value<D: Size>(
+    c: &Mat<D>,
+    free: &[(usize, usize)],
+    vars: &[f64],
+    w: &mut YWork<D>,
+) -> Option<f64>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fill_y(free, vars, &mut w.y);
+    c_plus_yyt(c, &w.y, &mut w.m);
+    let dm = ldl_det(&mut w.m, 0.0)?;
+    w.t.copy_from(&w.y);
+    let dy = lu_abs_det(&mut w.t);
+    if dy.m == 0.0 {
+        return None;
+    }
+    Some(dy.ln() - dm.ln())
+}
+
+/// F, its gradient `g` and Hessian `h` (row-major, free x free) at `vars`; also returns the size of
+/// the two gradient terms, the scale against which convergence is judged.
+#[inline]
+pub fn derivs<D: Size>(
+    c: &Mat<D>,
+    free: &[(usize, usize)],
+    vars: &[f64],
+    w: &mut YWork<D>,
+    g: &mut [f64],
+    h: Option<&mut [f64]>,
+) -> Option<(f64, f64)>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = c.nrows();
+    fill_y(free, vars, &mut w.y);
+    c_plus_yyt(c, &w.y, &mut w.m);
+    cholesky_into(&w.m, &mut w.l, 0.0)?;
+    let ldm = crate::linalg::chol_logdet(&w.l);
+    let dy = gj_inverse(&w.y, &mut w.t, &mut w.z)?;
+    spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
+    // R = P Y
+    for i in 0..n {
+        for j in 0..n {
+            let mut s = 0.0;
+            for k in 0..n {
+                s += w.p[(i, k)] * w.y[(k, j)];
+            }
+            w.r[(i, j)] = s;
+        }
+    }
+    let f = dy.ln() - ldm;
+    let mut scale: f64 = 0.0;
+    for (a, &(i, j)) in free.iter().enumerate() {
+        let (t1, t2) = (w.z[(j, i)], 2.0 * w.r[(i, j)]);
+        g[a] = t1 - t2;
+        scale = scale.max(t1.abs()).max(t2.abs());
+    }
+    if let Some(h) = h {
+        // S = Y^T R (symmetric)
+        for i in 0..n {
+            for j in 0..=i {
+                let mut s = 0.0;
+                for k in 0..n {
+                    s += w.y[(k, i)] * w.r[(k, j)];
+                }
+                w.s[(i, j)] = s;
+                w.s[(j, i)] = s;
+            }
+        }
+        let nv = free.len();
+        for (a, &(i, j)) in free.iter().enumerate() {
+            for (b, &(k, l)) in free.iter().enumerate().take(a + 1) {
+                let delta = if j == l { 1.0 } else { 0.0 };
+                let v = -w.z[(j, k)] * w.z[(l, i)]
+                    - 2.0 * (w.p[(i, k)] * (delta - w.s[(l, j)]) - w.r[(i, l)] * w.r[(k, j)]);
+                h[a * nv + b] = v;
+                h[b * nv + a] = v;
+            }
+        }
+    }
+    Some((f, scale))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Const, Matrix3};
+
+    fn corr() -> Matrix3<f64> {
+        Matrix3::new(1.0, 0.3, -0.2, 0.3, 1.0, 0.4, -0.2, 0.4, 1.0)
+    }
+
+    #[test]
+    fn gradient_and_hessian_match_finite_differences() {
+        let c = corr();
+        let free = vec![(0, 0), (0, 1), (1, 1), (1, 2), (2, 0), (2, 2)];
+        let x = vec![0.9, 0.2, 0.8, -0.3, 0.15, 1.1];
+        let mut w = YWork::new(Const::<3>);
+        let nv = free.len();
+        let (mut g, mut h) = (vec![0.0; nv], vec![0.0; nv * nv]);
+        let (f, _) = derivs(&c, &free, &x, &mut w, &mut g, Some(&mut h)).unwrap();
+        assert!((f - value(&c, &free, &x, &mut w).unwrap()).abs() < 1e-13);
+        let eps = 1e-5;
+        for a in 0..nv {
+            let (mut xp, mut xm) = (x.clone(), x.clone());
+            xp[a] += eps;
+            xm[a] -= eps;
+            let fd = (value(&c, &free, &xp, &mut w).unwrap()
+                - value(&c, &free, &xm, &mut w).unwrap())
+                / (2.0 * eps);
+            assert!((fd - g[a]).abs() < 1e-8, "grad {a}: {fd} vs {}", g[a]);
+            let (mut gp, mut gm) = (vec![0.0; nv], vec![0.0; nv]);
+            derivs(&c, &free, &xp, &mut w, &mut gp, None).unwrap();
+            derivs(&c, &free, &xm, &mut w, &mut gm, None).unwrap();
+            for b in 0..nv {
+                let fd = (gp[b] - gm[b]) / (2.0 * eps);
+                assert!(
+                    (fd - h[b * nv + a]).abs() < 1e-7,
+                    "hess {a},{b}: {fd} vs {}",
+                    h[b * nv + a]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn stationary_at_inertia_match() {
+        // upper-triangular Y with Y Y^T = C is a stationary point with F = F_max
+        let c = corr();
+        let j = Matrix3::new(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0);
+        let l = (j * c * j).cholesky().unwrap().l();
+        let u = j * l * j;
+        let free: Vec<(usize, usize)> = (0..3).flat_map(|i| (i..3).map(move |k| (i, k))).collect();
+        let x: Vec<f64> = free.iter().map(|&(i, k)| u[(i, k)]).collect();
+        let mut w = YWork::new(Const::<3>);
+        let mut g = vec![0.0; free.len()];
+        let (f, _) = derivs(&c, &free, &x, &mut w, &mut g, None).unwrap();
+        let fmax = -3.0 * std::f64::consts::LN_2 - 0.5 * c.determinant().ln();
+        assert!((f - fmax).abs() < 1e-12);
+        assert!(g.iter().all(|v| v.abs() < 1e-12));
+    }
+}

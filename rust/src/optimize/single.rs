@@ -1,0 +1,277 @@
+//! One instance: a scaled mechanism (correlation matrix C) and a pattern -> the optimal Y.
+//!
+//! Starting points, best first:
+//! - the pattern contains a full triangle after reordering: the reverse-Cholesky factor of the
+//!   reordered C (eq. 54 generalised to n) attains Y Y^T = C, the bound, exactly;
+//! - one free entry per row and column: the concave diagonal problem (`diagonal`), global;
+//! - otherwise: the matching (diagonal) optimum and the pattern-masked Cholesky and reverse-Cholesky
+//!   factors of C; Newton runs from each and the best is kept.
+
+use nalgebra::{allocator::Allocator, DefaultAllocator};
+
+use crate::linalg::{cholesky_into, Mat, Size};
+
+use super::diagonal;
+use super::newton::{maximize, neg_definite, NewtonWork, Outcome, Smooth, Stop};
+use super::objective::{self, fill_y, YWork};
+use super::structure::PatternInfo;
+
+/// The mechanism in scaled form, precomputed once per M_m.
+pub struct ScaledMech<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// s_i = sqrt(M_m,ii)
+    pub s: Vec<f64>,
+    /// C = diag(s)^-1 M_m diag(s)^-1
+    pub c: Mat<D>,
+    /// Cholesky factor of C (lower) and reverse-Cholesky factor (upper, U U^T = C)
+    pub lc: Mat<D>,
+    pub uc: Mat<D>,
+    pub logdet_c: f64,
+    pub cinv_diag: Vec<f64>,
+}
+
+pub struct SolveWork<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub yw: YWork<D>,
+    pub nw: NewtonWork,
+    pub best: Vec<f64>,
+    cand: Vec<f64>,
+    xdiag: Vec<f64>,
+    pub y: Mat<D>,
+    tmp: Mat<D>,
+    tmp2: Mat<D>,
+}
+
+impl<D: Size> SolveWork<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub fn new(d: D, n: usize) -> Self {
+        let nv = n * n;
+        SolveWork {
+            yw: YWork::new(d),
+            nw: NewtonWork::new(nv + 1),
+            best: vec![0.0; nv],
+            cand: vec![0.0; nv],
+            xdiag: vec![0.0; n],
+            y: crate::linalg::zeros(d),
+            tmp: crate::linalg::zeros(d),
+            tmp2: crate::linalg::zeros(d),
+        }
+    }
+}
+
+pub struct Solved {
+    pub f: f64,
+    pub iterations: u32,
+    pub grad_norm: f64,
+    pub stop: Stop,
+    pub unique: bool,
+}
+
+struct Single<'a, D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    c: &'a Mat<D>,
+    free: &'a [(usize, usize)],
+    w: &'a mut YWork<D>,
+}
+
+impl<D: Size> Smooth for Single<'_, D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fn nv(&self) -> usize {
+        self.free.len()
+    }
+    fn value(&mut self, x: &[f64]) -> Option<f64> {
+        objective::value(self.c, self.free, x, self.w)
+    }
+    fn derivs(&mut self, x: &[f64], g: &mut [f64], h: &mut [f64]) -> Option<(f64, f64)> {
+        objective::derivs(self.c, self.free, x, self.w, g, Some(h))
+    }
+}
+
+fn gather<D: Size>(y: &Mat<D>, free: &[(usize, usize)], out: &mut [f64])
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    for (k, &(i, j)) in free.iter().enumerate() {
+        out[k] = y[(i, j)];
+    }
+}
+
+/// Y with Y Y^T = C inside the triangle (p[a], q[b]), a <= b: the reverse-Cholesky factor of C
+/// with rows taken in the order p.
+fn triangle_factor<D: Size>(
+    mech: &ScaledMech<D>,
+    p: &[usize],
+    q: &[usize],
+    w: &mut SolveWork<D>,
+) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = p.len();
+    // K_ab = C[p_{n-1-a}, p_{n-1-b}];  L = chol(K);  Y[p_a, q_b] = L[n-1-a, n-1-b]
+    for a in 0..n {
+        for b in 0..n {
+            w.tmp[(a, b)] = mech.c[(p[n - 1 - a], p[n - 1 - b])];
+        }
+    }
+    if cholesky_into(&w.tmp, &mut w.tmp2, 0.0).is_none() {
+        return false;
+    }
+    w.y.fill(0.0);
+    for a in 0..n {
+        for b in a..n {
+            w.y[(p[a], q[b])] = w.tmp2[(n - 1 - a, n - 1 - b)];
+        }
+    }
+    true
+}
+
+/// Solves one instance; the optimal free entries are left in `w.best` and Y in `w.y`.
+pub fn solve<D: Size>(
+    mech: &ScaledMech<D>,
+    info: &PatternInfo,
+    tol: f64,
+    max_iter: u32,
+    w: &mut SolveWork<D>,
+) -> Solved
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = info.n;
+    let free = &info.free[..];
+    let nv = free.len();
+
+    if info.is_matching_only() {
+        let out = diagonal::solve(
+            &mech.c,
+            &mech.cinv_diag,
+            &mut w.xdiag,
+            tol,
+            max_iter,
+            &mut w.yw,
+        );
+        w.y.fill(0.0);
+        for i in 0..n {
+            w.y[(i, info.matching[i])] = w.xdiag[i].sqrt();
+        }
+        gather(&w.y, free, &mut w.best[..nv]);
+        return Solved {
+            f: out.f,
+            iterations: out.iterations,
+            grad_norm: out.grad_norm,
+            stop: out.stop,
+            unique: true,
+        };
+    }
+
+    let mut best: Option<Outcome> = None;
+    let mut unique = false;
+    let run = |w: &mut SolveWork<D>, best: &mut Option<Outcome>, unique: &mut bool| {
+        run_from_candidate(mech, free, tol, max_iter, w, best, unique)
+    };
+    if let Some((p, q)) = &info.triangle {
+        if triangle_factor(mech, p, q, w) {
+            gather(&w.y, free, &mut w.cand[..nv]);
+            run(w, &mut best, &mut unique);
+        }
+    }
+    if best.is_none() {
+        // the matching optimum, embedded in the pattern along each of a few perfect matchings
+        let d = diagonal::solve(
+            &mech.c,
+            &mech.cinv_diag,
+            &mut w.xdiag,
+            tol,
+            max_iter,
+            &mut w.yw,
+        );
+        if d.stop != Stop::Infeasible {
+            for m in &info.matchings {
+                w.y.fill(0.0);
+                for i in 0..n {
+                    w.y[(i, m[i])] = w.xdiag[i].sqrt();
+                }
+                gather(&w.y, free, &mut w.cand[..nv]);
+                run(w, &mut best, &mut unique);
+            }
+        }
+        // masked triangular factors of C
+        for which in 0..2 {
+            let src = if which == 0 { &mech.uc } else { &mech.lc };
+            for (k, &(i, j)) in free.iter().enumerate() {
+                w.cand[k] = src[(i, j)];
+            }
+            fill_y(free, &w.cand[..nv], &mut w.y);
+            w.tmp.copy_from(&w.y);
+            if crate::linalg::lu_abs_det(&mut w.tmp).m == 0.0 {
+                continue;
+            }
+            run(w, &mut best, &mut unique);
+        }
+    }
+    let out = best.unwrap_or(Outcome {
+        f: f64::NEG_INFINITY,
+        iterations: 0,
+        grad_norm: f64::NAN,
+        stop: Stop::Infeasible,
+    });
+    fill_y(free, &w.best[..nv], &mut w.y);
+    Solved {
+        f: out.f,
+        iterations: out.iterations,
+        grad_norm: out.grad_norm,
+        stop: out.stop,
+        unique,
+    }
+}
+
+/// Newton from the candidate in `w.cand`; keeps it in `w.best` if it beats `best`.
+fn run_from_candidate<D: Size>(
+    mech: &ScaledMech<D>,
+    free: &[(usize, usize)],
+    tol: f64,
+    max_iter: u32,
+    w: &mut SolveWork<D>,
+    best: &mut Option<Outcome>,
+    unique: &mut bool,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = free.len();
+    let mut x = std::mem::take(&mut w.cand);
+    let mut obj = Single {
+        c: &mech.c,
+        free,
+        w: &mut w.yw,
+    };
+    let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw);
+    let better = match best {
+        None => true,
+        Some(b) => out.stop != Stop::Infeasible && (b.stop == Stop::Infeasible || out.f > b.f),
+    };
+    if better {
+        *unique = out.stop != Stop::Infeasible && neg_definite(&w.nw.h, nv, 1e-10, &mut w.nw.chol);
+        w.best[..nv].copy_from_slice(&x[..nv]);
+        *best = Some(out);
+    }
+    w.cand = x;
+}

@@ -1,0 +1,261 @@
+//! Structural facts about a gearing pattern (the set of entries of A that may be non-zero):
+//! its free-entry list, a perfect matching (without one, every A with the pattern is singular),
+//! and whether it contains a full triangle after reordering rows and columns (then the pattern
+//! attains the bound of eq. 42 for every M_m, and the optimum is known in closed form).
+
+use std::collections::HashSet;
+
+use crate::error::{Error, ErrorKind, Result};
+
+/// What the optimizer needs to know about one pattern.
+#[derive(Clone, Debug)]
+pub struct PatternInfo {
+    pub n: usize,
+    /// Free entries (row, col), row-major order: the optimization variables.
+    pub free: Vec<(usize, usize)>,
+    /// A perfect matching: row i uses column `matching[i]`. Identity when the diagonal is free.
+    pub matching: Vec<usize>,
+    /// Up to `MAX_MATCHINGS` distinct perfect matchings (the first is `matching`): the optimizer
+    /// starts from the diagonal optimum on each, since local maxima differ in which transversal
+    /// of the pattern carries the large gear ratios.
+    pub matchings: Vec<Vec<usize>>,
+    /// Row order p and column order q such that (p[a], q[b]) is free for all a <= b.
+    pub triangle: Option<(Vec<usize>, Vec<usize>)>,
+}
+
+impl PatternInfo {
+    pub fn is(&self, i: usize, j: usize) -> bool {
+        self.free.binary_search(&(i, j)).is_ok()
+    }
+
+    /// Exactly one free entry per row and column: the optimum is the matching (diagonal) solution.
+    pub fn is_matching_only(&self) -> bool {
+        self.free.len() == self.n
+    }
+}
+
+/// Reads a 0/1 (n x n, row-major) pattern. `Err` names the argument and the problem; `index` is
+/// filled in by the caller.
+pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternInfo> {
+    let mut free = Vec::new();
+    for i in 0..n {
+        for j in 0..n {
+            let v = entries[i * n + j];
+            if v == 1.0 {
+                free.push((i, j));
+            } else if v != 0.0 {
+                return Err(Error::new(
+                    ErrorKind::Value,
+                    name,
+                    format!(
+                        "expected a 0/1 or boolean ({n}, {n}) pattern; entry ({i}, {j}) is {v}"
+                    ),
+                ));
+            }
+        }
+    }
+    let adj: Vec<Vec<usize>> = (0..n)
+        .map(|i| (0..n).filter(|&j| entries[i * n + j] == 1.0).collect())
+        .collect();
+    let matching = perfect_matching(&adj, n).ok_or_else(|| {
+        Error::new(
+            ErrorKind::StructurallySingular,
+            name,
+            format!("pattern is structurally singular: no ({n}, {n}) structure matrix with these non-zero entries is invertible (no perfect matching of rows to columns), so A.C. = 0 for every choice of gear ratios"),
+        )
+    })?;
+    let rows: Vec<u32> = (0..n)
+        .map(|i| adj[i].iter().fold(0u32, |m, &j| m | (1 << j)))
+        .collect();
+    let triangle = find_triangle(&rows, n);
+    let matchings = if triangle.is_some() || free.len() == n {
+        vec![matching.clone()]
+    } else {
+        some_matchings(&adj, n, &matching)
+    };
+    Ok(PatternInfo {
+        n,
+        free,
+        matching,
+        matchings,
+        triangle,
+    })
+}
+
+/// At most this many perfect matchings are used as starting points.
+pub const MAX_MATCHINGS: usize = 8;
+
+/// `first` and then further perfect matchings in depth-first order (rows in order, columns
+/// ascending), at most `MAX_MATCHINGS`, with a bounded search.
+fn some_matchings(adj: &[Vec<usize>], n: usize, first: &[usize]) -> Vec<Vec<usize>> {
+    fn dfs(
+        i: usize,
+        adj: &[Vec<usize>],
+        used: u64,
+        cur: &mut Vec<usize>,
+        out: &mut Vec<Vec<usize>>,
+        budget: &mut u32,
+    ) {
+        if out.len() >= MAX_MATCHINGS || *budget == 0 {
+            return;
+        }
+        *budget -= 1;
+        if i == adj.len() {
+            if !out.contains(cur) {
+                out.push(cur.clone());
+            }
+            return;
+        }
+        for &j in &adj[i] {
+            if used & (1 << j) == 0 {
+                cur.push(j);
+                dfs(i + 1, adj, used | (1 << j), cur, out, budget);
+                cur.pop();
+            }
+        }
+    }
+    let mut out = vec![first.to_vec()];
+    if n <= 64 {
+        let mut budget = 20_000;
+        dfs(0, adj, 0, &mut Vec::with_capacity(n), &mut out, &mut budget);
+    }
+    out
+}
+
+/// Kuhn's augmenting paths; prefers the identity when the diagonal is free.
+fn perfect_matching(adj: &[Vec<usize>], n: usize) -> Option<Vec<usize>> {
+    if (0..n).all(|i| adj[i].contains(&i)) {
+        return Some((0..n).collect());
+    }
+    let mut col_owner: Vec<Option<usize>> = vec![None; n];
+    fn augment(
+        i: usize,
+        adj: &[Vec<usize>],
+        seen: &mut [bool],
+        owner: &mut [Option<usize>],
+    ) -> bool {
+        for &j in &adj[i] {
+            if !seen[j] {
+                seen[j] = true;
+                if owner[j].is_none() || augment(owner[j].unwrap(), adj, seen, owner) {
+                    owner[j] = Some(i);
+                    return true;
+                }
+            }
+        }
+        false
+    }
+    for i in 0..n {
+        let mut seen = vec![false; n];
+        if !augment(i, adj, &mut seen, &mut col_owner) {
+            return None;
+        }
+    }
+    let mut m = vec![0; n];
+    for (j, o) in col_owner.iter().enumerate() {
+        m[o.unwrap()] = j;
+    }
+    Some(m)
+}
+
+/// Searches row order p and column order q with (p[a], q[b]) free for a <= b. Peels the top row:
+/// it must be full on the remaining columns (any full row will do: restricted to those columns
+/// all full rows are alike); then one column leaves with it. Failed (rows, cols) states are memoised.
+fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
+    fn go(
+        rows: &[u32],
+        rmask: u32,
+        cmask: u32,
+        p: &mut Vec<usize>,
+        q: &mut Vec<usize>,
+        failed: &mut HashSet<(u32, u32)>,
+    ) -> bool {
+        if rmask == 0 {
+            return true;
+        }
+        if failed.contains(&(rmask, cmask)) {
+            return false;
+        }
+        let full = (0..rows.len()).find(|&r| rmask & (1 << r) != 0 && rows[r] & cmask == cmask);
+        if let Some(r) = full {
+            let mut c = cmask;
+            while c != 0 {
+                let j = c.trailing_zeros() as usize;
+                c &= c - 1;
+                p.push(r);
+                q.push(j);
+                if go(rows, rmask & !(1 << r), cmask & !(1 << j), p, q, failed) {
+                    return true;
+                }
+                p.pop();
+                q.pop();
+            }
+        }
+        failed.insert((rmask, cmask));
+        false
+    }
+    if n > 31 {
+        return None;
+    }
+    let all = if n == 32 { u32::MAX } else { (1u32 << n) - 1 };
+    let (mut p, mut q) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut failed = HashSet::new();
+    if go(rows, all, all, &mut p, &mut q, &mut failed) {
+        // q was built first-column-first: row p[a] owns columns q[a..]
+        Some((p, q))
+    } else {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pat(rows: &[&str]) -> Vec<f64> {
+        rows.iter()
+            .flat_map(|r| r.chars().map(|c| if c == '1' { 1.0 } else { 0.0 }))
+            .collect()
+    }
+
+    #[test]
+    fn upper_and_permuted_triangles_are_found() {
+        let info = analyse("p", &pat(&["111", "011", "001"]), 3).unwrap();
+        let (p, q) = info.triangle.unwrap();
+        for a in 0..3 {
+            for b in a..3 {
+                assert!(info.is(p[a], q[b]));
+            }
+        }
+        // rows and columns shuffled
+        let info = analyse("p", &pat(&["010", "111", "011"]), 3).unwrap();
+        assert!(info.triangle.is_some());
+    }
+
+    #[test]
+    fn band_has_no_triangle_but_a_matching() {
+        let info = analyse("p", &pat(&["110", "011", "101"]), 3).unwrap();
+        assert!(info.triangle.is_none());
+        assert_eq!(info.matching, vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn structurally_singular_is_an_error() {
+        let e = analyse("pattern", &pat(&["110", "110", "001"]), 3);
+        assert!(e.is_ok());
+        let e = analyse("pattern", &pat(&["100", "100", "011"]), 3).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::StructurallySingular);
+    }
+
+    #[test]
+    fn anti_diagonal_matching() {
+        let info = analyse("p", &pat(&["001", "010", "100"]), 3).unwrap();
+        assert_eq!(info.matching, vec![2, 1, 0]);
+        assert!(info.is_matching_only());
+    }
+
+    #[test]
+    fn non_binary_is_rejected() {
+        assert!(analyse("p", &[1.0, 0.5, 0.0, 1.0], 2).is_err());
+    }
+}
