@@ -16,9 +16,14 @@ from .capacity import (
     log_capacity_bound,
     reflected_inertia,
 )
+from .optimize import STATUS, OptimizeResult, optimize
+from .patterns import PATTERN_NAMES, named_pattern
 
 __all__ = [
     "GearcapError",
+    "OptimizeResult",
+    "PATTERN_NAMES",
+    "STATUS",
     "__version__",
     "acceleration_capacity",
     "capacity_bound",
@@ -27,5 +32,7 @@ __all__ = [
     "jtwj",
     "log_acceleration_capacity",
     "log_capacity_bound",
+    "named_pattern",
+    "optimize",
     "reflected_inertia",
 ]

@@ -21,3 +21,13 @@ def capacity_bound(
     w_phi: npt.NDArray[np.float64] | None = None,
     log: bool = False,
 ) -> npt.NDArray[np.float64]: ...
+def optimize(
+    mm: npt.NDArray[np.float64],
+    jtwj: npt.NDArray[np.float64],
+    rotor_inertia: npt.NDArray[np.float64],
+    pattern: npt.NDArray[np.float64],
+    w_phi: npt.NDArray[np.float64] | None = None,
+    tol: float = 1e-12,
+    max_iter: int = 100,
+    raise_errors: bool = True,
+) -> dict[str, np.ndarray]: ...
