@@ -1,38 +1,32 @@
-"""The `gearcap` command line (also `python -m gearcap`)."""
+"""The `gearcap` command line (also `python -m gearcap`).
+
+Subcommands live in `gearcap.commands`, one module each with a ``register(subparsers)`` function;
+they are discovered here. Bad input (`GearcapError`, including config errors) ends with a one-line
+message on stderr and exit code 2; ``--debug`` shows the traceback instead.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
+import importlib
+import pkgutil
 import sys
 
 from . import __version__
 from ._core import GearcapError
 
 
-def _fmt_matrix(A) -> str:
-    return "[" + "; ".join(" ".join(f"{v:11.6f}" for v in row) for row in A) + "]"
+def _command_modules():
+    from . import commands
 
-
-def cmd_paper(args) -> int:
-    from .paper import table1
-
-    rows = table1(method=args.method)
-    if args.json:
-        print(json.dumps({"examples": rows}, indent=2))
-        return 0
-    print("Chen & Tsai, Section VII: Mm of eq. (57), J^T J from J of eq. (58), I = (0.088, 0.1) kg cm^2")
-    for k, r in enumerate(rows, 1):
-        print(f"\nexample {k}: {r['name']}")
-        print(f"  A  (gearcap)  {_fmt_matrix(r['A'])}")
-        print(f"  A  (printed)  {_fmt_matrix(r['printed_A'])}")
-        print(f"  A.C. gearcap {r['ac']:.7f}   printed {r['printed_ac']}")
-        print(f"  bound (42)   {r['bound']:.7f}   ratio A.C./bound {r['ratio']:.9f}")
-        if r["note"]:
-            print(f"  note: {r['note']}")
-    gain = rows[1]["ac"] / rows[0]["ac"] - 1.0
-    print(f"\nthe gear-coupled design beats the individual drive by {100 * gain:.3f} %")
-    return 0
+    mods = []
+    for info in pkgutil.iter_modules(commands.__path__):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"{commands.__name__}.{info.name}")
+        if hasattr(mod, "register"):
+            mods.append(mod)
+    return sorted(mods, key=lambda m: (getattr(m, "ORDER", 100), m.__name__))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,10 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"gearcap {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command")
-    pp = sub.add_parser("paper", help="recompute the paper's Table 1")
-    pp.add_argument("--json", action="store_true", help="machine-readable output")
-    pp.add_argument("--method", choices=["closed_form", "optimize"], default="closed_form")
-    pp.set_defaults(func=cmd_paper)
+    for mod in _command_modules():
+        mod.register(sub)
     return p
 
 
@@ -58,8 +50,11 @@ def main(argv=None) -> int:
     except GearcapError as exc:
         if args.debug:
             raise
-        print(f"gearcap: error: {exc}", file=sys.stderr)
+        msg = " ".join(str(exc).split("\n")).strip() or type(exc).__name__
+        print(f"gearcap: error: {msg}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,642 @@
+"""The gearcap configuration file (TOML): a mechanism at a posture, its motors, task weights and gearing.
+
+`load_config(path)` reads and validates a file and returns a `Problem`: the numbers gearcap works on
+(M_m, J^T W_x J, rotor inertias, W_phi, the patterns to optimize, an as-built structure matrix) plus
+what is needed to report them (names, units, where they came from). Every error is a `ConfigError`
+(a `GearcapError`) whose one-line message names the file and the key path, e.g.
+``robot.toml: mechanism.planar.masses: expected 3 numbers (one per link); got 2``.
+
+A result file written by ``gearcap optimize --out`` is also accepted: its ``inputs`` section is a
+config in the matrices form, so results can be checked in and re-run. See docs/config.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._core import GearcapError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["ConfigError", "Problem", "load_config", "parse_config", "parse_pattern", "paper_problem", "PATTERN_NAMES"]
+
+PATTERN_NAMES = ("diagonal", "upper", "lower", "full")
+
+
+class ConfigError(GearcapError):
+    """Bad configuration input; the message names the file and key path."""
+
+
+@dataclass
+class Problem:
+    """One mechanism at one posture, with its motors and the gearing questions asked about it."""
+
+    name: str
+    Mm: np.ndarray  # (n, n) link inertia matrix
+    JtWJ: np.ndarray  # (n, n) J^T W_x J
+    rotor_inertia: np.ndarray  # (n,)
+    w_phi: np.ndarray | None = None  # (n,) or None (ones)
+    J: np.ndarray | None = None  # (m, n) Jacobian when known
+    w_x: np.ndarray | None = None  # (m,) task weights when J is known
+    patterns: list[tuple[str, np.ndarray]] = field(default_factory=list)  # (label, bool (n, n))
+    as_built: np.ndarray | None = None  # (n, n)
+    joint_names: list[str] = field(default_factory=list)
+    actuator_names: list[str] = field(default_factory=list)
+    output_names: list[str] = field(default_factory=list)
+    units: dict[str, str] = field(default_factory=dict)
+    kind: str = "matrices"  # matrices | planar | urdf
+    source: dict[str, Any] = field(default_factory=dict)  # provenance: the mechanism table as given
+    notes: list[str] = field(default_factory=list)
+    plot: dict[str, Any] = field(default_factory=dict)
+    path: str | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.Mm.shape[0])
+
+    def inputs(self) -> dict[str, Any]:
+        """This problem as a config dict in the matrices form (what ``--out`` files store as ``inputs``)."""
+        mech: dict[str, Any] = {"inertia": self.Mm.tolist()}
+        if self.J is not None:
+            mech["jacobian"] = self.J.tolist()
+        else:
+            mech["jtwj"] = self.JtWJ.tolist()
+        if self.joint_names:
+            mech["joints"] = list(self.joint_names)
+        if self.output_names and self.J is not None:
+            mech["outputs"] = list(self.output_names)
+        motors: dict[str, Any] = {"rotor_inertia": self.rotor_inertia.tolist()}
+        if self.w_phi is not None:
+            motors["w_phi"] = self.w_phi.tolist()
+        if self.actuator_names:
+            motors["names"] = list(self.actuator_names)
+        out: dict[str, Any] = {"name": self.name, "mechanism": mech, "motors": motors}
+        if self.units:
+            out["units"] = dict(self.units)
+        if self.w_x is not None:
+            out["task"] = {"w_x": self.w_x.tolist()}
+        gearing: dict[str, Any] = {}
+        if self.patterns:
+            gearing["pattern"] = [lab if lab in PATTERN_NAMES else p.astype(int).tolist() for lab, p in self.patterns]
+        if self.as_built is not None:
+            gearing["as_built"] = self.as_built.tolist()
+        if gearing:
+            out["gearing"] = gearing
+        if self.plot:
+            out["plot"] = dict(self.plot)
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+# small validators; each takes the key path for its message
+
+
+class _Ctx:
+    def __init__(self, origin: str):
+        self.origin = origin
+
+    def err(self, key: str, msg: str) -> ConfigError:
+        return ConfigError(f"{self.origin}: {key}: {msg}" if key else f"{self.origin}: {msg}")
+
+    def table(self, parent: dict, key: str, path: str, allowed: set[str], required: bool = False) -> dict | None:
+        if key not in parent:
+            if required:
+                raise self.err(path, "missing table")
+            return None
+        t = parent[key]
+        if not isinstance(t, dict):
+            raise self.err(path, f"expected a table; got {_tname(t)}")
+        self.no_unknown(t, path, allowed)
+        return t
+
+    def no_unknown(self, t: dict, path: str, allowed: set[str]) -> None:
+        for k in t:
+            if k not in allowed:
+                full = f"{path}.{k}" if path else k
+                raise self.err(full, f"unknown key (expected one of: {', '.join(sorted(allowed))})")
+
+    def string(self, t: dict, key: str, path: str, choices=None, default=None) -> str | None:
+        if key not in t:
+            return default
+        v = t[key]
+        if not isinstance(v, str):
+            raise self.err(path, f"expected a string; got {_tname(v)}")
+        if choices is not None and v not in choices:
+            raise self.err(path, f"expected one of {', '.join(map(repr, choices))}; got {v!r}")
+        return v
+
+    def boolean(self, t: dict, key: str, path: str, default: bool) -> bool:
+        if key not in t:
+            return default
+        v = t[key]
+        if not isinstance(v, bool):
+            raise self.err(path, f"expected true or false; got {_tname(v)}")
+        return v
+
+    def strings(self, t: dict, key: str, path: str, length: int | None = None) -> list[str] | None:
+        if key not in t:
+            return None
+        v = t[key]
+        if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+            raise self.err(path, f"expected a list of strings; got {_tname(v)}")
+        if length is not None and len(v) != length:
+            raise self.err(path, f"expected {length} names; got {len(v)}")
+        if len(set(v)) != len(v):
+            raise self.err(path, "names must be distinct")
+        return list(v)
+
+    def vector(self, t: dict, key: str, path: str, length: int | None = None, positive=False, what="") -> np.ndarray | None:
+        if key not in t:
+            return None
+        v = t[key]
+        if not isinstance(v, list) or not all(_is_num(x) for x in v) or not v:
+            raise self.err(path, f"expected a non-empty list of numbers; got {_tname(v)}")
+        a = np.asarray(v, dtype=float)
+        if length is not None and a.shape[0] != length:
+            raise self.err(path, f"expected {length} numbers{what}; got {a.shape[0]}")
+        if not np.all(np.isfinite(a)):
+            raise self.err(path, "expected finite numbers")
+        if positive and not np.all(a > 0):
+            i = int(np.argmin(a > 0))
+            raise self.err(path, f"expected values > 0; entry {i} is {a[i]:g}")
+        return a
+
+    def matrix(self, t: dict, key: str, path: str, shape: tuple[int | None, int | None] = (None, None)) -> np.ndarray | None:
+        if key not in t:
+            return None
+        v = t[key]
+        ok = isinstance(v, list) and v and all(isinstance(r, list) and r and all(_is_num(x) for x in r) for r in v)
+        if not ok:
+            raise self.err(path, f"expected a matrix (a list of rows of numbers); got {_tname(v)}")
+        if len({len(r) for r in v}) != 1:
+            raise self.err(path, f"rows have different lengths ({', '.join(str(len(r)) for r in v)})")
+        a = np.asarray(v, dtype=float)
+        rows, cols = shape
+        if (rows is not None and a.shape[0] != rows) or (cols is not None and a.shape[1] != cols):
+            want = f"({'m' if rows is None else rows}, {'n' if cols is None else cols})"
+            raise self.err(path, f"expected shape {want}; got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise self.err(path, "expected finite numbers")
+        return a
+
+    def spd(self, a: np.ndarray, path: str, what: str) -> np.ndarray:
+        n, m = a.shape
+        if n != m:
+            raise self.err(path, f"expected a square matrix; got shape {a.shape}")
+        scale = max(float(np.max(np.abs(a))), np.finfo(float).tiny)
+        if np.max(np.abs(a - a.T)) > 1e-9 * scale:
+            i, j = np.unravel_index(np.argmax(np.abs(a - a.T)), a.shape)
+            raise self.err(path, f"{what} must be symmetric; entry [{i}][{j}] = {a[i, j]:g} but [{j}][{i}] = {a[j, i]:g}")
+        a = 0.5 * (a + a.T)
+        try:
+            np.linalg.cholesky(a)
+        except np.linalg.LinAlgError:
+            w = np.linalg.eigvalsh(a)
+            raise self.err(path, f"{what} must be positive definite; smallest eigenvalue {w[0]:.3g}") from None
+        if np.linalg.cond(a) > 1e14:
+            raise self.err(path, f"{what} is numerically singular (condition number {np.linalg.cond(a):.2g})")
+        return a
+
+
+def _is_num(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _tname(v) -> str:
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, (int, float)):
+        return f"the number {v!r}"
+    if isinstance(v, str):
+        return f"the string {v!r}"
+    if isinstance(v, list):
+        return "a list" if v else "an empty list"
+    if isinstance(v, dict):
+        return "a table"
+    return type(v).__name__
+
+
+# ----------------------------------------------------------------------------------------------
+# patterns
+
+
+def parse_pattern(spec, n: int, where: str = "pattern", origin: str = "pattern") -> tuple[str, np.ndarray]:
+    """A pattern given as a name, a 0/1 (or bool) matrix, or a path to a file holding one.
+
+    Returns ``(label, bool (n, n) array)``. Files: .toml/.json with a ``pattern`` key (or the top-level
+    JSON list), otherwise whitespace- or comma-separated 0/1 rows.
+    """
+    ctx = _Ctx(origin)
+    if isinstance(spec, str):
+        if spec in PATTERN_NAMES:
+            return spec, _named_pattern(spec, n)
+        p = Path(spec)
+        if not p.exists():
+            raise ctx.err(where, f"expected a pattern name ({', '.join(PATTERN_NAMES)}) or a file; got {spec!r}")
+        return p.name, _pattern_matrix(_read_pattern_file(p, ctx, where), n, ctx, where)
+    return "custom", _pattern_matrix(spec, n, ctx, where)
+
+
+def _named_pattern(name: str, n: int) -> np.ndarray:
+    try:  # the optimizer's definition, once it exists
+        from .patterns import named_pattern  # type: ignore
+
+        return np.asarray(named_pattern(name, n), dtype=bool)
+    except ImportError:
+        pass
+    i, j = np.indices((n, n))
+    return {"diagonal": i == j, "upper": i <= j, "lower": i >= j, "full": np.ones((n, n), bool)}[name]
+
+
+def _read_pattern_file(p: Path, ctx: _Ctx, where: str):
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ctx.err(where, f"cannot read {p}: {exc.strerror}") from None
+    try:
+        if p.suffix == ".toml":
+            d = tomllib.loads(text)
+            if "pattern" not in d:
+                raise ctx.err(where, f"{p.name}: expected a 'pattern' key")
+            return d["pattern"]
+        if p.suffix == ".json":
+            d = json.loads(text)
+            return d["pattern"] if isinstance(d, dict) else d
+        rows = [r.replace(",", " ").split() for r in text.splitlines() if r.strip() and not r.lstrip().startswith("#")]
+        return [[float(x) for x in r] for r in rows]
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, ValueError, KeyError) as exc:
+        raise ctx.err(where, f"{p.name}: cannot parse a 0/1 matrix ({exc})") from None
+
+
+def _pattern_matrix(v, n: int, ctx: _Ctx, where: str) -> np.ndarray:
+    try:
+        a = np.asarray(v)
+    except Exception:
+        a = np.asarray([], dtype=float)
+    if a.dtype == object or a.ndim != 2 or a.dtype.kind not in "biuf":
+        raise ctx.err(where, "expected a pattern name or a 0/1 matrix")
+    if a.shape != (n, n):
+        raise ctx.err(where, f"expected shape ({n}, {n}); got {a.shape}")
+    if not np.all((a == 0) | (a == 1)):
+        raise ctx.err(where, "expected only 0 and 1 (or true/false) entries")
+    p = a.astype(bool)
+    # structurally singular: no A with this pattern is invertible (then A.C. = 0 for every choice)
+    rng = np.random.default_rng(12345)
+    if abs(np.linalg.det(np.where(p, rng.uniform(0.5, 1.5, (n, n)), 0.0))) < 1e-12:
+        raise ctx.err(where, "structurally singular: no structure matrix with this pattern is invertible")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------
+# the file
+
+TOP_KEYS = {"name", "units", "mechanism", "motors", "task", "gearing", "plot"}
+UNIT_KEYS = {"inertia", "length", "angle", "note"}
+MECH_KEYS = {"inertia", "jacobian", "jtwj", "joints", "outputs", "planar", "urdf"}
+PLANAR_KEYS = {"lengths", "masses", "com", "inertias", "posture_deg", "posture_rad", "end_effector", "outputs", "joints"}
+URDF_KEYS = {"file", "example_robot_data", "joints", "posture_deg", "posture_rad", "other_joints_deg", "other_joints_rad",
+             "end_effector", "outputs", "reference_frame", "transmissions"}
+MOTOR_KEYS = {"rotor_inertia", "w_phi", "names"}
+TASK_KEYS = {"w_x"}
+GEARING_KEYS = {"pattern", "as_built"}
+PLOT_KEYS = {"format", "slice", "span"}
+
+
+def load_config(path: str | Path) -> Problem:
+    """Read and validate a TOML config (or a JSON result file written by ``--out``)."""
+    p = Path(path)
+    origin = str(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{origin}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{origin}: cannot read ({exc.strerror})") from None
+    if p.suffix == ".json":
+        try:
+            doc = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{origin}: not valid JSON ({exc})") from None
+        if not isinstance(doc, dict) or "inputs" not in doc:
+            raise ConfigError(f"{origin}: a JSON input must be a gearcap result file with an 'inputs' section")
+        data = doc["inputs"]
+        if not isinstance(data, dict):
+            raise ConfigError(f"{origin}: inputs: expected an object")
+    else:
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise ConfigError(f"{origin}: not a UTF-8 text file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{origin}: invalid TOML ({exc})") from None
+    return parse_config(data, origin=origin, base_dir=p.parent)
+
+
+def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".") -> Problem:
+    """Validate a config already parsed into a dict (see `load_config`)."""
+    ctx = _Ctx(origin)
+    base_dir = Path(base_dir)
+    ctx.no_unknown(data, "", TOP_KEYS)
+    name = ctx.string(data, "name", "name", default=None)
+    units_t = ctx.table(data, "units", "units", UNIT_KEYS) or {}
+    units = {k: ctx.string(units_t, k, f"units.{k}") for k in units_t}
+
+    mech = ctx.table(data, "mechanism", "mechanism", MECH_KEYS, required=True)
+    forms = [k for k in ("planar", "urdf") if k in mech]
+    matrix_keys = [k for k in ("inertia", "jacobian", "jtwj") if k in mech]
+    if len(forms) + bool(matrix_keys) != 1:
+        given = forms + (["inertia/jacobian/jtwj"] if matrix_keys else [])
+        raise ctx.err("mechanism", "expected exactly one of: matrices (inertia with jacobian or jtwj), "
+                      f"[mechanism.planar], [mechanism.urdf]; got {', '.join(given) if given else 'none'}")
+
+    task = ctx.table(data, "task", "task", TASK_KEYS) or {}
+    motors = ctx.table(data, "motors", "motors", MOTOR_KEYS) or {}
+    gearing = ctx.table(data, "gearing", "gearing", GEARING_KEYS) or {}
+    plot = ctx.table(data, "plot", "plot", PLOT_KEYS) or {}
+
+    J = None
+    jtwj_given = None
+    joint_names: list[str] = []
+    output_names: list[str] = []
+    actuator_names: list[str] = []
+    notes: list[str] = []
+    urdf_rotors = None
+    urdf_A = None
+    source: dict[str, Any] = {}
+
+    if matrix_keys:
+        kind = "matrices"
+        if "inertia" not in mech:
+            raise ctx.err("mechanism.inertia", "missing (the link inertia matrix M_m)")
+        Mm = ctx.matrix(mech, "inertia", "mechanism.inertia")
+        n = Mm.shape[0]
+        Mm = ctx.spd(Mm, "mechanism.inertia", "M_m")
+        if ("jacobian" in mech) == ("jtwj" in mech):
+            raise ctx.err("mechanism", "give exactly one of 'jacobian' (J) and 'jtwj' (J^T W_x J)")
+        if "jacobian" in mech:
+            J = ctx.matrix(mech, "jacobian", "mechanism.jacobian", (None, n))
+        else:
+            jtwj_given = ctx.matrix(mech, "jtwj", "mechanism.jtwj", (n, n))
+            jtwj_given = ctx.spd(jtwj_given, "mechanism.jtwj", "J^T W_x J")
+        joint_names = ctx.strings(mech, "joints", "mechanism.joints", n) or []
+        if J is not None:
+            output_names = ctx.strings(mech, "outputs", "mechanism.outputs", J.shape[0]) or []
+        elif "outputs" in mech:
+            raise ctx.err("mechanism.outputs", "only meaningful with 'jacobian'")
+        source = {"kind": "matrices"}
+    elif "planar" in mech:
+        kind = "planar"
+        for k in ("joints", "outputs"):
+            if k in mech:
+                raise ctx.err(f"mechanism.{k}", "put it inside [mechanism.planar]")
+        pl = ctx.table(mech, "planar", "mechanism.planar", PLANAR_KEYS)
+        Mm, J, joint_names, output_names = _planar(ctx, pl)
+        n = Mm.shape[0]
+        units.setdefault("inertia", "kg m^2 (if lengths in m and masses in kg)")
+        source = {"kind": "planar", "planar": pl}
+    else:
+        kind = "urdf"
+        for k in ("joints", "outputs"):
+            if k in mech:
+                raise ctx.err(f"mechanism.{k}", "put it inside [mechanism.urdf]")
+        ut = ctx.table(mech, "urdf", "mechanism.urdf", URDF_KEYS)
+        info = _urdf(ctx, ut, base_dir)
+        Mm, J, joint_names, output_names = info["Mm"], info["J"], info["joints"], info["outputs"]
+        n = Mm.shape[0]
+        urdf_A, urdf_rotors, actuator_names = info.get("A"), info.get("rotor_inertia"), info.get("actuators", [])
+        notes += info.get("notes", [])
+        units.setdefault("inertia", "kg m^2")
+        units.setdefault("length", "m")
+        source = {"kind": "urdf", "urdf": {k: v for k, v in ut.items()}, "urdf_path": info["path"]}
+
+    # task weights
+    w_x = None
+    if "w_x" in task:
+        if J is None:
+            raise ctx.err("task.w_x", "needs the Jacobian; 'mechanism.jtwj' already includes W_x")
+        w_x = ctx.vector(task, "w_x", "task.w_x", J.shape[0], positive=True, what=" (one per row of J)")
+    if J is not None:
+        JtWJ = J.T @ (J * (w_x[:, None] if w_x is not None else 1.0))
+        JtWJ = 0.5 * (JtWJ + JtWJ.T)
+        if J.shape[0] < n or np.linalg.matrix_rank(JtWJ, tol=1e-12 * max(np.max(np.abs(JtWJ)), 1e-300)) < n:
+            where = {"matrices": "mechanism.jacobian", "planar": "mechanism.planar.outputs", "urdf": "mechanism.urdf.outputs"}[kind]
+            raise ctx.err(where, f"J^T W_x J is singular: the {J.shape[0]} task coordinate(s) do not determine the {n} joint "
+                          "rates (use more outputs or fewer joints, or move away from a singular posture)")
+    else:
+        JtWJ = jtwj_given
+
+    # motors
+    rot = ctx.vector(motors, "rotor_inertia", "motors.rotor_inertia", n, positive=True, what=" (one per transmission line)")
+    if rot is None:
+        if urdf_rotors is not None and np.all(np.isfinite(urdf_rotors)):
+            rot = urdf_rotors
+        elif urdf_rotors is not None:
+            missing = [actuator_names[i] for i in np.flatnonzero(~np.isfinite(urdf_rotors))]
+            raise ctx.err("motors.rotor_inertia", f"missing: the URDF gives no rotor inertia for {', '.join(missing)}")
+        else:
+            raise ctx.err("motors.rotor_inertia", f"missing (expected {n} rotor inertias, one per transmission line)")
+    elif urdf_rotors is not None and np.any(np.isfinite(urdf_rotors)):
+        notes.append("motors.rotor_inertia overrides the rotor inertias found in the URDF")
+    w_phi = ctx.vector(motors, "w_phi", "motors.w_phi", n, positive=True, what=" (one per transmission line)")
+    names = ctx.strings(motors, "names", "motors.names", n)
+    if names:
+        actuator_names = names
+
+    # gearing
+    patterns: list[tuple[str, np.ndarray]] = []
+    if "pattern" in gearing:
+        specs = _pattern_specs(gearing["pattern"])
+        for k, s in enumerate(specs):
+            key = "gearing.pattern" if len(specs) == 1 else f"gearing.pattern[{k}]"
+            if isinstance(s, str) and s not in PATTERN_NAMES:
+                s = str((base_dir / s)) if not Path(s).is_absolute() else s
+            patterns.append(parse_pattern(s, n, key, origin))
+    as_built = None
+    if "as_built" in gearing:
+        as_built = ctx.matrix(gearing, "as_built", "gearing.as_built", (n, n))
+        if abs(np.linalg.det(as_built)) == 0.0:
+            raise ctx.err("gearing.as_built", "singular structure matrix (A.C. = 0)")
+        if urdf_A is not None:
+            notes.append("gearing.as_built overrides the URDF transmissions")
+    elif urdf_A is not None:
+        as_built = urdf_A
+
+    # plot options
+    fmt = ctx.string(plot, "format", "plot.format", choices=("png", "svg"))
+    plot_opts: dict[str, Any] = {}
+    if fmt:
+        plot_opts["format"] = fmt
+    if "slice" in plot:
+        s = plot["slice"]
+        ok = (isinstance(s, list) and len(s) == 2 and all(isinstance(e, list) and len(e) == 2 and all(isinstance(i, int) and not isinstance(i, bool) for i in e) for e in s))
+        if not ok:
+            raise ctx.err("plot.slice", "expected two [row, column] entries of A, e.g. [[0, 0], [1, 1]]")
+        for e in s:
+            if not all(0 <= i < n for i in e):
+                raise ctx.err("plot.slice", f"entry {e} is outside a ({n}, {n}) matrix (indices start at 0)")
+        if s[0] == s[1]:
+            raise ctx.err("plot.slice", "the two entries must differ")
+        plot_opts["slice"] = s
+    if "span" in plot:
+        sp = plot["span"]
+        if not _is_num(sp) or not sp > 1:
+            raise ctx.err("plot.span", f"expected a number > 1 (the slice covers optimum/span .. optimum*span); got {_tname(sp)}")
+        plot_opts["span"] = float(sp)
+
+    return Problem(
+        name=name or (Path(origin).stem if origin not in ("config", "") else "mechanism"),
+        Mm=Mm, JtWJ=JtWJ, rotor_inertia=rot, w_phi=w_phi, J=J, w_x=w_x, patterns=patterns, as_built=as_built,
+        joint_names=joint_names, actuator_names=actuator_names, output_names=output_names, units=units, kind=kind,
+        source=source, notes=notes, plot=plot_opts, path=origin,
+    )
+
+
+def _pattern_specs(spec) -> list:
+    """``pattern`` holds one spec (a name/file or a matrix) or a list of them."""
+    if isinstance(spec, list) and spec and all(isinstance(e, str) or (isinstance(e, list) and e and isinstance(e[0], list)) for e in spec):
+        return list(spec)
+    return [spec]
+
+
+def _posture(ctx: _Ctx, t: dict, path: str, n: int) -> np.ndarray:
+    has_deg, has_rad = "posture_deg" in t, "posture_rad" in t
+    if has_deg == has_rad:
+        raise ctx.err(path, "give exactly one of 'posture_deg' and 'posture_rad' (joint angles, units stated by the key)")
+    key = "posture_deg" if has_deg else "posture_rad"
+    q = ctx.vector(t, key, f"{path}.{key}", n, what=" (one per joint)")
+    return np.deg2rad(q) if has_deg else q
+
+
+def _planar(ctx: _Ctx, pl: dict):
+    from .models.planar import PLANAR_OUTPUTS, planar_chain
+
+    path = "mechanism.planar"
+    for k in ("lengths", "masses", "inertias"):
+        if k not in pl:
+            raise ctx.err(f"{path}.{k}", "missing")
+    L = ctx.vector(pl, "lengths", f"{path}.lengths", positive=True)
+    n = L.shape[0]
+    m = ctx.vector(pl, "masses", f"{path}.masses", n, positive=True, what=" (one per link)")
+    inertias = ctx.vector(pl, "inertias", f"{path}.inertias", n, what=" (centroidal, about the joint axis, one per link)")
+    if np.any(inertias < 0):
+        raise ctx.err(f"{path}.inertias", "expected values >= 0")
+    if "com" in pl:
+        c = pl["com"]
+        if isinstance(c, list) and len(c) == n and all(_is_num(x) for x in c):
+            com = np.stack([np.asarray(c, float), np.zeros(n)], 1)
+        elif isinstance(c, list) and len(c) == n and all(isinstance(r, list) and len(r) == 2 and all(_is_num(x) for x in r) for r in c):
+            com = np.asarray(c, float)
+        else:
+            raise ctx.err(f"{path}.com", f"expected {n} distances along the links or {n} [x, y] pairs in the link frames")
+    else:
+        com = np.stack([L / 2, np.zeros(n)], 1)
+    q = _posture(ctx, pl, path, n)
+    ee = ctx.vector(pl, "end_effector", f"{path}.end_effector", 2, what=" ([x, y] in the last link's frame)")
+    outs = ctx.strings(pl, "outputs", f"{path}.outputs")
+    if outs is not None:
+        bad = [o for o in outs if o not in PLANAR_OUTPUTS]
+        if bad or not outs:
+            raise ctx.err(f"{path}.outputs", f"expected a non-empty subset of {list(PLANAR_OUTPUTS)}; got {outs}")
+    joints = ctx.strings(pl, "joints", f"{path}.joints", n) or [f"joint{i + 1}" for i in range(n)]
+    Mm, J, outputs = planar_chain(L, m, com, inertias, q, end_effector=ee, outputs=outs)
+    return Mm, J, joints, list(outputs)
+
+
+def _urdf(ctx: _Ctx, ut: dict, base_dir: Path) -> dict:
+    from .models import urdf as urdf_mod
+
+    path = "mechanism.urdf"
+    has_file, has_erd = "file" in ut, "example_robot_data" in ut
+    if has_file == has_erd:
+        raise ctx.err(path, "give exactly one of 'file' (a URDF path) and 'example_robot_data' (a path inside that package)")
+    if has_file:
+        f = Path(ctx.string(ut, "file", f"{path}.file"))
+        fpath = f if f.is_absolute() else base_dir / f
+        if not fpath.exists():
+            raise ctx.err(f"{path}.file", f"no such file: {fpath}")
+    else:
+        rel = ctx.string(ut, "example_robot_data", f"{path}.example_robot_data")
+        try:
+            root = urdf_mod.example_robot_data_dir()
+        except GearcapError as exc:
+            raise ctx.err(f"{path}.example_robot_data", str(exc)) from None
+        fpath = root / rel
+        if not fpath.exists():
+            raise ctx.err(f"{path}.example_robot_data", f"no file {rel!r} in example-robot-data ({root})")
+    joints = ctx.strings(ut, "joints", f"{path}.joints")
+    if joints is not None and not joints:
+        raise ctx.err(f"{path}.joints", "expected at least one joint")
+    if "end_effector" not in ut:
+        raise ctx.err(f"{path}.end_effector", "missing (the name of a link or frame)")
+    ee = ctx.string(ut, "end_effector", f"{path}.end_effector")
+    outs = ctx.strings(ut, "outputs", f"{path}.outputs")
+    if outs is not None:
+        bad = [o for o in outs if o not in urdf_mod.URDF_OUTPUTS]
+        if bad or not outs:
+            raise ctx.err(f"{path}.outputs", f"expected a non-empty subset of {list(urdf_mod.URDF_OUTPUTS)}; got {outs}")
+    ref = ctx.string(ut, "reference_frame", f"{path}.reference_frame", choices=urdf_mod.REFERENCE_FRAMES,
+                     default="local_world_aligned")
+    use_tr = ctx.boolean(ut, "transmissions", f"{path}.transmissions", True)
+    others: dict[str, float] = {}
+    for key, conv in (("other_joints_deg", math.radians), ("other_joints_rad", float)):
+        if key in ut:
+            t = ut[key]
+            if not isinstance(t, dict) or not all(_is_num(v) for v in t.values()):
+                raise ctx.err(f"{path}.{key}", "expected a table of joint name = angle")
+            others.update({k: conv(v) for k, v in t.items()})
+    try:
+        model = urdf_mod.load_model(fpath)
+    except GearcapError as exc:
+        raise ctx.err(path, str(exc)) from None
+    if joints is None:
+        joints = urdf_mod.actuated_joints(model)
+    n = len(joints)
+    q = _posture(ctx, ut, path, n)
+    try:
+        Mm, J, outputs = urdf_mod.mechanism_matrices(model, joints, q, ee, outputs=outs, reference_frame=ref, other_joints=others)
+    except urdf_mod.UrdfInputError as exc:
+        raise ctx.err(f"{path}.{exc.key}", str(exc)) from None
+    info: dict[str, Any] = {"Mm": Mm, "J": J, "joints": joints, "outputs": list(outputs), "path": str(fpath), "notes": []}
+    if use_tr:
+        from .models.transmissions import as_built_from_urdf
+
+        try:
+            tr = as_built_from_urdf(fpath, joints)
+        except GearcapError as exc:
+            raise ctx.err(f"{path}.transmissions", str(exc)) from None
+        if tr is not None:
+            info["A"], info["rotor_inertia"], info["actuators"] = tr.A, tr.rotor_inertia, tr.actuators
+            info["notes"].append(f"as-built A and rotor inertias from {len(tr.transmissions)} URDF <transmission> element(s)")
+    return info
+
+
+# ----------------------------------------------------------------------------------------------
+# the built-in example
+
+
+def paper_problem() -> Problem:
+    """Chen & Tsai's 2-DOF arm (Section VII) as a Problem: eqs. (57)-(58), I = (0.088, 0.1) kg cm^2.
+
+    The patterns are the paper's two designs (individual joint drive and gear-coupled); the as-built
+    design is left empty.
+    """
+    from .paper import J, MM, ROTOR_INERTIA
+
+    n = 2
+    return Problem(
+        name="Chen & Tsai 2-DOF arm (Section VII)", Mm=MM.copy(), JtWJ=J.T @ J, rotor_inertia=ROTOR_INERTIA.copy(), J=J.copy(),
+        patterns=[("diagonal", _named_pattern("diagonal", n)), ("upper", _named_pattern("upper", n))],
+        joint_names=["joint1", "joint2"], output_names=["x", "y"],
+        units={"inertia": "kg cm^2", "length": "cm"}, kind="matrices",
+        source={"kind": "builtin", "reference": "Chen & Tsai, eqs. (57)-(58)"}, path=None,
+    )

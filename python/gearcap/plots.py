@@ -1,0 +1,213 @@
+"""The three figures of ``--plot DIR`` (matplotlib, optional extra ``gearcap[plot]``).
+
+- `fig_inertia_match`: Fig. 2b, output acceleration against gear ratio of a 1-DOF drive (each joint
+  alone, load (M_m)_ii, unit motor torque), optimum g = sqrt(I_L / I_i) marked (eqs. 5-7).
+- `fig_capacity_slice`: A.C. (eq. 14) over a 2-D slice of gear ratios through the optimal design (two
+  entries of A varied, the others held), optimal and as-built designs marked.
+- `fig_acceleration_ellipse`: the end-effector acceleration ellipse of eq. (13), x'' = J M^-1 A xi with
+  xi^T W_xi xi = 1 and W_xi = W_phi^-1 (the reading under which its volume is eq. 14's A.C.), for the
+  as-built and optimal designs; for three or more task coordinates, its projections on the planes of
+  the first three.
+
+Figures are built on `matplotlib.figure.Figure` (no pyplot state, any backend). Marked points carry a
+``gid`` ("optimum", "optimal", "as_built") so that their data can be read back from the artists.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ._core import GearcapError
+from .capacity import acceleration_capacity, inertia_match_1dof
+
+__all__ = ["fig_inertia_match", "fig_capacity_slice", "fig_acceleration_ellipse", "ellipse_matrix", "slice_entries", "write_plots"]
+
+
+def _figure(**kw):
+    try:
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise GearcapError("plots need matplotlib, which is not installed: pip install 'gearcap[plot]'") from None
+    return Figure(**kw)
+
+
+def _grid(k: int) -> tuple[int, int]:
+    cols = min(k, 3)
+    return (k + cols - 1) // cols, cols
+
+
+def fig_inertia_match(Mm, rotor_inertia, as_built=None, joint_names=None, npts=400):
+    """Fig. 2b for each joint as a 1-DOF drive: q'' = g xi / (I_L + I_i g^2) with xi = 1, I_L = (M_m)_ii."""
+    Mm = np.asarray(Mm, float)
+    rot = np.asarray(rotor_inertia, float)
+    n = Mm.shape[0]
+    rows, cols = _grid(n)
+    fig = _figure(figsize=(4.2 * cols, 3.4 * rows), layout="constrained")
+    for i in range(n):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        IL, Ii = Mm[i, i], rot[i]
+        g_opt, acc_max = (float(np.asarray(v).reshape(-1)[0]) for v in inertia_match_1dof(Ii, IL, 1.0))
+        lo, hi = g_opt / 10, g_opt * 10
+        if as_built is not None and as_built[i, i] != 0:
+            gb = abs(float(as_built[i, i]))
+            lo, hi = min(lo, gb / 2), max(hi, gb * 2)
+        g = np.geomspace(lo, hi, npts)
+        ax.plot(g, g / (IL + Ii * g**2), color="C0", gid="curve", label="output acceleration (unit torque)")
+        ax.plot([g_opt], [acc_max], "*", color="C3", ms=12, gid="optimum",
+                label=f"optimum g = {g_opt:.4g}, q'' = {acc_max:.4g}")
+        if as_built is not None and as_built[i, i] != 0:
+            gb = abs(float(as_built[i, i]))
+            ax.plot([gb], [gb / (IL + Ii * gb**2)], "o", color="C2", gid="as_built", label=f"as built |A_ii| = {gb:.4g}")
+        ax.set_xscale("log")
+        name = joint_names[i] if joint_names else f"joint {i + 1}"
+        ax.set_title(f"{name} as a 1-DOF drive", fontsize=10)
+        ax.set_xlabel("gear ratio g")
+        ax.set_ylabel("output acceleration q''")
+        ax.legend(fontsize=7, loc="lower center")
+    fig.suptitle("Principle of inertia match (Fig. 2b): I_L = (M_m)_ii, I_i = rotor inertia")
+    return fig
+
+
+def slice_entries(A_opt, requested=None) -> list[tuple[int, int]]:
+    """The two entries of A varied in the slice: ``requested`` or the two largest entries of A_opt."""
+    A_opt = np.asarray(A_opt, float)
+    if requested is not None:
+        ent = [tuple(int(i) for i in e) for e in requested]
+        for e in ent:
+            if A_opt[e] == 0:
+                raise GearcapError(f"plot.slice: entry {list(e)} is zero in the optimal design; choose free entries")
+        return ent
+    flat = np.argsort(-np.abs(A_opt), axis=None, kind="stable")[:2]
+    ent = [tuple(int(i) for i in np.unravel_index(k, A_opt.shape)) for k in flat]
+    if any(A_opt[e] == 0 for e in ent):
+        raise GearcapError("the capacity slice needs two non-zero entries in the optimal design")
+    return ent
+
+
+def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None, entries=None, span=3.0, npts=81):
+    """A.C. over |A[e1]|, |A[e2]| in [opt/span, opt*span] (log), other entries of A_opt held; designs marked."""
+    A_opt = np.asarray(A_opt, float)
+    n = A_opt.shape[0]
+    if n < 2:
+        return None
+    e1, e2 = slice_entries(A_opt, entries)
+    axes_vals = []
+    for e in (e1, e2):
+        a = abs(A_opt[e])
+        lo, hi = a / span, a * span
+        if A_built is not None and A_built[e] != 0:
+            b = abs(float(A_built[e]))
+            lo, hi = min(lo, b / 1.5), max(hi, b * 1.5)
+        axes_vals.append(np.geomspace(lo, hi, npts))
+    x, y = axes_vals
+    X, Y = np.meshgrid(x, y)  # rows: y (entry e2), cols: x (entry e1)
+    batch = np.broadcast_to(A_opt, X.shape + (n, n)).copy()
+    batch[..., e1[0], e1[1]] = np.sign(A_opt[e1]) * X
+    batch[..., e2[0], e2[1]] = np.sign(A_opt[e2]) * Y
+    Z = np.asarray(acceleration_capacity(Mm, JtWJ, rotor_inertia, batch, w_phi))
+    ac_opt = float(acceleration_capacity(Mm, JtWJ, rotor_inertia, A_opt, w_phi))
+
+    fig = _figure(figsize=(6.4, 5.2), layout="constrained")
+    ax = fig.add_subplot()
+    mesh = ax.pcolormesh(X, Y, Z, shading="nearest", cmap="viridis", gid="ac_grid")
+    levels = ac_opt * np.array([0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99])
+    if np.nanmin(Z) < levels[-1]:
+        cs = ax.contour(X, Y, Z, levels=levels[levels > np.nanmin(Z)], colors="white", linewidths=0.8)
+        ax.clabel(cs, fmt=lambda v: f"{v / ac_opt:.0%}", fontsize=7)
+    fig.colorbar(mesh, ax=ax, label="A.C. (eq. 14)")
+    lab = [f"|A[{e[0] + 1},{e[1] + 1}]|" for e in (e1, e2)]
+    ax.plot([abs(A_opt[e1])], [abs(A_opt[e2])], "*", color="red", ms=14, gid="optimal", label=f"optimal (A.C. = {ac_opt:.5g})")
+    if A_built is not None and A_built[e1] != 0 and A_built[e2] != 0:
+        ac_b = float(acceleration_capacity(Mm, JtWJ, rotor_inertia, A_built, w_phi))
+        others = np.ones_like(A_opt, bool)
+        others[e1] = others[e2] = False
+        same = np.allclose(A_built[others], A_opt[others], rtol=1e-9, atol=0)
+        note = "" if same else "; its other entries differ"
+        ax.plot([abs(A_built[e1])], [abs(A_built[e2])], "o", color="orange", ms=9, gid="as_built",
+                label=f"as built (A.C. = {ac_b:.5g}{note})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(f"gear ratio {lab[0]}")
+    ax.set_ylabel(f"gear ratio {lab[1]}")
+    ax.set_title("A.C. on a slice through the optimal design (other entries held)", fontsize=10)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.gearcap_data = {"x": x, "y": y, "ac": Z, "entries": (e1, e2)}
+    return fig
+
+
+def ellipse_matrix(J, Mm, rotor_inertia, A, w_phi=None) -> np.ndarray:
+    """E with x'' = E u, |u| = 1: the acceleration ellipsoid of eq. (13), E = J M^-1 A W_phi^(1/2)."""
+    A = np.asarray(A, float)
+    M = np.asarray(Mm, float) + (A * np.asarray(rotor_inertia, float)) @ A.T
+    w = np.ones(A.shape[0]) if w_phi is None else np.asarray(w_phi, float)
+    return np.asarray(J, float) @ np.linalg.solve(M, A * np.sqrt(w))
+
+
+def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_names=None, npts=361):
+    """Eq. (13) for each (label, A) in ``designs``: the ellipse (two task coordinates) or its projections
+    on the planes of the first three task coordinates."""
+    J = np.asarray(J, float)
+    m = J.shape[0]
+    if m < 2 or not designs:
+        return None
+    names = list(output_names) if output_names else [f"x{i + 1}" for i in range(m)]
+    planes = [(0, 1)] if m == 2 else [(0, 1), (0, 2), (1, 2)]
+    fig = _figure(figsize=(4.6 * len(planes), 4.4), layout="constrained")
+    t = np.linspace(0.0, 2 * np.pi, npts)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    for k, (a, b) in enumerate(planes):
+        ax = fig.add_subplot(1, len(planes), k + 1)
+        for c, (label, A) in enumerate(designs):
+            E = ellipse_matrix(J, Mm, rotor_inertia, A, w_phi)[[a, b]]
+            U, S, _ = np.linalg.svd(E, full_matrices=False)
+            pts = U[:, :2] @ (S[:2, None] * circle) if S.shape[0] >= 2 else np.outer(U[:, 0], S[0] * np.cos(t))
+            ax.plot(pts[0], pts[1], color=f"C{c}", gid=label, label=label)
+        ax.axhline(0, color="0.8", lw=0.5)
+        ax.axvline(0, color="0.8", lw=0.5)
+        angular = {"phi", "rx", "ry", "rz"}
+        if (names[a] in angular) == (names[b] in angular):  # same kind of coordinate: true shape
+            ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(f"{names[a]}''")
+        ax.set_ylabel(f"{names[b]}''")
+        if len(planes) > 1:
+            ax.set_title(f"projection on ({names[a]}, {names[b]})", fontsize=10)
+        ax.legend(fontsize=8)
+    fig.suptitle("End-effector acceleration ellipse, eq. (13) (|xi| = 1)")
+    return fig
+
+
+def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[Path]:
+    """Write the three figures for ``problem`` and its analysis ``result`` under ``outdir``."""
+    fmt = fmt or problem.plot.get("format", "png")
+    out = Path(outdir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GearcapError(f"--plot {outdir}: cannot create the folder ({exc.strerror})") from None
+    r = result["results"]
+    A_built = None if r["as_built"] is None else np.asarray(r["as_built"]["A"])
+    best = r["designs"][r["best"]] if r["designs"] else None
+    A_opt = None if best is None else np.asarray(best["A"])
+    figs = {"fig2b_inertia_match": fig_inertia_match(problem.Mm, problem.rotor_inertia, A_built, problem.joint_names or None)}
+    if A_opt is not None:
+        figs["capacity_slice"] = fig_capacity_slice(problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built,
+                                                    problem.plot.get("slice"), problem.plot.get("span", 3.0))
+        J = problem.J
+        names = problem.output_names or None
+        if J is None:  # only J^T W_x J known: any J with J^T J = J^T W_x J shows the ellipse up to a rotation
+            J = np.linalg.cholesky(problem.JtWJ).T
+            names = [f"weighted task coordinate {i + 1} (up to rotation)" for i in range(problem.n)]
+        ranked = sorted(range(len(r["designs"])), key=lambda k: -r["designs"][k]["ac"])[:3]
+        designs = ([("as built", A_built)] if A_built is not None else []) + [
+            (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked]
+        figs["acceleration_ellipse"] = fig_acceleration_ellipse(J, problem.Mm, problem.rotor_inertia, designs, problem.w_phi, names)
+    paths = []
+    for name, fig in figs.items():
+        if fig is None:
+            continue
+        p = out / f"{name}.{fmt}"
+        fig.savefig(p, dpi=120)
+        paths.append(p)
+    return paths

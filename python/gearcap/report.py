@@ -1,0 +1,278 @@
+"""Run the analyses behind ``gearcap evaluate`` / ``gearcap optimize`` and present them.
+
+`analyze(problem, ...)` returns a plain, JSON-ready dict (the same one ``--json`` prints and ``--out``
+writes, with the inputs, a units note and the gearcap version); `render(result)` prints it as rich
+tables; `write_result` / `read_result` write and re-read result files. A result file's ``inputs``
+section is a valid config, so ``gearcap optimize result.json`` re-runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from ._core import GearcapError
+from .capacity import acceleration_capacity, capacity_bound, log_capacity_bound, reflected_inertia
+from .config import PATTERN_NAMES, Problem, _named_pattern
+
+__all__ = ["analyze", "render", "to_json", "write_result", "read_result", "units_note", "get_optimizer", "RESULT_FORMAT"]
+
+#: Version of the result-file layout (bumped on incompatible changes).
+RESULT_FORMAT = 1
+
+
+def get_optimizer():
+    """`gearcap.optimize` (the Newton solver of the optimizer issue)."""
+    import gearcap
+
+    f = getattr(gearcap, "optimize", None)
+    if f is not None and not callable(f):  # the submodule, not re-exported
+        f = getattr(f, "optimize", None)
+    if f is None:
+        try:
+            from .optimize import optimize as f  # type: ignore
+        except ImportError:
+            raise GearcapError("this gearcap build has no optimizer (gearcap.optimize); only 'gearcap paper' works") from None
+    return f
+
+
+def units_note(problem: Problem) -> str:
+    u = problem.units
+    parts = [f"{k}: {u[k]}" for k in ("inertia", "length", "angle") if u.get(k)]
+    given = f" ({'; '.join(parts)})" if parts else ""
+    extra = f" {u['note']}" if u.get("note") else ""
+    return (f"gearcap is unit-agnostic: A.C. and its bound are in the units implied by the inputs{given}; "
+            "A.C./bound is dimensionless and gear ratios are pure numbers." + extra)
+
+
+def _f(x) -> float | None:
+    x = float(np.asarray(x).reshape(-1)[0]) if np.ndim(x) else float(x)
+    return x if math.isfinite(x) else None
+
+
+def _b(x) -> bool:
+    return bool(np.asarray(x).reshape(-1)[0]) if np.ndim(x) else bool(x)
+
+
+def _design(problem: Problem, label: str, pattern: np.ndarray, res, bound: float) -> dict[str, Any]:
+    A = np.asarray(res.A, float).reshape(problem.n, problem.n)
+    # A.C. re-evaluated from A with eq. (14): the reported number is the one this A achieves
+    ac = float(acceleration_capacity(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, problem.w_phi))
+    d = {
+        "label": label,
+        "pattern": pattern.astype(int).tolist(),
+        "A": A.tolist(),
+        "M_r": np.asarray(reflected_inertia(A, problem.rotor_inertia)).tolist(),
+        "ac": ac,
+        "ratio": ac / bound,
+    }
+    for key, conv in (("log_ac", _f), ("attains_bound", _b), ("unique", _b), ("converged", _b),
+                      ("iterations", lambda v: int(np.asarray(v).reshape(-1)[0])), ("grad_norm", _f), ("status", None)):
+        v = getattr(res, key, None)
+        if v is None:
+            continue
+        if conv is None:
+            v = np.asarray(v).reshape(-1)[0]
+            v = v.item() if hasattr(v, "item") else v
+            d[key] = v if isinstance(v, (int, str)) else str(v)
+        else:
+            d[key] = conv(v)
+    return d
+
+
+def _same(p: np.ndarray, q: np.ndarray) -> bool:
+    return p.shape == q.shape and bool(np.all(p == q))
+
+
+def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[str, np.ndarray]] | None = None) -> dict[str, Any]:
+    """Evaluate and/or optimize ``problem``; returns the JSON-ready result dict.
+
+    ``command="optimize"``: optimize each pattern (``patterns``, else the config's, else the four named
+    patterns). ``command="evaluate"``: needs an as-built A; reports its A.C. and ratio to the bound, the
+    best A.C. for its own pattern, and the best over its own and the named patterns.
+    """
+    n = problem.n
+    mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
+    bound = float(capacity_bound(mm, jj, rot, wp))
+    log_bound = float(log_capacity_bound(mm, jj, rot, wp))
+    as_built = None
+    own = None
+    if problem.as_built is not None:
+        A = problem.as_built
+        ac = float(acceleration_capacity(mm, jj, rot, A, wp))
+        own = A != 0
+        as_built = {"A": A.tolist(), "pattern": own.astype(int).tolist(), "M_r": np.asarray(reflected_inertia(A, rot)).tolist(),
+                    "ac": ac, "ratio": ac / bound}
+    if command == "evaluate":
+        if own is None:
+            raise GearcapError("evaluate needs an as-built structure matrix: [gearing] as_built, or a URDF with <transmission> elements")
+        todo = [("as-built pattern", own)]
+        for name in PATTERN_NAMES:
+            p = _named_pattern(name, n)
+            if not any(_same(p, q) for _, q in todo):
+                todo.append((name, p))
+        for lab, p in patterns or problem.patterns:
+            if not any(_same(p, q) for _, q in todo):
+                todo.append((lab, p))
+    else:
+        todo = list(patterns or problem.patterns or [(name, _named_pattern(name, n)) for name in PATTERN_NAMES])
+    optimize = get_optimizer()
+    designs = []
+    for lab, p in todo:
+        res = optimize(mm, jj, rot, p, wp)
+        designs.append(_design(problem, lab, p, res, bound))
+    best = int(np.argmax([d["ac"] for d in designs])) if designs else None
+    results: dict[str, Any] = {"n": n, "bound": bound, "log_bound": log_bound, "as_built": as_built, "designs": designs, "best": best}
+    if command == "evaluate":
+        results["own_pattern"] = 0
+        if as_built is not None and designs:
+            results["gain_own_pattern"] = designs[0]["ac"] / as_built["ac"] - 1.0 if as_built["ac"] > 0 else None
+            results["gain_best_pattern"] = designs[best]["ac"] / as_built["ac"] - 1.0 if as_built["ac"] > 0 else None
+    return {
+        "gearcap_version": __version__,
+        "format": RESULT_FORMAT,
+        "command": command,
+        "name": problem.name,
+        "units_note": units_note(problem),
+        "inputs": problem.inputs(),
+        "source": _jsonable(problem.source),
+        "notes": list(problem.notes),
+        "results": results,
+    }
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def to_json(result: dict) -> str:
+    return json.dumps(_jsonable(result), indent=2, allow_nan=False)
+
+
+def write_result(result: dict, path: str | Path) -> Path:
+    p = Path(path)
+    try:
+        if p.parent and not p.parent.exists():
+            p.parent.mkdir(parents=True)
+        p.write_text(to_json(result) + "\n")
+    except OSError as exc:
+        raise GearcapError(f"--out {path}: cannot write ({exc.strerror})") from None
+    return p
+
+
+def read_result(path: str | Path) -> dict:
+    """Re-read a result file written by ``--out``; arrays stay nested lists (``np.asarray`` them)."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise GearcapError(f"{path}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise GearcapError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or not {"gearcap_version", "inputs", "results"} <= set(doc):
+        raise GearcapError(f"{path}: not a gearcap result file (needs gearcap_version, inputs, results)")
+    if doc.get("format", 1) > RESULT_FORMAT:
+        raise GearcapError(f"{path}: result format {doc['format']} is newer than this gearcap understands ({RESULT_FORMAT})")
+    return doc
+
+
+# ----------------------------------------------------------------------------------------------
+# terminal output
+
+
+def _fmt_num(v: float) -> str:
+    if v == 0:
+        return "0"
+    a = abs(v)
+    if 1e-3 <= a < 1e6:
+        return f"{v:.6g}"
+    return f"{v:.4e}"
+
+
+def _fmt_matrix(M) -> str:
+    M = np.asarray(M, float)
+    cells = [[_fmt_num(v) for v in row] for row in M]
+    w = max(len(c) for row in cells for c in row)
+    return "\n".join("[ " + "  ".join(c.rjust(w) for c in row) + " ]" for row in cells)
+
+
+def _fmt_pattern(P) -> str:
+    return "\n".join(" ".join("x" if v else "." for v in row) for row in np.asarray(P))
+
+
+def render(result: dict, console=None) -> None:
+    """Print a result dict as rich tables."""
+    from rich.console import Console
+    from rich.table import Table
+
+    if console is None:
+        import sys
+
+        console = Console(width=None if sys.stdout.isatty() else 160)
+    r = result["results"]
+    inp = result["inputs"]
+    mech = inp["mechanism"]
+    console.print(f"[bold]{result['name']}[/bold]  (n = {r['n']}, gearcap {result['gearcap_version']}, {result['command']})")
+
+    t = Table(title="mechanism at its posture", show_lines=True)
+    t.add_column("quantity")
+    t.add_column("value", no_wrap=True)
+    t.add_row("M_m (link inertia)", _fmt_matrix(mech["inertia"]))
+    if "jacobian" in mech:
+        t.add_row("J (Jacobian)" + (f"\nrows: {', '.join(mech['outputs'])}" if mech.get("outputs") else ""), _fmt_matrix(mech["jacobian"]))
+    else:
+        t.add_row("J^T W_x J", _fmt_matrix(mech["jtwj"]))
+    rot_names = inp["motors"].get("names")
+    t.add_row("rotor inertia I" + (f"\n{', '.join(rot_names)}" if rot_names else ""), "  ".join(_fmt_num(v) for v in inp["motors"]["rotor_inertia"]))
+    if inp["motors"].get("w_phi"):
+        t.add_row("W_phi", "  ".join(_fmt_num(v) for v in inp["motors"]["w_phi"]))
+    if mech.get("joints"):
+        t.add_row("joints (rows of A)", ", ".join(mech["joints"]))
+    console.print(t)
+
+    d = Table(title="designs", show_lines=True)
+    for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}), ("A.C.", {"justify": "right"}),
+                    ("A.C./bound", {"justify": "right"}), ("", {})):
+        d.add_column(col, **kw)
+    if r["as_built"] is not None:
+        ab = r["as_built"]
+        d.add_row("as built", _fmt_pattern(ab["pattern"]), _fmt_matrix(ab["A"]), _fmt_num(ab["ac"]), f"{ab['ratio']:.6f}", "")
+    for k, des in enumerate(r["designs"]):
+        flags = []
+        if des.get("attains_bound"):
+            flags.append("attains bound (M_r = M_m)")
+        if des.get("unique") is False:
+            flags.append("one of a family of optima")
+        if des.get("converged") is False:
+            flags.append("[red]not converged[/red]")
+        if k == r["best"]:
+            flags.append("[bold green]best[/bold green]")
+        name = f"optimal, {des['label']}"
+        d.add_row(name, _fmt_pattern(des["pattern"]), _fmt_matrix(des["A"]), _fmt_num(des["ac"]), f"{des['ratio']:.6f}", "\n".join(flags))
+    console.print(d)
+    console.print(f"bound of eq. (42): [bold]{_fmt_num(r['bound'])}[/bold]")
+    if r.get("gain_own_pattern") is not None:
+        console.print(f"re-choosing the gear ratios of the as-built pattern: A.C. {100 * r['gain_own_pattern']:+.3f} %; "
+                      f"best pattern ({r['designs'][r['best']]['label']}): {100 * r['gain_best_pattern']:+.3f} %")
+    for note in result.get("notes", []):
+        console.print(f"note: {note}")
+    console.print(f"[dim]{result['units_note']}[/dim]")
