@@ -1,0 +1,270 @@
+"""``gearcap enumerate CONFIG --family upper|general``: optimize and rank every gearing pattern of a family.
+
+Streams the family from Rust chunk by chunk (memory flat in the number of patterns), optimizes each
+chunk locally or on Dask (``--dask local`` starts a LocalCluster, ``--dask ADDRESS`` connects to a
+scheduler), shows a progress bar, prints the ranking table and the theory check, and with ``--out``
+writes every (pattern, posture) result to Parquet (pyarrow) or CSV. ``--out`` runs are resumable:
+re-running the same command after an interruption computes only the chunks not yet written.
+Exit codes: 0 ok, 1 the theory check failed, 2 bad input, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .._core import GearcapError
+
+ORDER = 40
+
+#: Seconds to sleep after each chunk is written (for tests that interrupt a run mid-way).
+_DELAY_ENV = "GEARCAP_ENUMERATE_CHUNK_DELAY"
+
+
+def _load_matrices(path: str):
+    """Fallback reader for the matrices form: [mechanism] inertia, jtwj or jacobian; [motors]
+    rotor_inertia, w_phi; [task] w_x."""
+    import tomllib
+
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise GearcapError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise GearcapError(f"{path}: invalid TOML ({exc})") from None
+    mech = data.get("mechanism", {})
+    motors = data.get("motors", {})
+    if "inertia" not in mech or "rotor_inertia" not in motors:
+        raise GearcapError(f"{path}: expected [mechanism] inertia and [motors] rotor_inertia")
+    Mm = np.asarray(mech["inertia"], dtype=float)
+    if "jtwj" in mech:
+        JtWJ = np.asarray(mech["jtwj"], dtype=float)
+    elif "jacobian" in mech:
+        J = np.asarray(mech["jacobian"], dtype=float)
+        w = np.asarray(data.get("task", {}).get("w_x", np.ones(J.shape[0])), dtype=float)
+        JtWJ = J.T @ (w[:, None] * J)
+    else:
+        raise GearcapError(f"{path}: mechanism: expected jtwj or jacobian")
+    w_phi = motors.get("w_phi")
+    return (data.get("name") or Path(path).stem, Mm, JtWJ, np.asarray(motors["rotor_inertia"], dtype=float),
+            None if w_phi is None else np.asarray(w_phi, dtype=float))
+
+
+def load_problem(path: str):
+    """(name, Mm, JtWJ, rotor_inertia, w_phi) from a config file (gearcap.config when available)."""
+    try:
+        from ..config import load_config
+    except ImportError:
+        return _load_matrices(path)
+    p = load_config(path)
+    return p.name, p.Mm, p.JtWJ, p.rotor_inertia, p.w_phi
+
+
+class _Progress:
+    """A rich progress bar on stderr when it is a terminal; otherwise a line every ~10 %."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.done, self.enabled = total, 0, enabled
+        self._bar = None
+        self._next = 0.1
+        self._t0 = time.perf_counter()
+        if enabled and sys.stderr.isatty():
+            try:
+                from rich.console import Console
+                from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
+
+                self._bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                                     TimeElapsedColumn(), TimeRemainingColumn(), console=Console(stderr=True),
+                                     transient=True)
+                self._task = self._bar.add_task("patterns", total=total)
+                self._bar.start()
+            except ImportError:
+                self._bar = None
+
+    def advance(self, k: int) -> None:
+        self.done += k
+        if self._bar is not None:
+            self._bar.update(self._task, advance=k)
+        elif self.enabled and self.total and self.done >= self._next * self.total:
+            el = time.perf_counter() - self._t0
+            print(f"  {self.done}/{self.total} patterns ({100 * self.done / self.total:.0f} %, {el:.1f} s)",
+                  file=sys.stderr, flush=True)
+            while self._next * self.total <= self.done:
+                self._next += 0.1
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            self._bar = None
+
+
+def plot_ranking(summary, directory, fmt: str = "png"):
+    """Bar chart of the ranked patterns (ratio of the best A.C. to the bound of eq. 42), written to
+    DIR/enumerate_ranking.FMT. Returns (path, figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary.top
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 0.45 * max(len(rows), 2) + 1.5))
+    labels = [f"#{r['rank']} {r['bits']} (id {r['pattern_id']})" for r in rows]
+    values = [r["ratio"] if np.isfinite(r["ratio"]) else 0.0 for r in rows]
+    colors = ["tab:green" if r["attains_bound"] else "tab:blue" for r in rows]
+    y = np.arange(len(rows))[::-1]
+    ax.barh(y, values, color=colors)
+    ax.set_yticks(y, labels, fontsize=8, family="monospace")
+    ax.axvline(1.0, color="k", lw=1, ls="--")
+    lo = min(values) if values else 0.0
+    ax.set_xlim(max(0.0, lo - 0.1 * (1.0 - lo) - 1e-6), 1.0 + max(1e-6, 0.02 * (1.0 - lo)))
+    ax.set_xlabel("best A.C. / bound (eq. 42)   (green: attains the bound)")
+    ax.set_title(f"gearing patterns ranked, n = {summary.n}, {summary.patterns} patterns")
+    fig.tight_layout()
+    path = d / f"enumerate_ranking.{fmt}"
+    fig.savefig(path)
+    return path, fig
+
+
+def _render(summary, name: str, family: str, elapsed: float, out) -> None:
+    try:
+        from rich.console import Console
+        from rich.table import Table
+    except ImportError:
+        print(summary.format())
+        return
+    con = Console()
+    t = Table(title=f"{name}: {family} family, n = {summary.n}, {summary.patterns} patterns"
+                    f" ({summary.weighted_patterns} before merging), {summary.postures} posture(s)")
+    for col in ("rank", "pattern id", "bits", "nz", "mult", "best A.C.", "A.C./bound", "bound", "triangle"):
+        t.add_column(col, justify="left" if col == "bits" else "right")
+    for r in summary.top:
+        t.add_row(str(r["rank"]), str(r["pattern_id"]), r["bits"], str(r["nonzeros"]), str(r["multiplicity"]),
+                  f"{r['score']:.6g}", f"{r['ratio']:.9f}", "yes" if r["attains_bound"] else "no",
+                  "yes" if r["triangle"] else "no")
+    con.print(t)
+    text = summary.format().splitlines()
+    for line in text[2 + len(summary.top):]:
+        con.print(line, highlight=False)
+    con.print(f"{elapsed:.2f} s" + (f"; results in {out}" if out else ""), highlight=False)
+
+
+def cmd_enumerate(args) -> int:
+    from ..enumerate import PatternFamily, interchangeable_columns
+    from ..sweep import ResultStore, sweep
+
+    name, Mm, JtWJ, rotor, w_phi = load_problem(args.config)
+    n = int(np.shape(Mm)[-1])
+    groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
+    fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
+    t0 = time.perf_counter()
+    executor = None
+    bar = None
+    try:
+        if args.dask:
+            from ..distributed import connect
+
+            executor = connect(args.dask, n_workers=args.workers)
+        total = fam.count()
+        bar = _Progress(total, not args.no_progress and not args.json)
+        run = sweep(Mm, JtWJ, rotor, fam, w_phi, chunk=args.chunk, top=args.top, executor=executor,
+                    progress=bar.advance)
+        delay = float(os.environ.get(_DELAY_ENV, "0") or 0)
+        if args.out:
+            out = Path(args.out)
+            if out.suffix.lower() in (".parquet", ".pq"):
+                from ..sweep import _have_pyarrow
+
+                if not _have_pyarrow():
+                    out = out.with_suffix(".csv")
+                    print(f"gearcap: pyarrow is not installed; writing CSV to {out} instead", file=sys.stderr)
+            store = ResultStore(out, run.manifest(), overwrite=args.overwrite)
+            if store.complete:
+                summary = store.summary(top=args.top)
+            else:
+                run.skip = frozenset(store.done())
+                for table in run:
+                    store.write(table)
+                    if delay:
+                        time.sleep(delay)
+                summary = store.finalize(run.chunks_total, top=args.top)
+        else:
+            out = None
+            summary = run.summary()
+    except KeyboardInterrupt:
+        if bar:
+            bar.close()
+        print("gearcap: interrupted" + ("; re-run the same command to resume" if args.out else ""), file=sys.stderr)
+        return 130
+    finally:
+        if bar:
+            bar.close()
+        if executor is not None:
+            executor.close()
+    elapsed = time.perf_counter() - t0
+    if args.plot:
+        path, _ = plot_ranking(summary, args.plot)
+        if not args.json:
+            print(f"ranking chart: {path}")
+    if args.json:
+        print(json.dumps({"config": str(args.config), "name": name, "family": fam.describe(),
+                          "out": None if out is None else str(out), "seconds": elapsed, "summary": summary.to_dict()},
+                         indent=1))
+    else:
+        _render(summary, name, args.family, elapsed, out)
+    if summary.theory_ok is False:
+        print(f"gearcap: the theory check failed for {summary.theory_violation_count} pattern(s)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _positive(s: str) -> int:
+    v = int(s)
+    if v < 1:
+        raise ValueError(s)
+    return v
+
+
+def _nonneg(s: str) -> int:
+    v = int(s)
+    if v < 0:
+        raise ValueError(s)
+    return v
+
+
+def register(sub) -> None:
+    try:
+        from . import debug_parent
+
+        parents = [debug_parent()]
+    except ImportError:
+        parents = []
+    p = sub.add_parser("enumerate", parents=parents,
+                       help="optimize and rank every gearing pattern of a family",
+                       description="Optimize the gear ratios of every pattern of a family (streamed in chunks) and rank "
+                                   "the patterns by their best acceleration capacity; checks that every pattern "
+                                   "containing a full triangle after reordering attains the bound (eq. 42).")
+    p.add_argument("config", help="TOML config (see README)")
+    p.add_argument("--family", choices=["upper", "general"], default="upper",
+                   help="upper: 2^(n(n-1)/2) line-routed patterns; general: every structurally nonsingular pattern")
+    p.add_argument("--top", type=_nonneg, default=10, metavar="K", help="rows of the ranking table (default 10)")
+    p.add_argument("--out", metavar="FILE", help="results file, .parquet (pyarrow) or .csv; resumable")
+    p.add_argument("--dask", metavar="local|ADDRESS", help="run chunks on Dask: 'local' starts a LocalCluster, "
+                                                           "an address (tcp://host:8786) connects to a scheduler")
+    p.add_argument("--workers", type=_positive, default=None, metavar="N", help="workers of --dask local")
+    p.add_argument("--plot", metavar="DIR", help="write the pattern-ranking bar chart to DIR")
+    p.add_argument("--chunk", type=_positive, default=None, metavar="N", help="patterns per chunk (work unit)")
+    p.add_argument("--min-nonzeros", type=_nonneg, default=None, metavar="K")
+    p.add_argument("--max-nonzeros", type=_nonneg, default=None, metavar="K")
+    p.add_argument("--merge-symmetric", action="store_true",
+                   help="merge patterns related by permuting columns with equal rotor inertias (and W_phi)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file or partial run")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_enumerate)

@@ -1,0 +1,76 @@
+"""Sweeps on a dask.distributed LocalCluster with two worker processes give the local results exactly."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+
+from gearcap.distributed import connect  # noqa: E402
+from gearcap.enumerate import PatternFamily  # noqa: E402
+from gearcap.sweep import ResultStore, sweep  # noqa: E402
+
+
+def mechanism(n, seed):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, n))
+    J = rng.normal(size=(n, n))
+    return X @ X.T + n * np.eye(n), J.T @ J, rng.uniform(0.5, 2.0, n)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with connect("local", n_workers=2) as ex:
+        assert len(ex.client.nthreads()) == 2
+        yield ex
+
+
+def test_dask_sweep_is_identical_to_local(cluster):
+    Mm, JtJ, I = mechanism(4, 0)
+    I[1] = I[0]
+    fam = PatternFamily(4, "general", interchangeable=[(0, 1)])
+    local = sweep(Mm, JtJ, I, fam, chunk=1500)
+    remote = sweep(Mm, JtJ, I, fam, chunk=1500, executor=cluster)
+    a, b = list(local), list(remote)
+    assert len(a) == len(b) > 4
+    assert [t.chunk for t in b] == list(range(len(b)))
+    assert all(x.equals(y) for x, y in zip(a, b))
+    assert local.summary().to_dict() == remote.summary().to_dict()
+    # both workers took part
+    who = cluster.client.run(lambda dask_worker: len(dask_worker.data) + dask_worker.state.executed_count)
+    assert all(v > 0 for v in who.values())
+
+
+def test_dask_skips_finished_chunks(cluster):
+    Mm, JtJ, I = mechanism(3, 1)
+    full = list(sweep(Mm, JtJ, I, "general", chunk=30))
+    part = list(sweep(Mm, JtJ, I, "general", chunk=30, executor=cluster, skip={0, 2, 3}))
+    assert [t.chunk for t in part] == [k for k in range(len(full)) if k not in (0, 2, 3)]
+    assert all(t.equals(full[t.chunk]) for t in part)
+
+
+def test_cli_dask_local_matches_local_run(tmp_path):
+    Mm, JtJ, I = mechanism(3, 2)
+    fmt = lambda M: "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in r) + "]" for r in M) + "]"  # noqa: E731
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text(f"[mechanism]\ninertia = {fmt(Mm)}\njtwj = {fmt(JtJ)}\n"
+                   f"[motors]\nrotor_inertia = [{', '.join(repr(float(x)) for x in I)}]\n")
+    outs = []
+    for extra in ([], ["--dask", "local", "--workers", "2"]):
+        out = tmp_path / f"r{len(outs)}.parquet"
+        r = subprocess.run([sys.executable, "-m", "gearcap", "enumerate", str(cfg), "--family", "general",
+                            "--chunk", "40", "--out", str(out), "--json", *extra],
+                           capture_output=True, text=True, env=dict(os.environ), timeout=120)
+        assert r.returncode == 0, r.stderr
+        outs.append((out, json.loads(r.stdout)["summary"]))
+    (a, sa), (b, sb) = outs
+    assert sa == sb
+    manifest = json.loads((tmp_path / "r0.parquet.meta.json").read_text())["manifest"]
+    ta = list(ResultStore(a, manifest).tables())
+    tb = list(ResultStore(b, manifest).tables())
+    assert len(ta) == len(tb) == 7
+    assert all(x.equals(y) for x, y in zip(ta, tb))
