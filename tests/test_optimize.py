@@ -1,0 +1,647 @@
+"""Tests of issue 3: gearcap.optimize, the Newton solver for the optimal gear ratios of any gearing pattern.
+
+Every expected number comes from an independent computation: the scipy multi-start optimiser and the
+pattern combinatorics in tests/opt_reference.py, the numpy A.C. of tests/reference.py, the paper's
+closed forms (eqs. 50, 52, 54, 55) re-derived here, the theory in ERRATA.md, or Table 1 / ERRATA.md.
+gearcap's own output is never used as an expectation, except where a test is about an invariance
+(gearcap on one problem against gearcap on an equivalent problem) or about determinism/broadcasting.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import gearcap
+from gearcap import GearcapError
+from gearcap.closed_form import coupled_2dof, individual_drive_2dof
+
+import opt_reference as R
+import reference as ref
+
+HYP = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+# ---- the paper's example (Section VII, ERRATA.md) -------------------------------------------------
+
+MM = np.array([[958.0, 29.4], [29.4, 107.0]])  # eq. (57)
+J58 = np.array([[0.0, 16.38], [22.86, 6.91]])  # eq. (58)
+JTJ = J58.T @ J58  # unrounded, as ERRATA.md says Table 1 used
+ROT = np.array([0.088, 0.1])
+A_EX1 = np.array([[104.117088, 0.0], [0.0, -32.641679]])
+A_EX2 = np.array([[103.896904, 8.987842], [0.0, 32.710854]])
+AC_EX1, AC_EX2 = 3.1234358, 3.130062
+
+# ---- helpers --------------------------------------------------------------------------------------
+
+
+def pattern_of(kind: str, n: int, seed: int = 0) -> np.ndarray:
+    if kind == "upper_zeros":
+        return R.upper_with_zeros(n)
+    if kind == "sparse":
+        return R.random_sparse(np.random.default_rng(1000 * n + seed), n)
+    return R.named(kind, n)
+
+
+KINDS = ["diagonal", "upper", "upper_zeros", "lower", "cyclic", "sparse", "full"]
+CASES = [(n, k, seed) for n in range(2, 7) for k in KINDS for seed in (0, 1) if not (k == "upper_zeros" and n < 3)]
+
+
+def instance(n, seed):
+    return R.random_instance(np.random.default_rng(7919 * n + seed), n)
+
+
+def same_up_to_column_signs(A, B, rtol):
+    A, B = np.asarray(A, float), np.asarray(B, float)
+    scale = np.max(np.abs(B), axis=0, keepdims=True)
+    for c in range(A.shape[1]):
+        s = 1.0 if np.dot(A[:, c], B[:, c]) >= 0 else -1.0
+        if np.max(np.abs(s * A[:, c] - B[:, c])) > rtol * scale[0, c]:
+            return False
+    return True
+
+
+def assert_canonical(A):
+    """Largest-magnitude entry of each column positive (issue 3's convention)."""
+    A = np.asarray(A)
+    for c in range(A.shape[-1]):
+        col = A[:, c]
+        assert col[np.argmax(np.abs(col))] > 0, A
+
+
+_REF_CACHE: dict = {}
+
+
+def scipy_best(n, kind, seed):
+    key = (n, kind, seed)
+    if key not in _REF_CACHE:
+        Mm, J, rot = instance(n, seed)
+        P = pattern_of(kind, n, seed)
+        A, f, vals = R.multistart(Mm, rot, P, starts=12, seed=seed)
+        _REF_CACHE[key] = (A, R.log_ac_A(Mm, J, rot, A), vals, f)
+    return _REF_CACHE[key]
+
+
+def fd_hessian_eigs(Mm, rot, A, P, h=1e-6):
+    """Eigenvalues of a central-difference Hessian of f(Y) (our scaling) at gearcap's A, on the pattern."""
+    C, s = R.correlation(Mm)
+    Y0 = R.Y_from_A(A, s, rot)
+    n = P.shape[0]
+    idx = np.flatnonzero(P)
+
+    def g(v):
+        Y = np.zeros(n * n)
+        Y[idx] = v
+        return R.f_and_grad(Y.reshape(n, n), C)[1].reshape(-1)[idx]
+
+    v = Y0.reshape(-1)[idx]
+    H = np.array([(g(v + h * e) - g(v - h * e)) / (2 * h) for e in np.eye(v.size)])
+    return np.linalg.eigvalsh(0.5 * (H + H.T))
+
+
+# ---- reference self-checks ------------------------------------------------------------------------
+
+
+def test_reference_gradient_matches_finite_differences():
+    rng = np.random.default_rng(3)
+    C, _ = R.correlation(ref.random_spd(rng, 4))
+    Y = rng.normal(size=(4, 4))
+    f0, G = R.f_and_grad(Y, C)
+    h = 1e-6
+    for i in range(4):
+        for j in range(4):
+            E = np.zeros((4, 4))
+            E[i, j] = h
+            fd = (R.f_and_grad(Y + E, C)[0] - R.f_and_grad(Y - E, C)[0]) / (2 * h)
+            assert abs(fd - G[i, j]) < 1e-7 * max(1, abs(G[i, j]))
+
+
+def test_reference_triangle_check():
+    for n in range(1, 6):
+        assert R.contains_triangle(R.named("upper", n)) and R.contains_triangle(R.named("lower", n))
+        assert R.contains_triangle(R.named("full", n))
+        rng = np.random.default_rng(n)
+        P = R.named("upper", n)[rng.permutation(n)][:, rng.permutation(n)]
+        assert R.contains_triangle(P)
+    for n in range(2, 6):
+        assert not R.contains_triangle(R.named("diagonal", n))
+    for n in range(3, 6):
+        assert not R.contains_triangle(R.upper_with_zeros(n))
+        assert not R.contains_triangle(R.cyclic_band(n))
+    assert R.contains_triangle(R.cyclic_band(2))
+    assert not R.structurally_nonsingular(np.array([[1, 0, 0], [1, 0, 0], [0, 1, 1]], bool))
+
+
+# ---- against the independent multi-start optimiser ------------------------------------------------
+
+
+@pytest.mark.parametrize("n,kind,seed", CASES, ids=[f"n{n}-{k}-{s}" for n, k, s in CASES])
+def test_against_scipy_multistart(n, kind, seed):
+    Mm, J, rot = instance(n, seed)
+    P = pattern_of(kind, n, seed)
+    res = gearcap.optimize(Mm, J, rot, P.astype(float))
+    assert res.converged and res.status == 0
+    A = np.asarray(res.A)
+    # the returned A has the pattern, is canonical and its A.C. is what gearcap reports
+    assert np.all(A[~P] == 0)
+    assert_canonical(A)
+    la = R.log_ac_A(Mm, J, rot, A)
+    assert abs(la - res.log_ac) < 1e-11 * max(1, abs(la))
+    assert res.ac == pytest.approx(np.exp(la), rel=1e-11)
+    lb = ref.log_bound(Mm, J, rot)
+    assert res.bound == pytest.approx(np.exp(lb), rel=1e-11)
+    assert res.ratio == pytest.approx(np.exp(la - lb), rel=1e-11)
+    np.testing.assert_allclose(res.M_r, (A * rot) @ A.T, rtol=1e-12, atol=1e-13 * np.max(np.abs(Mm)))
+
+    A_ref, la_ref, vals, _ = scipy_best(n, kind, seed)
+    # A.C. within 1e-9 relative of the best scipy value, and no start of the multi-start beats gearcap
+    assert abs(la - la_ref) < 1e-9
+    assert la_ref <= la + 1e-11
+    C, s = R.correlation(Mm)
+    f_gc = R.f_and_grad(R.Y_from_A(A, s, rot), C)[0]
+    assert np.max(vals) <= f_gc + 1e-11
+
+    # attains_bound: theory where it decides, otherwise our own optimum decides
+    ratio_ref = np.exp(la_ref - lb)
+    assert ratio_ref <= 1 + 1e-12
+    assert bool(res.attains_bound) == (res.ratio >= 1 - 1e-9)
+    if R.contains_triangle(P):
+        assert res.attains_bound and ratio_ref > 1 - 1e-10
+    elif P.sum() < n * (n + 1) // 2:
+        assert not res.attains_bound and ratio_ref < 1 - 1e-6
+    else:
+        assert bool(res.attains_bound) == (ratio_ref >= 1 - 1e-9)
+    if res.attains_bound:  # M_r = M_m at an attaining design (ERRATA: equality iff M_r = M_m)
+        np.testing.assert_allclose((A * rot) @ A.T, Mm, rtol=0, atol=1e-8 * np.max(np.diag(Mm)))
+
+    # first-order optimality: finite-difference gradient of F on the pattern vanishes
+    g = R.grad_fd(Mm, rot, A, P)
+    assert np.max(np.abs(g)) < 1e-6
+    assert res.grad_norm < 1e-8
+
+    # uniqueness: a family of optima shows up as a null direction of the Hessian on the pattern
+    eigs = fd_hessian_eigs(Mm, rot, A, P)
+    assert np.max(eigs) < 1e-6  # a maximum: negative semidefinite
+    if kind == "full" or (R.contains_triangle(P) and P.sum() > n * (n + 1) // 2):
+        assert not res.unique
+    if kind in ("diagonal", "upper", "lower"):
+        assert res.unique
+    if res.unique:
+        assert np.min(np.abs(eigs)) > 1e-6, eigs
+    else:
+        assert np.min(np.abs(eigs)) < 1e-6, eigs
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_diagonal_optimality_conditions(n):
+    """ERRATA: for the diagonal pattern, x_i (M^-1)_ii = 1/2 with x_i = I_i g_ii^2 and M = M_m + diag(x)."""
+    for seed in range(3):
+        Mm, J, rot = instance(n, 100 + seed)
+        res = gearcap.optimize(Mm, J, rot, "diagonal")
+        g = np.diag(res.A)
+        assert np.all(res.A[~np.eye(n, dtype=bool)] == 0) and np.all(g > 0)
+        x = rot * g**2
+        Minv = np.linalg.inv(Mm + np.diag(x))
+        np.testing.assert_allclose(x * np.diag(Minv), 0.5, rtol=0, atol=1e-10)
+        assert not res.attains_bound and res.unique
+
+
+def test_upper_plus_one_entry_is_a_family():
+    n = 4
+    P = R.named("upper", n)
+    P[3, 0] = True
+    Mm, J, rot = instance(n, 5)
+    res = gearcap.optimize(Mm, J, rot, P)
+    assert res.converged and res.attains_bound and not res.unique
+
+
+# ---- the paper's closed forms and Table 1 ---------------------------------------------------------
+
+
+def eq50(Mm, rot):
+    m1, m2, m3 = Mm[0, 0], Mm[0, 1], Mm[1, 1]
+    rho = m1 * m3 - m2**2
+    return np.diag([(rho * m1 / (rot[0] ** 2 * m3)) ** 0.25, (rho * m3 / (rot[1] ** 2 * m1)) ** 0.25])
+
+
+def eq52(Mm, J, rot):
+    m1, m2, m3 = Mm[0, 0], Mm[0, 1], Mm[1, 1]
+    rho = m1 * m3 - m2**2
+    return np.sqrt(np.linalg.det(J)) / (2 * np.sqrt(rot[0] * rot[1]) * (np.sqrt(rho) + np.sqrt(m1 * m3)))
+
+
+def eq54(Mm, rot):
+    m1, m2, m3 = Mm[0, 0], Mm[0, 1], Mm[1, 1]
+    rho = m1 * m3 - m2**2
+    return np.array([[np.sqrt(rho / (rot[0] * m3)), m2 / np.sqrt(rot[1] * m3)], [0.0, np.sqrt(m3 / rot[1])]])
+
+
+def eq55(Mm, J, rot):
+    m1, m2, m3 = Mm[0, 0], Mm[0, 1], Mm[1, 1]
+    return 0.25 * np.sqrt(np.linalg.det(J) / (rot[0] * rot[1] * (m1 * m3 - m2**2)))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_two_dof_closed_forms(seed):
+    rng = np.random.default_rng(seed)
+    Mm, J, rot = R.random_instance(rng, 2)
+    if seed % 2:
+        Mm[0, 1] = Mm[1, 0] = -Mm[0, 1]  # negative coupling too
+    d = gearcap.optimize(Mm, J, rot, "diagonal")
+    A_cf, ac_cf = individual_drive_2dof(Mm, J, rot)
+    assert same_up_to_column_signs(d.A, eq50(Mm, rot), 1e-10)
+    assert same_up_to_column_signs(d.A, A_cf, 1e-10)
+    assert d.ac == pytest.approx(eq52(Mm, J, rot), rel=1e-10)
+    assert d.ac == pytest.approx(ac_cf, rel=1e-10)
+    u = gearcap.optimize(Mm, J, rot, "upper")
+    A_cf, ac_cf = coupled_2dof(Mm, J, rot)
+    assert same_up_to_column_signs(u.A, eq54(Mm, rot), 1e-10)
+    assert same_up_to_column_signs(u.A, A_cf, 1e-10)
+    assert u.ac == pytest.approx(eq55(Mm, J, rot), rel=1e-10)
+    assert u.ratio == pytest.approx(1.0, abs=1e-12)
+
+
+def test_table1():
+    r1 = gearcap.optimize(MM, JTJ, ROT, "diagonal")
+    r2 = gearcap.optimize(MM, JTJ, ROT, "upper")
+    assert same_up_to_column_signs(r1.A, A_EX1, 1e-8 / 1e-2) and np.max(np.abs(np.abs(r1.A) - np.abs(A_EX1))) < 1e-6
+    assert np.max(np.abs(r2.A - A_EX2)) < 1e-6  # already canonical
+    assert abs(r1.ac - AC_EX1) <= 5.1e-8
+    assert abs(r2.ac - AC_EX2) <= 5.1e-7
+    assert r2.attains_bound and not r1.attains_bound
+    assert r2.ac / r1.ac - 1 == pytest.approx(0.0021, abs=5e-5)  # ERRATA: 0.21 %
+    # through a 0/1 array too, and the lower-triangular form attains the same bound
+    r3 = gearcap.optimize(MM, JTJ, ROT, [[1, 0], [0, 1]])
+    assert r3.ac == r1.ac
+    r4 = gearcap.optimize(MM, JTJ, ROT, "lower")
+    assert r4.ac == pytest.approx(ref.bound(MM, JTJ, ROT), rel=1e-12)
+
+
+# ---- invariances ----------------------------------------------------------------------------------
+
+INV = [(n, k) for n in (3, 5) for k in ("diagonal", "upper", "upper_zeros", "cyclic", "sparse", "full")]
+
+
+@pytest.mark.parametrize("n,kind", INV, ids=[f"n{n}-{k}" for n, k in INV])
+def test_invariances(n, kind):
+    Mm, J, rot = instance(n, 11)
+    P = pattern_of(kind, n, 11)
+    base = gearcap.optimize(Mm, J, rot, P)
+    rng = np.random.default_rng(n)
+    # compare optimal A's only where the optimum is one point up to column signs: a non-family that either
+    # misses the bound or reaches it through a triangle (an attaining pattern without a triangle, e.g. the
+    # n = 3 cyclic band, can have several isolated solutions of A D A^T = M_m)
+    uniq = bool(base.unique) and (not base.attains_bound or R.contains_triangle(P))
+
+    # column signs: the pattern-equivalent problem S M_m S (S = diag(+-1)) has optimum S A
+    S = rng.choice([-1.0, 1.0], n)
+    r = gearcap.optimize(S[:, None] * Mm * S[None, :], J, rot, P)
+    assert r.ac == pytest.approx(base.ac, rel=1e-11)
+    assert_canonical(r.A)
+    if uniq:
+        assert same_up_to_column_signs(r.A, S[:, None] * base.A, 1e-8)
+    # and the A.C. of the optimum itself ignores column signs (independent evaluation)
+    la = R.log_ac_A(Mm, J, rot, base.A * S[None, :])
+    assert la == pytest.approx(base.log_ac, abs=1e-11)
+
+    # permuting columns together with the rotor inertias (relabelling actuators)
+    perm = rng.permutation(n)
+    r = gearcap.optimize(Mm, J, rot[perm], P[:, perm])
+    assert r.ac == pytest.approx(base.ac, rel=1e-11)
+    if uniq:
+        assert same_up_to_column_signs(r.A, base.A[:, perm], 1e-8)
+
+    # positive diagonal congruence D M_m D: ratio unchanged, optimum D A
+    D = np.exp(rng.uniform(-3, 3, n))
+    r = gearcap.optimize(D[:, None] * Mm * D[None, :], J, rot, P)
+    assert r.ratio == pytest.approx(base.ratio, rel=1e-11)
+    assert r.log_ac == pytest.approx(base.log_ac - np.log(D).sum(), abs=1e-10)
+    if uniq:
+        assert same_up_to_column_signs(r.A, D[:, None] * base.A, 1e-8)
+
+    # units: M_m and I both scaled by s: same A, ratio unchanged, A.C. / s^n
+    s = 1e-4
+    r = gearcap.optimize(Mm * s, J, rot * s, P)
+    assert r.ratio == pytest.approx(base.ratio, rel=1e-11)
+    assert r.log_ac == pytest.approx(base.log_ac - n * np.log(s), abs=1e-10)
+    if uniq:
+        assert same_up_to_column_signs(r.A, base.A, 1e-8)
+
+    # J^T W_x J and w_phi do not change the optimal A at all
+    w = np.exp(rng.uniform(-1, 1, n))
+    J2 = ref.random_spd(rng, n)
+    r = gearcap.optimize(Mm, J2, rot, P, w_phi=w)
+    assert r.ratio == pytest.approx(base.ratio, rel=1e-11)
+    if uniq:
+        assert same_up_to_column_signs(r.A, base.A, 1e-8)
+    assert r.log_ac == pytest.approx(ref.log_ac(Mm, J2, rot, r.A, w), abs=1e-10)
+
+
+# ---- batches --------------------------------------------------------------------------------------
+
+FIELDS = ["A", "M_r", "ac", "log_ac", "bound", "ratio", "attains_bound", "unique", "converged", "iterations",
+          "grad_norm", "status"]
+
+
+def assert_result_equal(batch, index, single):
+    for f in FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(batch, f))[index], np.asarray(getattr(single, f)), err_msg=f)
+
+
+def test_batch_patterns_against_one_mechanism():
+    n = 4
+    Mm, J, rot = instance(n, 21)
+    pats = np.array([pattern_of(k, n, 21) for k in KINDS]).astype(float)
+    res = gearcap.optimize(Mm, J, rot, pats)
+    assert np.shape(res.ac) == (len(KINDS),) and res.A.shape == (len(KINDS), n, n)
+    for k in range(len(KINDS)):
+        assert_result_equal(res, k, gearcap.optimize(Mm, J, rot, pats[k]))
+
+
+def test_batch_mechanisms_against_patterns():
+    n, Pn, K = 3, 4, 5
+    ins = [instance(n, 30 + p) for p in range(Pn)]
+    Mm = np.array([i[0] for i in ins])[:, None]
+    J = np.array([i[1] for i in ins])[:, None]
+    rot = np.array([i[2] for i in ins])[:, None]
+    pats = np.array([pattern_of(k, n, 3) for k in ["diagonal", "upper", "upper_zeros", "cyclic", "full"]])[None]
+    assert pats.shape == (1, K, n, n)
+    res = gearcap.optimize(Mm, J, rot, pats)
+    assert np.shape(res.ac) == (Pn, K) and res.A.shape == (Pn, K, n, n) and res.M_r.shape == (Pn, K, n, n)
+    for p in range(Pn):
+        for k in range(K):
+            assert_result_equal(res, (p, k), gearcap.optimize(Mm[p, 0], J[p, 0], rot[p, 0], pats[0, k]))
+
+
+def test_named_pattern_broadcasts_over_mechanisms():
+    ins = [instance(3, 40 + p) for p in range(6)]
+    Mm, J, rot = (np.array([i[c] for i in ins]) for c in range(3))
+    res = gearcap.optimize(Mm, J, rot, "cyclic")
+    for p in range(6):
+        assert_result_equal(res, p, gearcap.optimize(Mm[p], J[p], rot[p], R.cyclic_band(3)))
+
+
+_THREAD_SCRIPT = textwrap.dedent(
+    """
+    import sys, numpy as np, gearcap
+    sys.path.insert(0, {tests!r})
+    import opt_reference as R
+    rng = np.random.default_rng(5)
+    out = {{}}
+    for n in (2, 3, 6):
+        ins = [R.random_instance(rng, n) for _ in range(400)]
+        Mm, J, rot = (np.array([i[c] for i in ins]) for c in range(3))
+        for kind, P in (("diagonal", R.named("diagonal", n)), ("cyclic", R.cyclic_band(n)), ("full", R.named("full", n)),
+                        ("uz", R.upper_with_zeros(n) if n > 2 else R.named("upper", n))):
+            r = gearcap.optimize(Mm, J, rot, P)
+            for f in ("A", "M_r", "ac", "log_ac", "ratio", "iterations", "grad_norm", "status"):
+                out[f"{{n}}-{{kind}}-{{f}}"] = np.asarray(getattr(r, f))
+    np.savez(sys.argv[1], **out)
+    """
+)
+
+
+def test_bit_identical_across_thread_counts(tmp_path):
+    script = tmp_path / "run.py"
+    script.write_text(_THREAD_SCRIPT.format(tests=os.path.dirname(os.path.abspath(__file__))))
+    outs = []
+    for t in ("1", "2"):
+        env = dict(os.environ, RAYON_NUM_THREADS=t)
+        path = tmp_path / f"out{t}.npz"
+        subprocess.run([sys.executable, str(script), str(path)], check=True, env=env, timeout=120)
+        outs.append(np.load(path))
+    assert sorted(outs[0].files) == sorted(outs[1].files)
+    for k in outs[0].files:
+        a, b = outs[0][k], outs[1][k]
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), k
+
+
+# ---- bad input ------------------------------------------------------------------------------------
+
+
+def _batch(n=3, m=6, seed=50):
+    ins = [instance(n, seed + p) for p in range(m)]
+    return tuple(np.array([i[c] for i in ins]) for c in range(3))
+
+
+SINGULAR = np.array([[1, 0, 0], [1, 0, 0], [0, 1, 1]], float)
+
+
+def test_raise_names_the_bad_index_nan_mechanism():
+    Mm, J, rot = _batch()
+    Mm[3, 1, 1] = np.nan
+    with pytest.raises(GearcapError, match=r"\[3\]"):
+        gearcap.optimize(Mm, J, rot, "upper")
+
+
+def test_raise_names_the_bad_index_singular_pattern():
+    Mm, J, rot = _batch()
+    P = np.array([np.eye(3)] * 6)
+    P[4] = SINGULAR
+    with pytest.raises(GearcapError, match=r"\[4\].*singular|singular.*\[4\]"):
+        gearcap.optimize(Mm, J, rot, P)
+    with pytest.raises(GearcapError, match="singular"):
+        gearcap.optimize(Mm[0], J[0], rot[0], SINGULAR)
+
+
+@pytest.mark.parametrize("bad", [0.5, 2.0, -1.0, np.nan])
+def test_raise_non_01_pattern(bad):
+    Mm, J, rot = _batch()
+    P = np.array([np.eye(3)] * 6)
+    P[2, 0, 1] = bad
+    with pytest.raises(GearcapError, match=r"\[2\]"):
+        gearcap.optimize(Mm, J, rot, P)
+
+
+def test_raise_bad_mechanisms():
+    Mm, J, rot = _batch()
+    for mutate, idx in ((lambda m, j, r: r.__setitem__((1, 0), -1.0), 1),
+                        (lambda m, j, r: m.__setitem__((5,), -np.eye(3)), 5),
+                        (lambda m, j, r: j.__setitem__((2, 0, 0), np.inf), 2)):
+        m, j, r = Mm.copy(), J.copy(), rot.copy()
+        mutate(m, j, r)
+        with pytest.raises(GearcapError, match=rf"\[{idx}\]"):
+            gearcap.optimize(m, j, r, "upper")
+
+
+@pytest.mark.parametrize("pattern", ["bogus", "Upper", "", "triangular"])
+def test_raise_bad_names(pattern):
+    Mm, J, rot = _batch()
+    with pytest.raises(GearcapError):
+        gearcap.optimize(Mm, J, rot, pattern)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [dict(tol=0.0), dict(tol=-1e-3), dict(tol=1.0), dict(tol=np.nan), dict(tol="x"), dict(max_iter=-1),
+     dict(max_iter=1.5), dict(max_iter=True), dict(max_iter="10"), dict(errors="ignore"), dict(errors=None)],
+    ids=lambda kw: repr(kw),
+)
+def test_raise_bad_options(kw):
+    Mm, J, rot = _batch()
+    with pytest.raises(GearcapError):
+        gearcap.optimize(Mm, J, rot, "upper", **kw)
+
+
+def test_raise_bad_shapes():
+    Mm, J, rot = _batch()
+    with pytest.raises(GearcapError):
+        gearcap.optimize(Mm, J, rot, np.eye(4))
+    with pytest.raises(GearcapError):
+        gearcap.optimize(Mm, J, rot[:, :2], "upper")
+
+
+NAN_FIELDS = ["ac", "log_ac", "ratio", "grad_norm"]
+
+
+def _check_nan_run(res, clean, bad_index, status):
+    st_ = np.asarray(res.status)
+    assert st_[bad_index] == status and status in gearcap.STATUS
+    for f in NAN_FIELDS:
+        assert np.isnan(np.asarray(getattr(res, f))[bad_index]), f
+    assert np.all(np.isnan(res.A[bad_index])) and np.all(np.isnan(res.M_r[bad_index]))
+    assert not np.asarray(res.converged)[bad_index] and not np.asarray(res.attains_bound)[bad_index]
+    good = np.ones(st_.shape, bool)
+    good[bad_index] = False
+    for f in FIELDS:
+        np.testing.assert_array_equal(np.asarray(getattr(res, f))[good], np.asarray(getattr(clean, f))[good], err_msg=f)
+    assert np.all(np.asarray(res.status)[good] == 0)
+
+
+def test_errors_nan_mechanism():
+    Mm, J, rot = _batch()
+    clean = gearcap.optimize(Mm, J, rot, "cyclic")
+    Mm[3, 0, 2] = Mm[3, 2, 0] = np.nan
+    res = gearcap.optimize(Mm, J, rot, "cyclic", errors="nan")
+    _check_nan_run(res, clean, 3, 3)
+
+
+def test_errors_nan_patterns():
+    Mm, J, rot = _batch()
+    P = np.array([R.cyclic_band(3)] * 6, float)
+    clean = gearcap.optimize(Mm, J, rot, P)
+    P1 = P.copy()
+    P1[4] = SINGULAR
+    _check_nan_run(gearcap.optimize(Mm, J, rot, P1, errors="nan"), clean, 4, 5)
+    P2 = P.copy()
+    P2[1, 0, 0] = 0.5
+    _check_nan_run(gearcap.optimize(Mm, J, rot, P2, errors="nan"), clean, 1, 4)
+
+
+def test_errors_nan_nonconverged_is_flagged_consistently():
+    Mm, J, rot = _batch(n=5, m=8)
+    res = gearcap.optimize(Mm, J, rot, R.upper_with_zeros(5), max_iter=1, errors="nan")
+    conv = np.asarray(res.converged)
+    st_ = np.asarray(res.status)
+    assert np.all(st_[conv] == 0) and np.all(np.isin(st_[~conv], [1, 2]))
+    assert np.all(np.isnan(np.asarray(res.ac)[~conv])) and np.all(np.isfinite(np.asarray(res.ac)[conv]))
+
+
+# ---- scale robustness -----------------------------------------------------------------------------
+
+PATS = ["diagonal", "upper", "upper_zeros", "cyclic", "full", "lower"]
+
+
+def _corr(rng, n):
+    G = rng.normal(size=(n, n))
+    M = G @ G.T + 0.05 * n * np.eye(n)
+    d = 1 / np.sqrt(np.diag(M))
+    return d[:, None] * M * d[None, :]
+
+
+def _check_sane(res, Mm, J, rot, P):
+    assert res.converged and res.status == 0
+    for f in ("A", "M_r", "log_ac", "ratio", "grad_norm"):
+        assert np.all(np.isfinite(np.asarray(getattr(res, f)))), f
+    # ac and bound themselves may legitimately over/underflow (their logs are finite): they must then be
+    # the correctly rounded exp of the log
+    lb = ref.log_bound(Mm, J, rot)
+    for v, lv in ((res.ac, res.log_ac), (res.bound, lb)):
+        if abs(lv) < 700:
+            assert v == pytest.approx(np.exp(lv), rel=1e-9)
+        else:
+            assert v == np.exp(lv)
+    assert res.ratio == pytest.approx(np.exp(res.log_ac - lb), rel=1e-9)
+    assert 0 < res.ratio <= 1 + 1e-12
+    assert res.log_ac == pytest.approx(R.log_ac_A(Mm, J, rot, res.A), abs=1e-9)
+    assert np.all(np.asarray(res.A)[~P] == 0)
+
+
+@HYP
+@given(n=st.integers(2, 6), kind=st.sampled_from(PATS), seed=st.integers(0, 2**31 - 1))
+def test_si_like_robots(n, kind, seed):
+    """SI units: rotor inertias ~1e-6..1e-4 kg m^2, optimal gear ratios 1..200, link inertias from base to wrist."""
+    rng = np.random.default_rng(seed)
+    rot = 10 ** rng.uniform(-6, -4, n)
+    g = 10 ** rng.uniform(0, np.log10(200), n)
+    diag = np.sort(rot * g**2)[::-1]  # base joints heaviest
+    C = _corr(rng, n)
+    Mm = np.sqrt(diag)[:, None] * C * np.sqrt(diag)[None, :]
+    J = ref.random_spd(rng, n, scale=10 ** rng.uniform(-2, 1))
+    P = pattern_of(kind, n)
+    res = gearcap.optimize(Mm, J, rot, P)
+    _check_sane(res, Mm, J, rot, P)
+    if R.contains_triangle(P):
+        assert res.attains_bound
+
+
+def _congruence(C, D):
+    """D C D, exactly symmetric (the upper triangle mirrored)."""
+    M = D[:, None] * C * D[None, :]
+    return np.triu(M) + np.triu(M, 1).T
+
+
+@HYP
+@given(n=st.integers(2, 6), kind=st.sampled_from(PATS), seed=st.integers(0, 2**31 - 1),
+       lo=st.floats(-150, 150), span=st.floats(0, 150), rot_exp=st.floats(-150, 150))
+def test_extreme_diagonal_scalings(n, kind, seed, lo, span, rot_exp):
+    """M_m -> D M_m D with D from 1e-150..1e150 (and absurd rotor inertias): ratio unchanged, all finite."""
+    rng = np.random.default_rng(seed)
+    C = _corr(rng, n)
+    rot0 = np.exp(rng.uniform(-2, 2, n))
+    J = ref.random_spd(rng, n)
+    P = pattern_of(kind, n)
+    base = gearcap.optimize(C, J, rot0, P)
+    e = np.clip(lo + span * rng.uniform(-1, 1, n), -150, 150)
+    Mm = _congruence(C, 10.0**e)
+    rot = rot0 * 10.0**rot_exp
+    res = gearcap.optimize(Mm, J, rot, P)
+    _check_sane(res, Mm, J, rot, P)
+    assert res.ratio == pytest.approx(base.ratio, rel=1e-11)
+    if R.contains_triangle(P):
+        assert res.attains_bound
+
+
+@pytest.mark.xfail(strict=True, reason="bug: rust/src/mechanism.rs symmetry check uses sqrt(m_ii * m_jj), which "
+                   "underflows to 0 for tiny diagonals, so a 1-ulp asymmetry is rejected as non-symmetric")
+def test_extreme_scaling_with_rounding_asymmetry():
+    """D M_m D computed the plain numpy way is symmetric only to an ulp; at tiny scales it must still pass the
+    symmetry check (relative to sqrt(m_ii) sqrt(m_jj), which must not underflow)."""
+    C = np.array([[1.0, 0.3, 0.2], [0.3, 1.0, 0.1], [0.2, 0.1, 1.0]])
+    D = np.array([1e-100, 1e-95, 1e-110])
+    Mm = _congruence(C, D)
+    Mm[1, 0] *= 1 + 2.0**-52  # one ulp apart, as D[:, None] * C * D[None, :] can produce
+    res = gearcap.optimize(Mm, np.eye(3), np.ones(3), "upper")
+    assert res.converged and res.ratio == pytest.approx(1.0, abs=1e-12)
+
+
+@HYP
+@given(n=st.integers(2, 6), kind=st.sampled_from(PATS), seed=st.integers(0, 2**31 - 1))
+def test_paper_units(n, kind, seed):
+    """kg cm^2 as in the paper: link inertias 10..1000, rotor inertias 0.01..1."""
+    rng = np.random.default_rng(seed)
+    C = _corr(rng, n)
+    d = 10 ** rng.uniform(1, 3, n)
+    Mm = np.sqrt(d)[:, None] * C * np.sqrt(d)[None, :]
+    rot = 10 ** rng.uniform(-2, 0, n)
+    J = ref.random_spd(rng, n, scale=300.0)
+    P = pattern_of(kind, n)
+    res = gearcap.optimize(Mm, J, rot, P)
+    _check_sane(res, Mm, J, rot, P)
+
