@@ -272,10 +272,10 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     for name, dt in _columns(n, problem.objective):
         if name in per_row:
             cols[name] = np.ascontiguousarray(np.broadcast_to(np.asarray(per_row[name]), (K, P)).reshape(rows).astype(dt))
-    flatA = A.reshape(rows, n * n)
+    At = np.ascontiguousarray(np.asarray(A, dtype=np.float64).reshape(rows, n * n).T)  # one pass; rows are columns
     for i in range(n):
         for j in range(n):
-            cols[f"a_{i}_{j}"] = np.ascontiguousarray(flatA[:, i * n + j], dtype=np.float64)
+            cols[f"a_{i}_{j}"] = At[i * n + j]
     ordered = {name: cols[name] for name, _ in _columns(n, problem.objective)}
     return SweepTable(index, n, P, problem.objective, ordered)
 
@@ -415,18 +415,21 @@ class _Ranker:
             if room > 0:
                 s.theory_violations += [int(x) for x in pid[bad][:room]]
         bits = c["bits"][first]
-        for k in np.unique(nz):
-            sel = np.flatnonzero(nz == k)
-            best = sel[_rank_order(score[sel], nz[sel], pid[sel])[0]]
-            cur = s.best_by_nonzeros.get(int(k))
-            if cur is None or (_score_key(score[best]), -int(pid[best])) > (_score_key(cur["score"]), -cur["pattern_id"]):
-                s.best_by_nonzeros[int(k)] = self._row(best, pid, bits, nz, mult, score, pr, attains, tri, ok)
-            att = sel[attains[sel]]
-            if len(att):
-                a = att[np.argmin(pid[att])]
-                f = s.fewest_nonzeros_attaining
-                if f is None or (int(k), int(pid[a])) < (f["nonzeros"], f["pattern_id"]):
-                    s.fewest_nonzeros_attaining = self._row(a, pid, bits, nz, mult, score, pr, attains, tri, ok)
+        key = _score_key(score)
+        # the best pattern of each non-zero count: one sort by (nonzeros, -score, id)
+        order = np.lexsort((pid, -key, nz))
+        heads = order[np.r_[True, nz[order][1:] != nz[order][:-1]]]
+        for best in heads:
+            k = int(nz[best])
+            cur = s.best_by_nonzeros.get(k)
+            if cur is None or (key[best], -int(pid[best])) > (_score_key(cur["score"]), -cur["pattern_id"]):
+                s.best_by_nonzeros[k] = self._row(best, pid, bits, nz, mult, score, pr, attains, tri, ok)
+        att = np.flatnonzero(attains)
+        if len(att):
+            a = att[np.lexsort((pid[att], nz[att]))[0]]
+            f = s.fewest_nonzeros_attaining
+            if f is None or (int(nz[a]), int(pid[a])) < (f["nonzeros"], f["pattern_id"]):
+                s.fewest_nonzeros_attaining = self._row(a, pid, bits, nz, mult, score, pr, attains, tri, ok)
         if self.top_k:
             new = {"pattern_id": pid, "bits": bits, "nonzeros": nz, "multiplicity": mult, "score": score,
                    "ratio": pr, "attains_bound": attains, "triangle": tri, "converged": ok}

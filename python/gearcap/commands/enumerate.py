@@ -140,6 +140,8 @@ def _render(summary, name: str, family: str, elapsed: float, out) -> None:
         print(summary.format())
         return
     con = Console()
+    if not con.is_terminal:
+        con = Console(width=max(con.width, 150))  # files and pipes: no truncated columns
     t = Table(title=f"{name}: {family} family, n = {summary.n}, {summary.patterns} patterns"
                     f" ({summary.weighted_patterns} before merging), {summary.postures} posture(s)")
     for col in ("rank", "pattern id", "bits", "nz", "mult", "best A.C.", "A.C./bound", "bound", "triangle"):
