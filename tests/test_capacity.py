@@ -688,6 +688,32 @@ def test_bit_identical_for_any_thread_count():
     assert outs[0] == outs[1] == outs[2]
 
 
+_NO_COPY = textwrap.dedent(
+    """
+    import resource, numpy as np, gearcap
+    n, N = 2, 1_000_000
+    Mm = np.array([[958.0, 29.4], [29.4, 107.0]]); J = np.array([[522.6, 158.0], [158.0, 316.1]])
+    rot = np.array([0.088, 0.1])
+    A = np.empty((N, n, n))  # 32 MB, filled in place so that no temporary sets the peak
+    np.random.default_rng(0).standard_normal(out=A)
+    A *= 30.0
+    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out = gearcap.acceleration_capacity(Mm, J, rot, A)  # 8 MB of output
+    r1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print((r1 - r0) / 1024.0)
+    """
+)
+
+
+def test_one_mechanism_is_not_copied_per_structure_matrix():
+    # 10^6 A's against one mechanism: the peak memory grows by the output (8 MB), not by 10^6 copies
+    # of the mechanism (M_m alone would be 32 MB, its factors more)
+    p = subprocess.run([sys.executable, "-c", _NO_COPY], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    grew_mb = float(p.stdout.strip())
+    assert grew_mb < 20.0, grew_mb
+
+
 # ---- array layouts and dtypes ---------------------------------------------------------------------
 
 
