@@ -75,6 +75,12 @@ def assert_canonical(A):
         assert col[np.argmax(np.abs(col))] > 0, A
 
 
+def _congruence(C, D):
+    """D C D, exactly symmetric (the upper triangle mirrored)."""
+    M = D[:, None] * C * D[None, :]
+    return np.triu(M) + np.triu(M, 1).T
+
+
 _REF_CACHE: dict = {}
 
 
@@ -196,6 +202,30 @@ def test_against_scipy_multistart(n, kind, seed):
         assert np.min(np.abs(eigs)) > 1e-6, eigs
     else:
         assert np.min(np.abs(eigs)) < 1e-6, eigs
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 6), density=st.floats(0.1, 0.8),
+       cond=st.floats(-3, 0), spread=st.floats(0, 3))
+def test_multistart_never_beats_gearcap_on_random_patterns(seed, n, density, cond, spread):
+    """Random structurally nonsingular patterns, strongly correlated and badly scaled M_m."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(n, n))
+    Mm = G @ G.T + 10**cond * np.eye(n)
+    Mm = _congruence(Mm, np.exp(rng.uniform(-spread, spread, n)))
+    J = ref.random_spd(rng, n)
+    rot = np.exp(rng.uniform(-5, 1, n))
+    P = R.random_sparse(rng, n, density=density)
+    res = gearcap.optimize(Mm, J, rot, P)
+    assert res.converged
+    _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=seed, polish=False)
+    C, s = R.correlation(Mm)
+    f_gc = R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0]
+    assert np.max(vals) <= f_gc + 1e-11
+    if R.contains_triangle(P):
+        assert res.attains_bound
+    elif P.sum() < n * (n + 1) // 2:
+        assert not res.attains_bound
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
@@ -589,12 +619,6 @@ def test_si_like_robots(n, kind, seed):
     _check_sane(res, Mm, J, rot, P)
     if R.contains_triangle(P):
         assert res.attains_bound
-
-
-def _congruence(C, D):
-    """D C D, exactly symmetric (the upper triangle mirrored)."""
-    M = D[:, None] * C * D[None, :]
-    return np.triu(M) + np.triu(M, 1).T
 
 
 @HYP
