@@ -668,7 +668,8 @@ _DETERMINISM = textwrap.dedent(
         H = rng.normal(size=(n, n)); J = H @ H.T + np.eye(n)
         rot = np.exp(rng.uniform(-3, 0, size=(4, 1, n)))
         A = rng.normal(size=(N // 4, n, n)) * 5
-        A[::97] *= 1e-6  # some badly cancelling M's (the robust path)
+        A[::97, :, 1] = A[::97, :, 0] + 1e-6 * A[::97, :, 1]  # nearly dependent columns,
+        A[::97] *= 1e3  # dominating M_m: det M cancels (the robust path)
         A[::101, :, 0] = 0.0  # some singular A's
         out.append(gearcap.acceleration_capacity(Mm[:, None], J, rot, A).ravel())
         out.append(gearcap.log_acceleration_capacity(Mm[:, None], J, rot, A).ravel())
