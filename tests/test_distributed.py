@@ -74,3 +74,15 @@ def test_cli_dask_local_matches_local_run(tmp_path):
     tb = list(ResultStore(b, manifest).tables())
     assert len(ta) == len(tb) == 7
     assert all(x.equals(y) for x, y in zip(ta, tb))
+
+
+def test_connect_to_a_running_scheduler_by_address(cluster):
+    Mm, JtJ, I = mechanism(3, 3)
+    address = cluster.client.scheduler.address
+    with connect(address) as ex:
+        assert ex.client.scheduler.address == address
+        got = list(sweep(Mm, JtJ, I, "upper", chunk=3, executor=ex))
+    want = list(sweep(Mm, JtJ, I, "upper", chunk=3))
+    assert len(got) == len(want) == 3
+    assert all(a.equals(b) for a, b in zip(got, want))
+    assert cluster.client.status == "running"  # closing the connection leaves the cluster up
