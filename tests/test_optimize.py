@@ -324,52 +324,63 @@ def test_invariances(n, kind):
     P = pattern_of(kind, n, 11)
     base = gearcap.optimize(Mm, J, rot, P)
     rng = np.random.default_rng(n)
-    # compare optimal A's only where the optimum is one point up to column signs: a non-family that either
-    # misses the bound or reaches it through a triangle (an attaining pattern without a triangle, e.g. the
-    # n = 3 cyclic band, can have several isolated solutions of A D A^T = M_m)
-    uniq = bool(base.unique) and (not base.attains_bound or R.contains_triangle(P))
+    # The objective depends on A only through M_r = A D A^T (|det A|^2 = det M_r / det D), so what an
+    # invariance fixes is the optimal M_r; A itself is fixed up to column signs only where the factor of M_r
+    # in the pattern is unique (diagonal, triangular). E.g. a cyclic band admits two bidiagonal-cyclic factors
+    # of the same M_r, with the same A.C.
+    tri = kind in ("diagonal", "upper", "lower")
+    same_M = bool(base.unique) or bool(base.attains_bound)
+    Mr0 = (base.A * rot) @ base.A.T
+
+    def check(r, rot_r, Mr_expected, A_expected):
+        assert_canonical(r.A)
+        assert np.all(np.asarray(r.A)[~P_r] == 0)
+        if same_M:
+            Mr = (r.A * rot_r) @ r.A.T
+            d = np.sqrt(np.diag(Mr_expected))
+            np.testing.assert_allclose(Mr / d[:, None] / d[None, :], Mr_expected / d[:, None] / d[None, :],
+                                       rtol=0, atol=1e-8)
+        if tri:
+            assert same_up_to_column_signs(r.A, A_expected, 1e-8)
 
     # column signs: the pattern-equivalent problem S M_m S (S = diag(+-1)) has optimum S A
+    P_r = P
     S = rng.choice([-1.0, 1.0], n)
     r = gearcap.optimize(S[:, None] * Mm * S[None, :], J, rot, P)
     assert r.ac == pytest.approx(base.ac, rel=1e-11)
-    assert_canonical(r.A)
-    if uniq:
-        assert same_up_to_column_signs(r.A, S[:, None] * base.A, 1e-8)
+    check(r, rot, S[:, None] * Mr0 * S[None, :], S[:, None] * base.A)
     # and the A.C. of the optimum itself ignores column signs (independent evaluation)
     la = R.log_ac_A(Mm, J, rot, base.A * S[None, :])
     assert la == pytest.approx(base.log_ac, abs=1e-11)
 
     # permuting columns together with the rotor inertias (relabelling actuators)
     perm = rng.permutation(n)
-    r = gearcap.optimize(Mm, J, rot[perm], P[:, perm])
+    P_r = P[:, perm]
+    r = gearcap.optimize(Mm, J, rot[perm], P_r)
     assert r.ac == pytest.approx(base.ac, rel=1e-11)
-    if uniq:
-        assert same_up_to_column_signs(r.A, base.A[:, perm], 1e-8)
+    check(r, rot[perm], Mr0, base.A[:, perm])
+    P_r = P
 
     # positive diagonal congruence D M_m D: ratio unchanged, optimum D A
     D = np.exp(rng.uniform(-3, 3, n))
     r = gearcap.optimize(D[:, None] * Mm * D[None, :], J, rot, P)
     assert r.ratio == pytest.approx(base.ratio, rel=1e-11)
     assert r.log_ac == pytest.approx(base.log_ac - np.log(D).sum(), abs=1e-10)
-    if uniq:
-        assert same_up_to_column_signs(r.A, D[:, None] * base.A, 1e-8)
+    check(r, rot, D[:, None] * Mr0 * D[None, :], D[:, None] * base.A)
 
     # units: M_m and I both scaled by s: same A, ratio unchanged, A.C. / s^n
     s = 1e-4
     r = gearcap.optimize(Mm * s, J, rot * s, P)
     assert r.ratio == pytest.approx(base.ratio, rel=1e-11)
     assert r.log_ac == pytest.approx(base.log_ac - n * np.log(s), abs=1e-10)
-    if uniq:
-        assert same_up_to_column_signs(r.A, base.A, 1e-8)
+    check(r, rot * s, Mr0 * s, base.A)
 
-    # J^T W_x J and w_phi do not change the optimal A at all
+    # J^T W_x J and w_phi do not change the optimal design at all
     w = np.exp(rng.uniform(-1, 1, n))
     J2 = ref.random_spd(rng, n)
     r = gearcap.optimize(Mm, J2, rot, P, w_phi=w)
     assert r.ratio == pytest.approx(base.ratio, rel=1e-11)
-    if uniq:
-        assert same_up_to_column_signs(r.A, base.A, 1e-8)
+    check(r, rot, Mr0, base.A)
     assert r.log_ac == pytest.approx(ref.log_ac(Mm, J2, rot, r.A, w), abs=1e-10)
 
 
@@ -571,6 +582,22 @@ def test_errors_nan_nonconverged_is_flagged_consistently():
     st_ = np.asarray(res.status)
     assert np.all(st_[conv] == 0) and np.all(np.isin(st_[~conv], [1, 2]))
     assert np.all(np.isnan(np.asarray(res.ac)[~conv])) and np.all(np.isfinite(np.asarray(res.ac)[conv]))
+
+
+def test_raise_mode_flags_nonconverged_with_a_warning():
+    Mm, J, rot = _batch(n=5, m=8)
+    P = R.upper_with_zeros(5)
+    full = gearcap.optimize(Mm, J, rot, P)
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        res = gearcap.optimize(Mm, J, rot, P, max_iter=1)
+    conv = np.asarray(res.converged)
+    assert not conv.all()
+    assert np.all(np.asarray(res.status)[~conv] == 1)
+    # the best point found: finite, on the pattern, never better than the converged optimum
+    assert np.all(np.isfinite(res.A)) and np.all(res.A[:, ~P] == 0)
+    assert np.all(np.asarray(res.log_ac) <= np.asarray(full.log_ac) + 1e-12)
+    for k in range(8):
+        assert res.log_ac[k] == pytest.approx(R.log_ac_A(Mm[k], J[k], rot[k], res.A[k]), abs=1e-10)
 
 
 # ---- scale robustness -----------------------------------------------------------------------------
