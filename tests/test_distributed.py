@@ -53,14 +53,15 @@ def test_dask_skips_finished_chunks(cluster):
     assert all(t.equals(full[t.chunk]) for t in part)
 
 
-def test_cli_dask_local_matches_local_run(tmp_path):
+def test_cli_dask_matches_local_run(tmp_path, cluster):
     Mm, JtJ, I = mechanism(3, 2)
     fmt = lambda M: "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in r) + "]" for r in M) + "]"  # noqa: E731
     cfg = tmp_path / "arm.toml"
     cfg.write_text(f"[mechanism]\ninertia = {fmt(Mm)}\njtwj = {fmt(JtJ)}\n"
                    f"[motors]\nrotor_inertia = [{', '.join(repr(float(x)) for x in I)}]\n")
     outs = []
-    for extra in ([], ["--dask", "local", "--workers", "2"]):
+    # `--dask ADDRESS` against the test's cluster (`--dask local` is `connect("local")`, used by the fixture)
+    for extra in ([], ["--dask", cluster.client.scheduler.address]):
         out = tmp_path / f"r{len(outs)}.parquet"
         r = subprocess.run([sys.executable, "-m", "gearcap", "enumerate", str(cfg), "--family", "general",
                             "--chunk", "40", "--out", str(out), "--json", *extra],

@@ -126,12 +126,13 @@ def test_n5_general_is_streamed():
     assert fam.count() == 23_191_071
     with pytest.raises(gearcap.GearcapError, match="stream"):
         enumerate_patterns(5, "general")
-    # the first chunks against the brute-force definition
-    it = fam.chunks(50_000)
-    first = [next(it) for _ in range(3)]
+    # two chunks from the middle of the id space against the brute-force definition
+    start = 0b01101_10010_00111_10000_00001
+    it = fam.chunks(10_000, start=start)
+    first = [next(it) for _ in range(2)]
+    assert first[1].start == first[0].next_start
     ids = np.concatenate([c.ids for c in first])
-    hi = int(ids[-1]) + 1
-    cand = np.arange(hi, dtype=np.int64)
+    cand = np.arange(start, int(ids[-1]) + 1, dtype=np.int64)
     bits = ((cand[:, None] >> (24 - np.arange(25))) & 1).reshape(-1, 5, 5).astype(bool)
     assert np.array_equal(ids, cand[brute_nonsingular(bits)].astype(np.uint64))
 
