@@ -419,3 +419,19 @@ def test_cli_table_and_plot(tmp_path):
     assert labels == [f"#{r['rank']} {r['bits']} (id {r['pattern_id']})" for r in s.top]
     bad = cli("enumerate", str(tmp_path / "missing.toml"))
     assert bad.returncode == 2
+
+
+def test_sweep_keeps_no_tables():
+    """Memory is flat in the number of patterns: a table is dropped once the consumer drops it."""
+    import gc
+    import weakref
+
+    Mm, JtJ, I = mechanism(5, 13)
+    run = sweep(Mm, JtJ, I, "upper", chunk=64)
+    refs = []
+    for t in run:
+        refs.append(weakref.ref(t))
+        del t
+        gc.collect()
+        assert sum(r() is not None for r in refs) == 0
+    assert len(refs) == 16 and run.summary().patterns == 1024

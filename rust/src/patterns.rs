@@ -812,7 +812,7 @@ mod tests {
                 }
             }
             // and so merging leaves it unchanged
-            let merged = FamilySpec::new(n, Family::Upper, None, None, &[cols.clone()]).unwrap();
+            let merged = FamilySpec::new(n, Family::Upper, None, None, std::slice::from_ref(&cols)).unwrap();
             assert_eq!(all(&merged), ids);
         }
     }
