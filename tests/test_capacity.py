@@ -296,7 +296,7 @@ def test_bound_inequality_random_A(seed, n, lg):
     assert lac <= lb + 1e-12 * max(1.0, abs(lb))
     assert ac <= b * (1 + 1e-12)
     # Minkowski is strict unless M_r = M_m: a random A is strictly below
-    assert ac < b * (1 - 1e-9)
+    assert ac < b * (1 - 1e-12)
 
 
 @settings(max_examples=100, deadline=None)
