@@ -669,6 +669,38 @@ def test_extreme_diagonal_scalings(n, kind, seed, lo, span, rot_exp):
         assert res.attains_bound
 
 
+ILL_XFAIL = pytest.mark.xfail(
+    strict=True,
+    reason="bug: ill-conditioned (but valid) M_m, cond(C) ~ 1e5..1e8, ends with status 1 (max_iter) and NaN under "
+           "errors='nan' although the closed-form start is optimal: the gradient tolerance is below the rounding "
+           "floor ~ cond(C) * eps")
+
+
+@ILL_XFAIL
+def test_ill_conditioned_two_dof_upper_matches_eq54():
+    Mm = np.array([[1.0, 0.999995], [0.999995, 1.0]])
+    rot = np.ones(2)
+    res = gearcap.optimize(Mm, np.eye(2), rot, "upper", errors="nan")
+    assert res.converged and res.status == 0
+    assert same_up_to_column_signs(res.A, eq54(Mm, rot), 1e-6)
+    assert res.ac == pytest.approx(eq55(Mm, np.eye(2), rot), rel=1e-8)
+
+
+@ILL_XFAIL
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_ill_conditioned_correlations_converge(n):
+    rng = np.random.default_rng(n)
+    for kind in ("upper", "diagonal", "cyclic", "full"):
+        for _ in range(10):
+            Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+            Mm = (Q * np.logspace(0, -6, n)) @ Q.T
+            Mm = np.triu(Mm) + np.triu(Mm, 1).T
+            res = gearcap.optimize(Mm, np.eye(n), np.ones(n), kind, errors="nan")
+            assert res.converged and np.isfinite(res.log_ac), (kind, res.status)
+            if kind in ("upper", "full"):
+                assert res.ratio == pytest.approx(1.0, abs=1e-8)
+
+
 @pytest.mark.xfail(strict=True, reason="bug: rust/src/mechanism.rs symmetry check uses sqrt(m_ii * m_jj), which "
                    "underflows to 0 for tiny diagonals, so a 1-ulp asymmetry is rejected as non-symmetric")
 def test_extreme_scaling_with_rounding_asymmetry():
