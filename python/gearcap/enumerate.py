@@ -134,21 +134,20 @@ def pattern_id(pattern):
 
 
 def _as_ids(ids, n: int) -> np.ndarray:
+    """uint64 array of pattern ids of n x n patterns (checked)."""
     a = np.asarray(ids)
-    if a.dtype == object or a.dtype.kind not in "iu":
+    if a.dtype == object:
         try:
-            a = np.asarray(a, dtype=np.uint64) if a.dtype == object else a
+            a = np.asarray(a, dtype=np.uint64)
         except (OverflowError, TypeError, ValueError):
             raise GearcapError("id: expected non-negative integers") from None
-        if a.dtype.kind not in "iu":
-            raise GearcapError(f"id: expected integers; got dtype {a.dtype}")
-    if a.dtype.kind == "i":
-        if np.any(a < 0):
-            raise GearcapError("id: expected non-negative integers")
-        a = a.astype(np.uint64)
+    if a.dtype.kind not in "iu":
+        raise GearcapError(f"id: expected integers; got dtype {a.dtype}")
+    if a.dtype.kind == "i" and np.any(a < 0):
+        raise GearcapError("id: expected non-negative integers")
     a = a.astype(np.uint64, copy=False)
     if n * n < 64 and np.any(a >> np.uint64(n * n)):
-        bad = int(a.reshape(-1)[np.argmax((a >> np.uint64(n * n)).reshape(-1) != 0)])
+        bad = int(a.reshape(-1)[np.flatnonzero((a >> np.uint64(n * n)).reshape(-1))[0]])
         raise GearcapError(f"id: {bad} is not the id of a {n} x {n} pattern (ids are < 2^{n * n})")
     return a
 
