@@ -249,50 +249,7 @@ def test_every_posture():
     assert s.theory_ok is True
 
 
-@pytest.fixture
-def over_postures(monkeypatch):
-    """gearcap.optimize_over_postures, or until it lands a slow scipy stand-in (mean_log only)."""
-    import importlib
-
-    mod = importlib.import_module("gearcap.optimize")
-    if hasattr(mod, "optimize_over_postures"):
-        return
-    from types import SimpleNamespace
-
-    def standin(Mm, JtWJ, rotor_inertia, pattern, weights=None, objective="mean_log", w_phi=None, errors="raise"):
-        assert objective == "mean_log" and w_phi is None
-        P, n = Mm.shape[0], Mm.shape[-1]
-        w = np.ones(P) / P if weights is None else np.asarray(weights) / np.sum(weights)
-        D = np.asarray(rotor_inertia)
-        bound = gearcap.capacity_bound(Mm, JtWJ, D)
-        out = []
-        for pat in np.asarray(pattern, bool):
-            idx = np.flatnonzero(pat.reshape(-1))
-            start = np.asarray(gearcap.optimize(Mm[0], JtWJ[0], D, pat).A).reshape(-1)[idx]
-
-            def f(x):
-                A = np.zeros(n * n)
-                A[idx] = x
-                A = A.reshape(n, n)
-                M = Mm + (A * D) @ A.T
-                val = np.linalg.slogdet(A)[1] - w @ np.linalg.slogdet(M)[1]
-                g = np.linalg.inv(A).T - 2 * np.einsum("k,kij->ij", w, np.linalg.solve(M, np.broadcast_to(A * D, M.shape)))
-                return -val, -g.reshape(-1)[idx]
-
-            r = so.minimize(f, start, jac=True, method="BFGS", options={"gtol": 1e-10})
-            A = np.zeros(n * n)
-            A[idx] = r.x
-            out.append(A.reshape(n, n))
-        A = np.array(out)
-        ac = gearcap.acceleration_capacity(Mm[None], JtWJ[None], D, A[:, None])
-        K = len(A)
-        return SimpleNamespace(A=A, ac=ac, ratio=ac / bound, bound=np.broadcast_to(bound, ac.shape),
-                               objective=np.log(ac) @ w, converged=np.ones(K, bool), status=np.zeros(K, int))
-
-    monkeypatch.setattr(mod, "optimize_over_postures", standin, raising=False)
-
-
-def test_one_design_over_postures(over_postures):
+def test_one_design_over_postures():
     Mm, JtJ, I = mechanism(3, 9, postures=4)
     w = np.array([1.0, 2.0, 1.0, 0.5])
     run = sweep(Mm, JtJ, I, "upper", postures_objective="mean_log", weights=w)
@@ -309,6 +266,18 @@ def test_one_design_over_postures(over_postures):
     # one design for all postures is never better than the best per posture
     per = concat(list(sweep(Mm, JtJ, I, "upper")))
     assert np.all(c["ac"] <= per["ac"] * (1 + 1e-9))
+    # "worst": the design maximizes the smallest A.C., so its worst posture beats the mean_log design's
+    run_w = sweep(Mm, JtJ, I, "upper", postures_objective="worst")
+    tw = list(run_w)
+    cw = concat(tw)
+    Aw = np.concatenate([t.A for t in tw]).reshape(8, 4, 3, 3)
+    assert np.all(Aw == Aw[:, :1])
+    acw = gearcap.acceleration_capacity(Mm[None], JtJ[None], I, Aw)
+    assert np.allclose(cw["ac"].reshape(8, 4), acw, rtol=1e-10)
+    assert np.all(acw.min(axis=1) >= ac.min(axis=1) * (1 - 1e-9))
+    sw = run_w.summary()
+    assert sw.top[0]["score"] == pytest.approx(acw.min(axis=1).max(), rel=1e-12)
+    assert sw.theory_ok is None
 
 
 # ---- result files -------------------------------------------------------------------------------

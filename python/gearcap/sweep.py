@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import importlib
 import json
 import math
 import os
@@ -219,11 +220,24 @@ class SweepTable:
         return True
 
 
-def _optimizers():
+def _optimize_fn():
     # the module, not the function `gearcap.optimize` that shadows its name on the package
-    import importlib
+    return importlib.import_module(__package__ + ".optimize").optimize
 
-    return importlib.import_module(__package__ + ".optimize")
+
+def _over_postures_fn():
+    """`gearcap.optimize_over_postures`, wherever the optimizer keeps it."""
+    for name in (".optimize", ".postures"):
+        try:
+            f = getattr(importlib.import_module(__package__ + name), "optimize_over_postures", None)
+        except ImportError:
+            f = None
+        if f is not None:
+            return f
+    f = getattr(importlib.import_module(__package__), "optimize_over_postures", None)
+    if f is None:
+        raise GearcapError("postures_objective: this gearcap build has no optimize_over_postures")
+    return f
 
 
 def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarray) -> SweepTable:
@@ -232,10 +246,9 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     ids = np.asarray(ids, dtype=np.uint64)
     K = len(ids)
     pats = patterns_from_ids(ids, n)
-    opt = _optimizers()
     cols: dict[str, np.ndarray] = {}
     if problem.objective is None:
-        res = opt.optimize(
+        res = _optimize_fn()(
             problem.Mm[None], problem.JtWJ[None], problem.rotor_inertia, pats[:, None], problem.w_phi,
             tol=problem.tol, max_iter=problem.max_iter, errors="nan",
         )
@@ -246,7 +259,7 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
             "unique": res.unique,
         }
     else:
-        res = opt.optimize_over_postures(
+        res = _over_postures_fn()(
             problem.Mm, problem.JtWJ, problem.rotor_inertia, pats, weights=problem.weights,
             objective=problem.objective, w_phi=problem.w_phi, errors="nan",
         )
