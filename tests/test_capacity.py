@@ -45,32 +45,6 @@ def rel(a, b):
     return abs(a - b) / abs(b)
 
 
-# ---- known kernel bugs (reported; each xfail is strict, so a fix turns it into a failure to remove) ---
-
-BUG_SCALED = pytest.mark.xfail(
-    strict=True,
-    reason="linalg::Scaled::mul renormalises only after the product: m in [1e-150, 1e150] times a pivot "
-    "> ~1e158 overflows to inf (log A.C. = +inf) or times a pivot < ~1e-174 underflows to 0 (log = -inf)",
-)
-BUG_ROBUST = pytest.mark.xfail(
-    strict=True,
-    reason="capacity::robust_det_m: for s = max|A sqrt(I)| > ~1.3e154, inv_s2 = 1/(s*s) is 0, the identity "
-    "term of I/s^2 + K'^T K' is lost: a GearcapError ('entries too large') or a silently wrong log A.C.",
-)
-BUG_RECIP = pytest.mark.xfail(
-    strict=True,
-    reason="linalg::lu_abs_det uses l = a * (1/piv); 49 * (1/49) != 1, so equal rows leave a rounding residue",
-)
-BUG_NPINT = pytest.mark.xfail(
-    strict=True,
-    reason="capacity._check_finite/_check_positive format the index as [np.int64(1)] (numpy 2 repr)",
-)
-BUG_0D = pytest.mark.xfail(
-    strict=True,
-    reason="_arrays.as_float_array ends with np.ascontiguousarray, which turns 0-d arrays into shape (1,)",
-)
-
-
 # ---- Table 1 ----------------------------------------------------------------------------------------
 
 
@@ -440,12 +414,12 @@ def _log_ac_diag_exact(g):
 
 
 EXTREME_DIAG = [
-    pytest.param([1e-149, 1e-200], marks=BUG_SCALED),  # |det A| = 1e-349: the product of LU pivots underflows
-    pytest.param([1e100, 1e250], marks=BUG_SCALED),  # |det A| = 1e350: the product of LU pivots overflows
+    [1e-149, 1e-200],  # |det A| = 1e-349: the product of LU pivots underflows
+    [1e100, 1e250],  # |det A| = 1e350: the product of LU pivots overflows
     [1e160, 1e160],
-    pytest.param([1e200, 1.0], marks=BUG_ROBUST),  # entries of A diag(I) A^T overflow
+    [1e200, 1.0],  # entries of A diag(I) A^T overflow
     [1e-200, 1e-200],
-    pytest.param([1e300, 1e-300], marks=BUG_ROBUST),
+    [1e300, 1e-300],
 ]
 
 
@@ -463,7 +437,7 @@ def test_log_finite_for_extreme_gear_ratios(diag):
     assert lin == pytest.approx(math.exp(want), rel=1e-9, abs=1e-320)
 
 
-@pytest.mark.parametrize("scale", [1e100, 1e150] + [pytest.param(x, marks=BUG_ROBUST) for x in (1e155, 1e160, 1e200, 1e300, 1.5e308)])
+@pytest.mark.parametrize("scale", [1e100, 1e150] + [x for x in (1e155, 1e160, 1e200, 1e300, 1.5e308)])
 def test_log_right_for_huge_coupled_gear_ratios(scale):
     """A = [[g, g], [0, 1]] with huge g: A diag(I) A^T overflows; the log of A.C. is finite and
     (reference: row-equilibrated numpy, tests/reference.py) about -log(g)."""
@@ -517,7 +491,6 @@ def test_duplicate_columns_are_numerically_zero(n):
     assert np.all(got <= 1e-12 * gearcap.capacity_bound(Mm, JtWJ, rot, w))
 
 
-@BUG_RECIP
 @pytest.mark.parametrize("n", [2, 3, 8, 12])
 def test_equal_rows_are_exactly_zero(n):
     # Two joints driven identically: exactly singular in floating point. Partial-pivot elimination keeps
@@ -540,7 +513,6 @@ def test_singular_A_paper_arm():
         assert gearcap.log_acceleration_capacity(MM, JTJ, ROT, A) == -np.inf
 
 
-@BUG_ROBUST
 def test_singular_A_with_huge_entries():
     # singular however large the entries: A.C. is exactly 0, not an error
     A = np.array([[1e200, 0.0], [0.0, 0.0]])
@@ -972,7 +944,6 @@ def test_reflected_inertia():
         gearcap.reflected_inertia([[1.0, np.nan], [0.0, 1.0]], ROT)
 
 
-@BUG_NPINT
 def test_reflected_inertia_error_index():
     # the index is printed as a plain index, like the kernels' messages (A[1, 2]: ...)
     with pytest.raises(GearcapError) as ei:
@@ -1001,7 +972,6 @@ def test_jtwj():
         gearcap.jtwj([[1.0, np.inf], [0.0, 1.0]])
 
 
-@BUG_NPINT
 @pytest.mark.parametrize("bad", [0.0, -1.0, np.nan])
 def test_jtwj_bad_weights_name_index(bad):
     with pytest.raises(GearcapError) as ei:
@@ -1030,7 +1000,6 @@ def test_inertia_match_1dof(Ii, IL, xi):
         assert -negacc(math.log(g * f)) < acc
 
 
-@BUG_0D
 def test_inertia_match_1dof_scalar_gives_floats():
     g, acc = gearcap.inertia_match_1dof(1.0, 2.0)
     assert type(g) is float and type(acc) is float

@@ -669,14 +669,6 @@ def test_extreme_diagonal_scalings(n, kind, seed, lo, span, rot_exp):
         assert res.attains_bound
 
 
-ILL_XFAIL = pytest.mark.xfail(
-    strict=True,
-    reason="bug: ill-conditioned (but valid) M_m, cond(C) ~ 1e5..1e8, ends with status 1 (max_iter) and NaN under "
-           "errors='nan' although the closed-form start is optimal: the gradient tolerance is below the rounding "
-           "floor ~ cond(C) * eps")
-
-
-@ILL_XFAIL
 def test_ill_conditioned_two_dof_upper_matches_eq54():
     Mm = np.array([[1.0, 0.999995], [0.999995, 1.0]])
     rot = np.ones(2)
@@ -686,7 +678,6 @@ def test_ill_conditioned_two_dof_upper_matches_eq54():
     assert res.ac == pytest.approx(eq55(Mm, np.eye(2), rot), rel=1e-8)
 
 
-@ILL_XFAIL
 @pytest.mark.parametrize("n", [2, 4, 6])
 def test_ill_conditioned_correlations_converge(n):
     rng = np.random.default_rng(n)
@@ -701,8 +692,6 @@ def test_ill_conditioned_correlations_converge(n):
                 assert res.ratio == pytest.approx(1.0, abs=1e-8)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: rust/src/mechanism.rs symmetry check uses sqrt(m_ii * m_jj), which "
-                   "underflows to 0 for tiny diagonals, so a 1-ulp asymmetry is rejected as non-symmetric")
 def test_extreme_scaling_with_rounding_asymmetry():
     """D M_m D computed the plain numpy way is symmetric only to an ulp; at tiny scales it must still pass the
     symmetry check (relative to sqrt(m_ii) sqrt(m_jj), which must not underflow)."""

@@ -18,11 +18,46 @@ from .capacity import (
 )
 from .optimize import STATUS, OptimizeResult, optimize
 from .patterns import PATTERN_NAMES, named_pattern
+from .postures import PostureResult, optimize_over_postures
+from .enumerate import (
+    PatternChunk,
+    PatternFamily,
+    count_patterns,
+    enumerate_pattern_ids,
+    enumerate_patterns,
+    interchangeable_columns,
+    iter_pattern_chunks,
+    pattern_bits,
+    pattern_from_id,
+    pattern_id,
+    patterns_from_ids,
+    structurally_nonsingular,
+)
+from .sweep import RankingSummary, ResultStore, Sweep, SweepTable, contains_full_triangle, sweep
 
 __all__ = [
     "GearcapError",
+    "PatternChunk",
+    "PatternFamily",
+    "RankingSummary",
+    "ResultStore",
+    "Sweep",
+    "SweepTable",
+    "contains_full_triangle",
+    "count_patterns",
+    "enumerate_pattern_ids",
+    "enumerate_patterns",
+    "interchangeable_columns",
+    "iter_pattern_chunks",
+    "pattern_bits",
+    "pattern_from_id",
+    "pattern_id",
+    "patterns_from_ids",
+    "structurally_nonsingular",
+    "sweep",
     "OptimizeResult",
     "PATTERN_NAMES",
+    "PostureResult",
     "STATUS",
     "__version__",
     "acceleration_capacity",
@@ -34,5 +69,6 @@ __all__ = [
     "log_capacity_bound",
     "named_pattern",
     "optimize",
+    "optimize_over_postures",
     "reflected_inertia",
 ]

@@ -24,7 +24,8 @@ def as_float_array(x, name: str, *, min_ndim: int = 0, what: str = "an array of 
             raise GearcapError(f"{name}: expected {what}; could not convert dtype {arr.dtype} to float ({exc})") from None
     if arr.ndim < min_ndim:
         raise GearcapError(f"{name}: expected {what} with at least {min_ndim} dimensions; got shape {arr.shape}")
-    return np.ascontiguousarray(arr)
+    # np.ascontiguousarray would turn a 0-d array into shape (1,)
+    return np.asarray(arr, order="C")
 
 
 def scalar_or_array(a: np.ndarray):

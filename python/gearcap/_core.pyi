@@ -31,3 +31,33 @@ def optimize(
     max_iter: int = 100,
     raise_errors: bool = True,
 ) -> dict[str, np.ndarray]: ...
+def optimize_postures(
+    mm: npt.NDArray[np.float64],
+    jtwj: npt.NDArray[np.float64],
+    rotor_inertia: npt.NDArray[np.float64],
+    pattern: npt.NDArray[np.float64],
+    weights: list[float],
+    objective: str,
+    w_phi: npt.NDArray[np.float64] | None = None,
+    tol: float = 1e-12,
+    max_iter: int = 100,
+    raise_errors: bool = True,
+) -> dict[str, np.ndarray]: ...
+def pattern_family_chunk(
+    n: int,
+    family: str,
+    min_nonzeros: int | None = None,
+    max_nonzeros: int | None = None,
+    interchangeable: list[list[int]] = ...,
+    start: int = 0,
+    end: int | None = None,
+    max_count: int = 65536,
+) -> tuple[npt.NDArray[np.uint64], npt.NDArray[np.uint64], int | None]: ...
+def pattern_family_count(
+    n: int,
+    family: str,
+    min_nonzeros: int | None = None,
+    max_nonzeros: int | None = None,
+    interchangeable: list[list[int]] = ...,
+) -> int: ...
+def structurally_nonsingular(n: int, ids: npt.NDArray[np.uint64]) -> npt.NDArray[np.bool_]: ...

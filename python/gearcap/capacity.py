@@ -61,15 +61,15 @@ def log_capacity_bound(Mm, JtWJ, rotor_inertia, w_phi=None):
 
 def _check_finite(x: np.ndarray, name: str) -> None:
     if not np.all(np.isfinite(x)):
-        bad = np.argwhere(~np.isfinite(x))[0]
-        raise GearcapError(f"{name}{list(bad)}: expected finite entries; found {x[tuple(bad)]}")
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(x))[0])
+        raise GearcapError(f"{name}{list(bad)}: expected finite entries; found {x[bad]}")
 
 
 def _check_positive(x: np.ndarray, name: str) -> None:
     _check_finite(x, name)
     if not np.all(x > 0):
-        bad = np.argwhere(~(x > 0))[0]
-        raise GearcapError(f"{name}{list(bad)}: expected values > 0; found {x[tuple(bad)]}")
+        bad = tuple(int(i) for i in np.argwhere(~(x > 0))[0])
+        raise GearcapError(f"{name}{list(bad)}: expected values > 0; found {x[bad]}")
 
 
 def reflected_inertia(A, rotor_inertia):

@@ -20,15 +20,30 @@ pub struct Operand<'a> {
 
 impl<'a> Operand<'a> {
     /// Checks that `data` holds exactly `prod(batch) * item_len` numbers.
-    pub fn new(name: &'static str, data: &'a [f64], batch: Vec<usize>, item_len: usize) -> Result<Self> {
+    pub fn new(
+        name: &'static str,
+        data: &'a [f64],
+        batch: Vec<usize>,
+        item_len: usize,
+    ) -> Result<Self> {
         let count: usize = batch.iter().product();
         if count.checked_mul(item_len) != Some(data.len()) {
             return Err(Error::shape(
                 name,
-                format!("buffer of {} numbers does not match batch {:?} of items of {}", data.len(), batch, item_len),
+                format!(
+                    "buffer of {} numbers does not match batch {:?} of items of {}",
+                    data.len(),
+                    batch,
+                    item_len
+                ),
             ));
         }
-        Ok(Operand { name, data, batch, item_len })
+        Ok(Operand {
+            name,
+            data,
+            batch,
+            item_len,
+        })
     }
 
     pub fn count(&self) -> usize {
@@ -88,7 +103,8 @@ impl Broadcast {
                     owner = Some(name);
                 } else if shape[d] != size {
                     let other = owner.unwrap_or("?");
-                    let shapes: Vec<String> = ops.iter().map(|(n, s)| format!("{} {:?}", n, s)).collect();
+                    let shapes: Vec<String> =
+                        ops.iter().map(|(n, s)| format!("{} {:?}", n, s)).collect();
                     return Err(Error::shape(
                         *name,
                         format!(
@@ -126,7 +142,12 @@ impl Broadcast {
             kinds.push(kind);
         }
         let total = shape.iter().product();
-        Ok(Broadcast { shape, strides, kinds, total })
+        Ok(Broadcast {
+            shape,
+            strides,
+            kinds,
+            total,
+        })
     }
 
     pub fn n_operands(&self) -> usize {
@@ -136,7 +157,12 @@ impl Broadcast {
     /// Calls `f(i, offsets)` for every output index `i` in `start..end`, with the item offset of
     /// each operand. Amortised O(1) per index: an odometer, no division in the loop.
     #[inline]
-    pub fn for_range(&self, start: usize, end: usize, mut f: impl FnMut(usize, &[usize; MAX_OPERANDS])) {
+    pub fn for_range(
+        &self,
+        start: usize,
+        end: usize,
+        mut f: impl FnMut(usize, &[usize; MAX_OPERANDS]),
+    ) {
         let k = self.strides.len();
         let mut offs = [0usize; MAX_OPERANDS];
         if self.kinds.iter().all(|&t| t < 2) {

@@ -12,7 +12,9 @@ use rayon::prelude::*;
 use crate::broadcast::{Broadcast, Operand};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, ErrorKind, Result};
-use crate::linalg::{forward_solve_in_place, ldl_det, load_row_major, lu_abs_det, zeros, Mat, Scaled, Size};
+use crate::linalg::{
+    forward_solve_in_place, ldl_det, load_row_major, lu_abs_det, zeros, Mat, Scaled, Size,
+};
 use crate::mechanism::{half_exp, positive_batch, spd_batch, unit_weights, PositiveVec, Spd};
 
 /// The arguments of `acceleration_capacity`, as operands (see `shapes` for building them).
@@ -46,7 +48,11 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     fn new(d: D) -> Self {
-        Work { a: zeros(d), b: zeros(d), m: zeros(d) }
+        Work {
+            a: zeros(d),
+            b: zeros(d),
+            m: zeros(d),
+        }
     }
 }
 
@@ -58,7 +64,12 @@ enum Bad {
 
 /// |det A| / det(M_m + A D A^T) for one structure matrix.
 #[inline(always)]
-fn ratio_one<D: Size>(w: &mut Work<D>, mm: &Spd<D>, sqrt_d: &[f64], a: &[f64]) -> std::result::Result<Scaled, Bad>
+fn ratio_one<D: Size>(
+    w: &mut Work<D>,
+    mm: &Spd<D>,
+    sqrt_d: &[f64],
+    a: &[f64],
+) -> std::result::Result<Scaled, Bad>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -75,6 +86,11 @@ where
             w.b[(i, j)] = w.a[(i, j)] * sqrt_d[j];
         }
     }
+    // |det A| first: a singular A is a valid design with A.C. = 0, whatever M is
+    let det_a = lu_abs_det(&mut w.a);
+    if det_a.m == 0.0 {
+        return Ok(Scaled::ZERO);
+    }
     for i in 0..n {
         for j in 0..=i {
             let mut s = mm.m[(i, j)];
@@ -84,12 +100,66 @@ where
             w.m[(i, j)] = s;
         }
     }
+    let bmax = w.b.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    if bmax > HUGE {
+        return Ok(det_a.div(row_scaled_det_m(w, mm)?));
+    }
     let det_m = match ldl_det(&mut w.m, FAST_PIVOT_FLOOR) {
         Some(d) => d,
         None => robust_det_m(w, mm)?,
     };
-    let det_a = lu_abs_det(&mut w.a);
     Ok(det_a.div(det_m))
+}
+
+/// Entries of B = A sqrt(D) beyond this would overflow B B^T.
+const HUGE: f64 = 1e150;
+
+/// det(M_m + B B^T) for huge gear ratios: M = D_r M' D_r with D_r the row sizes of B (at least
+/// sqrt(M_m,ii)), so that M' has entries of order one. Cholesky-type factorizations are insensitive
+/// to such a diagonal scaling, so the pivots of M' are as accurate as M's would be, without overflow.
+#[cold]
+#[inline(never)]
+fn row_scaled_det_m<D: Size>(w: &mut Work<D>, mm: &Spd<D>) -> std::result::Result<Scaled, Bad>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = w.a.nrows();
+    let mut dr = [0.0f64; 64];
+    if n > 64 {
+        return Err(Bad::Unevaluable);
+    }
+    let mut det = Scaled::ONE;
+    for i in 0..n {
+        let big = (0..n).fold(0.0f64, |m, k| m.max(w.b[(i, k)].abs()));
+        let norm = if big > 0.0 {
+            big * (0..n)
+                .map(|k| (w.b[(i, k)] / big).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        } else {
+            0.0
+        };
+        dr[i] = norm.max(mm.m[(i, i)].sqrt());
+        det.mul(dr[i]);
+        det.mul(dr[i]);
+    }
+    for i in 0..n {
+        for k in 0..n {
+            w.b[(i, k)] /= dr[i];
+        }
+    }
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = mm.m[(i, j)] / dr[i] / dr[j];
+            for k in 0..n {
+                s += w.b[(i, k)] * w.b[(j, k)];
+            }
+            w.m[(i, j)] = s;
+        }
+    }
+    let dm = ldl_det(&mut w.m, 0.0).ok_or(Bad::Unevaluable)?;
+    Ok(det.times(dm))
 }
 
 /// det(M_m + B B^T) = det(M_m) det(I + K^T K) with K = L_m^{-1} B: I + K^T K has every eigenvalue
@@ -107,7 +177,8 @@ where
     if !smax.is_finite() {
         return Err(Bad::Unevaluable);
     }
-    let s = if smax > 1e64 { smax } else { 1.0 };
+    // capped so that 1/s^2 stays a normal number (the identity term must survive)
+    let s = if smax > 1e64 { smax.min(1e100) } else { 1.0 };
     w.b /= s;
     forward_solve_in_place(&mm.l, &mut w.b); // b := K / s
     let inv_s2 = 1.0 / (s * s);
@@ -136,8 +207,12 @@ where
 
 fn bad_error(kind: Bad, op: &Operand, k: usize) -> Error {
     match kind {
-        Bad::NonFinite => Error::new(ErrorKind::NonFinite, op.name, "expected finite entries; found NaN or infinity")
-            .at(op.unravel(k)),
+        Bad::NonFinite => Error::new(
+            ErrorKind::NonFinite,
+            op.name,
+            "expected finite entries; found NaN or infinity",
+        )
+        .at(op.unravel(k)),
         Bad::Unevaluable => Error::new(
             ErrorKind::Value,
             op.name,
@@ -170,7 +245,12 @@ where
         Some(op) => positive_batch(op, "weights")?,
         None => unit_weights(args.n),
     };
-    Ok(Prepared { mm, half_ld_j: half_logdets(&jt), rotor, w })
+    Ok(Prepared {
+        mm,
+        half_ld_j: half_logdets(&jt),
+        rotor,
+        w,
+    })
 }
 
 fn mechanism_shapes<'b>(args: &'b CapacityArgs) -> Vec<(&'static str, &'b [usize])> {
@@ -179,7 +259,10 @@ fn mechanism_shapes<'b>(args: &'b CapacityArgs) -> Vec<(&'static str, &'b [usize
         (args.mm.name, &args.mm.batch[..]),
         (args.jtwj.name, &args.jtwj.batch[..]),
         (args.rotor.name, &args.rotor.batch[..]),
-        (args.w_phi.as_ref().map(|w| w.name).unwrap_or("w_phi"), args.w_phi.as_ref().map(|w| &w.batch[..]).unwrap_or(empty)),
+        (
+            args.w_phi.as_ref().map(|w| w.name).unwrap_or("w_phi"),
+            args.w_phi.as_ref().map(|w| &w.batch[..]).unwrap_or(empty),
+        ),
     ]
 }
 
@@ -204,23 +287,27 @@ where
             let mut bad: Option<(usize, usize, Bad)> = None;
             bc.for_range(start, start + chunk.len(), |i, o| {
                 let (imm, ij, ir, iw, ia) = (o[0], o[1], o[2], o[3], o[4]);
-                chunk[i - start] = match ratio_one(&mut w, &p.mm[imm], p.rotor.sqrt_item(ir), args.a.item(ia)) {
-                    Ok(r) if log => r.ln() + p.half_ld_j[ij] + 0.5 * p.w.sum_log[iw],
-                    Ok(r) => r.times(c_j[ij]).times(c_w[iw]).value(),
-                    Err(kind) => {
-                        if bad.is_none() {
-                            bad = Some((i, ia, kind));
+                chunk[i - start] =
+                    match ratio_one(&mut w, &p.mm[imm], p.rotor.sqrt_item(ir), args.a.item(ia)) {
+                        Ok(r) if log => r.ln() + p.half_ld_j[ij] + 0.5 * p.w.sum_log[iw],
+                        Ok(r) => r.times(c_j[ij]).times(c_w[iw]).value(),
+                        Err(kind) => {
+                            if bad.is_none() {
+                                bad = Some((i, ia, kind));
+                            }
+                            f64::NAN
                         }
-                        f64::NAN
-                    }
-                };
+                    };
             });
             bad
         })
-        .reduce(|| None, |x, y| match (x, y) {
-            (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
-            (a, b) => a.or(b),
-        });
+        .reduce(
+            || None,
+            |x, y| match (x, y) {
+                (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
+                (a, b) => a.or(b),
+            },
+        );
     if let Some((_, ia, kind)) = first_bad {
         return Err(bad_error(kind, &args.a, ia));
     }
@@ -242,15 +329,18 @@ where
     let p = prepare(d, args)?;
     let n = args.n as f64;
     let mut out = vec![0.0; bc.total];
-    out.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, chunk)| {
-        let start = ci * CHUNK;
-        bc.for_range(start, start + chunk.len(), |i, o| {
-            let l = -n * std::f64::consts::LN_2 + p.half_ld_j[o[1]] - 0.5 * p.rotor.sum_log[o[2]]
-                + 0.5 * p.w.sum_log[o[3]]
-                - 0.5 * p.mm[o[0]].logdet;
-            chunk[i - start] = if log { l } else { l.exp() };
+    out.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(ci, chunk)| {
+            let start = ci * CHUNK;
+            bc.for_range(start, start + chunk.len(), |i, o| {
+                let l = -n * std::f64::consts::LN_2 + p.half_ld_j[o[1]]
+                    - 0.5 * p.rotor.sum_log[o[2]]
+                    + 0.5 * p.w.sum_log[o[3]]
+                    - 0.5 * p.mm[o[0]].logdet;
+                chunk[i - start] = if log { l } else { l.exp() };
+            });
         });
-    });
     Ok((bc.shape, out))
 }
 

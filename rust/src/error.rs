@@ -34,7 +34,12 @@ pub enum ErrorKind {
 
 impl Error {
     pub fn new(kind: ErrorKind, arg: impl Into<String>, detail: impl Into<String>) -> Self {
-        Error { kind, arg: arg.into(), index: None, detail: detail.into() }
+        Error {
+            kind,
+            arg: arg.into(),
+            index: None,
+            detail: detail.into(),
+        }
     }
 
     pub fn at(mut self, index: Vec<usize>) -> Self {

@@ -61,20 +61,31 @@ impl Scaled {
     pub const ONE: Scaled = Scaled { m: 1.0, e: 0.0 };
     pub const ZERO: Scaled = Scaled { m: 0.0, e: 0.0 };
 
+    /// self *= x for x >= 0 (or NaN/inf, which propagate). Extreme factors go through logarithms
+    /// before they can overflow or underflow the mantissa.
     #[inline(always)]
     pub fn mul(&mut self, x: f64) {
-        self.m *= x;
-        if !(self.m <= RENORM_HI && self.m >= RENORM_LO) && self.m != 0.0 {
-            self.renorm();
+        let p = self.m * x;
+        if p <= RENORM_HI && p >= RENORM_LO {
+            self.m = p;
+        } else {
+            self.mul_slow(x);
         }
     }
 
     #[cold]
-    fn renorm(&mut self) {
-        if self.m.is_finite() && self.m > 0.0 {
-            self.e += self.m.ln();
-            self.m = 1.0;
+    #[inline(never)]
+    fn mul_slow(&mut self, x: f64) {
+        if x == 0.0 || self.m == 0.0 || !x.is_finite() || !self.m.is_finite() {
+            self.m *= x;
+            return;
         }
+        self.e += self.m.abs().ln() + x.abs().ln();
+        self.m = if (self.m < 0.0) != (x < 0.0) {
+            -1.0
+        } else {
+            1.0
+        };
     }
 
     #[inline(always)]
@@ -113,6 +124,21 @@ impl Scaled {
         }
     }
 
+    #[inline(always)]
+    pub fn sqrt(self) -> Scaled {
+        Scaled {
+            m: self.m.sqrt(),
+            e: 0.5 * self.e,
+        }
+    }
+
+    #[inline(always)]
+    pub fn from_f64(x: f64) -> Scaled {
+        let mut s = Scaled::ONE;
+        s.mul(x);
+        s
+    }
+
     pub fn from_ln(l: f64) -> Scaled {
         Scaled { m: 1.0, e: l }
     }
@@ -145,9 +171,9 @@ where
         }
         let piv = a[(k, k)];
         det.mul(best);
-        let inv = 1.0 / piv;
         for i in k + 1..n {
-            let l = a[(i, k)] * inv;
+            // a true division: a[i,k] * (1/piv) can miss 1 by an ulp, leaving equal rows non-singular
+            let l = a[(i, k)] / piv;
             if l != 0.0 {
                 for j in k + 1..n {
                     a[(i, j)] -= l * a[(k, j)];
@@ -226,7 +252,12 @@ pub fn chol_logdet<D: Size>(l: &Mat<D>) -> f64
 where
     DefaultAllocator: Allocator<D, D>,
 {
-    2.0 * (0..l.nrows()).map(|i| l[(i, i)].ln()).sum::<f64>()
+    // one logarithm of the (overflow-safe) product rather than n logarithms
+    let mut p = Scaled::ONE;
+    for i in 0..l.nrows() {
+        p.mul(l[(i, i)]);
+    }
+    2.0 * p.ln()
 }
 
 /// Solves L X = B in place (B := L^{-1} B) for lower-triangular L.
@@ -336,8 +367,8 @@ mod tests {
 
     #[test]
     fn lu_det_matches_nalgebra() {
-        let a = Matrix3::new(0.0, 2.0, 1.0, 3.0, -1.0, 4.0, 1.0, 1.0, 1.0);
-        let want = a.determinant().abs();
+        let a: Matrix3<f64> = Matrix3::new(0.0, 2.0, 1.0, 3.0, -1.0, 4.0, 1.0, 1.0, 1.0);
+        let want: f64 = a.determinant().abs();
         let mut w = a;
         assert!((lu_abs_det(&mut w).value() - want).abs() < 1e-12 * want);
     }

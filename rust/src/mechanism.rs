@@ -16,7 +16,10 @@ pub const SPD_FLOOR: f64 = 1e-14;
 
 /// Maps `f` over `0..count` in parallel and returns the results in order, or the error of the
 /// lowest failing index (deterministic whatever the thread count).
-pub fn par_map_first_err<T: Send>(count: usize, f: impl Fn(usize) -> Result<T> + Sync + Send) -> Result<Vec<T>> {
+pub fn par_map_first_err<T: Send>(
+    count: usize,
+    f: impl Fn(usize) -> Result<T> + Sync + Send,
+) -> Result<Vec<T>> {
     let results: Vec<Result<T>> = (0..count).into_par_iter().with_min_len(64).map(f).collect();
     let mut out = Vec::with_capacity(count);
     for r in results {
@@ -30,7 +33,11 @@ pub fn check_finite(op: &Operand, k: usize) -> Result<()> {
         return Err(Error::new(
             ErrorKind::NonFinite,
             op.name,
-            format!("entry {} is {}; all entries must be finite", j, op.item(k)[j]),
+            format!(
+                "entry {} is {}; all entries must be finite",
+                j,
+                op.item(k)[j]
+            ),
         )
         .at(op.unravel(k)));
     }
@@ -53,13 +60,25 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    let mut s = spd_item_nolog(d, op, k)?;
+    s.logdet = chol_logdet(&s.l);
+    Ok(s)
+}
+
+/// As `spd_item`, without the log-determinant (left NaN): for callers that use the factor only.
+pub fn spd_item_nolog<D: Size>(d: D, op: &Operand, k: usize) -> Result<Spd<D>>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
     check_finite(op, k)?;
     let mut m = zeros(d);
     load_row_major(&mut m, op.item(k));
     let n = m.nrows();
     for i in 0..n {
         for j in 0..i {
-            let scale = (m[(i, i)] * m[(j, j)]).abs().sqrt();
+            // product of square roots: the product itself underflows for tiny (but valid) inertias
+            let scale = m[(i, i)].abs().sqrt() * m[(j, j)].abs().sqrt();
             let (a, b) = (m[(i, j)], m[(j, i)]);
             if (a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE) {
                 return Err(Error::new(
@@ -85,8 +104,11 @@ where
         )
         .at(op.unravel(k)));
     }
-    let logdet = chol_logdet(&l);
-    Ok(Spd { m, l, logdet })
+    Ok(Spd {
+        m,
+        l,
+        logdet: f64::NAN,
+    })
 }
 
 pub fn spd_batch<D: Size>(d: D, op: &Operand) -> Result<Vec<Spd<D>>>
@@ -120,7 +142,10 @@ pub fn positive_batch(op: &Operand, what: &str) -> Result<PositiveVec> {
             return Err(Error::new(
                 ErrorKind::NotPositive,
                 op.name,
-                format!("expected {what} > 0 (shape (..., {n})); entry {j} is {}", v[j]),
+                format!(
+                    "expected {what} > 0 (shape (..., {n})); entry {j} is {}",
+                    v[j]
+                ),
             )
             .at(op.unravel(k)));
         }
@@ -138,7 +163,11 @@ pub fn positive_batch(op: &Operand, what: &str) -> Result<PositiveVec> {
 
 /// All-ones weights for an omitted W_phi.
 pub fn unit_weights(n: usize) -> PositiveVec {
-    PositiveVec { sqrt: vec![1.0; n], sum_log: vec![0.0], n }
+    PositiveVec {
+        sqrt: vec![1.0; n],
+        sum_log: vec![0.0],
+        n,
+    }
 }
 
 /// The mechanism part of A.C. that does not depend on A: 0.5 (log det J^T W J + sum log w).

@@ -812,7 +812,8 @@ mod tests {
                 }
             }
             // and so merging leaves it unchanged
-            let merged = FamilySpec::new(n, Family::Upper, None, None, std::slice::from_ref(&cols)).unwrap();
+            let merged =
+                FamilySpec::new(n, Family::Upper, None, None, std::slice::from_ref(&cols)).unwrap();
             assert_eq!(all(&merged), ids);
         }
     }

@@ -13,11 +13,18 @@ fn fmt_shape(shape: &[usize]) -> String {
 }
 
 /// A stack of square matrices, shape (..., n, n). Returns the operand and n.
-pub fn square_matrices<'a>(name: &'static str, data: &'a [f64], shape: &[usize]) -> Result<(Operand<'a>, usize)> {
+pub fn square_matrices<'a>(
+    name: &'static str,
+    data: &'a [f64],
+    shape: &[usize],
+) -> Result<(Operand<'a>, usize)> {
     if shape.len() < 2 || shape[shape.len() - 1] != shape[shape.len() - 2] {
         return Err(Error::shape(
             name,
-            format!("expected an array of shape (..., n, n) (square matrices); got shape {}", fmt_shape(shape)),
+            format!(
+                "expected an array of shape (..., n, n) (square matrices); got shape {}",
+                fmt_shape(shape)
+            ),
         ));
     }
     let n = shape[shape.len() - 1];
@@ -29,23 +36,39 @@ pub fn square_matrices<'a>(name: &'static str, data: &'a [f64], shape: &[usize])
 }
 
 /// A stack of square matrices whose n must equal `n`.
-pub fn square_matrices_n<'a>(name: &'static str, data: &'a [f64], shape: &[usize], n: usize) -> Result<Operand<'a>> {
+pub fn square_matrices_n<'a>(
+    name: &'static str,
+    data: &'a [f64],
+    shape: &[usize],
+    n: usize,
+) -> Result<Operand<'a>> {
     let (op, m) = square_matrices(name, data, shape)?;
     if m != n {
         return Err(Error::shape(
             name,
-            format!("expected shape (..., {n}, {n}) to match Mm (n = {n}); got shape {}", fmt_shape(shape)),
+            format!(
+                "expected shape (..., {n}, {n}) to match Mm (n = {n}); got shape {}",
+                fmt_shape(shape)
+            ),
         ));
     }
     Ok(op)
 }
 
 /// A stack of length-n vectors, shape (..., n).
-pub fn vectors_n<'a>(name: &'static str, data: &'a [f64], shape: &[usize], n: usize) -> Result<Operand<'a>> {
+pub fn vectors_n<'a>(
+    name: &'static str,
+    data: &'a [f64],
+    shape: &[usize],
+    n: usize,
+) -> Result<Operand<'a>> {
     if shape.is_empty() || shape[shape.len() - 1] != n {
         return Err(Error::shape(
             name,
-            format!("expected an array of shape (..., {n}) to match Mm (n = {n}); got shape {}", fmt_shape(shape)),
+            format!(
+                "expected an array of shape (..., {n}) to match Mm (n = {n}); got shape {}",
+                fmt_shape(shape)
+            ),
         ));
     }
     Operand::new(name, data, shape[..shape.len() - 1].to_vec(), n)

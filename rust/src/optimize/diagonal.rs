@@ -1,13 +1,15 @@
 //! The individual-joint-drive optimum (one free entry per row and column), generalising eq. (50)
 //! to any n. With x_i = Y_{i,sigma(i)}^2 the problem is
 //!     max G(x) = 1/2 sum log x_i - log det(C + diag(x)),
-//! strictly concave (ERRATA), with optimality x_i (M^{-1})_ii = 1/2, M = C + diag(x).
+//! strictly concave in u = log x (not in x itself, as ERRATA has it: the tests found G'' > 0 for large x),
+//! with optimality x_i (M^{-1})_ii = 1/2, M = C + diag(x). Newton in x with a modified Hessian where
+//! needed and an Armijo search still cannot diverge.
 //! Newton with a positivity-keeping Armijo search from x_i = (C^{-1})_ii^{-1/2}, which is exact
 //! for n = 2 and for uncorrelated joints.
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
-use crate::linalg::{chol_logdet, cholesky_into, spd_inverse_from_chol, Mat, Size};
+use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
 use super::newton::Stop;
 use super::objective::YWork;
@@ -20,6 +22,22 @@ pub struct DiagOutcome {
     pub stop: Stop,
 }
 
+/// Cholesky factor of C + diag(x) into `w.l`; false outside the domain.
+fn factor<D: Size>(c: &Mat<D>, x: &[f64], w: &mut YWork<D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    w.m.copy_from(c);
+    for i in 0..c.nrows() {
+        if !(x[i] > 0.0) {
+            return false;
+        }
+        w.m[(i, i)] += x[i];
+    }
+    cholesky_into(&w.m, &mut w.l, 0.0).is_some()
+}
+
 fn g_value<D: Size>(c: &Mat<D>, x: &[f64], w: &mut YWork<D>) -> Option<f64>
 where
     DefaultAllocator: Allocator<D, D>,
@@ -27,16 +45,21 @@ where
 {
     let n = c.nrows();
     w.m.copy_from(c);
-    let mut s = 0.0;
+    // one logarithm: sqrt(prod x) / prod(l_ii)^2, as a scaled product
+    let mut r = Scaled::ONE;
     for i in 0..n {
         if !(x[i] > 0.0) {
             return None;
         }
         w.m[(i, i)] += x[i];
-        s += x[i].ln();
+        r.mul(x[i].sqrt());
     }
     cholesky_into(&w.m, &mut w.l, 0.0)?;
-    Some(0.5 * s - chol_logdet(&w.l))
+    for i in 0..n {
+        let l = w.l[(i, i)];
+        r.mul(1.0 / (l * l));
+    }
+    Some(r.ln())
 }
 
 /// Solves for x (length n, written into `x`), starting from `x0 = 1/sqrt(diag(C^{-1}))`.
@@ -56,10 +79,11 @@ where
     for i in 0..n {
         x[i] = 1.0 / cinv_diag[i].sqrt();
     }
-    let mut g = [0.0f64; 64];
-    let mut p = [0.0f64; 64];
-    let mut xt = [0.0f64; 64];
-    let big = n > 64;
+    // stack scratch for the usual sizes; the heap only above 16
+    let mut g = [0.0f64; 16];
+    let mut p = [0.0f64; 16];
+    let mut xt = [0.0f64; 16];
+    let big = n > 16;
     let mut gv = vec![0.0; if big { n } else { 0 }];
     let mut pv = vec![0.0; if big { n } else { 0 }];
     let mut xv = vec![0.0; if big { n } else { 0 }];
@@ -68,18 +92,18 @@ where
     } else {
         (&mut g[..n], &mut p[..n], &mut xt[..n])
     };
-    let mut f = match g_value(c, x, w) {
-        Some(v) => v,
-        None => {
-            return DiagOutcome {
-                f: f64::NEG_INFINITY,
-                iterations: 0,
-                grad_norm: f64::NAN,
-                stop: Stop::Infeasible,
-            }
-        }
-    };
+    // the value (a logarithm) is only needed once a line search runs: factor first, value lazily
+    if !factor(c, x, w) {
+        return DiagOutcome {
+            f: f64::NEG_INFINITY,
+            iterations: 0,
+            grad_norm: f64::NAN,
+            stop: Stop::Infeasible,
+        };
+    }
+    let mut f = f64::NAN;
     let mut it = 0;
+    let mut tiny_steps = 0;
     loop {
         // w.l holds the Cholesky factor of C + diag(x) from g_value
         spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
@@ -156,6 +180,24 @@ where
             p[i] = s / w.r[(i, i)];
         }
         let dd: f64 = (0..n).map(|i| g[i] * p[i]).sum();
+        if f.is_nan() {
+            f = g_value(c, x, w).unwrap_or(f64::NEG_INFINITY);
+        }
+        // remaining gain below the rounding of f: converged to machine precision (see newton.rs)
+        if dd <= 8.0 * f64::EPSILON * (1.0 + f.abs()) && mu == 0.0 {
+            // a second such step in a row: the gradient no longer falls, it sits at its floor
+            tiny_steps += 1;
+            if tiny_steps >= 2 {
+                return DiagOutcome {
+                    f,
+                    iterations: it,
+                    grad_norm: gn,
+                    stop: Stop::Converged,
+                };
+            }
+        } else {
+            tiny_steps = 0;
+        }
         let mut t: f64 = 1.0;
         for i in 0..n {
             if p[i] < 0.0 {

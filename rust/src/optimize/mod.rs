@@ -15,8 +15,8 @@ use rayon::prelude::*;
 use crate::broadcast::{Broadcast, Operand};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, ErrorKind, Result};
-use crate::linalg::{cholesky_into, spd_inverse_from_chol, zeros, Mat, Size};
-use crate::mechanism::{check_finite, spd_item};
+use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
+use crate::mechanism::{check_finite, spd_item_nolog};
 
 use newton::Stop;
 use single::{ScaledMech, SolveWork};
@@ -86,78 +86,95 @@ pub struct OptimizeOutput {
     pub status: Vec<u8>,
 }
 
-/// Per-operand precomputation; `Err` items become a status code (errors="nan") or the error.
-pub(crate) struct Prepared<D: Size>
-where
-    DefaultAllocator: Allocator<D, D>,
-    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-{
-    pub mech: Vec<Result<ScaledMech<D>>>,
-    pub half_ld_j: Vec<Result<f64>>,
-    pub rotor: Vec<Result<(Vec<f64>, f64)>>,
-    pub w: Vec<Result<f64>>,
-    pub pattern: Vec<Result<PatternInfo>>,
+/// A per-thread cache of one operand item's precomputation, keyed by the item index: recomputed
+/// only when the broadcast moves to another item, so one mechanism is prepared once per chunk and
+/// a batch of distinct mechanisms costs no intermediate arrays.
+pub(crate) struct Slot<T> {
+    key: usize,
+    err: Option<Error>,
+    pub val: T,
 }
 
-pub(crate) fn scaled_mech<D: Size>(d: D, op: &Operand, k: usize) -> Result<ScaledMech<D>>
+impl<T> Slot<T> {
+    pub fn new(val: T) -> Self {
+        Slot {
+            key: usize::MAX,
+            err: None,
+            val,
+        }
+    }
+
+    #[inline(always)]
+    pub fn ensure(
+        &mut self,
+        key: usize,
+        f: impl FnOnce(&mut T) -> Result<()>,
+    ) -> std::result::Result<&T, &Error> {
+        if self.key != key {
+            self.key = key;
+            self.err = f(&mut self.val).err();
+        }
+        match &self.err {
+            None => Ok(&self.val),
+            Some(e) => Err(e),
+        }
+    }
+}
+
+/// Scaled form of M_m item k, written into `out` (no allocation).
+pub(crate) fn scaled_mech_into<D: Size>(
+    d: D,
+    op: &Operand,
+    k: usize,
+    out: &mut ScaledMech<D>,
+) -> Result<()>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let spd = spd_item(d, op, k)?;
+    let spd = spd_item_nolog(d, op, k)?;
     let n = spd.m.nrows();
-    let s: Vec<f64> = (0..n).map(|i| spd.m[(i, i)].sqrt()).collect();
-    let mut c = zeros(d);
+    let mut prod_s = Scaled::ONE;
+    for i in 0..n {
+        out.s[i] = spd.m[(i, i)].sqrt();
+        prod_s.mul(out.s[i]);
+    }
+    out.prod_s = prod_s;
     for i in 0..n {
         for j in 0..n {
-            c[(i, j)] = spd.m[(i, j)] / (s[i] * s[j]);
+            out.c[(i, j)] = spd.m[(i, j)] / (out.s[i] * out.s[j]);
         }
     }
-    let mut lc = zeros(d);
-    cholesky_into(&c, &mut lc, 0.0).ok_or_else(|| {
+    let singular = || {
         Error::new(
             ErrorKind::NotPositiveDefinite,
             op.name,
             "expected a symmetric positive-definite matrix; numerically singular",
         )
         .at(op.unravel(k))
-    })?;
-    let logdet_c = crate::linalg::chol_logdet(&lc);
-    let (mut inv, mut tmp) = (zeros(d), zeros(d));
-    spd_inverse_from_chol(&lc, &mut inv, &mut tmp);
-    let cinv_diag = (0..n).map(|i| inv[(i, i)]).collect();
-    // reverse Cholesky: U U^T = C with U upper = J chol(J C J) J
-    let mut jcj = zeros(d);
+    };
+    cholesky_into(&out.c, &mut out.lc, 0.0).ok_or_else(singular)?;
+    let mut det_c = Scaled::ONE;
     for i in 0..n {
-        for j in 0..n {
-            jcj[(i, j)] = c[(n - 1 - i, n - 1 - j)];
-        }
+        let l = out.lc[(i, i)];
+        det_c.mul(l * l);
     }
-    cholesky_into(&jcj, &mut tmp, 0.0).ok_or_else(|| {
-        Error::new(
-            ErrorKind::NotPositiveDefinite,
-            op.name,
-            "expected a symmetric positive-definite matrix; numerically singular",
-        )
-        .at(op.unravel(k))
-    })?;
-    let mut uc = zeros(d);
+    out.det_c = det_c;
+    // diag(C^-1), for the diagonal solver's starting point
+    spd_inverse_from_chol(&out.lc, &mut out.cinv, &mut out.scratch);
     for i in 0..n {
-        for j in 0..n {
-            uc[(i, j)] = tmp[(n - 1 - i, n - 1 - j)];
-        }
+        out.cinv_diag[i] = out.cinv[(i, i)];
     }
-    Ok(ScaledMech {
-        s,
-        c,
-        lc,
-        uc,
-        logdet_c,
-        cinv_diag,
-    })
+    Ok(())
 }
 
-pub(crate) fn positive_item(op: &Operand, k: usize, what: &str) -> Result<(Vec<f64>, f64)> {
+/// sqrt(I_i) into `sqrt`, and sqrt(prod I) as a scaled number.
+pub(crate) fn positive_into(
+    op: &Operand,
+    k: usize,
+    what: &str,
+    sqrt: &mut [f64],
+) -> Result<Scaled> {
     check_finite(op, k)?;
     let v = op.item(k);
     if let Some(j) = v.iter().position(|&x| !(x > 0.0)) {
@@ -171,31 +188,31 @@ pub(crate) fn positive_item(op: &Operand, k: usize, what: &str) -> Result<(Vec<f
         )
         .at(op.unravel(k)));
     }
-    Ok((
-        v.iter().map(|x| x.sqrt()).collect(),
-        v.iter().map(|x| x.ln()).sum(),
-    ))
+    let mut p = Scaled::ONE;
+    for (s, &x) in sqrt.iter_mut().zip(v) {
+        *s = x.sqrt();
+        p.mul(*s);
+    }
+    Ok(p)
+}
+
+/// sqrt(det J^T W J) of item k as a scaled number (validated SPD).
+pub(crate) fn sqrt_det_spd<D: Size>(d: D, op: &Operand, k: usize) -> Result<Scaled>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let spd = spd_item_nolog(d, op, k)?;
+    let mut r = Scaled::ONE;
+    for i in 0..spd.l.nrows() {
+        r.mul(spd.l[(i, i)]);
+    }
+    Ok(r)
 }
 
 pub(crate) fn pattern_item(op: &Operand, k: usize, n: usize) -> Result<PatternInfo> {
     check_finite(op, k)?;
     structure::analyse(op.name, op.item(k), n).map_err(|e| e.at(op.unravel(k)))
-}
-
-fn par_items<T: Send>(
-    count: usize,
-    f: impl Fn(usize) -> Result<T> + Sync + Send,
-) -> Vec<Result<T>> {
-    (0..count).into_par_iter().with_min_len(16).map(f).collect()
-}
-
-pub(crate) fn first_error<T>(items: &[Result<T>]) -> Result<()> {
-    for it in items {
-        if let Err(e) = it {
-            return Err(e.clone());
-        }
-    }
-    Ok(())
 }
 
 pub(crate) fn status_of_error(e: &Error) -> u8 {
@@ -206,39 +223,31 @@ pub(crate) fn status_of_error(e: &Error) -> u8 {
     }
 }
 
-fn prepare<D: Size>(d: D, args: &OptimizeArgs, raise: bool) -> Result<Prepared<D>>
+/// Per-thread caches of the mechanism operands.
+pub(crate) struct MechCache<D: Size>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let mech = par_items(args.mm.count(), |k| scaled_mech(d, &args.mm, k));
-    let half_ld_j = par_items(args.jtwj.count(), |k| {
-        spd_item(d, &args.jtwj, k).map(|s| 0.5 * s.logdet)
-    });
-    let rotor = par_items(args.rotor.count(), |k| {
-        positive_item(&args.rotor, k, "rotor inertias")
-    });
-    let w = match &args.w_phi {
-        Some(op) => par_items(op.count(), |k| positive_item(op, k, "weights").map(|x| x.1)),
-        None => vec![Ok(0.0)],
-    };
-    let pattern = par_items(args.pattern.count(), |k| {
-        pattern_item(&args.pattern, k, args.n)
-    });
-    if raise {
-        first_error(&mech)?;
-        first_error(&half_ld_j)?;
-        first_error(&rotor)?;
-        first_error(&w)?;
-        first_error(&pattern)?;
+    pub mm: Slot<ScaledMech<D>>,
+    pub j: Slot<Scaled>,
+    pub rot: Slot<(Vec<f64>, Scaled)>,
+    pub w: Slot<(Vec<f64>, Scaled)>,
+}
+
+impl<D: Size> MechCache<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub fn new(d: D, n: usize) -> Self {
+        MechCache {
+            mm: Slot::new(ScaledMech::new(d, n)),
+            j: Slot::new(Scaled::ONE),
+            rot: Slot::new((vec![0.0; n], Scaled::ONE)),
+            w: Slot::new((vec![0.0; n], Scaled::ONE)),
+        }
     }
-    Ok(Prepared {
-        mech,
-        half_ld_j,
-        rotor,
-        w,
-        pattern,
-    })
 }
 
 /// Sign convention: the largest-magnitude entry of each column of A is positive (first on ties).
@@ -306,7 +315,17 @@ where
             args.w_phi.as_ref().map(|w| &w.batch[..]).unwrap_or(empty),
         ),
     ])?;
-    let p = prepare(d, args, opts.raise)?;
+    // patterns are analysed once each (an allocation-heavy step, shared by all their instances)
+    let patterns: Vec<Result<PatternInfo>> = (0..args.pattern.count())
+        .into_par_iter()
+        .with_min_len(16)
+        .map(|k| pattern_item(&args.pattern, k, args.n))
+        .collect();
+    if opts.raise {
+        if let Some(Err(e)) = patterns.iter().find(|p| p.is_err()) {
+            return Err(e.clone());
+        }
+    }
     let n = args.n;
     let n2 = n * n;
     let total = bc.total;
@@ -320,8 +339,9 @@ where
         iterations: vec![0; total],
         status: vec![0; total],
     };
-    let ln2 = std::f64::consts::LN_2;
-    out.a
+    let two_n = Scaled::from_f64((n as f64).exp2());
+    let first_err = out
+        .a
         .par_chunks_mut(CHUNK * n2)
         .zip(out.m_r.par_chunks_mut(CHUNK * n2))
         .zip(out.scalars.par_chunks_mut(CHUNK * SCALARS.len()))
@@ -329,43 +349,55 @@ where
         .zip(out.iterations.par_chunks_mut(CHUNK))
         .zip(out.status.par_chunks_mut(CHUNK))
         .enumerate()
-        .for_each(|(ci, (((((a, mr), sc), fl), its), st))| {
+        .map(|(ci, (((((a, mr), sc), fl), its), st))| {
             let mut w = SolveWork::new(d, n);
+            let mut cache = MechCache::new(d, n);
+            let mut first: Option<(usize, Error)> = None;
             let start = ci * CHUNK;
             bc.for_range(start, start + st.len(), |i, o| {
                 let k = i - start;
                 let (a, mr) = (&mut a[k * n2..(k + 1) * n2], &mut mr[k * n2..(k + 1) * n2]);
                 let sc = &mut sc[k * SCALARS.len()..(k + 1) * SCALARS.len()];
                 let fl = &mut fl[k * FLAGS.len()..(k + 1) * FLAGS.len()];
-                let fail = |a: &mut [f64], mr: &mut [f64], sc: &mut [f64], code: u8| {
+                let mut fail = |code: u8| {
                     a.fill(f64::NAN);
                     mr.fill(f64::NAN);
                     sc.fill(f64::NAN);
-                    code
+                    fl.fill(0);
+                    st[k] = code;
                 };
-                let (mech, hj, rot, lw, pat) = match (
-                    &p.mech[o[0]],
-                    &p.half_ld_j[o[1]],
-                    &p.rotor[o[2]],
-                    &p.w[o[4]],
-                    &p.pattern[o[3]],
-                ) {
-                    (Ok(m), Ok(j), Ok(r), Ok(w), Ok(pt)) => (m, *j, r, *w, pt),
-                    (m, j, r, w, pt) => {
-                        let e = [
-                            m.as_ref().err(),
-                            j.as_ref().err(),
-                            r.as_ref().err(),
-                            w.as_ref().err(),
-                            pt.as_ref().err(),
-                        ];
-                        let code = e
-                            .iter()
+                let mech = cache
+                    .mm
+                    .ensure(o[0], |v| scaled_mech_into(d, &args.mm, o[0], v));
+                let sj = cache
+                    .j
+                    .ensure(o[1], |v| sqrt_det_spd(d, &args.jtwj, o[1]).map(|x| *v = x));
+                let rot = cache.rot.ensure(o[2], |v| {
+                    positive_into(&args.rotor, o[2], "rotor inertias", &mut v.0).map(|p| v.1 = p)
+                });
+                let sw = match &args.w_phi {
+                    Some(op) => cache
+                        .w
+                        .ensure(o[4], |v| {
+                            positive_into(op, o[4], "weights", &mut v.0).map(|p| v.1 = p)
+                        })
+                        .map(|v| &v.1),
+                    None => Ok(&Scaled::ONE),
+                };
+                let pat = patterns[o[3]].as_ref();
+                let (mech, sj, rot, sw, pat) = match (mech, sj, rot, sw, pat) {
+                    (Ok(m), Ok(j), Ok(r), Ok(w), Ok(p)) => (m, *j, r, *w, p),
+                    (m, j, r, w, p) => {
+                        let e = [m.err(), j.err(), r.err(), w.err(), p.err()]
+                            .into_iter()
                             .flatten()
-                            .map(|e| status_of_error(e))
                             .next()
-                            .unwrap_or(status::INVALID_MECHANISM);
-                        st[k] = fail(a, mr, sc, code);
+                            .unwrap()
+                            .clone();
+                        fail(status_of_error(&e));
+                        if first.is_none() {
+                            first = Some((i, e));
+                        }
                         return;
                     }
                 };
@@ -377,28 +409,53 @@ where
                     Stop::LineSearch => status::STALLED,
                     Stop::Infeasible => status::NUMERICAL_FAILURE,
                 };
-                st[k] = code;
-                if code == status::NUMERICAL_FAILURE || (code != status::OK && !opts.raise) {
-                    fail(a, mr, sc, code);
-                    fl.fill(0);
+                w.yw.y.copy_from(&w.y);
+                let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);
+                let Some(r) = ratio_y.filter(|_| {
+                    code != status::NUMERICAL_FAILURE && (code == status::OK || opts.raise)
+                }) else {
+                    fail(if code == status::OK {
+                        status::NUMERICAL_FAILURE
+                    } else {
+                        code
+                    });
                     return;
-                }
+                };
+                st[k] = code;
                 unscale(&w.y, &mech.s, &rot.0, a, mr);
-                let sum_log_s: f64 = mech.s.iter().map(|v| v.ln()).sum();
-                let log_ac = solved.f - sum_log_s - 0.5 * rot.1 + hj + 0.5 * lw;
-                let log_ratio = solved.f + n as f64 * ln2 + 0.5 * mech.logdet_c;
-                let log_bound = log_ac - log_ratio;
-                let ratio = log_ratio.exp();
-                sc[0] = log_ac.exp();
-                sc[1] = log_ac;
-                sc[2] = log_bound.exp();
-                sc[3] = ratio;
+                // ratio = 2^n sqrt(det C) |det Y| / det(C + Y Y^T);  bound = 2^-n sqrt(det J^T W J prod w / (prod I det C)) / prod s
+                let ratio = r.times(two_n).times(mech.det_c.sqrt());
+                let bound = sj
+                    .times(sw)
+                    .div(rot.1)
+                    .div(mech.det_c.sqrt())
+                    .div(mech.prod_s)
+                    .div(two_n);
+                let ac = ratio.times(bound);
+                let rv = ratio.value();
+                sc[0] = ac.value();
+                sc[1] = ac.ln();
+                sc[2] = bound.value();
+                sc[3] = rv;
                 sc[4] = solved.grad_norm;
                 fl[0] = (code == status::OK) as u8;
-                fl[1] = (ratio >= 1.0 - ATTAIN_RTOL) as u8;
+                fl[1] = (rv >= 1.0 - ATTAIN_RTOL) as u8;
                 fl[2] = solved.unique as u8;
             });
-        });
+            first
+        })
+        .reduce(
+            || None,
+            |x, y| match (x, y) {
+                (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
+                (a, b) => a.or(b),
+            },
+        );
+    if opts.raise {
+        if let Some((_, e)) = first_err {
+            return Err(e);
+        }
+    }
     Ok(out)
 }
 

@@ -98,6 +98,7 @@ pub fn maximize(
         };
     };
     let mut it = 0u32;
+    let mut tiny_steps = 0;
     loop {
         let gn = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         if gn <= tol * scale.max(1.0) {
@@ -148,6 +149,23 @@ pub fn maximize(
         p.copy_from_slice(g);
         cholesky_solve(neg_h, n, p);
         let dd: f64 = g.iter().zip(p.iter()).map(|(a, b)| a * b).sum();
+        // g.p (the squared Newton decrement) estimates twice the remaining gain: once that is
+        // below the rounding of f, no step can improve f and the gradient is at its rounding
+        // floor (which grows with the conditioning of M_m): converged to machine precision.
+        if dd <= 8.0 * f64::EPSILON * (1.0 + f.abs()) && mu == 0.0 {
+            // a second such step in a row: the gradient no longer falls, it sits at its floor
+            tiny_steps += 1;
+            if tiny_steps >= 2 {
+                return Outcome {
+                    f,
+                    iterations: it,
+                    grad_norm: gn,
+                    stop: Stop::Converged,
+                };
+            }
+        } else {
+            tiny_steps = 0;
+        }
         let noise = 1e-14 * (1.0 + f.abs());
         let xt = &mut w.xt[..n];
         let mut t = 1.0;

@@ -84,6 +84,19 @@ where
     }
 }
 
+/// |det Y| / det(C + Y Y^T) for the Y already in `w.y` (exp(F), kept in scaled form so that the
+/// caller's outputs need no logarithm); zero for singular Y.
+pub fn ratio_at_y<D: Size>(c: &Mat<D>, w: &mut YWork<D>) -> Option<crate::linalg::Scaled>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    c_plus_yyt(c, &w.y, &mut w.m);
+    let dm = ldl_det(&mut w.m, 0.0)?;
+    w.t.copy_from(&w.y);
+    Some(lu_abs_det(&mut w.t).div(dm))
+}
+
 /// F at `vars`, or `None` where Y is singular (F = -inf).
 #[inline]
 pub fn value<D: Size>(
@@ -104,7 +117,7 @@ where
     if dy.m == 0.0 {
         return None;
     }
-    Some(dy.ln() - dm.ln())
+    Some(dy.div(dm).ln())
 }
 
 /// F, its gradient `g` and Hessian `h` (row-major, free x free) at `vars`; also returns the size of
@@ -139,7 +152,7 @@ where
             w.r[(i, j)] = s;
         }
     }
-    let f = dy.ln() - ldm;
+    let f = dy.ln() - ldm; // derivs is never on the hot path of a 0-iteration solve
     let mut scale: f64 = 0.0;
     for (a, &(i, j)) in free.iter().enumerate() {
         let (t1, t2) = (w.z[(j, i)], 2.0 * w.r[(i, j)]);

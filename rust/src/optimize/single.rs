@@ -9,14 +9,14 @@
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
-use crate::linalg::{cholesky_into, Mat, Size};
+use crate::linalg::{cholesky_into, Mat, Scaled, Size};
 
 use super::diagonal;
 use super::newton::{maximize, neg_definite, NewtonWork, Outcome, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::structure::PatternInfo;
 
-/// The mechanism in scaled form, precomputed once per M_m.
+/// The mechanism in scaled form, computed once per M_m item (and reused in place).
 pub struct ScaledMech<D: Size>
 where
     DefaultAllocator: Allocator<D, D>,
@@ -24,13 +24,35 @@ where
 {
     /// s_i = sqrt(M_m,ii)
     pub s: Vec<f64>,
+    /// prod(s_i), and det C, as scaled numbers
+    pub prod_s: Scaled,
+    pub det_c: Scaled,
     /// C = diag(s)^-1 M_m diag(s)^-1
     pub c: Mat<D>,
-    /// Cholesky factor of C (lower) and reverse-Cholesky factor (upper, U U^T = C)
+    /// Cholesky factor of C (lower), C^-1, and scratch space
     pub lc: Mat<D>,
-    pub uc: Mat<D>,
-    pub logdet_c: f64,
+    pub cinv: Mat<D>,
+    pub scratch: Mat<D>,
     pub cinv_diag: Vec<f64>,
+}
+
+impl<D: Size> ScaledMech<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub fn new(d: D, n: usize) -> Self {
+        ScaledMech {
+            s: vec![0.0; n],
+            prod_s: Scaled::ONE,
+            det_c: Scaled::ONE,
+            c: crate::linalg::zeros(d),
+            lc: crate::linalg::zeros(d),
+            cinv: crate::linalg::zeros(d),
+            scratch: crate::linalg::zeros(d),
+            cinv_diag: vec![0.0; n],
+        }
+    }
 }
 
 pub struct SolveWork<D: Size>
@@ -213,11 +235,22 @@ where
                 run(w, &mut best, &mut unique);
             }
         }
-        // masked triangular factors of C
+        // masked triangular factors of C: reverse Cholesky (upper) and Cholesky (lower)
+        let identity: Vec<usize> = (0..n).collect();
         for which in 0..2 {
-            let src = if which == 0 { &mech.uc } else { &mech.lc };
+            if which == 0 {
+                if !triangle_factor(mech, &identity, &identity, w) {
+                    continue;
+                }
+            } else {
+                w.y.copy_from(&mech.lc);
+            }
             for (k, &(i, j)) in free.iter().enumerate() {
-                w.cand[k] = src[(i, j)];
+                w.cand[k] = w.y[(i, j)];
+            }
+            // a masked factor left with one entry per row is a poorer copy of a matching start
+            if w.cand[..nv].iter().filter(|v| **v != 0.0).count() <= n {
+                continue;
             }
             fill_y(free, &w.cand[..nv], &mut w.y);
             w.tmp.copy_from(&w.y);

@@ -221,7 +221,7 @@ mod tests {
     #[test]
     fn upper_and_permuted_triangles_are_found() {
         let info = analyse("p", &pat(&["111", "011", "001"]), 3).unwrap();
-        let (p, q) = info.triangle.unwrap();
+        let (p, q) = info.triangle.clone().unwrap();
         for a in 0..3 {
             for b in a..3 {
                 assert!(info.is(p[a], q[b]));
