@@ -368,13 +368,8 @@ def test_worst_never_below_mean_log_design_and_vice_versa():
         assert m.objective >= np.mean(w.log_ac) - 1e-10 * max(1, abs(m.objective))
 
 
-_FAMILY_BUG = (
-    "BUG: objective='worst' on patterns with more than n(n+1)/2 free entries (full; cyclic at n=2) ends "
-    "with status 1 (max_iter), converged False, even for K=1, so errors='nan' returns NaN for valid input"
-)
 CONVERGE_CASES = [
-    pytest.param(n, p, id=f"n{n}-{p}",
-                 marks=[pytest.mark.xfail(strict=True, reason=_FAMILY_BUG)] if family(PATTERNS[p](n)) else [])
+    pytest.param(n, p, id=f"n{n}-{p}")
     for n in (2, 3, 4) for p in PATTERNS if not (p == "upper_zeros" and n == 2)
 ]
 
@@ -400,7 +395,9 @@ def test_weights_scale_free():
     c = optimize_over_postures(Mm, J, rotor, P, weights=w * 7.31)
     for f in ("A", "objective", "log_ac", "ratio"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-        np.testing.assert_allclose(getattr(c, f), getattr(a, f), rtol=1e-10, atol=1e-12)
+    # the n = 3 cyclic band can have several distinct optimal A with one objective value (a discrete
+    # non-uniqueness): after a rounding-level change of the weights only the optimum value must agree
+    np.testing.assert_allclose(c.objective, a.objective, rtol=1e-10, atol=1e-12)
     d = optimize_over_postures(Mm, J, rotor, P)
     e = optimize_over_postures(Mm, J, rotor, P, weights=[2.5] * 4)
     np.testing.assert_allclose(e.objective, d.objective, rtol=1e-12)
@@ -437,10 +434,13 @@ def test_diagonal_congruence(p, objective):
     b = optimize_over_postures(d[:, None] * Mm * d[None, :], J, rotor, P, objective=objective)
     np.testing.assert_allclose(b.ratio, a.ratio, rtol=1e-9)
     np.testing.assert_allclose(b.log_ac, a.log_ac - np.log(d).sum(), rtol=0, atol=1e-9)
-    if not family(P):  # the optimal A is unique up to column signs: it scales with its rows
-        want = d[:, None] * a.A
-        signs = np.sign(np.sum(b.A * want, axis=0))  # canonical signs follow the largest entry, which moves
-        np.testing.assert_allclose(b.A * signs, want, rtol=1e-7, atol=1e-9 * np.abs(want).max())
+    if not family(P):
+        # the optimal reflected inertia scales as D M_r D (A itself may be one of a few discrete
+        # alternatives with the same M_r, e.g. for cyclic bands, so compare M_r)
+        mr_a = (a.A * rotor) @ a.A.T
+        mr_b = (b.A * rotor) @ b.A.T
+        want = d[:, None] * mr_a * d[None, :]
+        np.testing.assert_allclose(mr_b, want, rtol=1e-7, atol=1e-9 * np.abs(want).max())
 
 
 # ---- batches -----------------------------------------------------------------------------------------

@@ -52,22 +52,28 @@ pub struct Outcome {
     pub stop: Stop,
 }
 
-/// Solves L L^T x = b in place.
+/// Solves L L^T x = b in place (L lower, row-major). Both sweeps read rows of L, contiguously.
 pub fn cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
     for i in 0..n {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= l[i * n + k] * b[k];
-        }
+        let s = b[i] - dot(&l[i * n..i * n + i], &b[..i]);
         b[i] = s / l[i * n + i];
     }
     for i in (0..n).rev() {
-        let mut s = b[i];
-        for k in i + 1..n {
-            s -= l[k * n + i] * b[k];
+        let xi = b[i] / l[i * n + i];
+        b[i] = xi;
+        for (bk, lik) in b[..i].iter_mut().zip(&l[i * n..i * n + i]) {
+            *bk -= lik * xi;
         }
-        b[i] = s / l[i * n + i];
     }
+}
+
+#[inline(always)]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = 0.0;
+    for (x, y) in a.iter().zip(b) {
+        s += x * y;
+    }
+    s
 }
 
 /// Is -H (row-major n x n) positive definite with every Cholesky pivot above `rel` times the
@@ -79,13 +85,16 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
     chol_in_place(&mut scratch[..n * n], n, 0.0, rel)
 }
 
-/// Maximises `obj` from `x` (updated in place).
+/// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also
+/// accepts a point whose model-predicted remaining gain g.p is below dec_tol (1 + |f|), damped or
+/// not: for the barrier subproblems, where a family of optima keeps the Hessian singular.
 pub fn maximize(
     obj: &mut impl Smooth,
     x: &mut [f64],
     tol: f64,
     max_iter: u32,
     w: &mut NewtonWork,
+    dec_tol: f64,
 ) -> Outcome {
     let n = obj.nv();
     let (g, h) = (&mut w.g[..n], &mut w.h[..n * n]);
@@ -166,6 +175,14 @@ pub fn maximize(
         } else {
             tiny_steps = 0;
         }
+        if dd <= dec_tol * (1.0 + f.abs()) {
+            return Outcome {
+                f,
+                iterations: it,
+                grad_norm: gn,
+                stop: Stop::Converged,
+            };
+        }
         let noise = 1e-14 * (1.0 + f.abs());
         let xt = &mut w.xt[..n];
         let mut t = 1.0;
@@ -188,7 +205,12 @@ pub fn maximize(
             t *= 0.5;
         }
         if !accepted {
-            let stop = if gn <= 1e-8 * scale.max(1.0) {
+            // No step improves f. For an ill-conditioned M_m the rounding noise of f itself grows
+            // to ~cond(C) eps, and Armijo cannot see gains below it: accept when the model's
+            // predicted remaining gain dd/2 in log A.C. is below 1e-10 relative (A.C. within
+            // 1e-10 of the optimum), or when the gradient is small.
+            let floor = dd <= 1e-10 * (1.0 + f.abs());
+            let stop = if floor || gn <= 1e-8 * scale.max(1.0) {
                 Stop::Converged
             } else {
                 Stop::LineSearch
@@ -218,26 +240,23 @@ pub fn maximize(
     }
 }
 
-/// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L).
+/// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L). Fails when a
+/// pivot is not above `rel` times the largest diagonal entry.
 fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max) + mu;
     let floor = rel * dmax.max(f64::MIN_POSITIVE);
     for j in 0..n {
-        let mut d = a[j * n + j] + mu;
-        for k in 0..j {
-            d -= a[j * n + k] * a[j * n + k];
-        }
+        let (rowj, rest) = a[j * n..n * n].split_at_mut(n);
+        let d = rowj[j] + mu - dot(&rowj[..j], &rowj[..j]);
         if !(d > floor) || !d.is_finite() {
             return false;
         }
         let ljj = d.sqrt();
-        a[j * n + j] = ljj;
-        for i in j + 1..n {
-            let mut s = a[i * n + j];
-            for k in 0..j {
-                s -= a[i * n + k] * a[j * n + k];
-            }
-            a[i * n + j] = s / ljj;
+        rowj[j] = ljj;
+        let inv = 1.0 / ljj;
+        let lj = &rowj[..j];
+        for rowi in rest.chunks_exact_mut(n) {
+            rowi[j] = (rowi[j] - dot(&rowi[..j], lj)) * inv;
         }
     }
     true

@@ -296,7 +296,7 @@ fn run_from_candidate<D: Size>(
         free,
         w: &mut w.yw,
     };
-    let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw);
+    let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0);
     let better = match best {
         None => true,
         Some(b) => out.stop != Stop::Infeasible && (b.stop == Stop::Infeasible || out.f > b.f),
