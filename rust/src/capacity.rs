@@ -9,6 +9,8 @@
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 use rayon::prelude::*;
 
+mod fast;
+
 use crate::broadcast::{Broadcast, Operand};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, ErrorKind, Result};
@@ -266,7 +268,55 @@ fn mechanism_shapes<'b>(args: &'b CapacityArgs) -> Vec<(&'static str, &'b [usize
     ]
 }
 
-fn capacity_impl<D: Size>(d: D, args: &CapacityArgs, log: bool) -> Result<(Vec<usize>, Vec<f64>)>
+/// The general evaluation of one broadcast element: any operand layout, every fallback.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn general_value<D: Size>(
+    w: &mut Work<D>,
+    p: &Prepared<D>,
+    c_j: &[Scaled],
+    c_w: &[Scaled],
+    o: &[usize; crate::broadcast::MAX_OPERANDS],
+    a: &[f64],
+    log: bool,
+) -> std::result::Result<f64, Bad>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let (imm, ij, ir, iw) = (o[0], o[1], o[2], o[3]);
+    let r = ratio_one(w, &p.mm[imm], p.rotor.sqrt_item(ir), a)?;
+    Ok(if log {
+        r.ln() + p.half_ld_j[ij] + 0.5 * p.w.sum_log[iw]
+    } else {
+        r.times(c_j[ij]).times(c_w[iw]).value()
+    })
+}
+
+/// The earliest of two (output index, A index, kind) reports.
+fn first_of(
+    x: Option<(usize, usize, Bad)>,
+    y: Option<(usize, usize, Bad)>,
+) -> Option<(usize, usize, Bad)> {
+    match (x, y) {
+        (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
+        (a, b) => a.or(b),
+    }
+}
+
+/// Validated, precomputed operands and the broadcast of their batch shapes.
+struct Setup<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    bc: Broadcast,
+    p: Prepared<D>,
+    c_j: Vec<Scaled>,
+    c_w: Vec<Scaled>,
+}
+
+fn setup<D: Size>(d: D, args: &CapacityArgs) -> Result<Setup<D>>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -277,7 +327,16 @@ where
     let p = prepare(d, args)?;
     let c_j: Vec<Scaled> = p.half_ld_j.iter().map(|&l| half_exp(2.0 * l)).collect();
     let c_w: Vec<Scaled> = p.w.sum_log.iter().map(|&l| half_exp(l)).collect();
-    let mut out = vec![0.0; bc.total];
+    Ok(Setup { bc, p, c_j, c_w })
+}
+
+/// Every element through `general_value`, over any broadcast layout.
+fn general_loop<D: Size>(d: D, s: &Setup<D>, args: &CapacityArgs, log: bool) -> Result<Vec<f64>>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let mut out = vec![0.0; s.bc.total];
     let first_bad = out
         .par_chunks_mut(CHUNK)
         .enumerate()
@@ -285,12 +344,11 @@ where
             let mut w = Work::new(d);
             let start = ci * CHUNK;
             let mut bad: Option<(usize, usize, Bad)> = None;
-            bc.for_range(start, start + chunk.len(), |i, o| {
-                let (imm, ij, ir, iw, ia) = (o[0], o[1], o[2], o[3], o[4]);
+            s.bc.for_range(start, start + chunk.len(), |i, o| {
+                let ia = o[4];
                 chunk[i - start] =
-                    match ratio_one(&mut w, &p.mm[imm], p.rotor.sqrt_item(ir), args.a.item(ia)) {
-                        Ok(r) if log => r.ln() + p.half_ld_j[ij] + 0.5 * p.w.sum_log[iw],
-                        Ok(r) => r.times(c_j[ij]).times(c_w[iw]).value(),
+                    match general_value(&mut w, &s.p, &s.c_j, &s.c_w, o, args.a.item(ia), log) {
+                        Ok(v) => v,
                         Err(kind) => {
                             if bad.is_none() {
                                 bad = Some((i, ia, kind));
@@ -301,23 +359,52 @@ where
             });
             bad
         })
-        .reduce(
-            || None,
-            |x, y| match (x, y) {
-                (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
-                (a, b) => a.or(b),
-            },
-        );
+        .reduce(|| None, first_of);
     if let Some((_, ia, kind)) = first_bad {
         return Err(bad_error(kind, &args.a, ia));
     }
-    Ok((bc.shape, out))
+    Ok(out)
+}
+
+fn capacity_impl<D: Size>(d: D, args: &CapacityArgs, log: bool) -> Result<(Vec<usize>, Vec<f64>)>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let s = setup(d, args)?;
+    let out = general_loop(d, &s, args, log)?;
+    Ok((s.bc.shape, out))
+}
+
+/// Fixed n: the specialised loop of `fast` when its conditions hold (one mechanism, hoisted
+/// constants in range), otherwise the general loop.
+fn capacity_const<const N: usize>(
+    args: &CapacityArgs,
+    log: bool,
+) -> Result<(Vec<usize>, Vec<f64>)> {
+    let d = nalgebra::Const::<N>;
+    let s = setup(d, args)?;
+    let out = match fast::Hoisted::<N>::new(&s, args, log) {
+        Some(h) => fast::run(&h, &s, args, log)?,
+        None => general_loop(d, &s, args, log)?,
+    };
+    Ok((s.bc.shape, out))
 }
 
 /// Eq. (14): A.C. for every broadcast combination; returns (batch shape, values).
 /// With `log`, the natural log of A.C. (-inf for a singular A, whose A.C. is exactly 0).
 pub fn acceleration_capacity(args: &CapacityArgs, log: bool) -> Result<(Vec<usize>, Vec<f64>)> {
-    crate::dispatch_n!(args.n, capacity_impl, args, log)
+    match args.n {
+        1 => capacity_const::<1>(args, log),
+        2 => capacity_const::<2>(args, log),
+        3 => capacity_const::<3>(args, log),
+        4 => capacity_const::<4>(args, log),
+        5 => capacity_const::<5>(args, log),
+        6 => capacity_const::<6>(args, log),
+        7 => capacity_const::<7>(args, log),
+        8 => capacity_const::<8>(args, log),
+        n => capacity_impl(nalgebra::Dyn(n), args, log),
+    }
 }
 
 fn bound_impl<D: Size>(d: D, args: &CapacityArgs, log: bool) -> Result<(Vec<usize>, Vec<f64>)>

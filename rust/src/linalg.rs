@@ -54,8 +54,9 @@ pub struct Scaled {
     pub e: f64,
 }
 
-const RENORM_HI: f64 = 1e150;
-const RENORM_LO: f64 = 1e-150;
+/// `Scaled` keeps mantissas in [RENORM_LO, RENORM_HI] without renormalising.
+pub const RENORM_HI: f64 = 1e150;
+pub const RENORM_LO: f64 = 1e-150;
 
 impl Scaled {
     pub const ONE: Scaled = Scaled { m: 1.0, e: 0.0 };
@@ -141,6 +142,13 @@ impl Scaled {
 
     pub fn from_ln(l: f64) -> Scaled {
         Scaled { m: 1.0, e: l }
+    }
+
+    /// Whether `mul` keeps a product `p` as it is (no renormalisation): callers that multiply plain
+    /// f64s and check every partial product with this get exactly `Scaled`'s mantissa, with `e = 0`.
+    #[inline(always)]
+    pub fn is_plain(p: f64) -> bool {
+        (RENORM_LO..=RENORM_HI).contains(&p)
     }
 }
 
