@@ -407,7 +407,7 @@ where
                     Stop::Converged => status::OK,
                     Stop::MaxIter => status::MAX_ITER,
                     Stop::LineSearch => status::STALLED,
-                    Stop::Infeasible => status::NUMERICAL_FAILURE,
+                    Stop::Infeasible | Stop::Pruned => status::NUMERICAL_FAILURE,
                 };
                 w.yw.y.copy_from(&w.y);
                 let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);

@@ -42,6 +42,8 @@ pub enum Stop {
     MaxIter,
     LineSearch,
     Infeasible,
+    /// Stopped early: converging to the point another start already reached.
+    Pruned,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -88,6 +90,7 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
 /// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also
 /// accepts a point whose model-predicted remaining gain g.p is below dec_tol (1 + |f|), damped or
 /// not: for the barrier subproblems, where a family of optima keeps the Hessian singular.
+/// `beat_x` is the best point found from other starts, if any: see `Stop::Pruned`.
 pub fn maximize(
     obj: &mut impl Smooth,
     x: &mut [f64],
@@ -95,6 +98,7 @@ pub fn maximize(
     max_iter: u32,
     w: &mut NewtonWork,
     dec_tol: f64,
+    beat_x: Option<&[f64]>,
 ) -> Outcome {
     let n = obj.nv();
     let (g, h) = (&mut w.g[..n], &mut w.h[..n * n]);
@@ -174,6 +178,25 @@ pub fn maximize(
             }
         } else {
             tiny_steps = 0;
+        }
+        // multi-start pruning: a run whose (undamped) Newton step lands on the point another start
+        // converged to is converging to it, the same basin: finishing it would only repeat that result
+        if let Some(bx) = beat_x {
+            if mu == 0.0 {
+                let near = x
+                    .iter()
+                    .zip(p.iter())
+                    .zip(bx)
+                    .all(|((xi, pi), bi)| (xi + pi - bi).abs() <= 1e-6 * (1.0 + bi.abs()));
+                if near {
+                    return Outcome {
+                        f,
+                        iterations: it,
+                        grad_norm: gn,
+                        stop: Stop::Pruned,
+                    };
+                }
+            }
         }
         if dd <= dec_tol * (1.0 + f.abs()) {
             return Outcome {

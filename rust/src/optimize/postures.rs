@@ -469,7 +469,7 @@ where
         Stop::Converged => status::OK,
         Stop::MaxIter => status::MAX_ITER,
         Stop::LineSearch => status::STALLED,
-        Stop::Infeasible => status::NUMERICAL_FAILURE,
+        Stop::Infeasible | Stop::Pruned => status::NUMERICAL_FAILURE,
     };
     let f = match args.objective {
         PostureObjective::MeanLog => mean,
@@ -540,7 +540,15 @@ where
         mu: 0.0,
         objective: PostureObjective::MeanLog,
     };
-    let mut out = maximize(&mut obj, &mut x[..ny], opts.tol, opts.max_iter, nw, 0.0);
+    let mut out = maximize(
+        &mut obj,
+        &mut x[..ny],
+        opts.tol,
+        opts.max_iter,
+        nw,
+        0.0,
+        None,
+    );
     let mut total_it = out.iterations;
     if objective == PostureObjective::Worst && out.stop != Stop::Infeasible {
         // strictly feasible t below the smallest posture value, then shrink mu
@@ -557,7 +565,15 @@ where
             obj.mu = mu;
             let last = mu <= MU_FINAL;
             let tol = if last { opts.tol } else { 1e-8 };
-            out = maximize(&mut obj, &mut x[..ny + 1], tol, opts.max_iter, nw, 1e-13);
+            out = maximize(
+                &mut obj,
+                &mut x[..ny + 1],
+                tol,
+                opts.max_iter,
+                nw,
+                1e-13,
+                None,
+            );
             total_it += out.iterations;
             if out.stop == Stop::Infeasible || last {
                 break;

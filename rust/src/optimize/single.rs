@@ -65,6 +65,10 @@ where
     pub best: Vec<f64>,
     cand: Vec<f64>,
     xdiag: Vec<f64>,
+    /// starting points (concatenated) and their objective values; the identity permutation
+    starts: Vec<f64>,
+    start_f: Vec<f64>,
+    identity: Vec<usize>,
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
@@ -83,6 +87,9 @@ where
             best: vec![0.0; nv],
             cand: vec![0.0; nv],
             xdiag: vec![0.0; n],
+            starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
+            start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
+            identity: (0..n).collect(),
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
@@ -206,16 +213,17 @@ where
 
     let mut best: Option<Outcome> = None;
     let mut unique = false;
-    let run = |w: &mut SolveWork<D>, best: &mut Option<Outcome>, unique: &mut bool| {
-        run_from_candidate(mech, free, tol, max_iter, w, best, unique)
-    };
     if let Some((p, q)) = &info.triangle {
         if triangle_factor(mech, p, q, w) {
             gather(&w.y, free, &mut w.cand[..nv]);
-            run(w, &mut best, &mut unique);
+            run_from_candidate(mech, free, tol, max_iter, w, &mut best, &mut unique);
         }
     }
     if best.is_none() {
+        // candidates, then Newton from each, best initial value first (so that later runs can be
+        // pruned against it), stopping once one reaches the bound
+        w.starts.clear();
+        w.start_f.clear();
         // the matching optimum, embedded in the pattern along each of a few perfect matchings
         let d = diagonal::solve(
             &mech.c,
@@ -232,14 +240,13 @@ where
                     w.y[(i, m[i])] = w.xdiag[i].sqrt();
                 }
                 gather(&w.y, free, &mut w.cand[..nv]);
-                run(w, &mut best, &mut unique);
+                push_start(mech, free, w);
             }
         }
         // masked triangular factors of C: reverse Cholesky (upper) and Cholesky (lower)
-        let identity: Vec<usize> = (0..n).collect();
         for which in 0..2 {
             if which == 0 {
-                if !triangle_factor(mech, &identity, &identity, w) {
+                if !triangle_factor(mech, &w.identity.clone(), &w.identity.clone(), w) {
                     continue;
                 }
             } else {
@@ -252,12 +259,25 @@ where
             if w.cand[..nv].iter().filter(|v| **v != 0.0).count() <= n {
                 continue;
             }
-            fill_y(free, &w.cand[..nv], &mut w.y);
-            w.tmp.copy_from(&w.y);
-            if crate::linalg::lu_abs_det(&mut w.tmp).m == 0.0 {
-                continue;
+            push_start(mech, free, w);
+        }
+        let mut order: Vec<usize> = (0..w.start_f.len()).collect();
+        order.sort_by(|&a, &b| {
+            w.start_f[b]
+                .partial_cmp(&w.start_f[a])
+                .unwrap_or(std::cmp::Ordering::Equal)
+                .then(a.cmp(&b))
+        });
+        let fmax = -(n as f64) * std::f64::consts::LN_2 - 0.5 * mech.det_c.ln();
+        for k in order {
+            if let Some(b) = &best {
+                if b.stop == Stop::Converged && b.f >= fmax - 1e-12 * (1.0 + fmax.abs()) {
+                    break; // the bound is reached: no start can do better
+                }
             }
-            run(w, &mut best, &mut unique);
+            let src = &w.starts[k * nv..(k + 1) * nv];
+            w.cand[..nv].copy_from_slice(src);
+            run_from_candidate(mech, free, tol, max_iter, w, &mut best, &mut unique);
         }
     }
     let out = best.unwrap_or(Outcome {
@@ -273,6 +293,19 @@ where
         grad_norm: out.grad_norm,
         stop: out.stop,
         unique,
+    }
+}
+
+/// Records the candidate in `w.cand` as a start if Y is nonsingular there, with its value.
+fn push_start<D: Size>(mech: &ScaledMech<D>, free: &[(usize, usize)], w: &mut SolveWork<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = free.len();
+    if let Some(f) = objective::value(&mech.c, free, &w.cand[..nv], &mut w.yw) {
+        w.starts.extend_from_slice(&w.cand[..nv]);
+        w.start_f.push(f);
     }
 }
 
@@ -296,8 +329,18 @@ fn run_from_candidate<D: Size>(
         free,
         w: &mut w.yw,
     };
-    let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0);
+    let beat_x = best.as_ref().map(|_| &w.best[..nv]);
+    let out = maximize(
+        &mut obj,
+        &mut x[..nv],
+        tol,
+        max_iter,
+        &mut w.nw,
+        0.0,
+        beat_x,
+    );
     let better = match best {
+        _ if out.stop == Stop::Pruned => false,
         None => true,
         Some(b) => out.stop != Stop::Infeasible && (b.stop == Stop::Infeasible || out.f > b.f),
     };
