@@ -133,22 +133,38 @@ impl PositiveVec {
     }
 }
 
+/// Item k must be finite and strictly positive (rotor inertias, weights).
+pub fn check_positive(op: &Operand, k: usize, what: &str) -> Result<()> {
+    check_finite(op, k)?;
+    let v = op.item(k);
+    if let Some(j) = v.iter().position(|&x| !(x > 0.0)) {
+        return Err(Error::new(
+            ErrorKind::NotPositive,
+            op.name,
+            format!(
+                "expected {what} > 0 (shape (..., {})); entry {j} is {}",
+                op.item_len, v[j]
+            ),
+        )
+        .at(op.unravel(k)));
+    }
+    Ok(())
+}
+
+/// The earlier of two (output index, error) records: a parallel reduction that reports the first
+/// bad element whatever the thread count.
+pub fn earliest<T>(x: Option<(usize, T)>, y: Option<(usize, T)>) -> Option<(usize, T)> {
+    match (x, y) {
+        (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
+        (a, b) => a.or(b),
+    }
+}
+
 pub fn positive_batch(op: &Operand, what: &str) -> Result<PositiveVec> {
     let n = op.item_len;
     let per = par_map_first_err(op.count(), |k| {
-        check_finite(op, k)?;
+        check_positive(op, k, what)?;
         let v = op.item(k);
-        if let Some(j) = v.iter().position(|&x| !(x > 0.0)) {
-            return Err(Error::new(
-                ErrorKind::NotPositive,
-                op.name,
-                format!(
-                    "expected {what} > 0 (shape (..., {n})); entry {j} is {}",
-                    v[j]
-                ),
-            )
-            .at(op.unravel(k)));
-        }
         let s: Vec<f64> = v.iter().map(|x| x.sqrt()).collect();
         Ok((s, v.iter().map(|x| x.ln()).sum::<f64>()))
     })?;

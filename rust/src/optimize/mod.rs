@@ -16,7 +16,7 @@ use crate::broadcast::{Broadcast, Operand};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, ErrorKind, Result};
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
-use crate::mechanism::{check_finite, spd_item_nolog};
+use crate::mechanism::{check_finite, check_positive, earliest, spd_item_nolog};
 
 use newton::Stop;
 use single::{ScaledMech, SolveWork};
@@ -175,19 +175,8 @@ pub(crate) fn positive_into(
     what: &str,
     sqrt: &mut [f64],
 ) -> Result<Scaled> {
-    check_finite(op, k)?;
+    check_positive(op, k, what)?;
     let v = op.item(k);
-    if let Some(j) = v.iter().position(|&x| !(x > 0.0)) {
-        return Err(Error::new(
-            ErrorKind::NotPositive,
-            op.name,
-            format!(
-                "expected {what} > 0 (shape (..., {})); entry {j} is {}",
-                op.item_len, v[j]
-            ),
-        )
-        .at(op.unravel(k)));
-    }
     let mut p = Scaled::ONE;
     for (s, &x) in sqrt.iter_mut().zip(v) {
         *s = x.sqrt();
@@ -444,13 +433,7 @@ where
             });
             first
         })
-        .reduce(
-            || None,
-            |x, y| match (x, y) {
-                (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
-                (a, b) => a.or(b),
-            },
-        );
+        .reduce(|| None, earliest);
     if opts.raise {
         if let Some((_, e)) = first_err {
             return Err(e);

@@ -20,7 +20,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, zeros, Mat, Scaled, Size};
 use crate::mechanism::spd_item_nolog;
 
-use super::newton::{maximize, neg_definite, NewtonWork, Smooth, Stop};
+use super::newton::{maximize, NewtonWork, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::single::{self, ScaledMech, SolveWork};
 use super::{
@@ -265,7 +265,6 @@ where
         iterations: vec![0; total],
         status: vec![0; total],
     };
-    let ln2 = std::f64::consts::LN_2;
     // a design with K postures costs K single solves: small chunks keep both cores busy
     let ch = (CHUNK / kk.max(1)).max(1);
     let first_err = out
@@ -332,16 +331,9 @@ where
                     }
                 }
             });
-            let _ = ln2;
             first
         })
-        .reduce(
-            || None,
-            |x, y| match (x, y) {
-                (Some(a), Some(b)) => Some(if a.0 <= b.0 { a } else { b }),
-                (a, b) => a.or(b),
-            },
-        );
+        .reduce(|| None, crate::mechanism::earliest);
     if opts.raise {
         if let Some((_, e)) = first_err {
             return Err(e);
@@ -475,7 +467,6 @@ where
         PostureObjective::MeanLog => mean,
         PostureObjective::Worst => objective_value.exp(),
     };
-    let _ = neg_definite;
     Ok((f, out.grad_norm, out.iterations, code))
 }
 
