@@ -172,13 +172,25 @@ where
             }
         }
         let nv = free.len();
+        // the innermost loop of the solver: read the column-major storage directly (every index
+        // comes from the pattern, so < n, checked once here rather than per access)
+        let (z, p, s, r) = (
+            w.z.as_slice(),
+            w.p.as_slice(),
+            w.s.as_slice(),
+            w.r.as_slice(),
+        );
+        assert!(free.iter().all(|&(i, j)| i < n && j < n) && h.len() >= nv * nv);
+        let at = |m: &[f64], i: usize, j: usize| unsafe { *m.get_unchecked(i + j * n) };
         for (a, &(i, j)) in free.iter().enumerate() {
             for (b, &(k, l)) in free.iter().enumerate().take(a + 1) {
                 let delta = if j == l { 1.0 } else { 0.0 };
-                let v = -w.z[(j, k)] * w.z[(l, i)]
-                    - 2.0 * (w.p[(i, k)] * (delta - w.s[(l, j)]) - w.r[(i, l)] * w.r[(k, j)]);
-                h[a * nv + b] = v;
-                h[b * nv + a] = v;
+                let v = -at(z, j, k) * at(z, l, i)
+                    - 2.0 * (at(p, i, k) * (delta - at(s, l, j)) - at(r, i, l) * at(r, k, j));
+                unsafe {
+                    *h.get_unchecked_mut(a * nv + b) = v;
+                    *h.get_unchecked_mut(b * nv + a) = v;
+                }
             }
         }
     }
