@@ -266,20 +266,29 @@ pub fn maximize(
 /// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L). Fails when a
 /// pivot is not above `rel` times the largest diagonal entry.
 fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
+    assert!(a.len() >= n * n);
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max) + mu;
     let floor = rel * dmax.max(f64::MIN_POSITIVE);
+    // the solver's most frequent factorisation: indices are in range by the assert above
+    let at = |a: &[f64], i: usize, j: usize| unsafe { *a.get_unchecked(i * n + j) };
     for j in 0..n {
-        let (rowj, rest) = a[j * n..n * n].split_at_mut(n);
-        let d = rowj[j] + mu - dot(&rowj[..j], &rowj[..j]);
+        let mut d = at(a, j, j) + mu;
+        for k in 0..j {
+            let v = at(a, j, k);
+            d -= v * v;
+        }
         if !(d > floor) || !d.is_finite() {
             return false;
         }
         let ljj = d.sqrt();
-        rowj[j] = ljj;
+        a[j * n + j] = ljj;
         let inv = 1.0 / ljj;
-        let lj = &rowj[..j];
-        for rowi in rest.chunks_exact_mut(n) {
-            rowi[j] = (rowi[j] - dot(&rowi[..j], lj)) * inv;
+        for i in j + 1..n {
+            let mut s = at(a, i, j);
+            for k in 0..j {
+                s -= at(a, i, k) * at(a, j, k);
+            }
+            unsafe { *a.get_unchecked_mut(i * n + j) = s * inv };
         }
     }
     true
