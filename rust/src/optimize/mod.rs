@@ -287,34 +287,54 @@ pub(crate) fn unscale<D: Size>(
     }
 }
 
+/// The broadcast of the five operands of an optimization, and each pattern item analysed once (an
+/// allocation-heavy step shared by all the instances that use the pattern). In raise mode the first
+/// bad pattern is the error.
+pub(crate) fn broadcast_with_patterns(
+    mm: &Operand,
+    jtwj: &Operand,
+    rotor: &Operand,
+    pattern: &Operand,
+    w_phi: Option<&Operand>,
+    n: usize,
+    raise: bool,
+) -> Result<(Broadcast, Vec<Result<PatternInfo>>)> {
+    let empty: &[usize] = &[];
+    let bc = Broadcast::new(&[
+        (mm.name, &mm.batch),
+        (jtwj.name, &jtwj.batch),
+        (rotor.name, &rotor.batch),
+        (pattern.name, &pattern.batch),
+        ("w_phi", w_phi.map(|w| &w.batch[..]).unwrap_or(empty)),
+    ])?;
+    let patterns: Vec<Result<PatternInfo>> = (0..pattern.count())
+        .into_par_iter()
+        .with_min_len(16)
+        .map(|k| pattern_item(pattern, k, n))
+        .collect();
+    if raise {
+        if let Some(Err(e)) = patterns.iter().find(|p| p.is_err()) {
+            return Err(e.clone());
+        }
+    }
+    Ok((bc, patterns))
+}
+
 fn optimize_impl<D: Size>(d: D, args: &OptimizeArgs, opts: &Options) -> Result<OptimizeOutput>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     opts.validate()?;
-    let empty: &[usize] = &[];
-    let bc = Broadcast::new(&[
-        (args.mm.name, &args.mm.batch),
-        (args.jtwj.name, &args.jtwj.batch),
-        (args.rotor.name, &args.rotor.batch),
-        (args.pattern.name, &args.pattern.batch),
-        (
-            "w_phi",
-            args.w_phi.as_ref().map(|w| &w.batch[..]).unwrap_or(empty),
-        ),
-    ])?;
-    // patterns are analysed once each (an allocation-heavy step, shared by all their instances)
-    let patterns: Vec<Result<PatternInfo>> = (0..args.pattern.count())
-        .into_par_iter()
-        .with_min_len(16)
-        .map(|k| pattern_item(&args.pattern, k, args.n))
-        .collect();
-    if opts.raise {
-        if let Some(Err(e)) = patterns.iter().find(|p| p.is_err()) {
-            return Err(e.clone());
-        }
-    }
+    let (bc, patterns) = broadcast_with_patterns(
+        &args.mm,
+        &args.jtwj,
+        &args.rotor,
+        &args.pattern,
+        args.w_phi.as_ref(),
+        args.n,
+        opts.raise,
+    )?;
     let n = args.n;
     let n2 = n * n;
     let total = bc.total;

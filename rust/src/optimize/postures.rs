@@ -23,9 +23,7 @@ use crate::mechanism::spd_item_nolog;
 use super::newton::{maximize, NewtonWork, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::single::{self, ScaledMech, SolveWork};
-use super::{
-    canonical_signs, pattern_item, positive_into, status, status_of_error, Options, PatternInfo,
-};
+use super::{canonical_signs, positive_into, status, status_of_error, Options, PatternInfo};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PostureObjective {
@@ -233,25 +231,15 @@ where
     }
     let wsum: f64 = args.weights.iter().sum();
     let weights: Vec<f64> = args.weights.iter().map(|w| w / wsum).collect();
-    let empty: &[usize] = &[];
-    let bc = Broadcast::new(&[
-        (args.mm.name, &args.mm.batch),
-        (args.jtwj.name, &args.jtwj.batch),
-        (args.rotor.name, &args.rotor.batch),
-        (args.pattern.name, &args.pattern.batch),
-        (
-            "w_phi",
-            args.w_phi.as_ref().map(|w| &w.batch[..]).unwrap_or(empty),
-        ),
-    ])?;
-    let patterns: Vec<Result<PatternInfo>> = (0..args.pattern.count())
-        .map(|k| pattern_item(&args.pattern, k, n))
-        .collect();
-    if opts.raise {
-        if let Some(Err(e)) = patterns.iter().find(|p| p.is_err()) {
-            return Err(e.clone());
-        }
-    }
+    let (bc, patterns) = super::broadcast_with_patterns(
+        &args.mm,
+        &args.jtwj,
+        &args.rotor,
+        &args.pattern,
+        args.w_phi.as_ref(),
+        n,
+        opts.raise,
+    )?;
     let total = bc.total;
     let mut out = PostureOutput {
         shape: bc.shape.clone(),
