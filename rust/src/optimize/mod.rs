@@ -204,6 +204,16 @@ pub(crate) fn pattern_item(op: &Operand, k: usize, n: usize) -> Result<PatternIn
     structure::analyse(op.name, op.item(k), n).map_err(|e| e.at(op.unravel(k)))
 }
 
+/// The status code of how a solve ended (a pruned run never ends a solve).
+pub(crate) fn status_of_stop(stop: Stop) -> u8 {
+    match stop {
+        Stop::Converged => status::OK,
+        Stop::MaxIter => status::MAX_ITER,
+        Stop::LineSearch => status::STALLED,
+        Stop::Infeasible | Stop::Pruned => status::NUMERICAL_FAILURE,
+    }
+}
+
 pub(crate) fn status_of_error(e: &Error) -> u8 {
     match e.kind {
         ErrorKind::StructurallySingular => status::STRUCTURALLY_SINGULAR,
@@ -412,12 +422,7 @@ where
                 };
                 let solved = single::solve(mech, pat, opts.tol, opts.max_iter, &mut w);
                 its[k] = solved.iterations;
-                let code = match solved.stop {
-                    Stop::Converged => status::OK,
-                    Stop::MaxIter => status::MAX_ITER,
-                    Stop::LineSearch => status::STALLED,
-                    Stop::Infeasible | Stop::Pruned => status::NUMERICAL_FAILURE,
-                };
+                let code = status_of_stop(solved.stop);
                 w.yw.y.copy_from(&w.y);
                 let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);
                 let Some(r) = ratio_y.filter(|_| {

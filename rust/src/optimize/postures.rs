@@ -445,12 +445,7 @@ where
         }
     }
     canonical_signs(a_out, n);
-    let code = match out.stop {
-        Stop::Converged => status::OK,
-        Stop::MaxIter => status::MAX_ITER,
-        Stop::LineSearch => status::STALLED,
-        Stop::Infeasible | Stop::Pruned => status::NUMERICAL_FAILURE,
-    };
+    let code = super::status_of_stop(out.stop);
     let f = match args.objective {
         PostureObjective::MeanLog => mean,
         PostureObjective::Worst => objective_value.exp(),

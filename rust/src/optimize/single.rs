@@ -246,7 +246,11 @@ where
         // masked triangular factors of C: reverse Cholesky (upper) and Cholesky (lower)
         for which in 0..2 {
             if which == 0 {
-                if !triangle_factor(mech, &w.identity.clone(), &w.identity.clone(), w) {
+                // taken out and put back: no allocation per instance
+                let identity = std::mem::take(&mut w.identity);
+                let ok = triangle_factor(mech, &identity, &identity, w);
+                w.identity = identity;
+                if !ok {
                     continue;
                 }
             } else {

@@ -3,7 +3,7 @@
 use numpy::{PyArrayDyn, PyReadonlyArrayDyn};
 use pyo3::prelude::*;
 
-use super::{buf, out_array, to_py};
+use super::{buf, optional_vectors, out_array, to_py};
 use crate::capacity::{self, CapacityArgs};
 use crate::shapes::{square_matrices, square_matrices_n, vectors_n};
 
@@ -31,10 +31,7 @@ fn acceleration_capacity<'py>(
                 jtwj: square_matrices_n("JtWJ", &j_d, &j_s, n)?,
                 rotor: vectors_n("rotor_inertia", &r_d, &r_s, n)?,
                 a: square_matrices_n("A", &a_d, &a_s, n)?,
-                w_phi: match &w {
-                    Some((d, s)) => Some(vectors_n("w_phi", d, s, n)?),
-                    None => None,
-                },
+                w_phi: optional_vectors("w_phi", &w, n)?,
                 n,
             };
             capacity::acceleration_capacity(&args, log)
@@ -67,10 +64,7 @@ fn capacity_bound<'py>(
                 rotor: vectors_n("rotor_inertia", &r_d, &r_s, n)?,
                 // the bound does not look at A; an empty batch of zero items keeps the struct whole
                 a: crate::broadcast::Operand::new("A", &empty, vec![0], n * n)?,
-                w_phi: match &w {
-                    Some((d, s)) => Some(vectors_n("w_phi", d, s, n)?),
-                    None => None,
-                },
+                w_phi: optional_vectors("w_phi", &w, n)?,
                 n,
             };
             capacity::capacity_bound(&args, log)

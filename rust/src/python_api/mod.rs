@@ -36,6 +36,17 @@ pub(crate) fn buf<'a>(a: &'a PyReadonlyArrayDyn<'_, f64>) -> (Cow<'a, [f64]>, Ve
     }
 }
 
+/// The optional W_phi operand, shape (..., n), when the caller gave one.
+pub(crate) fn optional_vectors<'a>(
+    name: &'static str,
+    w: &'a Option<(Cow<'_, [f64]>, Vec<usize>)>,
+    n: usize,
+) -> crate::Result<Option<crate::broadcast::Operand<'a>>> {
+    w.as_ref()
+        .map(|(d, s)| crate::shapes::vectors_n(name, d, s, n))
+        .transpose()
+}
+
 pub(crate) fn out_array<'py>(
     py: Python<'py>,
     shape: Vec<usize>,

@@ -4,7 +4,7 @@ use numpy::{IntoPyArray, PyArrayMethods, PyReadonlyArrayDyn};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use super::{buf, out_array, to_py};
+use super::{buf, optional_vectors, out_array, to_py};
 use crate::broadcast::Operand;
 use crate::error::Error;
 use crate::optimize::postures::{
@@ -71,10 +71,7 @@ fn optimize<'py>(
                 jtwj: square_matrices_n("JtWJ", &j_d, &j_s, n)?,
                 rotor: vectors_n("rotor_inertia", &r_d, &r_s, n)?,
                 pattern: square_matrices_n("pattern", &p_d, &p_s, n)?,
-                w_phi: match &w {
-                    Some((d, s)) => Some(vectors_n("w_phi", d, s, n)?),
-                    None => None,
-                },
+                w_phi: optional_vectors("w_phi", &w, n)?,
                 n,
             };
             opt::optimize(
@@ -166,10 +163,7 @@ fn optimize_postures<'py>(
                 jtwj: j_op,
                 rotor: vectors_n("rotor_inertia", &r_d, &r_s, n)?,
                 pattern: square_matrices_n("pattern", &p_d, &p_s, n)?,
-                w_phi: match &w {
-                    Some((d, s)) => Some(vectors_n("w_phi", d, s, n)?),
-                    None => None,
-                },
+                w_phi: optional_vectors("w_phi", &w, n)?,
                 weights,
                 k,
                 n,
