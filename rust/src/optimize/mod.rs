@@ -3,6 +3,7 @@
 //! instance, `newton` for the globalised Newton method.
 
 pub mod diagonal;
+pub mod matching;
 pub mod newton;
 pub mod objective;
 pub mod postures;
@@ -12,7 +13,7 @@ pub mod structure;
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 use rayon::prelude::*;
 
-use crate::broadcast::{Broadcast, Operand};
+use crate::broadcast::{Broadcast, Operand, MAX_OPERANDS};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, ErrorKind, Result};
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
@@ -359,6 +360,7 @@ where
         status: vec![0; total],
     };
     let two_n = Scaled::from_f64((n as f64).exp2());
+    let group = matching::group_fn(n);
     let first_err = out
         .a
         .par_chunks_mut(CHUNK * n2)
@@ -373,11 +375,24 @@ where
             let mut cache = MechCache::new(d, n);
             let mut first: Option<(usize, Error)> = None;
             let start = ci * CHUNK;
-            bc.for_range(start, start + st.len(), |i, o| {
+            let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(st.len());
+            bc.for_range(start, start + st.len(), |i, o| items.push((i, *o)));
+            // instance i (operand items o) into its output slots: from the lane kernel's result
+            // when it has one, else by the general path
+            let mut emit = |i: usize, o: &[usize; MAX_OPERANDS], fast: Option<&matching::LaneOut>| {
                 let k = i - start;
                 let (a, mr) = (&mut a[k * n2..(k + 1) * n2], &mut mr[k * n2..(k + 1) * n2]);
                 let sc = &mut sc[k * SCALARS.len()..(k + 1) * SCALARS.len()];
                 let fl = &mut fl[k * FLAGS.len()..(k + 1) * FLAGS.len()];
+                if let Some(r) = fast.filter(|r| r.ok) {
+                    a.copy_from_slice(&r.a[..n2]);
+                    mr.copy_from_slice(&r.m_r[..n2]);
+                    sc.copy_from_slice(&r.scalars);
+                    fl.copy_from_slice(&[1, r.attains as u8, 1]);
+                    its[k] = r.iterations;
+                    st[k] = status::OK;
+                    return;
+                }
                 let mut fail = |code: u8| {
                     a.fill(f64::NAN);
                     mr.fill(f64::NAN);
@@ -414,7 +429,8 @@ where
                             .unwrap()
                             .clone();
                         fail(status_of_error(&e));
-                        if first.is_none() {
+                        // instances are not visited in index order (lane groups): keep the lowest
+                        if first.as_ref().is_none_or(|(j, _)| i < *j) {
                             first = Some((i, e));
                         }
                         return;
@@ -455,7 +471,38 @@ where
                 fl[0] = (code == status::OK) as u8;
                 fl[1] = (rv >= 1.0 - ATTAIN_RTOL) as u8;
                 fl[2] = solved.unique as u8;
-            });
+            };
+            // matching instances in groups of LANES through the lane kernel, the rest one by one
+            let mut pend: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(matching::LANES);
+            let mut insts: Vec<matching::Instance> = Vec::with_capacity(matching::LANES);
+            let mut lane_out = vec![matching::LaneOut::default(); matching::LANES];
+            let last = items.len().saturating_sub(1);
+            for (idx, &(i, o)) in items.iter().enumerate() {
+                let lanes = group.filter(|_| matches!(&patterns[o[3]], Ok(p) if p.is_matching_only()));
+                if lanes.is_some() {
+                    pend.push((i, o));
+                } else {
+                    emit(i, &o, None);
+                }
+                if let Some(gf) = group.filter(|_| pend.len() == matching::LANES || (idx == last && !pend.is_empty())) {
+                    insts.clear();
+                    for (_, o) in &pend {
+                        let Ok(p) = &patterns[o[3]] else { unreachable!() };
+                        insts.push(matching::Instance {
+                            mm: args.mm.item(o[0]),
+                            jtwj: args.jtwj.item(o[1]),
+                            rotor: args.rotor.item(o[2]),
+                            w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
+                            matching: &p.matching,
+                        });
+                    }
+                    gf(&insts, opts.tol, opts.max_iter, &mut lane_out[..pend.len()]);
+                    for (q, (i, o)) in pend.iter().enumerate() {
+                        emit(*i, o, Some(&lane_out[q]));
+                    }
+                    pend.clear();
+                }
+            }
             first
         })
         .reduce(|| None, earliest);

@@ -1,0 +1,882 @@
+//! The lean path for the commonest pattern: one free entry per row and column (individual joint
+//! drive, or any permutation of it), eight instances at a time in SIMD lanes.
+//!
+//! Why lanes: one instance of the diagonal Newton solve is a chain of dependent square roots and
+//! divisions (three Cholesky-like sweeps per iteration), so a single solve leaves the core idle
+//! waiting on latency. Running `LANES` independent instances through the same straight-line code,
+//! each operation applied lane by lane, fills the pipeline and vectorises (AVX-512 / AVX2 where
+//! the CPU has it; no FMA contraction, so every lane computes exactly what a scalar loop would).
+//!
+//! Why it is cheap besides: Y Y^T = diag(x) for a matching, so det(C + Y Y^T) is the square of the
+//! solver's last Cholesky factor, |det Y| = sqrt(prod x), and the factor of C is that of M_m with
+//! its rows scaled; there are no caches, no `Scaled` products and no recomputation of the ratio.
+//!
+//! The iteration is the one of `diagonal::solve` (same start, gradient test, Newton step, Armijo
+//! search with the fraction-to-the-boundary rule, rounding-floor stop). It never decides anything
+//! the general path would decide differently: a lane whose operands fail a check, whose products
+//! leave the range where plain floating point is exact to rounding, whose Newton matrix needs
+//! damping, whose search stalls or that reaches `max_iter` is reported not `ok`, and the caller
+//! runs the general path on it, which then gives the error or the status exactly as before. Each
+//! lane's result depends only on its own instance (padding lanes repeat the last instance and are
+//! discarded), so results do not depend on how instances are grouped or on the thread count.
+
+use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
+
+use super::ATTAIN_RTOL;
+
+/// Instances per group.
+pub const LANES: usize = 8;
+/// Largest n on this path.
+pub const MAX_N: usize = 8;
+
+type V = [f64; LANES];
+type Mask = [bool; LANES];
+type Sq<const N: usize> = [[V; N]; N];
+
+/// Partial products are kept inside this range, where a plain product loses nothing to
+/// underflow or overflow; outside it the general path's scaled arithmetic takes over.
+const LO: f64 = 1e-280;
+const HI: f64 = 1e280;
+
+/// One instance's operands (items of the broadcast).
+pub struct Instance<'a> {
+    pub mm: &'a [f64],
+    pub jtwj: &'a [f64],
+    pub rotor: &'a [f64],
+    pub w_phi: Option<&'a [f64]>,
+    /// Column of the free entry of each row.
+    pub matching: &'a [usize],
+}
+
+/// One instance's results (row-major n x n in the first n^2 entries); meaningful only if `ok`.
+#[derive(Clone)]
+pub struct LaneOut {
+    pub ok: bool,
+    pub a: [f64; MAX_N * MAX_N],
+    pub m_r: [f64; MAX_N * MAX_N],
+    /// see `super::SCALARS`
+    pub scalars: [f64; 5],
+    pub iterations: u32,
+    /// attains_bound
+    pub attains: bool,
+}
+
+impl Default for LaneOut {
+    fn default() -> Self {
+        LaneOut {
+            ok: false,
+            a: [0.0; MAX_N * MAX_N],
+            m_r: [0.0; MAX_N * MAX_N],
+            scalars: [0.0; 5],
+            iterations: 0,
+            attains: false,
+        }
+    }
+}
+
+/// Solves `insts` (1..=LANES of them) into `out[..insts.len()]`.
+pub type GroupFn = fn(&[Instance], f64, u32, &mut [LaneOut]);
+
+/// The kernel for this n and CPU, or `None` when n is outside the fixed-size range.
+pub fn group_fn(n: usize) -> Option<GroupFn> {
+    match n {
+        1 => Some(pick::<1>()),
+        2 => Some(pick::<2>()),
+        3 => Some(pick::<3>()),
+        4 => Some(pick::<4>()),
+        5 => Some(pick::<5>()),
+        6 => Some(pick::<6>()),
+        7 => Some(pick::<7>()),
+        8 => Some(pick::<8>()),
+        _ => None,
+    }
+}
+
+fn pick<const N: usize>() -> GroupFn {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            return group_avx512::<N>;
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            return group_avx2::<N>;
+        }
+    }
+    group::<N>
+}
+
+// Safe wrappers, handed out by `pick` only after the CPU check. The body is the same generic code;
+// only the instruction set differs (no FMA: results are bit for bit those of `group`).
+#[cfg(target_arch = "x86_64")]
+fn group_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+    #[target_feature(enable = "avx512f")]
+    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut [LaneOut]) {
+        group::<N>(i, t, m, o)
+    }
+    // SAFETY: returned by `pick` only when the CPU has AVX-512F
+    unsafe { inner::<N>(insts, tol, max_iter, out) }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn group_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+    #[target_feature(enable = "avx2")]
+    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut [LaneOut]) {
+        group::<N>(i, t, m, o)
+    }
+    // SAFETY: returned by `pick` only when the CPU has AVX2
+    unsafe { inner::<N>(insts, tol, max_iter, out) }
+}
+
+/// All entries finite and positive (no early exit: a branch-free loop).
+#[inline(always)]
+fn positive(v: &[f64]) -> bool {
+    let mut good = true;
+    for &x in v {
+        good &= (x > 0.0) & x.is_finite();
+    }
+    good
+}
+
+#[inline(always)]
+fn splat(x: f64) -> V {
+    [x; LANES]
+}
+
+/// A running product per lane that remembers whether it ever left [LO, HI].
+#[inline(always)]
+fn prod_mul(p: &mut V, ok: &mut Mask, x: &V) {
+    for q in 0..LANES {
+        p[q] *= x[q];
+        // `&`, not `&&`: no branch, so the loop vectorises
+        ok[q] &= (p[q] > LO) & (p[q] < HI);
+    }
+}
+
+/// Loads an (N, N) operand into lanes and applies the checks of `mechanism::spd_item_nolog`
+/// (finite, symmetric to SYM_RTOL, Cholesky pivots above SPD_FLOOR): the symmetrized matrix and its
+/// lower factor. Lanes that fail are cleared in `ok`.
+#[inline(always)]
+fn load_spd<'a, const N: usize>(
+    item: impl Fn(usize) -> &'a [f64],
+    ok: &mut Mask,
+) -> (Sq<N>, Sq<N>) {
+    let mut m = [[splat(0.0); N]; N];
+    for q in 0..LANES {
+        let src = item(q);
+        let mut good = src.len() == N * N && src.iter().all(|x| x.is_finite());
+        if good {
+            for i in 0..N {
+                for j in 0..N {
+                    m[i][j][q] = src[i * N + j];
+                }
+            }
+        }
+        for i in 0..N {
+            for j in 0..i {
+                let scale = m[i][i][q].abs().sqrt() * m[j][j][q].abs().sqrt();
+                let (a, b) = (m[i][j][q], m[j][i][q]);
+                good &= !((a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE));
+            }
+        }
+        ok[q] &= good;
+    }
+    for i in 0..N {
+        for j in 0..i {
+            for q in 0..LANES {
+                let s = 0.5 * (m[i][j][q] + m[j][i][q]);
+                m[i][j][q] = s;
+                m[j][i][q] = s;
+            }
+        }
+    }
+    let l = cholesky(&m, SPD_FLOOR, ok);
+    (m, l)
+}
+
+/// Lower Cholesky factor, lane by lane, in the order of `linalg::cholesky_into`; lanes whose
+/// pivot is not above `rel_floor` times its diagonal entry are cleared in `ok`.
+#[inline(always)]
+fn cholesky<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Sq<N> {
+    let mut l = [[splat(0.0); N]; N];
+    for j in 0..N {
+        let mut d = m[j][j];
+        for k in 0..j {
+            for q in 0..LANES {
+                d[q] -= l[j][k][q] * l[j][k][q];
+            }
+        }
+        let mut ljj = splat(0.0);
+        for q in 0..LANES {
+            ok[q] &= (d[q] > rel_floor * m[j][j][q]) & d[q].is_finite();
+            ljj[q] = d[q].sqrt();
+        }
+        l[j][j] = ljj;
+        for i in j + 1..N {
+            let mut s = m[i][j];
+            for k in 0..j {
+                for q in 0..LANES {
+                    s[q] -= l[i][k][q] * l[j][k][q];
+                }
+            }
+            for q in 0..LANES {
+                l[i][j][q] = s[q] / ljj[q];
+            }
+        }
+    }
+    l
+}
+
+/// L^{-1} (lower), in the order of `linalg::spd_inverse_from_chol`.
+#[inline(always)]
+fn tri_inverse<const N: usize>(l: &Sq<N>) -> Sq<N> {
+    let mut t = [[splat(0.0); N]; N];
+    for c in 0..N {
+        for i in c..N {
+            let mut s = splat(if i == c { 1.0 } else { 0.0 });
+            for k in c..i {
+                for q in 0..LANES {
+                    s[q] -= l[i][k][q] * t[k][c][q];
+                }
+            }
+            for q in 0..LANES {
+                t[i][c][q] = s[q] / l[i][i][q];
+            }
+        }
+    }
+    t
+}
+
+/// (L L^T)^{-1} from the lower factor.
+#[inline(always)]
+fn inverse_from_chol<const N: usize>(l: &Sq<N>) -> Sq<N> {
+    let t = tri_inverse(l);
+    let mut out = [[splat(0.0); N]; N];
+    for i in 0..N {
+        for j in 0..=i {
+            let mut s = splat(0.0);
+            for k in i..N {
+                for q in 0..LANES {
+                    s[q] += t[k][i][q] * t[k][j][q];
+                }
+            }
+            out[i][j] = s;
+            out[j][i] = s;
+        }
+    }
+    out
+}
+
+/// Factor of C + diag(x); lanes with a non-positive x or a failed pivot are cleared in `ok`.
+#[inline(always)]
+fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Sq<N> {
+    let mut m = *c;
+    for i in 0..N {
+        for q in 0..LANES {
+            ok[q] &= x[i][q] > 0.0;
+            m[i][i][q] += x[i][q];
+        }
+    }
+    cholesky(&m, 0.0, ok)
+}
+
+/// sqrt(prod x) / prod(l_ii)^2 (= exp G) per lane, with range tracking in `ok`.
+#[inline(always)]
+fn exp_g<const N: usize>(l: &Sq<N>, x: &[V; N], ok: &mut Mask) -> V {
+    let mut p = splat(1.0);
+    for i in 0..N {
+        let mut r = splat(0.0);
+        for q in 0..LANES {
+            r[q] = x[i][q].sqrt();
+        }
+        prod_mul(&mut p, ok, &r);
+    }
+    for i in 0..N {
+        let mut r = splat(0.0);
+        for q in 0..LANES {
+            r[q] = 1.0 / (l[i][i][q] * l[i][i][q]);
+        }
+        prod_mul(&mut p, ok, &r);
+    }
+    p
+}
+
+#[inline(always)]
+fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+    let cnt = insts.len();
+    debug_assert!(cnt >= 1 && cnt <= LANES && out.len() >= cnt && N <= MAX_N);
+    let inst = |q: usize| &insts[q.min(cnt - 1)];
+    let mut ok = [true; LANES];
+
+    // J^T W J: sqrt(det) = prod of its Cholesky pivots; num = sqrt(det J^T W J prod w)
+    let (_, lj) = load_spd::<N>(|q| inst(q).jtwj, &mut ok);
+    let mut num = splat(1.0);
+    let mut num_ok = [true; LANES];
+    for i in 0..N {
+        prod_mul(&mut num, &mut num_ok, &lj[i][i]);
+    }
+    // den = sqrt(prod I) sqrt(det M_m)
+    let mut den = splat(1.0);
+    let mut den_ok = [true; LANES];
+    let mut sqrt_rot = [splat(0.0); N];
+    let mut sqrt_w = [splat(1.0); N];
+    for q in 0..LANES {
+        let r = inst(q).rotor;
+        let good = positive(r);
+        ok[q] &= good;
+        if good {
+            for i in 0..N {
+                sqrt_rot[i][q] = r[i].sqrt();
+            }
+        } else {
+            for i in 0..N {
+                sqrt_rot[i][q] = 1.0;
+            }
+        }
+        if let Some(w) = inst(q).w_phi {
+            let good = positive(w);
+            ok[q] &= good;
+            if good {
+                for i in 0..N {
+                    sqrt_w[i][q] = w[i].sqrt();
+                }
+            }
+        }
+    }
+    for i in 0..N {
+        prod_mul(&mut den, &mut den_ok, &sqrt_rot[i]);
+        prod_mul(&mut num, &mut num_ok, &sqrt_w[i]);
+    }
+
+    // M_m: C = diag(s)^-1 M_m diag(s)^-1, its factor diag(s)^-1 L, sqrt(det C) and diag(C^-1)
+    let (m, mut lc) = load_spd::<N>(|q| inst(q).mm, &mut ok);
+    let mut s = [splat(0.0); N];
+    for i in 0..N {
+        for q in 0..LANES {
+            s[i][q] = m[i][i][q].sqrt();
+        }
+        prod_mul(&mut den, &mut den_ok, &lc[i][i]);
+    }
+    let mut c = [[splat(0.0); N]; N];
+    for i in 0..N {
+        for j in 0..N {
+            for q in 0..LANES {
+                c[i][j][q] = m[i][j][q] / (s[i][q] * s[j][q]);
+                lc[i][j][q] /= s[i][q];
+            }
+        }
+    }
+    let mut sqrt_det_c = splat(1.0);
+    let mut sdc_ok = [true; LANES];
+    for i in 0..N {
+        prod_mul(&mut sqrt_det_c, &mut sdc_ok, &lc[i][i]);
+    }
+    // diag(C^-1)_i = sum_k (L^-1)_ki^2; the start x_i = diag(C^-1)_i^{-1/2} (exact at n = 2)
+    let t = tri_inverse(&lc);
+    let mut x = [splat(0.0); N];
+    for i in 0..N {
+        let mut d = splat(0.0);
+        for k in i..N {
+            for q in 0..LANES {
+                d[q] += t[k][i][q] * t[k][i][q];
+            }
+        }
+        for q in 0..LANES {
+            x[i][q] = 1.0 / d[q].sqrt();
+        }
+    }
+
+    // the diagonal Newton iteration, lane by lane (see `diagonal::solve`)
+    let mut active = ok;
+    let mut l = factor(&c, &x, &mut active);
+    for q in 0..LANES {
+        ok[q] &= active[q];
+    }
+    let mut f = splat(f64::NAN);
+    let mut it = [0u32; LANES];
+    let mut tiny = [0u8; LANES];
+    let mut done = [false; LANES];
+    let mut gn_out = splat(0.0);
+    let mut p = [splat(0.0); N];
+    let mut g = [splat(0.0); N];
+    let mut xt = x;
+    let ln_lanes = |e: &V, need: &Mask, f: &mut V| {
+        for q in 0..LANES {
+            if need[q] {
+                f[q] = e[q].ln();
+            }
+        }
+    };
+    while active.iter().any(|&a| a) {
+        // the factor of C + diag(x) is current here
+        let pm = inverse_from_chol(&l);
+        let mut rel = splat(0.0);
+        let mut gn = splat(0.0);
+        for i in 0..N {
+            for q in 0..LANES {
+                g[i][q] = 0.5 / x[i][q] - pm[i][i][q];
+                rel[q] = rel[q].max((x[i][q] * g[i][q]).abs());
+                gn[q] = gn[q].max((2.0 * x[i][q].sqrt() * g[i][q]).abs());
+            }
+        }
+        for q in 0..LANES {
+            if !active[q] {
+                continue;
+            }
+            if rel[q] <= tol {
+                done[q] = true;
+                active[q] = false;
+                gn_out[q] = gn[q];
+            } else if it[q] >= max_iter {
+                ok[q] = false; // the general path reports MAX_ITER
+                active[q] = false;
+            } else {
+                it[q] += 1;
+            }
+        }
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        // -H = diag(1/(2 x^2)) - P o P, positive definite by strict concavity; a lane whose
+        // factorisation says otherwise (roundoff) needs the damped step of the general path
+        let mut nh = [[splat(0.0); N]; N];
+        for i in 0..N {
+            for j in 0..N {
+                for q in 0..LANES {
+                    let pij = pm[i][j][q];
+                    nh[i][j][q] = -pij * pij
+                        + if i == j {
+                            0.5 / (x[i][q] * x[i][q])
+                        } else {
+                            0.0
+                        };
+                }
+            }
+        }
+        let mut hok = [true; LANES];
+        let r = cholesky(&nh, 1e-14, &mut hok);
+        for q in 0..LANES {
+            if active[q] && !hok[q] {
+                ok[q] = false;
+                active[q] = false;
+            }
+        }
+        // p = (-H)^{-1} g
+        for i in 0..N {
+            let mut acc = g[i];
+            for k in 0..i {
+                for q in 0..LANES {
+                    acc[q] -= r[i][k][q] * p[k][q];
+                }
+            }
+            for q in 0..LANES {
+                p[i][q] = acc[q] / r[i][i][q];
+            }
+        }
+        for i in (0..N).rev() {
+            let mut acc = p[i];
+            for k in i + 1..N {
+                for q in 0..LANES {
+                    acc[q] -= r[k][i][q] * p[k][q];
+                }
+            }
+            for q in 0..LANES {
+                p[i][q] = acc[q] / r[i][i][q];
+            }
+        }
+        let mut dd = splat(0.0);
+        for i in 0..N {
+            for q in 0..LANES {
+                dd[q] += g[i][q] * p[i][q];
+            }
+        }
+        // the value (a logarithm) only once a line search runs, from the factor at x
+        let mut need = [false; LANES];
+        for q in 0..LANES {
+            need[q] = active[q] && f[q].is_nan();
+        }
+        if need.iter().any(|&b| b) {
+            let mut vok = [true; LANES];
+            let e = exp_g(&l, &x, &mut vok);
+            for q in 0..LANES {
+                if need[q] && !vok[q] {
+                    ok[q] = false;
+                    active[q] = false;
+                    need[q] = false;
+                }
+            }
+            ln_lanes(&e, &need, &mut f);
+        }
+        // remaining gain below the rounding of f twice in a row: converged to machine precision
+        let mut tstep = splat(1.0);
+        let mut noise = splat(0.0);
+        for q in 0..LANES {
+            if !active[q] {
+                continue;
+            }
+            if dd[q] <= 8.0 * f64::EPSILON * (1.0 + f[q].abs()) {
+                tiny[q] += 1;
+                if tiny[q] >= 2 {
+                    done[q] = true;
+                    active[q] = false;
+                    gn_out[q] = gn[q];
+                    continue;
+                }
+            } else {
+                tiny[q] = 0;
+            }
+            noise[q] = 1e-14 * (1.0 + f[q].abs());
+        }
+        // fraction to the boundary x > 0
+        for i in 0..N {
+            for q in 0..LANES {
+                let cap = if p[i][q] < 0.0 {
+                    -0.95 * x[i][q] / p[i][q]
+                } else {
+                    f64::INFINITY
+                };
+                tstep[q] = tstep[q].min(cap);
+            }
+        }
+        // Armijo search, each lane on its own step length; lanes not searching stay at x
+        let mut searching = active;
+        for _ in 0..50 {
+            if !searching.iter().any(|&b| b) {
+                break;
+            }
+            for i in 0..N {
+                for q in 0..LANES {
+                    let v = x[i][q] + tstep[q] * p[i][q];
+                    xt[i][q] = if searching[q] { v } else { x[i][q] };
+                }
+            }
+            // outside the domain: a shorter step; outside the plain range: the general path
+            let mut fok = [true; LANES];
+            let lt = factor(&c, &xt, &mut fok);
+            let mut rok = fok;
+            let e = exp_g(&lt, &xt, &mut rok);
+            let mut need = [false; LANES];
+            for q in 0..LANES {
+                if searching[q] && fok[q] && !rok[q] {
+                    ok[q] = false;
+                    active[q] = false;
+                    searching[q] = false;
+                }
+                need[q] = searching[q] && fok[q];
+            }
+            let mut ft = splat(f64::NAN);
+            ln_lanes(&e, &need, &mut ft);
+            let mut acc = [false; LANES];
+            for q in 0..LANES {
+                if !searching[q] {
+                    continue;
+                }
+                let td = tstep[q] * dd[q];
+                let good = need[q]
+                    && if td < noise[q] {
+                        ft[q] >= f[q] - noise[q]
+                    } else {
+                        ft[q] >= f[q] + 1e-4 * td
+                    };
+                if good {
+                    acc[q] = true;
+                    searching[q] = false;
+                    f[q] = ft[q];
+                } else {
+                    tstep[q] *= 0.5;
+                }
+            }
+            // selects, not conditional stores: they vectorise
+            for i in 0..N {
+                for q in 0..LANES {
+                    x[i][q] = if acc[q] { xt[i][q] } else { x[i][q] };
+                }
+                for j in 0..=i {
+                    for q in 0..LANES {
+                        l[i][j][q] = if acc[q] { lt[i][j][q] } else { l[i][j][q] };
+                    }
+                }
+            }
+        }
+        for q in 0..LANES {
+            if searching[q] {
+                // a stalled search: the general path judges it
+                ok[q] = false;
+                active[q] = false;
+            }
+        }
+    }
+
+    // results: ratio = 2^n sqrt(det C) |det Y| / det(C + diag x); l is the factor at the final x
+    let mut rok = [true; LANES];
+    let e = exp_g(&l, &x, &mut rok);
+    let two_n = (N as f64).exp2();
+    for q in 0..cnt {
+        let o = &mut out[q];
+        let ratio = two_n * sqrt_det_c[q] * e[q];
+        // bound = sqrt(det J^T W J prod w) / (2^n sqrt(prod I) sqrt(det M_m))
+        let bound = num[q] / den[q] / two_n;
+        let ac = ratio * bound;
+        o.ok = ok[q]
+            && done[q]
+            && num_ok[q]
+            && den_ok[q]
+            && sdc_ok[q]
+            && rok[q]
+            && ratio > LO
+            && bound > LO
+            && bound < HI
+            && ac > LO
+            && ac < HI;
+        if !o.ok {
+            continue;
+        }
+        let mt = inst(q).matching;
+        o.a[..N * N].fill(0.0);
+        o.m_r[..N * N].fill(0.0);
+        for i in 0..N {
+            let j = mt[i];
+            o.a[i * N + j] = s[i][q] * x[i][q].sqrt() / sqrt_rot[j][q];
+            o.m_r[i * N + i] = s[i][q] * s[i][q] * x[i][q];
+        }
+        o.scalars = [ac, ac.ln(), bound, ratio, gn_out[q]];
+        o.iterations = it[q];
+        o.attains = ratio >= 1.0 - ATTAIN_RTOL;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::broadcast::Operand;
+    use crate::optimize::single::{self, ScaledMech, SolveWork};
+    use crate::optimize::{scaled_mech_into, structure, unscale};
+    use nalgebra::{DMatrix, Dyn};
+
+    struct Rng(u64);
+    impl Rng {
+        fn unit(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+        }
+        fn spd(&mut self, n: usize, scale: f64) -> Vec<f64> {
+            let g: Vec<f64> = (0..n * n).map(|_| self.unit() - 0.5).collect();
+            let d: Vec<f64> = (0..n).map(|_| (3.0 * self.unit() - 1.5).exp()).collect();
+            let mut m = vec![0.0; n * n];
+            for i in 0..n {
+                for j in 0..n {
+                    let mut s = if i == j { 0.1 * n as f64 } else { 0.0 };
+                    for k in 0..n {
+                        s += g[i * n + k] * g[j * n + k];
+                    }
+                    m[i * n + j] = s * d[i] * d[j] * scale;
+                }
+            }
+            m
+        }
+    }
+
+    struct Owned {
+        mm: Vec<f64>,
+        j: Vec<f64>,
+        rot: Vec<f64>,
+        w: Option<Vec<f64>>,
+        sigma: Vec<usize>,
+    }
+
+    fn random(rng: &mut Rng, n: usize) -> Owned {
+        let scale = (20.0 * rng.unit() - 10.0).exp();
+        let mut sigma: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            let k = (rng.unit() * (i + 1) as f64) as usize;
+            sigma.swap(i, k.min(i));
+        }
+        Owned {
+            mm: rng.spd(n, scale),
+            j: rng.spd(n, 300.0),
+            rot: (0..n).map(|_| (8.0 * rng.unit() - 10.0).exp()).collect(),
+            w: if rng.unit() < 0.5 {
+                Some((0..n).map(|_| 0.5 + rng.unit()).collect())
+            } else {
+                None
+            },
+            sigma,
+        }
+    }
+
+    fn inst(o: &Owned) -> Instance<'_> {
+        Instance {
+            mm: &o.mm,
+            jtwj: &o.j,
+            rotor: &o.rot,
+            w_phi: o.w.as_deref(),
+            matching: &o.sigma,
+        }
+    }
+
+    fn run(n: usize, cases: &[&Owned]) -> Vec<LaneOut> {
+        let insts: Vec<Instance> = cases.iter().map(|o| inst(o)).collect();
+        let mut out = vec![LaneOut::default(); insts.len()];
+        group_fn(n).unwrap()(&insts, 1e-12, 100, &mut out);
+        out
+    }
+
+    fn dm(v: &[f64], n: usize) -> DMatrix<f64> {
+        DMatrix::from_row_slice(n, n, v)
+    }
+
+    /// Eq. (14) straight from the definition: sqrt(det J^T W J prod w) |det A| / det(M_m + A D A^T).
+    fn ac_direct(o: &Owned, a: &DMatrix<f64>) -> f64 {
+        let n = o.rot.len();
+        let d = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(o.rot.clone()));
+        let m = dm(&o.mm, n) + a * d * a.transpose();
+        let pw: f64 = o.w.as_ref().map_or(1.0, |w| w.iter().product());
+        (dm(&o.j, n).determinant() * pw).sqrt() * a.determinant().abs() / m.determinant()
+    }
+
+    #[test]
+    fn optimal_by_the_stationarity_condition_and_eq14() {
+        let mut rng = Rng(7);
+        for n in 1..=MAX_N {
+            for _ in 0..40 {
+                let cases: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, n)).collect();
+                let out = run(n, &cases.iter().collect::<Vec<_>>());
+                for (o, r) in cases.iter().zip(&out) {
+                    assert!(r.ok, "n = {n}: valid instance not solved on the lane path");
+                    let a = dm(&r.a[..n * n], n);
+                    // exactly one positive entry per row, in the matched column
+                    for i in 0..n {
+                        for j in 0..n {
+                            assert_eq!(a[(i, j)] > 0.0, j == o.sigma[i]);
+                        }
+                    }
+                    // the optimum of the concave problem in log x: a_i^2 I_sigma(i) (M^-1)_ii = 1/2
+                    let d = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(o.rot.clone()));
+                    let m = dm(&o.mm, n) + &a * &d * a.transpose();
+                    let minv = m.clone().try_inverse().unwrap();
+                    for i in 0..n {
+                        let j = o.sigma[i];
+                        let r_i = a[(i, j)].powi(2) * o.rot[j] * minv[(i, i)];
+                        assert!((r_i - 0.5).abs() < 1e-9, "n = {n}: stationarity {r_i}");
+                    }
+                    let mr = dm(&r.m_r[..n * n], n);
+                    assert!((&mr - &a * &d * a.transpose()).norm() <= 1e-12 * mr.norm());
+                    let ac = ac_direct(o, &a);
+                    assert!((r.scalars[0] / ac - 1.0).abs() < 1e-10, "ac {} vs {ac}", r.scalars[0]);
+                    assert!((r.scalars[1] - r.scalars[0].ln()).abs() < 1e-12);
+                    let pw: f64 = o.w.as_ref().map_or(1.0, |w| w.iter().product());
+                    let pi: f64 = o.rot.iter().product();
+                    let bound = (dm(&o.j, n).determinant() * pw / (pi * dm(&o.mm, n).determinant()))
+                        .sqrt()
+                        / (n as f64).exp2();
+                    assert!((r.scalars[2] / bound - 1.0).abs() < 1e-10);
+                    assert!((r.scalars[3] - r.scalars[0] / r.scalars[2]).abs() < 1e-12);
+                    assert!(r.scalars[3] <= 1.0 + 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_same_bits() {
+        let mut rng = Rng(13);
+        let cases: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 5)).collect();
+        let insts: Vec<Instance> = cases.iter().map(inst).collect();
+        let mut plain = vec![LaneOut::default(); LANES];
+        group::<5>(&insts, 1e-12, 100, &mut plain);
+        let fast = run(5, &cases.iter().collect::<Vec<_>>());
+        for (p, f) in plain.iter().zip(&fast) {
+            assert!(p.ok && f.ok);
+            assert_eq!(p.a, f.a);
+            assert_eq!(p.scalars.map(f64::to_bits), f.scalars.map(f64::to_bits));
+        }
+    }
+
+    #[test]
+    fn agrees_with_the_general_path() {
+        let mut rng = Rng(11);
+        for n in 1..=MAX_N {
+            for _ in 0..30 {
+                let o = random(&mut rng, n);
+                let r = &run(n, &[&o])[0];
+                assert!(r.ok);
+                let op = Operand::new("Mm", &o.mm, vec![], n * n).unwrap();
+                let mut mech = ScaledMech::new(Dyn(n), n);
+                scaled_mech_into(Dyn(n), &op, 0, &mut mech).unwrap();
+                let mut pat = vec![0.0; n * n];
+                for i in 0..n {
+                    pat[i * n + o.sigma[i]] = 1.0;
+                }
+                let info = structure::analyse("pattern", &pat, n).unwrap();
+                let mut w = SolveWork::new(Dyn(n), n);
+                let solved = single::solve(&mech, &info, 1e-12, 100, &mut w);
+                assert_eq!(solved.stop, crate::optimize::newton::Stop::Converged);
+                let sqrt_rot: Vec<f64> = o.rot.iter().map(|v| v.sqrt()).collect();
+                let (mut a, mut mr) = (vec![0.0; n * n], vec![0.0; n * n]);
+                unscale(&w.y, &mech.s, &sqrt_rot, &mut a, &mut mr);
+                for k in 0..n * n {
+                    assert!(
+                        (a[k] - r.a[k]).abs() <= 1e-12 * a[k].abs(),
+                        "n = {n}, entry {k}: general {} lanes {}",
+                        a[k],
+                        r.a[k]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_lane_depends_only_on_its_own_instance() {
+        let mut rng = Rng(3);
+        for n in [2, 3, 6] {
+            let cases: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, n)).collect();
+            let all = run(n, &cases.iter().collect::<Vec<_>>());
+            // alone, and in a different position among others
+            for (k, o) in cases.iter().enumerate() {
+                let alone = &run(n, &[o])[0];
+                let mut rev: Vec<&Owned> = cases.iter().rev().collect();
+                rev.truncate(LANES - k);
+                let moved = run(n, &rev);
+                let other = moved.last().unwrap();
+                for r in [alone, other] {
+                    assert_eq!(r.a, all[k].a);
+                    assert_eq!(r.scalars.map(f64::to_bits), all[k].scalars.map(f64::to_bits));
+                    assert_eq!(r.iterations, all[k].iterations);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bad_lanes_are_left_to_the_general_path_without_disturbing_the_others() {
+        let mut rng = Rng(5);
+        let n = 3;
+        let good: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, n)).collect();
+        let reference = run(n, &good.iter().collect::<Vec<_>>());
+        let spoil: [fn(&mut Owned); 6] = [
+            |o| o.mm[4] = -1.0,           // not positive definite
+            |o| o.mm[1] += 1e-3 * o.mm[0], // asymmetric
+            |o| o.j[0] = f64::NAN,         // non-finite
+            |o| o.rot[2] = 0.0,            // rotor inertia not positive
+            |o| o.w = Some(vec![1.0, -1.0, 1.0]),
+            |o| o.mm.iter_mut().for_each(|v| *v *= 1e250), // products beyond the plain range
+        ];
+        for (s, f) in spoil.iter().enumerate() {
+            let mut rng = Rng(5);
+            let mut cases: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, n)).collect();
+            f(&mut cases[s]);
+            let out = run(n, &cases.iter().collect::<Vec<_>>());
+            for q in 0..LANES {
+                if q == s {
+                    assert!(!out[q].ok, "spoiled lane {s} reported ok");
+                } else {
+                    assert!(out[q].ok);
+                    assert_eq!(out[q].a, reference[q].a);
+                }
+            }
+        }
+    }
+}
