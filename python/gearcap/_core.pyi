@@ -31,6 +31,8 @@ def optimize(
     max_iter: int = 100,
     raise_errors: bool = True,
 ) -> dict[str, np.ndarray]: ...
+# keys: "A", "M_r" (..., n, n) float64; "ac", "log_ac", "bound", "ratio", "grad_norm" float64;
+# "converged", "attains_bound", "unique" bool; "iterations", "status" int64 (all of the batch shape)
 def optimize_postures(
     mm: npt.NDArray[np.float64],
     jtwj: npt.NDArray[np.float64],

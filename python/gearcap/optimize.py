@@ -62,21 +62,12 @@ class OptimizeResult:
 
 
 def _result_from(d: dict) -> OptimizeResult:
-    sc = d["scalars"]
-    fl = d["flags"].astype(bool)
+    # every column comes from Rust in its final dtype (f64, bool, int64): no copies here
     return OptimizeResult(
         A=d["A"],
         M_r=d["M_r"],
-        ac=_scalar(sc[..., 0].copy()),
-        log_ac=_scalar(sc[..., 1].copy()),
-        bound=_scalar(sc[..., 2].copy()),
-        ratio=_scalar(sc[..., 3].copy()),
-        grad_norm=_scalar(sc[..., 4].copy()),
-        converged=_scalar(fl[..., 0].copy()),
-        attains_bound=_scalar(fl[..., 1].copy()),
-        unique=_scalar(fl[..., 2].copy()),
-        iterations=_scalar(d["iterations"].astype(np.int64)),
-        status=_scalar(d["status"].astype(np.int64)),
+        **{k: _scalar(d[k]) for k in ("ac", "log_ac", "bound", "ratio", "grad_norm", "converged",
+                                      "attains_bound", "unique", "iterations", "status")},
     )
 
 

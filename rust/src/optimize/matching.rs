@@ -764,13 +764,17 @@ mod tests {
                     let mr = dm(&r.m_r[..n * n], n);
                     assert!((&mr - &a * &d * a.transpose()).norm() <= 1e-12 * mr.norm());
                     let ac = ac_direct(o, &a);
-                    assert!((r.scalars[0] / ac - 1.0).abs() < 1e-10, "ac {} vs {ac}", r.scalars[0]);
+                    assert!(
+                        (r.scalars[0] / ac - 1.0).abs() < 1e-10,
+                        "ac {} vs {ac}",
+                        r.scalars[0]
+                    );
                     assert!((r.scalars[1] - r.scalars[0].ln()).abs() < 1e-12);
                     let pw: f64 = o.w.as_ref().map_or(1.0, |w| w.iter().product());
                     let pi: f64 = o.rot.iter().product();
-                    let bound = (dm(&o.j, n).determinant() * pw / (pi * dm(&o.mm, n).determinant()))
-                        .sqrt()
-                        / (n as f64).exp2();
+                    let bound =
+                        (dm(&o.j, n).determinant() * pw / (pi * dm(&o.mm, n).determinant())).sqrt()
+                            / (n as f64).exp2();
                     assert!((r.scalars[2] / bound - 1.0).abs() < 1e-10);
                     assert!((r.scalars[3] - r.scalars[0] / r.scalars[2]).abs() < 1e-12);
                     assert!(r.scalars[3] <= 1.0 + 1e-12);
@@ -843,7 +847,10 @@ mod tests {
                 let other = moved.last().unwrap();
                 for r in [alone, other] {
                     assert_eq!(r.a, all[k].a);
-                    assert_eq!(r.scalars.map(f64::to_bits), all[k].scalars.map(f64::to_bits));
+                    assert_eq!(
+                        r.scalars.map(f64::to_bits),
+                        all[k].scalars.map(f64::to_bits)
+                    );
                     assert_eq!(r.iterations, all[k].iterations);
                 }
             }
@@ -857,7 +864,7 @@ mod tests {
         let good: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, n)).collect();
         let reference = run(n, &good.iter().collect::<Vec<_>>());
         let spoil: [fn(&mut Owned); 6] = [
-            |o| o.mm[4] = -1.0,           // not positive definite
+            |o| o.mm[4] = -1.0,            // not positive definite
             |o| o.mm[1] += 1e-3 * o.mm[0], // asymmetric
             |o| o.j[0] = f64::NAN,         // non-finite
             |o| o.rot[2] = 0.0,            // rotor inertia not positive

@@ -6,6 +6,7 @@ pub mod diagonal;
 pub mod matching;
 pub mod newton;
 pub mod objective;
+pub mod output;
 pub mod postures;
 pub mod single;
 pub mod structure;
@@ -66,26 +67,8 @@ impl Options {
     }
 }
 
-/// Scalars per instance, in this order.
-pub const SCALARS: [&str; 5] = ["ac", "log_ac", "bound", "ratio", "grad_norm"];
-/// Flags per instance, in this order.
-pub const FLAGS: [&str; 3] = ["converged", "attains_bound", "unique"];
-
-#[derive(Debug, Default)]
-pub struct OptimizeOutput {
-    pub shape: Vec<usize>,
-    pub n: usize,
-    /// Optimal A, row-major (N, n, n), columns sign-canonical (largest-magnitude entry positive).
-    pub a: Vec<f64>,
-    /// M_r = A diag(I) A^T, (N, n, n).
-    pub m_r: Vec<f64>,
-    /// (N, 5): see `SCALARS`.
-    pub scalars: Vec<f64>,
-    /// (N, 3): see `FLAGS`.
-    pub flags: Vec<u8>,
-    pub iterations: Vec<u32>,
-    pub status: Vec<u8>,
-}
+pub use output::OptimizeOutput;
+use output::Row;
 
 /// A per-thread cache of one operand item's precomputation, keyed by the item index: recomputed
 /// only when the broadcast moves to another item, so one mechanism is prepared once per chunk and
@@ -349,57 +332,48 @@ where
     let n = args.n;
     let n2 = n * n;
     let total = bc.total;
-    let mut out = OptimizeOutput {
-        shape: bc.shape.clone(),
-        n,
-        a: vec![0.0; total * n2],
-        m_r: vec![0.0; total * n2],
-        scalars: vec![0.0; total * SCALARS.len()],
-        flags: vec![0; total * FLAGS.len()],
-        iterations: vec![0; total],
-        status: vec![0; total],
-    };
+    let mut out = OptimizeOutput::new(bc.shape.clone(), n, total);
     let two_n = Scaled::from_f64((n as f64).exp2());
     let group = matching::group_fn(n);
     let first_err = out
-        .a
-        .par_chunks_mut(CHUNK * n2)
-        .zip(out.m_r.par_chunks_mut(CHUNK * n2))
-        .zip(out.scalars.par_chunks_mut(CHUNK * SCALARS.len()))
-        .zip(out.flags.par_chunks_mut(CHUNK * FLAGS.len()))
-        .zip(out.iterations.par_chunks_mut(CHUNK))
-        .zip(out.status.par_chunks_mut(CHUNK))
+        .chunks(CHUNK)
+        .into_par_iter()
         .enumerate()
-        .map(|(ci, (((((a, mr), sc), fl), its), st))| {
+        .map(|(ci, mut cols)| {
             let mut w = SolveWork::new(d, n);
             let mut cache = MechCache::new(d, n);
             let mut first: Option<(usize, Error)> = None;
             let start = ci * CHUNK;
-            let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(st.len());
-            bc.for_range(start, start + st.len(), |i, o| items.push((i, *o)));
+            let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(cols.len());
+            bc.for_range(start, start + cols.len(), |i, o| items.push((i, *o)));
             // instance i (operand items o) into its output slots: from the lane kernel's result
             // when it has one, else by the general path
-            let mut emit = |i: usize, o: &[usize; MAX_OPERANDS], fast: Option<&matching::LaneOut>| {
+            let mut emit = |i: usize,
+                            o: &[usize; MAX_OPERANDS],
+                            fast: Option<&matching::LaneOut>| {
                 let k = i - start;
-                let (a, mr) = (&mut a[k * n2..(k + 1) * n2], &mut mr[k * n2..(k + 1) * n2]);
-                let sc = &mut sc[k * SCALARS.len()..(k + 1) * SCALARS.len()];
-                let fl = &mut fl[k * FLAGS.len()..(k + 1) * FLAGS.len()];
                 if let Some(r) = fast.filter(|r| r.ok) {
+                    let (a, mr) = cols.matrices(k);
                     a.copy_from_slice(&r.a[..n2]);
                     mr.copy_from_slice(&r.m_r[..n2]);
-                    sc.copy_from_slice(&r.scalars);
-                    fl.copy_from_slice(&[1, r.attains as u8, 1]);
-                    its[k] = r.iterations;
-                    st[k] = status::OK;
+                    let [ac, log_ac, bound, ratio, grad_norm] = r.scalars;
+                    cols.set(
+                        k,
+                        Row {
+                            ac,
+                            log_ac,
+                            bound,
+                            ratio,
+                            grad_norm,
+                            converged: true,
+                            attains_bound: r.attains,
+                            unique: true,
+                            iterations: r.iterations,
+                            status: status::OK,
+                        },
+                    );
                     return;
                 }
-                let mut fail = |code: u8| {
-                    a.fill(f64::NAN);
-                    mr.fill(f64::NAN);
-                    sc.fill(f64::NAN);
-                    fl.fill(0);
-                    st[k] = code;
-                };
                 let mech = cache
                     .mm
                     .ensure(o[0], |v| scaled_mech_into(d, &args.mm, o[0], v));
@@ -428,7 +402,7 @@ where
                             .next()
                             .unwrap()
                             .clone();
-                        fail(status_of_error(&e));
+                        cols.fail(k, status_of_error(&e));
                         // instances are not visited in index order (lane groups): keep the lowest
                         if first.as_ref().is_none_or(|(j, _)| i < *j) {
                             first = Some((i, e));
@@ -437,21 +411,24 @@ where
                     }
                 };
                 let solved = single::solve(mech, pat, opts.tol, opts.max_iter, &mut w);
-                its[k] = solved.iterations;
+                cols.set_iterations(k, solved.iterations);
                 let code = status_of_stop(solved.stop);
                 w.yw.y.copy_from(&w.y);
                 let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);
                 let Some(r) = ratio_y.filter(|_| {
                     code != status::NUMERICAL_FAILURE && (code == status::OK || opts.raise)
                 }) else {
-                    fail(if code == status::OK {
-                        status::NUMERICAL_FAILURE
-                    } else {
-                        code
-                    });
+                    cols.fail(
+                        k,
+                        if code == status::OK {
+                            status::NUMERICAL_FAILURE
+                        } else {
+                            code
+                        },
+                    );
                     return;
                 };
-                st[k] = code;
+                let (a, mr) = cols.matrices(k);
                 unscale(&w.y, &mech.s, &rot.0, a, mr);
                 // ratio = 2^n sqrt(det C) |det Y| / det(C + Y Y^T);  bound = 2^-n sqrt(det J^T W J prod w / (prod I det C)) / prod s
                 let ratio = r.times(two_n).times(mech.det_c.sqrt());
@@ -463,14 +440,21 @@ where
                     .div(two_n);
                 let ac = ratio.times(bound);
                 let rv = ratio.value();
-                sc[0] = ac.value();
-                sc[1] = ac.ln();
-                sc[2] = bound.value();
-                sc[3] = rv;
-                sc[4] = solved.grad_norm;
-                fl[0] = (code == status::OK) as u8;
-                fl[1] = (rv >= 1.0 - ATTAIN_RTOL) as u8;
-                fl[2] = solved.unique as u8;
+                cols.set(
+                    k,
+                    Row {
+                        ac: ac.value(),
+                        log_ac: ac.ln(),
+                        bound: bound.value(),
+                        ratio: rv,
+                        grad_norm: solved.grad_norm,
+                        converged: code == status::OK,
+                        attains_bound: rv >= 1.0 - ATTAIN_RTOL,
+                        unique: solved.unique,
+                        iterations: solved.iterations,
+                        status: code,
+                    },
+                );
             };
             // matching instances in groups of LANES through the lane kernel, the rest one by one
             let mut pend: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(matching::LANES);
@@ -478,16 +462,21 @@ where
             let mut lane_out = vec![matching::LaneOut::default(); matching::LANES];
             let last = items.len().saturating_sub(1);
             for (idx, &(i, o)) in items.iter().enumerate() {
-                let lanes = group.filter(|_| matches!(&patterns[o[3]], Ok(p) if p.is_matching_only()));
+                let lanes =
+                    group.filter(|_| matches!(&patterns[o[3]], Ok(p) if p.is_matching_only()));
                 if lanes.is_some() {
                     pend.push((i, o));
                 } else {
                     emit(i, &o, None);
                 }
-                if let Some(gf) = group.filter(|_| pend.len() == matching::LANES || (idx == last && !pend.is_empty())) {
+                if let Some(gf) = group
+                    .filter(|_| pend.len() == matching::LANES || (idx == last && !pend.is_empty()))
+                {
                     insts.clear();
                     for (_, o) in &pend {
-                        let Ok(p) = &patterns[o[3]] else { unreachable!() };
+                        let Ok(p) = &patterns[o[3]] else {
+                            unreachable!()
+                        };
                         insts.push(matching::Instance {
                             mm: args.mm.item(o[0]),
                             jtwj: args.jtwj.item(o[1]),

@@ -17,30 +17,33 @@ fn with_tail(shape: &[usize], tail: &[usize]) -> Vec<usize> {
     shape.iter().chain(tail).copied().collect()
 }
 
-/// Packs an `OptimizeOutput` as a dict of numpy arrays of the batch shape (plus trailing axes).
+/// Packs an `OptimizeOutput` as a dict of numpy arrays of the batch shape (A and M_r with two
+/// trailing axes); every column is handed over without a copy.
 pub(crate) fn output_dict<'py>(py: Python<'py>, o: OptimizeOutput) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let n = o.n;
-    d.set_item("A", out_array(py, with_tail(&o.shape, &[n, n]), o.a)?)?;
-    d.set_item("M_r", out_array(py, with_tail(&o.shape, &[n, n]), o.m_r)?)?;
-    d.set_item(
-        "scalars",
-        out_array(py, with_tail(&o.shape, &[opt::SCALARS.len()]), o.scalars)?,
-    )?;
-    d.set_item(
-        "flags",
-        o.flags
-            .into_pyarray(py)
-            .reshape(with_tail(&o.shape, &[opt::FLAGS.len()]))?,
-    )?;
-    d.set_item(
-        "iterations",
-        o.iterations.into_pyarray(py).reshape(o.shape.clone())?,
-    )?;
-    d.set_item(
-        "status",
-        o.status.into_pyarray(py).reshape(o.shape.clone())?,
-    )?;
+    let shape = o.shape;
+    d.set_item("A", out_array(py, with_tail(&shape, &[n, n]), o.a)?)?;
+    d.set_item("M_r", out_array(py, with_tail(&shape, &[n, n]), o.m_r)?)?;
+    for (name, col) in [
+        ("ac", o.ac),
+        ("log_ac", o.log_ac),
+        ("bound", o.bound),
+        ("ratio", o.ratio),
+        ("grad_norm", o.grad_norm),
+    ] {
+        d.set_item(name, out_array(py, shape.clone(), col)?)?;
+    }
+    for (name, col) in [
+        ("converged", o.converged),
+        ("attains_bound", o.attains_bound),
+        ("unique", o.unique),
+    ] {
+        d.set_item(name, col.into_pyarray(py).reshape(shape.clone())?)?;
+    }
+    for (name, col) in [("iterations", o.iterations), ("status", o.status)] {
+        d.set_item(name, col.into_pyarray(py).reshape(shape.clone())?)?;
+    }
     Ok(d)
 }
 
