@@ -165,7 +165,7 @@ where
 }
 
 /// det(M_m + B B^T) = det(M_m) det(I + K^T K) with K = L_m^{-1} B: I + K^T K has every eigenvalue
-/// >= 1, so its LDL^T never cancels. B is pre-scaled by its largest entry so that K^T K cannot
+/// at least 1, so its LDL^T never cancels. B is pre-scaled by its largest entry so that K^T K cannot
 /// overflow for absurdly large gear ratios.
 #[cold]
 #[inline(never)]

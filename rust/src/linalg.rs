@@ -67,7 +67,7 @@ impl Scaled {
     #[inline(always)]
     pub fn mul(&mut self, x: f64) {
         let p = self.m * x;
-        if p <= RENORM_HI && p >= RENORM_LO {
+        if (RENORM_LO..=RENORM_HI).contains(&p) {
             self.m = p;
         } else {
             self.mul_slow(x);
@@ -90,6 +90,7 @@ impl Scaled {
     }
 
     #[inline(always)]
+    #[allow(clippy::should_implement_trait)] // Scaled / Scaled would hide the renormalisation
     pub fn div(self, other: Scaled) -> Scaled {
         let mut r = Scaled {
             m: self.m,

@@ -303,7 +303,7 @@ fn exp_g<const N: usize>(l: &Sq<N>, x: &[V; N], ok: &mut Mask) -> V {
 #[inline(always)]
 fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
     let cnt = insts.len();
-    debug_assert!(cnt >= 1 && cnt <= LANES && out.len() >= cnt && N <= MAX_N);
+    debug_assert!((1..=LANES).contains(&cnt) && out.len() >= cnt && N <= MAX_N);
     let inst = |q: usize| &insts[q.min(cnt - 1)];
     let mut ok = [true; LANES];
 
