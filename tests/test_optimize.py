@@ -466,6 +466,52 @@ def test_bit_identical_across_thread_counts(tmp_path):
 # ---- bad input ------------------------------------------------------------------------------------
 
 
+def _mixed_batch(n, m, seed):
+    """m instances, patterns cycling through matchings (diagonal, a permutation) and general ones,
+    so that the lane kernel (matchings, 8 at a time) and the general path share one batch."""
+    Mm, J, rot = _batch(n, m, seed)
+    perm = np.eye(n)[np.roll(np.arange(n), 1)]
+    kinds = [np.eye(n), perm, pattern_of("upper", n), pattern_of("cyclic", n)]
+    P = np.array([kinds[k % 4] if k % 7 else np.eye(n) for k in range(m)])
+    return Mm, J, rot, P
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_mixed_lane_and_general_batch_equals_one_by_one(n):
+    # 37 instances: lane groups of 8 that do not line up with the mix, a partial last group
+    Mm, J, rot, P = _mixed_batch(n, 37, 80 + n)
+    res = gearcap.optimize(Mm, J, rot, P)
+    for k in range(37):
+        assert_result_equal(res, k, gearcap.optimize(Mm[k], J[k], rot[k], P[k]))
+
+
+def test_bad_matching_instances_fall_back_without_disturbing_their_group():
+    n = 3
+    Mm, J, rot, P = _mixed_batch(n, 24, 90)
+    clean = gearcap.optimize(Mm, J, rot, P)
+    Mm[8, 0, 0] = -1.0  # a diagonal-pattern instance: not positive definite
+    rot[12, 1] = 0.0  # a diagonal-pattern instance, another lane group
+    Mm[13] *= 1e250  # valid, but its products leave the lane kernel's plain range
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    assert res.status[8] == 3 and res.status[12] == 3 and np.isnan(res.ac[8]) and np.isnan(res.ac[12])
+    assert res.status[13] == 0 and res.converged[13]
+    np.testing.assert_allclose(res.ratio[13], clean.ratio[13], rtol=1e-12)
+    for k in set(range(24)) - {8, 12, 13}:
+        assert_result_equal(res, k, gearcap.optimize(Mm[k], J[k], rot[k], P[k]))
+
+
+def test_raise_names_the_lowest_bad_index_across_lane_groups():
+    # the lane groups are solved after the general instances around them: the error must still be
+    # the one of the lowest index
+    n = 3
+    Mm, J, rot, P = _mixed_batch(n, 24, 95)
+    assert np.array_equal(P[6], pattern_of("upper", n)) and np.array_equal(P[4], np.eye(n))
+    Mm[6, 1, 1] = np.nan  # general pattern, solved before the lane group of index 4
+    Mm[4, 2, 2] = -5.0  # matching pattern, lane kernel first
+    with pytest.raises(GearcapError, match=r"\[4\]"):
+        gearcap.optimize(Mm, J, rot, P)
+
+
 def _batch(n=3, m=6, seed=50):
     ins = [instance(n, seed + p) for p in range(m)]
     return tuple(np.array([i[c] for i in ins]) for c in range(3))
