@@ -410,6 +410,7 @@ where
                         return;
                     }
                 };
+                w.mech_key = o[0];
                 let solved = single::solve(mech, pat, opts.tol, opts.max_iter, &mut w);
                 cols.set_iterations(k, solved.iterations);
                 let code = status_of_stop(solved.stop);

@@ -72,6 +72,13 @@ where
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
+    /// Identifies the mechanism of the next solve (usize::MAX: unknown). The diagonal optimum
+    /// depends on the mechanism only, so consecutive solves of one mechanism against many
+    /// patterns (a topology sweep) compute it once.
+    pub mech_key: usize,
+    /// The mechanism whose diagonal optimum `xdiag` holds, and how that solve ended.
+    diag_key: usize,
+    diag_stop: Stop,
 }
 
 impl<D: Size> SolveWork<D>
@@ -93,6 +100,9 @@ where
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
+            mech_key: usize::MAX,
+            diag_key: usize::MAX,
+            diag_stop: Stop::Infeasible,
         }
     }
 }
@@ -197,6 +207,8 @@ where
             max_iter,
             &mut w.yw,
         );
+        w.diag_key = w.mech_key;
+        w.diag_stop = out.stop;
         w.y.fill(0.0);
         for i in 0..n {
             w.y[(i, info.matching[i])] = w.xdiag[i].sqrt();
@@ -225,15 +237,22 @@ where
         w.starts.clear();
         w.start_f.clear();
         // the matching optimum, embedded in the pattern along each of a few perfect matchings
-        let d = diagonal::solve(
-            &mech.c,
-            &mech.cinv_diag,
-            &mut w.xdiag,
-            tol,
-            max_iter,
-            &mut w.yw,
-        );
-        if d.stop != Stop::Infeasible {
+        let stop = if w.mech_key != usize::MAX && w.diag_key == w.mech_key {
+            w.diag_stop
+        } else {
+            let d = diagonal::solve(
+                &mech.c,
+                &mech.cinv_diag,
+                &mut w.xdiag,
+                tol,
+                max_iter,
+                &mut w.yw,
+            );
+            w.diag_key = w.mech_key;
+            w.diag_stop = d.stop;
+            d.stop
+        };
+        if stop != Stop::Infeasible {
             for m in &info.matchings {
                 w.y.fill(0.0);
                 for i in 0..n {
