@@ -14,6 +14,7 @@ use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 use super::newton::Stop;
 use super::objective::YWork;
 
+#[derive(Clone, Copy, Debug)]
 pub struct DiagOutcome {
     pub f: f64,
     pub iterations: u32,

@@ -11,7 +11,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{cholesky_into, Mat, Scaled, Size};
 
-use super::diagonal;
+use super::diagonal::{self, DiagOutcome};
 use super::newton::{maximize, neg_definite, NewtonWork, Outcome, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::structure::PatternInfo;
@@ -78,7 +78,7 @@ where
     pub mech_key: usize,
     /// The mechanism whose diagonal optimum `xdiag` holds, and how that solve ended.
     diag_key: usize,
-    diag_stop: Stop,
+    diag_out: DiagOutcome,
 }
 
 impl<D: Size> SolveWork<D>
@@ -102,7 +102,12 @@ where
             tmp2: crate::linalg::zeros(d),
             mech_key: usize::MAX,
             diag_key: usize::MAX,
-            diag_stop: Stop::Infeasible,
+            diag_out: DiagOutcome {
+                f: f64::NEG_INFINITY,
+                iterations: 0,
+                grad_norm: f64::NAN,
+                stop: Stop::Infeasible,
+            },
         }
     }
 }
@@ -182,6 +187,31 @@ where
     true
 }
 
+/// The diagonal optimum of the mechanism into `w.xdiag`, solved once per `w.mech_key`.
+fn diagonal_optimum<D: Size>(
+    mech: &ScaledMech<D>,
+    tol: f64,
+    max_iter: u32,
+    w: &mut SolveWork<D>,
+) -> DiagOutcome
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    if w.mech_key == usize::MAX || w.diag_key != w.mech_key {
+        w.diag_out = diagonal::solve(
+            &mech.c,
+            &mech.cinv_diag,
+            &mut w.xdiag,
+            tol,
+            max_iter,
+            &mut w.yw,
+        );
+        w.diag_key = w.mech_key;
+    }
+    w.diag_out
+}
+
 /// Solves one instance; the optimal free entries are left in `w.best` and Y in `w.y`.
 pub fn solve<D: Size>(
     mech: &ScaledMech<D>,
@@ -199,16 +229,7 @@ where
     let nv = free.len();
 
     if info.is_matching_only() {
-        let out = diagonal::solve(
-            &mech.c,
-            &mech.cinv_diag,
-            &mut w.xdiag,
-            tol,
-            max_iter,
-            &mut w.yw,
-        );
-        w.diag_key = w.mech_key;
-        w.diag_stop = out.stop;
+        let out = diagonal_optimum(mech, tol, max_iter, w);
         w.y.fill(0.0);
         for i in 0..n {
             w.y[(i, info.matching[i])] = w.xdiag[i].sqrt();
@@ -237,22 +258,7 @@ where
         w.starts.clear();
         w.start_f.clear();
         // the matching optimum, embedded in the pattern along each of a few perfect matchings
-        let stop = if w.mech_key != usize::MAX && w.diag_key == w.mech_key {
-            w.diag_stop
-        } else {
-            let d = diagonal::solve(
-                &mech.c,
-                &mech.cinv_diag,
-                &mut w.xdiag,
-                tol,
-                max_iter,
-                &mut w.yw,
-            );
-            w.diag_key = w.mech_key;
-            w.diag_stop = d.stop;
-            d.stop
-        };
-        if stop != Stop::Infeasible {
+        if diagonal_optimum(mech, tol, max_iter, w).stop != Stop::Infeasible {
             for m in &info.matchings {
                 w.y.fill(0.0);
                 for i in 0..n {
