@@ -54,7 +54,7 @@ pub struct LaneOut {
     pub ok: bool,
     pub a: [f64; MAX_N * MAX_N],
     pub m_r: [f64; MAX_N * MAX_N],
-    /// see `super::SCALARS`
+    /// ac, log_ac, bound, ratio, grad_norm
     pub scalars: [f64; 5],
     pub iterations: u32,
     /// attains_bound
@@ -306,17 +306,17 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     debug_assert!((1..=LANES).contains(&cnt) && out.len() >= cnt && N <= MAX_N);
     let inst = |q: usize| &insts[q.min(cnt - 1)];
     let mut ok = [true; LANES];
+    // every plain product below stayed inside [LO, HI]
+    let mut in_range = [true; LANES];
 
     // J^T W J: sqrt(det) = prod of its Cholesky pivots; num = sqrt(det J^T W J prod w)
     let (_, lj) = load_spd::<N>(|q| inst(q).jtwj, &mut ok);
     let mut num = splat(1.0);
-    let mut num_ok = [true; LANES];
     for i in 0..N {
-        prod_mul(&mut num, &mut num_ok, &lj[i][i]);
+        prod_mul(&mut num, &mut in_range, &lj[i][i]);
     }
     // den = sqrt(prod I) sqrt(det M_m)
     let mut den = splat(1.0);
-    let mut den_ok = [true; LANES];
     let mut sqrt_rot = [splat(0.0); N];
     let mut sqrt_w = [splat(1.0); N];
     for q in 0..LANES {
@@ -343,8 +343,8 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         }
     }
     for i in 0..N {
-        prod_mul(&mut den, &mut den_ok, &sqrt_rot[i]);
-        prod_mul(&mut num, &mut num_ok, &sqrt_w[i]);
+        prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
+        prod_mul(&mut num, &mut in_range, &sqrt_w[i]);
     }
 
     // M_m: C = diag(s)^-1 M_m diag(s)^-1, its factor diag(s)^-1 L, sqrt(det C) and diag(C^-1)
@@ -354,7 +354,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         for q in 0..LANES {
             s[i][q] = m[i][i][q].sqrt();
         }
-        prod_mul(&mut den, &mut den_ok, &lc[i][i]);
+        prod_mul(&mut den, &mut in_range, &lc[i][i]);
     }
     let mut c = [[splat(0.0); N]; N];
     for i in 0..N {
@@ -366,9 +366,8 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         }
     }
     let mut sqrt_det_c = splat(1.0);
-    let mut sdc_ok = [true; LANES];
     for i in 0..N {
-        prod_mul(&mut sqrt_det_c, &mut sdc_ok, &lc[i][i]);
+        prod_mul(&mut sqrt_det_c, &mut in_range, &lc[i][i]);
     }
     // diag(C^-1)_i = sum_k (L^-1)_ki^2; the start x_i = diag(C^-1)_i^{-1/2} (exact at n = 2)
     let t = tri_inverse(&lc);
@@ -607,8 +606,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     }
 
     // results: ratio = 2^n sqrt(det C) |det Y| / det(C + diag x); l is the factor at the final x
-    let mut rok = [true; LANES];
-    let e = exp_g(&l, &x, &mut rok);
+    let e = exp_g(&l, &x, &mut in_range);
     let two_n = (N as f64).exp2();
     for q in 0..cnt {
         let o = &mut out[q];
@@ -618,10 +616,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         let ac = ratio * bound;
         o.ok = ok[q]
             && done[q]
-            && num_ok[q]
-            && den_ok[q]
-            && sdc_ok[q]
-            && rok[q]
+            && in_range[q]
             && ratio > LO
             && bound > LO
             && bound < HI

@@ -458,39 +458,29 @@ where
                 );
             };
             // matching instances in groups of LANES through the lane kernel, the rest one by one
-            let mut pend: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(matching::LANES);
-            let mut insts: Vec<matching::Instance> = Vec::with_capacity(matching::LANES);
-            let mut lane_out = vec![matching::LaneOut::default(); matching::LANES];
-            let last = items.len().saturating_sub(1);
-            for (idx, &(i, o)) in items.iter().enumerate() {
-                let lanes =
-                    group.filter(|_| matches!(&patterns[o[3]], Ok(p) if p.is_matching_only()));
-                if lanes.is_some() {
-                    pend.push((i, o));
-                } else {
-                    emit(i, &o, None);
+            let mut lane_items = Vec::new();
+            for &(i, o) in &items {
+                match &patterns[o[3]] {
+                    Ok(p) if group.is_some() && p.is_matching_only() => lane_items.push((i, o, p)),
+                    _ => emit(i, &o, None),
                 }
-                if let Some(gf) = group
-                    .filter(|_| pend.len() == matching::LANES || (idx == last && !pend.is_empty()))
-                {
+            }
+            if let Some(gf) = group {
+                let mut insts = Vec::with_capacity(matching::LANES);
+                let mut lane_out = vec![matching::LaneOut::default(); matching::LANES];
+                for g in lane_items.chunks(matching::LANES) {
                     insts.clear();
-                    for (_, o) in &pend {
-                        let Ok(p) = &patterns[o[3]] else {
-                            unreachable!()
-                        };
-                        insts.push(matching::Instance {
-                            mm: args.mm.item(o[0]),
-                            jtwj: args.jtwj.item(o[1]),
-                            rotor: args.rotor.item(o[2]),
-                            w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
-                            matching: &p.matching,
-                        });
+                    insts.extend(g.iter().map(|(_, o, p)| matching::Instance {
+                        mm: args.mm.item(o[0]),
+                        jtwj: args.jtwj.item(o[1]),
+                        rotor: args.rotor.item(o[2]),
+                        w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
+                        matching: &p.matching,
+                    }));
+                    gf(&insts, opts.tol, opts.max_iter, &mut lane_out[..g.len()]);
+                    for ((i, o, _), r) in g.iter().zip(&lane_out) {
+                        emit(*i, o, Some(r));
                     }
-                    gf(&insts, opts.tol, opts.max_iter, &mut lane_out[..pend.len()]);
-                    for (q, (i, o)) in pend.iter().enumerate() {
-                        emit(*i, o, Some(&lane_out[q]));
-                    }
-                    pend.clear();
                 }
             }
             first
