@@ -7,9 +7,16 @@ use nalgebra::{allocator::Allocator, Const, DefaultAllocator, Dim, Dyn, OMatrix}
 pub type Mat<D> = OMatrix<f64, D, D>;
 
 /// Dimensions that the kernels run on. `Const<N>` for n <= 8, `Dyn` above.
-pub trait Size: Dim + Copy + Send + Sync {}
-impl<const N: usize> Size for Const<N> {}
-impl Size for Dyn {}
+pub trait Size: Dim + Copy + Send + Sync {
+    /// N for `Const<N>`, 0 for `Dyn`: lets lane kernels see n as a compile-time constant.
+    const FIXED: usize;
+}
+impl<const N: usize> Size for Const<N> {
+    const FIXED: usize = N;
+}
+impl Size for Dyn {
+    const FIXED: usize = 0;
+}
 
 pub fn zeros<D: Size>(d: D) -> Mat<D>
 where

@@ -3,6 +3,8 @@
 //! instance, `newton` for the globalised Newton method.
 
 pub mod diagonal;
+pub mod lockstep;
+mod lockstep_kernels;
 pub mod matching;
 pub mod newton;
 pub mod objective;
@@ -314,6 +316,267 @@ pub(crate) fn broadcast_with_patterns(
     Ok((bc, patterns))
 }
 
+/// Fewest instances of one pattern in a chunk for which the lockstep solver is used (below,
+/// one by one: the results are the same either way).
+const LOCKSTEP_MIN: usize = 4;
+
+/// One chunk's context: operands, per-thread caches and work space, and its output columns.
+struct Chunk<'a, 'b, D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    d: D,
+    args: &'a OptimizeArgs<'b>,
+    opts: &'a Options,
+    patterns: &'a [Result<PatternInfo>],
+    two_n: Scaled,
+    start: usize,
+    cols: output::Cols<'a>,
+    cache: MechCache<D>,
+    w: SolveWork<D>,
+    /// the lowest-index error of the chunk (instances are not visited in index order)
+    first: Option<(usize, Error)>,
+}
+
+impl<D: Size> Chunk<'_, '_, D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// Validates instance i's operand items o through the caches (each item prepared once while
+    /// it repeats); on error, its output slot gets the status and the error is kept.
+    fn prepare(&mut self, i: usize, o: &[usize; MAX_OPERANDS]) -> bool {
+        let (d, args, c) = (self.d, self.args, &mut self.cache);
+        let mech =
+            c.mm.ensure(o[0], |v| scaled_mech_into(d, &args.mm, o[0], v))
+                .err();
+        let sj =
+            c.j.ensure(o[1], |v| sqrt_det_spd(d, &args.jtwj, o[1]).map(|x| *v = x))
+                .err();
+        let rot = c
+            .rot
+            .ensure(o[2], |v| {
+                positive_into(&args.rotor, o[2], "rotor inertias", &mut v.0).map(|p| v.1 = p)
+            })
+            .err();
+        let sw = match &args.w_phi {
+            Some(op) => {
+                c.w.ensure(o[4], |v| {
+                    positive_into(op, o[4], "weights", &mut v.0).map(|p| v.1 = p)
+                })
+                .err()
+            }
+            None => None,
+        };
+        let pat = self.patterns[o[3]].as_ref().err();
+        let Some(e) = [mech, sj, rot, sw, pat].into_iter().flatten().next() else {
+            return true;
+        };
+        let e = e.clone();
+        self.cols.fail(i - self.start, status_of_error(&e));
+        if self.first.as_ref().is_none_or(|(j, _)| i < *j) {
+            self.first = Some((i, e));
+        }
+        false
+    }
+
+    /// sqrt(prod w) of the instance last prepared.
+    fn sw(&self) -> Scaled {
+        if self.args.w_phi.is_none() {
+            Scaled::ONE
+        } else {
+            self.cache.w.val.1
+        }
+    }
+
+    /// Instance i (operand items o) into its output slot: from the matching kernel's result when
+    /// it has one, else by the scalar general path.
+    fn emit(&mut self, i: usize, o: &[usize; MAX_OPERANDS], fast: Option<&matching::LaneOut>) {
+        let k = i - self.start;
+        let n2 = self.args.n * self.args.n;
+        if let Some(r) = fast.filter(|r| r.ok) {
+            let (a, mr) = self.cols.matrices(k);
+            a.copy_from_slice(&r.a[..n2]);
+            mr.copy_from_slice(&r.m_r[..n2]);
+            let [ac, log_ac, bound, ratio, grad_norm] = r.scalars;
+            self.cols.set(
+                k,
+                Row {
+                    ac,
+                    log_ac,
+                    bound,
+                    ratio,
+                    grad_norm,
+                    converged: true,
+                    attains_bound: r.attains,
+                    unique: true,
+                    iterations: r.iterations,
+                    status: status::OK,
+                },
+            );
+            return;
+        }
+        if !self.prepare(i, o) {
+            return;
+        }
+        let sw = self.sw();
+        let c = &self.cache;
+        let pat = self.patterns[o[3]].as_ref().expect("checked by prepare");
+        self.w.mech_key = o[0];
+        let solved = single::solve(
+            &c.mm.val,
+            pat,
+            self.opts.tol,
+            self.opts.max_iter,
+            &mut self.w,
+        );
+        let fin = Finish {
+            opts: self.opts,
+            two_n: self.two_n,
+            mech: &c.mm.val,
+            sj: c.j.val,
+            rot: &c.rot.val.0,
+            rot_prod: c.rot.val.1,
+            sw,
+        };
+        fin.row(&mut self.cols, k, &solved, &mut self.w);
+    }
+}
+
+/// What an instance's output row is computed from besides its solve.
+struct Finish<'a, D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    opts: &'a Options,
+    two_n: Scaled,
+    mech: &'a ScaledMech<D>,
+    sj: Scaled,
+    rot: &'a [f64],
+    rot_prod: Scaled,
+    sw: Scaled,
+}
+
+impl<D: Size> Finish<'_, D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// Output slot k from the solve (optimal Y in `w.y`).
+    fn row(
+        &self,
+        cols: &mut output::Cols,
+        k: usize,
+        solved: &single::Solved,
+        w: &mut SolveWork<D>,
+    ) {
+        let (opts, mech) = (self.opts, self.mech);
+        cols.set_iterations(k, solved.iterations);
+        let code = status_of_stop(solved.stop);
+        w.yw.y.copy_from(&w.y);
+        let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);
+        let Some(r) = ratio_y
+            .filter(|_| code != status::NUMERICAL_FAILURE && (code == status::OK || opts.raise))
+        else {
+            cols.fail(
+                k,
+                if code == status::OK {
+                    status::NUMERICAL_FAILURE
+                } else {
+                    code
+                },
+            );
+            return;
+        };
+        let (a, mr) = cols.matrices(k);
+        unscale(&w.y, &mech.s, self.rot, a, mr);
+        // ratio = 2^n sqrt(det C) |det Y| / det(C + Y Y^T);  bound = 2^-n sqrt(det J^T W J prod w / (prod I det C)) / prod s
+        let two_n = self.two_n;
+        let ratio = r.times(two_n).times(mech.det_c.sqrt());
+        let bound = self
+            .sj
+            .times(self.sw)
+            .div(self.rot_prod)
+            .div(mech.det_c.sqrt())
+            .div(mech.prod_s)
+            .div(two_n);
+        let ac = ratio.times(bound);
+        let rv = ratio.value();
+        cols.set(
+            k,
+            Row {
+                ac: ac.value(),
+                log_ac: ac.ln(),
+                bound: bound.value(),
+                ratio: rv,
+                grad_norm: solved.grad_norm,
+                converged: code == status::OK,
+                attains_bound: rv >= 1.0 - ATTAIN_RTOL,
+                unique: solved.unique,
+                iterations: solved.iterations,
+                status: code,
+            },
+        );
+    }
+}
+
+/// The lockstep solver's view of one run of same-pattern instances of a chunk.
+struct LaneHost<'c, 'a, 'b, D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    cx: &'c mut Chunk<'a, 'b, D>,
+    items: &'c [(usize, [usize; MAX_OPERANDS])],
+    fallbacks: &'c mut Vec<usize>,
+}
+
+impl<D: Size> lockstep::Host<D> for LaneHost<'_, '_, '_, D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fn load(&mut self, idx: usize, into: &mut lockstep::Loaded<D>) -> Option<usize> {
+        let (i, o) = self.items[idx];
+        if !self.cx.prepare(i, &o) {
+            return None;
+        }
+        let c = &self.cx.cache;
+        into.mech.copy_from(&c.mm.val);
+        into.sj = c.j.val;
+        into.rot.copy_from_slice(&c.rot.val.0);
+        into.rot_prod = c.rot.val.1;
+        into.sw = self.cx.sw();
+        Some(o[0])
+    }
+
+    fn done(
+        &mut self,
+        idx: usize,
+        data: &lockstep::Loaded<D>,
+        solved: &single::Solved,
+        w: &mut SolveWork<D>,
+    ) {
+        let fin = Finish {
+            opts: self.cx.opts,
+            two_n: self.cx.two_n,
+            mech: &data.mech,
+            sj: data.sj,
+            rot: &data.rot,
+            rot_prod: data.rot_prod,
+            sw: data.sw,
+        };
+        let k = self.items[idx].0 - self.cx.start;
+        fin.row(&mut self.cx.cols, k, solved, w);
+    }
+
+    fn fallback(&mut self, idx: usize) {
+        self.fallbacks.push(idx);
+    }
+}
+
 fn optimize_impl<D: Size>(d: D, args: &OptimizeArgs, opts: &Options) -> Result<OptimizeOutput>
 where
     DefaultAllocator: Allocator<D, D>,
@@ -330,7 +593,6 @@ where
         opts.raise,
     )?;
     let n = args.n;
-    let n2 = n * n;
     let total = bc.total;
     let mut out = OptimizeOutput::new(bc.shape.clone(), n, total);
     let two_n = Scaled::from_f64((n as f64).exp2());
@@ -339,130 +601,31 @@ where
         .chunks(CHUNK)
         .into_par_iter()
         .enumerate()
-        .map(|(ci, mut cols)| {
-            let mut w = SolveWork::new(d, n);
-            let mut cache = MechCache::new(d, n);
-            let mut first: Option<(usize, Error)> = None;
+        .map(|(ci, cols)| {
             let start = ci * CHUNK;
             let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(cols.len());
             bc.for_range(start, start + cols.len(), |i, o| items.push((i, *o)));
-            // instance i (operand items o) into its output slots: from the lane kernel's result
-            // when it has one, else by the general path
-            let mut emit = |i: usize,
-                            o: &[usize; MAX_OPERANDS],
-                            fast: Option<&matching::LaneOut>| {
-                let k = i - start;
-                if let Some(r) = fast.filter(|r| r.ok) {
-                    let (a, mr) = cols.matrices(k);
-                    a.copy_from_slice(&r.a[..n2]);
-                    mr.copy_from_slice(&r.m_r[..n2]);
-                    let [ac, log_ac, bound, ratio, grad_norm] = r.scalars;
-                    cols.set(
-                        k,
-                        Row {
-                            ac,
-                            log_ac,
-                            bound,
-                            ratio,
-                            grad_norm,
-                            converged: true,
-                            attains_bound: r.attains,
-                            unique: true,
-                            iterations: r.iterations,
-                            status: status::OK,
-                        },
-                    );
-                    return;
-                }
-                let mech = cache
-                    .mm
-                    .ensure(o[0], |v| scaled_mech_into(d, &args.mm, o[0], v));
-                let sj = cache
-                    .j
-                    .ensure(o[1], |v| sqrt_det_spd(d, &args.jtwj, o[1]).map(|x| *v = x));
-                let rot = cache.rot.ensure(o[2], |v| {
-                    positive_into(&args.rotor, o[2], "rotor inertias", &mut v.0).map(|p| v.1 = p)
-                });
-                let sw = match &args.w_phi {
-                    Some(op) => cache
-                        .w
-                        .ensure(o[4], |v| {
-                            positive_into(op, o[4], "weights", &mut v.0).map(|p| v.1 = p)
-                        })
-                        .map(|v| &v.1),
-                    None => Ok(&Scaled::ONE),
-                };
-                let pat = patterns[o[3]].as_ref();
-                let (mech, sj, rot, sw, pat) = match (mech, sj, rot, sw, pat) {
-                    (Ok(m), Ok(j), Ok(r), Ok(w), Ok(p)) => (m, *j, r, *w, p),
-                    (m, j, r, w, p) => {
-                        let e = [m.err(), j.err(), r.err(), w.err(), p.err()]
-                            .into_iter()
-                            .flatten()
-                            .next()
-                            .unwrap()
-                            .clone();
-                        cols.fail(k, status_of_error(&e));
-                        // instances are not visited in index order (lane groups): keep the lowest
-                        if first.as_ref().is_none_or(|(j, _)| i < *j) {
-                            first = Some((i, e));
-                        }
-                        return;
-                    }
-                };
-                w.mech_key = o[0];
-                let solved = single::solve(mech, pat, opts.tol, opts.max_iter, &mut w);
-                cols.set_iterations(k, solved.iterations);
-                let code = status_of_stop(solved.stop);
-                w.yw.y.copy_from(&w.y);
-                let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);
-                let Some(r) = ratio_y.filter(|_| {
-                    code != status::NUMERICAL_FAILURE && (code == status::OK || opts.raise)
-                }) else {
-                    cols.fail(
-                        k,
-                        if code == status::OK {
-                            status::NUMERICAL_FAILURE
-                        } else {
-                            code
-                        },
-                    );
-                    return;
-                };
-                let (a, mr) = cols.matrices(k);
-                unscale(&w.y, &mech.s, &rot.0, a, mr);
-                // ratio = 2^n sqrt(det C) |det Y| / det(C + Y Y^T);  bound = 2^-n sqrt(det J^T W J prod w / (prod I det C)) / prod s
-                let ratio = r.times(two_n).times(mech.det_c.sqrt());
-                let bound = sj
-                    .times(sw)
-                    .div(rot.1)
-                    .div(mech.det_c.sqrt())
-                    .div(mech.prod_s)
-                    .div(two_n);
-                let ac = ratio.times(bound);
-                let rv = ratio.value();
-                cols.set(
-                    k,
-                    Row {
-                        ac: ac.value(),
-                        log_ac: ac.ln(),
-                        bound: bound.value(),
-                        ratio: rv,
-                        grad_norm: solved.grad_norm,
-                        converged: code == status::OK,
-                        attains_bound: rv >= 1.0 - ATTAIN_RTOL,
-                        unique: solved.unique,
-                        iterations: solved.iterations,
-                        status: code,
-                    },
-                );
+            let mut cx = Chunk {
+                d,
+                args,
+                opts,
+                patterns: &patterns,
+                two_n,
+                start,
+                cols,
+                cache: MechCache::new(d, n),
+                w: SolveWork::new(d, n),
+                first: None,
             };
-            // matching instances in groups of LANES through the lane kernel, the rest one by one
+            // matching instances in groups of LANES through the matching kernel; general ones that
+            // share a pattern through the lockstep solver; the rest one by one
             let mut lane_items = Vec::new();
+            let mut general: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::new();
             for &(i, o) in &items {
                 match &patterns[o[3]] {
                     Ok(p) if group.is_some() && p.is_matching_only() => lane_items.push((i, o, p)),
-                    _ => emit(i, &o, None),
+                    Ok(p) if lockstep::serves(p) => general.push((i, o)),
+                    _ => cx.emit(i, &o, None),
                 }
             }
             if let Some(gf) = group {
@@ -479,11 +642,40 @@ where
                     }));
                     gf(&insts, opts.tol, opts.max_iter, &mut lane_out[..g.len()]);
                     for ((i, o, _), r) in g.iter().zip(&lane_out) {
-                        emit(*i, o, Some(r));
+                        cx.emit(*i, o, Some(r));
                     }
                 }
             }
-            first
+            if !general.is_empty() {
+                // runs of one pattern item (stable: the order within a run is the batch order)
+                general.sort_by_key(|&(i, o)| (o[3], i));
+                let mut gw = None;
+                let mut fallbacks = Vec::new();
+                for run in general.chunk_by(|a, b| a.1[3] == b.1[3]) {
+                    if run.len() < LOCKSTEP_MIN {
+                        for (i, o) in run {
+                            cx.emit(*i, o, None);
+                        }
+                        continue;
+                    }
+                    let info = patterns[run[0].1[3]]
+                        .as_ref()
+                        .expect("served patterns are valid");
+                    let gw = gw.get_or_insert_with(|| lockstep::GroupWork::new(d, n));
+                    let mut host = LaneHost {
+                        cx: &mut cx,
+                        items: run,
+                        fallbacks: &mut fallbacks,
+                    };
+                    lockstep::solve_group(info, run.len(), opts.tol, opts.max_iter, gw, &mut host);
+                    for &q in &fallbacks {
+                        let (i, o) = run[q];
+                        cx.emit(i, &o, None);
+                    }
+                    fallbacks.clear();
+                }
+            }
+            cx.first
         })
         .reduce(|| None, earliest);
     if opts.raise {

@@ -53,6 +53,17 @@ where
             cinv_diag: vec![0.0; n],
         }
     }
+
+    /// A copy of another instance's scaled mechanism (same n), without allocating.
+    pub fn copy_from(&mut self, o: &Self) {
+        self.s.copy_from_slice(&o.s);
+        self.prod_s = o.prod_s;
+        self.det_c = o.det_c;
+        self.c.copy_from(&o.c);
+        self.lc.copy_from(&o.lc);
+        self.cinv.copy_from(&o.cinv);
+        self.cinv_diag.copy_from_slice(&o.cinv_diag);
+    }
 }
 
 pub struct SolveWork<D: Size>
@@ -63,11 +74,13 @@ where
     pub yw: YWork<D>,
     pub nw: NewtonWork,
     pub best: Vec<f64>,
-    cand: Vec<f64>,
+    pub cand: Vec<f64>,
     xdiag: Vec<f64>,
     /// starting points (concatenated) and their objective values; the identity permutation
     starts: Vec<f64>,
     start_f: Vec<f64>,
+    /// the run order of the starts (indices into `starts`)
+    order: Vec<usize>,
     identity: Vec<usize>,
     pub y: Mat<D>,
     tmp: Mat<D>,
@@ -96,6 +109,7 @@ where
             xdiag: vec![0.0; n],
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
+            order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             identity: (0..n).collect(),
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
@@ -112,6 +126,19 @@ where
     }
 }
 
+impl<D: Size> SolveWork<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// The k-th start of the plan (nv free entries).
+    pub fn run_start(&self, k: usize, nv: usize) -> &[f64] {
+        let s = self.order[k] * nv;
+        &self.starts[s..s + nv]
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
 pub struct Solved {
     pub f: f64,
     pub iterations: u32,
@@ -212,6 +239,145 @@ where
     w.diag_out
 }
 
+/// How a solve proceeds after `plan`.
+pub enum Plan {
+    /// Solved without Newton runs (one free entry per row and column).
+    Solved(Solved),
+    /// Newton runs from `w.run_start(k)`, k < the count, in this order.
+    Runs(usize),
+}
+
+/// The start points of one instance, best first, into `w` (or the whole solve for a matching).
+pub fn plan<D: Size>(
+    mech: &ScaledMech<D>,
+    info: &PatternInfo,
+    tol: f64,
+    max_iter: u32,
+    w: &mut SolveWork<D>,
+) -> Plan
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = info.n;
+    let free = &info.free[..];
+    let nv = free.len();
+    w.starts.clear();
+    w.start_f.clear();
+    w.order.clear();
+
+    if info.is_matching_only() {
+        let out = diagonal_optimum(mech, tol, max_iter, w);
+        w.y.fill(0.0);
+        for i in 0..n {
+            w.y[(i, info.matching[i])] = w.xdiag[i].sqrt();
+        }
+        gather(&w.y, free, &mut w.best[..nv]);
+        return Plan::Solved(Solved {
+            f: out.f,
+            iterations: out.iterations,
+            grad_norm: out.grad_norm,
+            stop: out.stop,
+            unique: true,
+        });
+    }
+
+    if let Some((p, q)) = &info.triangle {
+        // the exact optimum: one run, which only confirms it
+        if triangle_factor(mech, p, q, w) {
+            gather(&w.y, free, &mut w.cand[..nv]);
+            w.starts.extend_from_slice(&w.cand[..nv]);
+            w.order.push(0);
+            return Plan::Runs(1);
+        }
+    }
+    // candidates, run best initial value first (so that later runs can be pruned against it)
+    // the matching optimum, embedded in the pattern along each of a few perfect matchings
+    if diagonal_optimum(mech, tol, max_iter, w).stop != Stop::Infeasible {
+        for m in &info.matchings {
+            w.y.fill(0.0);
+            for i in 0..n {
+                w.y[(i, m[i])] = w.xdiag[i].sqrt();
+            }
+            gather(&w.y, free, &mut w.cand[..nv]);
+            push_start(mech, free, w);
+        }
+    }
+    // masked triangular factors of C: reverse Cholesky (upper) and Cholesky (lower)
+    for which in 0..2 {
+        if which == 0 {
+            // taken out and put back: no allocation per instance
+            let identity = std::mem::take(&mut w.identity);
+            let ok = triangle_factor(mech, &identity, &identity, w);
+            w.identity = identity;
+            if !ok {
+                continue;
+            }
+        } else {
+            w.y.copy_from(&mech.lc);
+        }
+        for (k, &(i, j)) in free.iter().enumerate() {
+            w.cand[k] = w.y[(i, j)];
+        }
+        // a masked factor left with one entry per row is a poorer copy of a matching start
+        if w.cand[..nv].iter().filter(|v| **v != 0.0).count() <= n {
+            continue;
+        }
+        push_start(mech, free, w);
+    }
+    w.order.extend(0..w.start_f.len());
+    let sf = &w.start_f;
+    w.order.sort_by(|&a, &b| {
+        sf[b]
+            .partial_cmp(&sf[a])
+            .unwrap_or(std::cmp::Ordering::Equal)
+            .then(a.cmp(&b))
+    });
+    Plan::Runs(w.order.len())
+}
+
+/// F at the bound (Y Y^T = C): no start can do better.
+pub fn f_max<D: Size>(mech: &ScaledMech<D>) -> f64
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = mech.s.len();
+    -(n as f64) * std::f64::consts::LN_2 - 0.5 * mech.det_c.ln()
+}
+
+/// The best run so far converged at the bound: the remaining starts are skipped.
+pub fn at_bound(best: &Option<Outcome>, fmax: f64) -> bool {
+    matches!(best, Some(b) if b.stop == Stop::Converged && b.f >= fmax - 1e-12 * (1.0 + fmax.abs()))
+}
+
+/// The result of a solve from its best run; Y into `w.y`.
+pub fn conclude<D: Size>(
+    best: Option<Outcome>,
+    unique: bool,
+    free: &[(usize, usize)],
+    w: &mut SolveWork<D>,
+) -> Solved
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let out = best.unwrap_or(Outcome {
+        f: f64::NEG_INFINITY,
+        iterations: 0,
+        grad_norm: f64::NAN,
+        stop: Stop::Infeasible,
+    });
+    fill_y(free, &w.best[..free.len()], &mut w.y);
+    Solved {
+        f: out.f,
+        iterations: out.iterations,
+        grad_norm: out.grad_norm,
+        stop: out.stop,
+        unique,
+    }
+}
+
 /// Solves one instance; the optimal free entries are left in `w.best` and Y in `w.y`.
 pub fn solve<D: Size>(
     mech: &ScaledMech<D>,
@@ -224,105 +390,24 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let n = info.n;
+    let runs = match plan(mech, info, tol, max_iter, w) {
+        Plan::Solved(s) => return s,
+        Plan::Runs(r) => r,
+    };
     let free = &info.free[..];
     let nv = free.len();
-
-    if info.is_matching_only() {
-        let out = diagonal_optimum(mech, tol, max_iter, w);
-        w.y.fill(0.0);
-        for i in 0..n {
-            w.y[(i, info.matching[i])] = w.xdiag[i].sqrt();
-        }
-        gather(&w.y, free, &mut w.best[..nv]);
-        return Solved {
-            f: out.f,
-            iterations: out.iterations,
-            grad_norm: out.grad_norm,
-            stop: out.stop,
-            unique: true,
-        };
-    }
-
+    let fmax = f_max(mech);
     let mut best: Option<Outcome> = None;
     let mut unique = false;
-    if let Some((p, q)) = &info.triangle {
-        if triangle_factor(mech, p, q, w) {
-            gather(&w.y, free, &mut w.cand[..nv]);
-            run_from_candidate(mech, free, tol, max_iter, w, &mut best, &mut unique);
+    for k in 0..runs {
+        if at_bound(&best, fmax) {
+            break;
         }
+        let src = w.order[k] * nv;
+        w.cand[..nv].copy_from_slice(&w.starts[src..src + nv]); // = run_start(k), borrowed apart
+        run_from_candidate(mech, free, tol, max_iter, w, &mut best, &mut unique);
     }
-    if best.is_none() {
-        // candidates, then Newton from each, best initial value first (so that later runs can be
-        // pruned against it), stopping once one reaches the bound
-        w.starts.clear();
-        w.start_f.clear();
-        // the matching optimum, embedded in the pattern along each of a few perfect matchings
-        if diagonal_optimum(mech, tol, max_iter, w).stop != Stop::Infeasible {
-            for m in &info.matchings {
-                w.y.fill(0.0);
-                for i in 0..n {
-                    w.y[(i, m[i])] = w.xdiag[i].sqrt();
-                }
-                gather(&w.y, free, &mut w.cand[..nv]);
-                push_start(mech, free, w);
-            }
-        }
-        // masked triangular factors of C: reverse Cholesky (upper) and Cholesky (lower)
-        for which in 0..2 {
-            if which == 0 {
-                // taken out and put back: no allocation per instance
-                let identity = std::mem::take(&mut w.identity);
-                let ok = triangle_factor(mech, &identity, &identity, w);
-                w.identity = identity;
-                if !ok {
-                    continue;
-                }
-            } else {
-                w.y.copy_from(&mech.lc);
-            }
-            for (k, &(i, j)) in free.iter().enumerate() {
-                w.cand[k] = w.y[(i, j)];
-            }
-            // a masked factor left with one entry per row is a poorer copy of a matching start
-            if w.cand[..nv].iter().filter(|v| **v != 0.0).count() <= n {
-                continue;
-            }
-            push_start(mech, free, w);
-        }
-        let mut order: Vec<usize> = (0..w.start_f.len()).collect();
-        order.sort_by(|&a, &b| {
-            w.start_f[b]
-                .partial_cmp(&w.start_f[a])
-                .unwrap_or(std::cmp::Ordering::Equal)
-                .then(a.cmp(&b))
-        });
-        let fmax = -(n as f64) * std::f64::consts::LN_2 - 0.5 * mech.det_c.ln();
-        for k in order {
-            if let Some(b) = &best {
-                if b.stop == Stop::Converged && b.f >= fmax - 1e-12 * (1.0 + fmax.abs()) {
-                    break; // the bound is reached: no start can do better
-                }
-            }
-            let src = &w.starts[k * nv..(k + 1) * nv];
-            w.cand[..nv].copy_from_slice(src);
-            run_from_candidate(mech, free, tol, max_iter, w, &mut best, &mut unique);
-        }
-    }
-    let out = best.unwrap_or(Outcome {
-        f: f64::NEG_INFINITY,
-        iterations: 0,
-        grad_norm: f64::NAN,
-        stop: Stop::Infeasible,
-    });
-    fill_y(free, &w.best[..nv], &mut w.y);
-    Solved {
-        f: out.f,
-        iterations: out.iterations,
-        grad_norm: out.grad_norm,
-        stop: out.stop,
-        unique,
-    }
+    conclude(best, unique, free, w)
 }
 
 /// Records the candidate in `w.cand` as a start if Y is nonsingular there, with its value.
@@ -368,15 +453,33 @@ fn run_from_candidate<D: Size>(
         0.0,
         beat_x,
     );
-    let better = match best {
+    w.cand = x;
+    record(out, nv, w, best, unique);
+}
+
+/// Whether a run's outcome replaces the best so far.
+pub fn improves(out: &Outcome, best: &Option<Outcome>) -> bool {
+    match best {
         _ if out.stop == Stop::Pruned => false,
         None => true,
         Some(b) => out.stop != Stop::Infeasible && (b.stop == Stop::Infeasible || out.f > b.f),
-    };
-    if better {
+    }
+}
+
+/// Keeps the run that ended at `w.cand` (Hessian there in `w.nw.h`) if it beats `best`.
+pub fn record<D: Size>(
+    out: Outcome,
+    nv: usize,
+    w: &mut SolveWork<D>,
+    best: &mut Option<Outcome>,
+    unique: &mut bool,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    if improves(&out, best) {
         *unique = out.stop != Stop::Infeasible && neg_definite(&w.nw.h, nv, 1e-10, &mut w.nw.chol);
-        w.best[..nv].copy_from_slice(&x[..nv]);
+        w.best[..nv].copy_from_slice(&w.cand[..nv]);
         *best = Some(out);
     }
-    w.cand = x;
 }

@@ -1,0 +1,785 @@
+//! General patterns (not one entry per row and column), `LANES` instances of one pattern at a
+//! time: the solver's Newton runs in lockstep, one instance per SIMD lane.
+//!
+//! Why: the general solve is a chain of small dependent factorisations (n x n for the objective,
+//! nv x nv for the Newton step), latency-bound in scalar code. Instances that share a pattern
+//! (a batch against one gearing arrangement, a posture sweep) share the shapes of all of them, so
+//! their arithmetic runs side by side in vector registers (`lockstep_kernels`).
+//!
+//! What stays scalar, per lane: the starts of each instance (`single::plan`, the same code as the
+//! scalar path), and the control of `newton::maximize`, replayed here as a state machine: each lane
+//! asks for derivatives, a factorisation or a line-search value, and the kernels serve all lanes
+//! asking for the same thing at once. Lanes are persistent: a lane that finishes an instance takes
+//! the next one of the group. Each lane computes bit for bit what the scalar path computes for
+//! its instance (the kernels mirror the scalar operation order, no FMA; the state machine mirrors
+//! `maximize` and `single::solve` decision by decision; tests compare the two bitwise), so
+//! grouping, lane position and thread count cannot change a result, and an instance can go to the
+//! scalar path at any time: that is what happens when a `Scaled` product would have had to be
+//! renormalised (extreme scales), which the plain-f64 kernels do not reproduce.
+
+use nalgebra::{allocator::Allocator, DefaultAllocator};
+
+use crate::linalg::{Scaled, Size};
+
+use super::lockstep_kernels::{self as kern, Bufs, FALLBACK, LANES, NONE, OK};
+use super::newton::{Outcome, Stop};
+use super::single::{self, Plan, ScaledMech, SolveWork, Solved};
+use super::structure::PatternInfo;
+
+pub use kern::MAX_N;
+
+/// An instance's data kept by its lane from loading to the end of its solve.
+pub struct Loaded<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub mech: ScaledMech<D>,
+    /// sqrt(det J^T W J), sqrt(I_i), sqrt(prod I), sqrt(prod w)
+    pub sj: Scaled,
+    pub rot: Vec<f64>,
+    pub rot_prod: Scaled,
+    pub sw: Scaled,
+}
+
+/// What the caller provides: instances by index within the group, and what to do with them.
+pub trait Host<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// Validates instance `idx` and prepares it into `into`; `Some(mechanism key)` (see
+    /// `SolveWork::mech_key`), or `None` when it is invalid (the error already recorded).
+    fn load(&mut self, idx: usize, into: &mut Loaded<D>) -> Option<usize>;
+    /// Instance `idx` is solved: optimal Y in `w.y`.
+    fn done(&mut self, idx: usize, data: &Loaded<D>, solved: &Solved, w: &mut SolveWork<D>);
+    /// Instance `idx` must be solved by the scalar path.
+    fn fallback(&mut self, idx: usize);
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Need {
+    Nothing,
+    Derivs,
+    Factor,
+    Value,
+}
+
+/// A lane's position in `single::solve` and `newton::maximize` (scalars only; vectors live in
+/// the kernels' lane-major buffers).
+#[derive(Clone, Copy, Debug)]
+struct State {
+    need: Need,
+    idx: usize,
+    // the instance
+    runs: usize,
+    next_run: usize,
+    fmax: f64,
+    best: Option<Outcome>,
+    unique: bool,
+    // the run
+    first: bool,
+    f: f64,
+    scale: f64,
+    gn: f64,
+    hmax: f64,
+    it: u32,
+    tiny: u32,
+    mu: f64,
+    failures: u32,
+    dd: f64,
+    noise: f64,
+    t: f64,
+    tries: u32,
+}
+
+impl State {
+    const IDLE: State = State {
+        need: Need::Nothing,
+        idx: 0,
+        runs: 0,
+        next_run: 0,
+        fmax: 0.0,
+        best: None,
+        unique: false,
+        first: true,
+        f: 0.0,
+        scale: 0.0,
+        gn: 0.0,
+        hmax: 0.0,
+        it: 0,
+        tiny: 0,
+        mu: 0.0,
+        failures: 0,
+        dd: 0.0,
+        noise: 0.0,
+        t: 1.0,
+        tries: 0,
+    };
+}
+
+struct Lane<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    w: SolveWork<D>,
+    data: Loaded<D>,
+    st: State,
+}
+
+/// Per-thread state of the lockstep solver, reused across groups.
+pub struct GroupWork<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    bufs: Bufs,
+    lanes: Vec<Lane<D>>,
+}
+
+impl<D: Size> GroupWork<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    pub fn new(d: D, n: usize) -> Self {
+        GroupWork {
+            bufs: Bufs::new(),
+            lanes: (0..LANES)
+                .map(|_| Lane {
+                    w: SolveWork::new(d, n),
+                    data: Loaded {
+                        mech: ScaledMech::new(d, n),
+                        sj: Scaled::ONE,
+                        rot: vec![0.0; n],
+                        rot_prod: Scaled::ONE,
+                        sw: Scaled::ONE,
+                    },
+                    st: State::IDLE,
+                })
+                .collect(),
+        }
+    }
+}
+
+/// Whether the lockstep path serves this pattern (the caller's choice; results are the same).
+pub fn serves(info: &PatternInfo) -> bool {
+    info.n <= MAX_N && !info.is_matching_only()
+}
+
+/// The solver for this CPU: AVX-512 or AVX2 code where available, same results (no FMA).
+pub fn solve_group<D: Size, H: Host<D>>(
+    info: &PatternInfo,
+    count: usize,
+    tol: f64,
+    max_iter: u32,
+    gw: &mut GroupWork<D>,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            #[target_feature(enable = "avx512f")]
+            unsafe fn inner<D: Size, H: Host<D>>(
+                i: &PatternInfo,
+                c: usize,
+                t: f64,
+                m: u32,
+                g: &mut GroupWork<D>,
+                h: &mut H,
+            ) where
+                DefaultAllocator: Allocator<D, D>,
+                <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+            {
+                run(i, c, t, m, g, h)
+            }
+            // SAFETY: the CPU has AVX-512F (checked above)
+            unsafe { inner(info, count, tol, max_iter, gw, host) };
+            return;
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            #[target_feature(enable = "avx2")]
+            unsafe fn inner<D: Size, H: Host<D>>(
+                i: &PatternInfo,
+                c: usize,
+                t: f64,
+                m: u32,
+                g: &mut GroupWork<D>,
+                h: &mut H,
+            ) where
+                DefaultAllocator: Allocator<D, D>,
+                <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+            {
+                run(i, c, t, m, g, h)
+            }
+            // SAFETY: the CPU has AVX2 (checked above)
+            unsafe { inner(info, count, tol, max_iter, gw, host) };
+            return;
+        }
+    }
+    run(info, count, tol, max_iter, gw, host)
+}
+
+/// The plain build of the solver (also what tests compare the vector builds against).
+pub fn solve_group_plain<D: Size, H: Host<D>>(
+    info: &PatternInfo,
+    count: usize,
+    tol: f64,
+    max_iter: u32,
+    gw: &mut GroupWork<D>,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    run(info, count, tol, max_iter, gw, host)
+}
+
+struct Ctx<'a> {
+    info: &'a PatternInfo,
+    count: usize,
+    next: usize,
+    tol: f64,
+    max_iter: u32,
+}
+
+#[inline(always)]
+fn run<D: Size, H: Host<D>>(
+    info: &PatternInfo,
+    count: usize,
+    tol: f64,
+    max_iter: u32,
+    gw: &mut GroupWork<D>,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    assert!(serves(info), "lockstep: pattern not served");
+    let free = &info.free[..];
+    // n as a compile-time constant for `Const<N>` (the kernels' loops unroll)
+    let n = if D::FIXED > 0 { D::FIXED } else { info.n };
+    assert_eq!(n, info.n);
+    gw.bufs.resize(n, free.len());
+    let mut cx = Ctx {
+        info,
+        count,
+        next: 0,
+        tol,
+        max_iter,
+    };
+    let GroupWork { bufs: b, lanes } = gw;
+    for (q, lane) in lanes.iter_mut().enumerate() {
+        lane.st = State::IDLE;
+        assign(q, lane, b, &mut cx, host);
+    }
+    loop {
+        let mut any = [false; 3];
+        for lane in lanes.iter() {
+            match lane.st.need {
+                Need::Derivs => any[0] = true,
+                Need::Factor => any[1] = true,
+                Need::Value => any[2] = true,
+                Need::Nothing => {}
+            }
+        }
+        if any == [false; 3] {
+            break;
+        }
+        // every lane is evaluated; lanes that did not ask recompute what they already hold (their
+        // point is unchanged since they last asked), so no buffer a lane relies on changes
+        if any[0] {
+            kern::derivs(b, n, free);
+            for (q, lane) in lanes.iter_mut().enumerate() {
+                if lane.st.need == Need::Derivs {
+                    on_derivs(q, lane, b, &mut cx, host);
+                }
+            }
+        }
+        if lanes.iter().any(|l| l.st.need == Need::Factor) {
+            for (q, lane) in lanes.iter().enumerate() {
+                b.mu[q] = lane.st.mu;
+            }
+            kern::factor(b);
+            for (q, lane) in lanes.iter_mut().enumerate() {
+                if lane.st.need == Need::Factor {
+                    on_factor(q, lane, b, &mut cx, host);
+                }
+            }
+        }
+        if lanes.iter().any(|l| l.st.need == Need::Value) {
+            for (q, lane) in lanes.iter().enumerate() {
+                b.step[q] = lane.st.t;
+            }
+            kern::value(b, n, free);
+            for (q, lane) in lanes.iter_mut().enumerate() {
+                if lane.st.need == Need::Value {
+                    on_value(q, lane, b, &mut cx, host);
+                }
+            }
+        }
+    }
+}
+
+/// Gives the lane the next instance of the group (or leaves it idle).
+fn assign<D: Size, H: Host<D>>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs,
+    cx: &mut Ctx,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    lane.st.need = Need::Nothing;
+    while cx.next < cx.count {
+        let idx = cx.next;
+        cx.next += 1;
+        let Some(key) = host.load(idx, &mut lane.data) else {
+            continue;
+        };
+        lane.w.mech_key = key;
+        let runs = match single::plan(&lane.data.mech, cx.info, cx.tol, cx.max_iter, &mut lane.w) {
+            Plan::Solved(s) => {
+                host.done(idx, &lane.data, &s, &mut lane.w);
+                continue;
+            }
+            Plan::Runs(r) => r,
+        };
+        let n = cx.info.n;
+        for i in 0..n {
+            for j in 0..n {
+                b.c[i * n + j][q] = lane.data.mech.c[(i, j)];
+            }
+        }
+        lane.st = State {
+            idx,
+            runs,
+            fmax: single::f_max(&lane.data.mech),
+            ..State::IDLE
+        };
+        if next_run(q, lane, b) {
+            return;
+        }
+        finish_instance(lane, cx, host);
+    }
+}
+
+/// Starts the lane's next run, unless none is left or the best run reached the bound.
+fn next_run<D: Size>(q: usize, lane: &mut Lane<D>, b: &mut Bufs) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let st = &mut lane.st;
+    if st.next_run >= st.runs || single::at_bound(&st.best, st.fmax) {
+        return false;
+    }
+    let nv = b.nv;
+    let x0 = lane.w.run_start(st.next_run, nv);
+    for k in 0..nv {
+        b.x[k][q] = x0[k];
+    }
+    st.next_run += 1;
+    st.first = true;
+    st.it = 0;
+    st.tiny = 0;
+    st.need = Need::Derivs;
+    true
+}
+
+fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx, host: &mut H)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let solved = single::conclude(lane.st.best, lane.st.unique, &cx.info.free, &mut lane.w);
+    host.done(lane.st.idx, &lane.data, &solved, &mut lane.w);
+}
+
+/// A run ended (`single::run_from_candidate` after `maximize`): keep it if better, go on.
+fn end_run<D: Size, H: Host<D>>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs,
+    cx: &mut Ctx,
+    host: &mut H,
+    out: Outcome,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = b.nv;
+    for k in 0..nv {
+        lane.w.cand[k] = b.x[k][q];
+    }
+    if single::improves(&out, &lane.st.best) && out.stop != Stop::Infeasible {
+        // `record` tests this run's Hessian for definiteness
+        for (d, s) in lane.w.nw.h[..nv * nv].iter_mut().zip(&b.h[..nv * nv]) {
+            *d = s[q];
+        }
+    }
+    single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
+    if next_run(q, lane, b) {
+        return;
+    }
+    finish_instance(lane, cx, host);
+    assign(q, lane, b, cx, host);
+}
+
+fn drop_to_scalar<D: Size, H: Host<D>>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs,
+    cx: &mut Ctx,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    host.fallback(lane.st.idx);
+    assign(q, lane, b, cx, host);
+}
+
+fn outcome(st: &State, stop: Stop) -> Outcome {
+    Outcome {
+        f: st.f,
+        iterations: st.it,
+        grad_norm: st.gn,
+        stop,
+    }
+}
+
+/// After the derivatives at the lane's point: the top of `maximize`'s loop.
+fn on_derivs<D: Size, H: Host<D>>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs,
+    cx: &mut Ctx,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    match b.res[q] {
+        FALLBACK => return drop_to_scalar(q, lane, b, cx, host),
+        NONE => {
+            let out = if lane.st.first {
+                Outcome {
+                    f: f64::NEG_INFINITY,
+                    iterations: 0,
+                    grad_norm: f64::NAN,
+                    stop: Stop::Infeasible,
+                }
+            } else {
+                outcome(&lane.st, Stop::Infeasible)
+            };
+            return end_run(q, lane, b, cx, host, out);
+        }
+        _ => {}
+    }
+    let st = &mut lane.st;
+    st.first = false;
+    st.f = b.f[q];
+    st.scale = b.scale[q];
+    st.gn = b.gn[q];
+    st.hmax = b.hmax[q];
+    if st.gn <= cx.tol * st.scale.max(1.0) {
+        let out = outcome(st, Stop::Converged);
+        return end_run(q, lane, b, cx, host, out);
+    }
+    if st.it >= cx.max_iter {
+        let out = outcome(st, Stop::MaxIter);
+        return end_run(q, lane, b, cx, host, out);
+    }
+    st.it += 1;
+    st.mu = 0.0;
+    st.failures = 0;
+    st.need = Need::Factor;
+}
+
+/// After factoring -H + mu I: damping, the Newton step's tests, the line search's start.
+fn on_factor<D: Size, H: Host<D>>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs,
+    cx: &mut Ctx,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = b.nv;
+    let st = &mut lane.st;
+    if b.res[q] != OK {
+        st.failures += 1;
+        if st.failures >= 40 {
+            let out = outcome(st, Stop::LineSearch);
+            return end_run(q, lane, b, cx, host, out);
+        }
+        st.mu = if st.mu == 0.0 {
+            (1e-10 * st.hmax).max(1e-3 * st.gn.min(1.0) * st.hmax)
+        } else {
+            st.mu * 10.0
+        };
+        return; // factor again
+    }
+    let dd: f64 = (0..nv).map(|k| b.g[k][q] * b.dir[k][q]).sum();
+    st.dd = dd;
+    let f = st.f;
+    if dd <= 8.0 * f64::EPSILON * (1.0 + f.abs()) && st.mu == 0.0 {
+        st.tiny += 1;
+        if st.tiny >= 2 {
+            let out = outcome(st, Stop::Converged);
+            return end_run(q, lane, b, cx, host, out);
+        }
+    } else {
+        st.tiny = 0;
+    }
+    if st.best.is_some() && st.mu == 0.0 {
+        let bx = &lane.w.best[..nv];
+        let near = (0..nv).all(|k| {
+            let (xi, pi, bi) = (b.x[k][q], b.dir[k][q], bx[k]);
+            (xi + pi - bi).abs() <= 1e-3 * (1.0 + bi.abs())
+        });
+        if near {
+            let out = outcome(st, Stop::Pruned);
+            return end_run(q, lane, b, cx, host, out);
+        }
+    }
+    // dec_tol = 0 for the single-instance problem
+    if dd <= 0.0 * (1.0 + f.abs()) {
+        let out = outcome(st, Stop::Converged);
+        return end_run(q, lane, b, cx, host, out);
+    }
+    st.noise = 1e-14 * (1.0 + f.abs());
+    st.t = 1.0;
+    st.tries = 0;
+    st.need = Need::Value;
+}
+
+/// After the objective at the trial point: Armijo's test, or the next halving.
+fn on_value<D: Size, H: Host<D>>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs,
+    cx: &mut Ctx,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let st = &mut lane.st;
+    let good = match b.res[q] {
+        FALLBACK => return drop_to_scalar(q, lane, b, cx, host),
+        OK => {
+            let (ft, t, f) = (b.ft[q], st.t, st.f);
+            if t * st.dd < st.noise {
+                ft >= f - st.noise
+            } else {
+                ft >= f + 1e-4 * t * st.dd
+            }
+        }
+        _ => false,
+    };
+    if good {
+        for k in 0..b.nv {
+            b.x[k][q] = b.xt[k][q];
+        }
+        st.need = Need::Derivs;
+        return;
+    }
+    st.t *= 0.5;
+    st.tries += 1;
+    if st.tries < 50 {
+        return; // evaluate again
+    }
+    let floor = st.dd <= 1e-10 * (1.0 + st.f.abs());
+    let stop = if floor || st.gn <= 1e-8 * st.scale.max(1.0) {
+        Stop::Converged
+    } else {
+        Stop::LineSearch
+    };
+    let out = outcome(st, stop);
+    end_run(q, lane, b, cx, host, out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::broadcast::Operand;
+    use crate::optimize::scaled_mech_into;
+    use crate::optimize::structure::analyse;
+    use nalgebra::Const;
+
+    fn rng(seed: &mut u64) -> f64 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+
+    /// Random SPD M_m (row-major) of joints with very different sizes.
+    fn mechanisms(n: usize, count: usize, seed: &mut u64) -> Vec<f64> {
+        let mut out = vec![0.0; count * n * n];
+        for k in 0..count {
+            let g: Vec<f64> = (0..n * n).map(|_| rng(seed) - 0.5).collect();
+            let d: Vec<f64> = (0..n).map(|_| (6.0 * rng(seed) - 3.0).exp()).collect();
+            for i in 0..n {
+                for j in 0..n {
+                    let mut s = if i == j { 0.05 * n as f64 } else { 0.0 };
+                    for l in 0..n {
+                        s += g[i * n + l] * g[j * n + l];
+                    }
+                    out[k * n * n + i * n + j] = d[i] * s * d[j];
+                }
+            }
+        }
+        out
+    }
+
+    fn patterns(n: usize, seed: &mut u64) -> Vec<Vec<f64>> {
+        let mut pats = Vec::new();
+        let mk = |f: &dyn Fn(usize, usize) -> bool| -> Vec<f64> {
+            (0..n * n).map(|e| f(e / n, e % n) as u8 as f64).collect()
+        };
+        // upper with zeros, cyclic band, lower, full (a family of optima), anti-diagonal band
+        pats.push(mk(&|i, j| {
+            j >= i && !(i == 0 && j == n - 1) && !(i + 2 == n && j == n - 1)
+        }));
+        pats.push(mk(&|i, j| j == i || j == (i + 1) % n));
+        pats.push(mk(&|i, j| j <= i));
+        pats.push(mk(&|_, _| true));
+        pats.push(mk(&|i, j| i + j == n - 1 || i + j == n));
+        // random sparse patterns that are structurally nonsingular (a permuted diagonal plus noise)
+        for _ in 0..4 {
+            let mut p = vec![0.0; n * n];
+            let shift = (rng(seed) * n as f64) as usize;
+            for i in 0..n {
+                p[i * n + (i + shift) % n] = 1.0;
+            }
+            for e in p.iter_mut() {
+                if rng(seed) < 0.3 {
+                    *e = 1.0;
+                }
+            }
+            pats.push(p);
+        }
+        pats
+    }
+
+    struct Recorder<'a, D: Size>
+    where
+        DefaultAllocator: Allocator<D, D>,
+        <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+    {
+        op: Operand<'a>,
+        d: D,
+        n: usize,
+        got: Vec<Option<(Solved, Vec<f64>)>>,
+        fell: Vec<usize>,
+    }
+
+    impl<D: Size> Host<D> for Recorder<'_, D>
+    where
+        DefaultAllocator: Allocator<D, D>,
+        <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+    {
+        fn load(&mut self, idx: usize, into: &mut Loaded<D>) -> Option<usize> {
+            scaled_mech_into(self.d, &self.op, idx, &mut into.mech).ok()?;
+            Some(idx)
+        }
+        fn done(&mut self, idx: usize, _: &Loaded<D>, s: &Solved, w: &mut SolveWork<D>) {
+            let n = self.n;
+            let y = (0..n * n).map(|e| w.y[(e / n, e % n)]).collect();
+            self.got[idx] = Some((*s, y));
+        }
+        fn fallback(&mut self, idx: usize) {
+            self.fell.push(idx);
+        }
+    }
+
+    fn same(a: &Solved, b: &Solved) -> bool {
+        a.f.to_bits() == b.f.to_bits()
+            && a.iterations == b.iterations
+            && (a.grad_norm.to_bits() == b.grad_norm.to_bits()
+                || (a.grad_norm.is_nan() && b.grad_norm.is_nan()))
+            && a.stop == b.stop
+            && a.unique == b.unique
+    }
+
+    /// Every lane's result equals the scalar solve of its instance bit for bit, for every build
+    /// (AVX-512 / AVX2 where the CPU has them, and the plain one), whatever the group size.
+    fn check<const N: usize>(count: usize, seed: u64) {
+        let d = Const::<N>;
+        let mut seed = seed;
+        let mm = mechanisms(N, count, &mut seed);
+        let op = Operand::new("Mm", &mm, vec![count], N * N).unwrap();
+        let (tol, max_iter) = (1e-12, 100);
+        for pat in patterns(N, &mut seed) {
+            let Ok(info) = analyse("pattern", &pat, N) else {
+                continue;
+            };
+            if !serves(&info) {
+                continue;
+            }
+            // the scalar path, one instance at a time
+            let mut w = SolveWork::new(d, N);
+            let mut mech = ScaledMech::new(d, N);
+            let mut want = Vec::new();
+            for k in 0..count {
+                scaled_mech_into(d, &op, k, &mut mech).unwrap();
+                w.mech_key = usize::MAX;
+                let s = single::solve(&mech, &info, tol, max_iter, &mut w);
+                let y: Vec<f64> = (0..N * N).map(|e| w.y[(e / N, e % N)]).collect();
+                want.push((s, y));
+            }
+            let mut gw = GroupWork::new(d, N);
+            type Solver<'a, D> =
+                fn(&PatternInfo, usize, f64, u32, &mut GroupWork<D>, &mut Recorder<'a, D>);
+            let solvers: [Solver<Const<N>>; 2] = [solve_group, solve_group_plain];
+            for solver in solvers {
+                // a full run, and a short one (a partial group: idle lanes)
+                for cnt in [count, 3.min(count)] {
+                    let mut host = Recorder {
+                        op: Operand::new("Mm", &mm, vec![count], N * N).unwrap(),
+                        d,
+                        n: N,
+                        got: vec![None; cnt],
+                        fell: Vec::new(),
+                    };
+                    solver(&info, cnt, tol, max_iter, &mut gw, &mut host);
+                    for k in 0..cnt {
+                        match &host.got[k] {
+                            Some((s, y)) => {
+                                let (ws, wy) = &want[k];
+                                assert!(
+                                    same(s, ws),
+                                    "n={N} pattern {pat:?} instance {k}: {s:?} vs {ws:?}"
+                                );
+                                let eq = y.iter().zip(wy).all(|(a, b)| a.to_bits() == b.to_bits());
+                                assert!(eq, "n={N} instance {k}: Y differs");
+                            }
+                            None => assert!(host.fell.contains(&k), "instance {k} lost"),
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn lanes_equal_the_scalar_path_bitwise() {
+        check::<2>(40, 1);
+        check::<3>(40, 2);
+        check::<4>(30, 3);
+        check::<5>(20, 4);
+        check::<6>(20, 5);
+        check::<8>(8, 6);
+    }
+}

@@ -1,0 +1,690 @@
+//! The arithmetic of one Newton iteration for `LANES` instances of one pattern at once, lane by lane
+//! in the exact operation order of the scalar code (`objective::derivs`, `objective::value`,
+//! `newton::chol_in_place` and `newton::cholesky_solve`, `linalg`'s factorisations), so that every
+//! lane computes bit for bit what the scalar path computes for its instance. No FMA contraction.
+//!
+//! Matrices are lane-major: entry (i, j) of an n x n matrix is `buf[i * n + j]`, one value per
+//! lane. Pivoting (Gauss-Jordan, LU) is per lane, by selects. The scalar code keeps products in
+//! `Scaled` form, renormalising when they leave [RENORM_LO, RENORM_HI]; here every such product is
+//! checked instead, and a lane whose product would have been renormalised is reported `FALLBACK`:
+//! its instance is then solved by the scalar path.
+
+use crate::linalg::{RENORM_HI, RENORM_LO};
+
+/// Instances per group.
+pub const LANES: usize = 8;
+/// Largest n on this path.
+pub const MAX_N: usize = 8;
+
+pub type V = [f64; LANES];
+pub const ZERO: V = [0.0; LANES];
+
+/// Per-lane outcome of an evaluation.
+pub const OK: u8 = 0;
+/// The scalar code returns `None` here (outside the domain, or not SPD).
+pub const NONE: u8 = 1;
+/// A product left the plain range: only the scalar path reproduces it.
+pub const FALLBACK: u8 = 2;
+
+/// Lane-major scratch of one thread, sized for n and nv.
+pub struct Bufs {
+    pub n: usize,
+    pub nv: usize,
+    pub c: Vec<V>,
+    y: Vec<V>,
+    m: Vec<V>,
+    l: Vec<V>,
+    t: Vec<V>,
+    ti: Vec<V>,
+    z: Vec<V>,
+    p: Vec<V>,
+    r: Vec<V>,
+    s: Vec<V>,
+    /// current point, trial point, gradient, Newton direction
+    pub x: Vec<V>,
+    pub xt: Vec<V>,
+    pub g: Vec<V>,
+    pub dir: Vec<V>,
+    /// Hessian (row-major nv x nv) and the factor of -H + mu I
+    pub h: Vec<V>,
+    chol: Vec<V>,
+    /// results of `derivs`: F, the gradient scale, max |g|, max |H| (floored as `maximize` does)
+    pub f: V,
+    pub scale: V,
+    pub gn: V,
+    pub hmax: V,
+    /// input of `factor` (damping) and of `value` (step length); result of `value`
+    pub mu: V,
+    pub step: V,
+    pub ft: V,
+    pub res: [u8; LANES],
+}
+
+impl Bufs {
+    pub fn new() -> Self {
+        Bufs {
+            n: 0,
+            nv: 0,
+            c: Vec::new(),
+            y: Vec::new(),
+            m: Vec::new(),
+            l: Vec::new(),
+            t: Vec::new(),
+            ti: Vec::new(),
+            z: Vec::new(),
+            p: Vec::new(),
+            r: Vec::new(),
+            s: Vec::new(),
+            x: Vec::new(),
+            xt: Vec::new(),
+            g: Vec::new(),
+            dir: Vec::new(),
+            h: Vec::new(),
+            chol: Vec::new(),
+            f: ZERO,
+            scale: ZERO,
+            gn: ZERO,
+            hmax: ZERO,
+            mu: ZERO,
+            step: ZERO,
+            ft: ZERO,
+            res: [OK; LANES],
+        }
+    }
+
+    /// Sizes every buffer for n and nv (contents: finite values, so idle lanes stay harmless).
+    /// Entries that the kernels never write (Y outside the pattern, the upper triangles of the
+    /// triangular factors) are zeroed here, once per group, instead of once per evaluation.
+    pub fn resize(&mut self, n: usize, nv: usize) {
+        self.n = n;
+        self.nv = nv;
+        for b in [
+            &mut self.c,
+            &mut self.y,
+            &mut self.m,
+            &mut self.l,
+            &mut self.t,
+            &mut self.ti,
+            &mut self.z,
+            &mut self.p,
+            &mut self.r,
+            &mut self.s,
+        ] {
+            b.clear();
+            b.resize(n * n, ZERO);
+        }
+        for i in 0..n {
+            self.c[i * n + i] = [1.0; LANES];
+        }
+        for b in [&mut self.x, &mut self.xt, &mut self.g, &mut self.dir] {
+            b.clear();
+            b.resize(nv, [1.0; LANES]);
+        }
+        for b in [&mut self.h, &mut self.chol] {
+            b.clear();
+            b.resize(nv * nv, ZERO);
+        }
+    }
+}
+
+impl Default for Bufs {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// `Scaled::mul` on a plain mantissa: the product, and whether it stayed plain.
+#[inline(always)]
+#[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
+fn plain_mul(acc: &mut V, plain: &mut [bool; LANES], x: &V) {
+    for q in 0..LANES {
+        let p = acc[q] * x[q];
+        plain[q] &= (p >= RENORM_LO) & (p <= RENORM_HI);
+        acc[q] = p;
+    }
+}
+
+/// Y from the free entries (the others stay zero from `Bufs::resize`).
+#[inline(always)]
+fn fill_y(n: usize, free: &[(usize, usize)], x: &[V], y: &mut [V]) {
+    for (k, &(i, j)) in free.iter().enumerate() {
+        y[i * n + j] = x[k];
+    }
+}
+
+/// m := C + Y Y^T (`objective::c_plus_yyt`).
+#[inline(always)]
+fn c_plus_yyt(n: usize, c: &[V], y: &[V], m: &mut [V]) {
+    let (c, y, m) = (&c[..n * n], &y[..n * n], &mut m[..n * n]);
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = c[i * n + j];
+            for k in 0..n {
+                let (a, b) = (&y[i * n + k], &y[j * n + k]);
+                for q in 0..LANES {
+                    s[q] += a[q] * b[q];
+                }
+            }
+            m[i * n + j] = s;
+            m[j * n + i] = s;
+        }
+    }
+}
+
+/// `linalg::cholesky_into` with rel_floor 0; lanes with a failed pivot are cleared in `ok`.
+#[inline(always)]
+fn cholesky(n: usize, m: &[V], l: &mut [V], ok: &mut [bool; LANES]) {
+    let (m, l) = (&m[..n * n], &mut l[..n * n]); // the upper triangle of l stays zero
+    for j in 0..n {
+        let mut d = m[j * n + j];
+        for k in 0..j {
+            let v = l[j * n + k];
+            for q in 0..LANES {
+                d[q] -= v[q] * v[q];
+            }
+        }
+        let mjj = m[j * n + j];
+        let mut ljj = ZERO;
+        for q in 0..LANES {
+            ok[q] &= (d[q] > 0.0 * mjj[q]) & d[q].is_finite();
+            ljj[q] = d[q].sqrt();
+        }
+        l[j * n + j] = ljj;
+        for i in j + 1..n {
+            let mut s = m[i * n + j];
+            for k in 0..j {
+                let (a, b) = (l[i * n + k], l[j * n + k]);
+                for q in 0..LANES {
+                    s[q] -= a[q] * b[q];
+                }
+            }
+            for q in 0..LANES {
+                s[q] /= ljj[q];
+            }
+            l[i * n + j] = s;
+        }
+    }
+}
+
+/// Swaps rows a and b (columns from..n) in the lanes where `sel` is set.
+#[inline(always)]
+fn swap_rows_where(n: usize, m: &mut [V], a: usize, b: usize, from: usize, sel: &[bool; LANES]) {
+    for j in from..n {
+        let (u, v) = (m[a * n + j], m[b * n + j]);
+        let (mut nu, mut nb) = (u, v);
+        for q in 0..LANES {
+            nu[q] = if sel[q] { v[q] } else { u[q] };
+            nb[q] = if sel[q] { u[q] } else { v[q] };
+        }
+        m[a * n + j] = nu;
+        m[b * n + j] = nb;
+    }
+}
+
+/// The per-lane pivot row of column k (largest |entry| from row k down, first on ties), and
+/// its magnitude, as the scalar loops choose it.
+#[inline(always)]
+fn pivot(n: usize, a: &[V], k: usize) -> (V, [usize; LANES]) {
+    let mut best = ZERO;
+    let d = a[k * n + k];
+    for q in 0..LANES {
+        best[q] = d[q].abs();
+    }
+    let mut piv = [k; LANES];
+    for i in k + 1..n {
+        let v = a[i * n + k];
+        for q in 0..LANES {
+            let av = v[q].abs();
+            let gt = av > best[q];
+            best[q] = if gt { av } else { best[q] };
+            piv[q] = if gt { i } else { piv[q] };
+        }
+    }
+    (best, piv)
+}
+
+/// Applies the per-lane row exchange (k <-> piv) to `m` from column `from`.
+#[inline(always)]
+fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) {
+    for i in k + 1..n {
+        let mut sel = [false; LANES];
+        let mut any = false;
+        for q in 0..LANES {
+            sel[q] = piv[q] == i;
+            any |= sel[q];
+        }
+        if any {
+            swap_rows_where(n, m, i, k, from, &sel);
+        }
+    }
+}
+
+/// `linalg::gj_inverse`: z := y^{-1}, |det y| into `det`; lanes with a zero or non-finite pivot
+/// are cleared in `ok`, lanes whose determinant left the plain range in `plain`. Columns of the
+/// work matrix left of the pivot are never read again, so they are not updated.
+#[inline(always)]
+fn gj_inverse(
+    n: usize,
+    y: &[V],
+    t: &mut [V],
+    z: &mut [V],
+    det: &mut V,
+    ok: &mut [bool; LANES],
+    plain: &mut [bool; LANES],
+) {
+    let (y, t, z) = (&y[..n * n], &mut t[..n * n], &mut z[..n * n]);
+    t.copy_from_slice(y);
+    for i in 0..n {
+        for j in 0..n {
+            z[i * n + j] = if i == j { [1.0; LANES] } else { ZERO };
+        }
+    }
+    *det = [1.0; LANES];
+    for k in 0..n {
+        let (best, piv) = pivot(n, t, k);
+        for q in 0..LANES {
+            ok[q] &= (best[q] != 0.0) & best[q].is_finite();
+        }
+        exchange(n, t, k, &piv, k);
+        exchange(n, z, k, &piv, 0);
+        plain_mul(det, plain, &best);
+        let tk = t[k * n + k];
+        let mut ip = ZERO;
+        for q in 0..LANES {
+            ip[q] = 1.0 / tk[q];
+        }
+        for j in k + 1..n {
+            for q in 0..LANES {
+                t[k * n + j][q] *= ip[q];
+            }
+        }
+        for j in 0..n {
+            for q in 0..LANES {
+                z[k * n + j][q] *= ip[q];
+            }
+        }
+        for i in 0..n {
+            if i == k {
+                continue;
+            }
+            let f = t[i * n + k];
+            for j in k + 1..n {
+                let (a, b) = (t[i * n + j], t[k * n + j]);
+                let mut r = a;
+                for q in 0..LANES {
+                    let u = a[q] - f[q] * b[q];
+                    r[q] = if f[q] != 0.0 { u } else { a[q] };
+                }
+                t[i * n + j] = r;
+            }
+            for j in 0..n {
+                let (a, b) = (z[i * n + j], z[k * n + j]);
+                let mut r = a;
+                for q in 0..LANES {
+                    let u = a[q] - f[q] * b[q];
+                    r[q] = if f[q] != 0.0 { u } else { a[q] };
+                }
+                z[i * n + j] = r;
+            }
+        }
+    }
+}
+
+/// `linalg::spd_inverse_from_chol`: p := (L L^T)^{-1}, t scratch.
+#[inline(always)]
+fn spd_inverse(n: usize, l: &[V], p: &mut [V], t: &mut [V]) {
+    // t = L^{-1}: its upper triangle is never written and stays zero
+    let (l, p, t) = (&l[..n * n], &mut p[..n * n], &mut t[..n * n]);
+    for c in 0..n {
+        for i in c..n {
+            let mut s = if i == c { [1.0; LANES] } else { ZERO };
+            for k in c..i {
+                let (a, b) = (l[i * n + k], t[k * n + c]);
+                for q in 0..LANES {
+                    s[q] -= a[q] * b[q];
+                }
+            }
+            let d = l[i * n + i];
+            for q in 0..LANES {
+                s[q] /= d[q];
+            }
+            t[i * n + c] = s;
+        }
+    }
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = ZERO;
+            for k in i..n {
+                let (a, b) = (t[k * n + i], t[k * n + j]);
+                for q in 0..LANES {
+                    s[q] += a[q] * b[q];
+                }
+            }
+            p[i * n + j] = s;
+            p[j * n + i] = s;
+        }
+    }
+}
+
+/// max |v| over the entries, folded from 0 as `maximize` does.
+#[inline(always)]
+fn max_abs(v: &[V]) -> V {
+    let mut m = ZERO;
+    for e in v {
+        for q in 0..LANES {
+            m[q] = m[q].max(e[q].abs());
+        }
+    }
+    m
+}
+
+/// `n` is `b.n`, passed by the caller as a compile-time constant where it can be (then every loop
+/// over the n x n matrices unrolls and needs no bounds checks).
+/// `Smooth::derivs` of the single-instance objective at `b.x`, every lane: F, gradient, Hessian,
+/// gradient scale, max |g| and floored max |H| into `b`; per-lane outcome in `b.res`.
+#[inline(always)]
+pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
+    let nv = b.nv;
+    debug_assert!(n == b.n && free.iter().all(|&(i, j)| i < n && j < n));
+    fill_y(n, free, &b.x, &mut b.y);
+    c_plus_yyt(n, &b.c, &b.y, &mut b.m);
+    let mut ok = [true; LANES];
+    let mut plain = [true; LANES];
+    cholesky(n, &b.m, &mut b.l, &mut ok);
+    // chol_logdet: 2 ln(prod l_ii)
+    let mut pl = [1.0; LANES];
+    for i in 0..n {
+        let d = b.l[i * n + i];
+        plain_mul(&mut pl, &mut plain, &d);
+    }
+    let mut dy = ZERO;
+    gj_inverse(n, &b.y, &mut b.t, &mut b.z, &mut dy, &mut ok, &mut plain);
+    spd_inverse(n, &b.l, &mut b.p, &mut b.ti);
+    let (p, y, r, z, sm) = (
+        &b.p[..n * n],
+        &b.y[..n * n],
+        &mut b.r[..n * n],
+        &b.z[..n * n],
+        &mut b.s[..n * n],
+    );
+    // R = P Y
+    for i in 0..n {
+        for j in 0..n {
+            let mut s = ZERO;
+            for k in 0..n {
+                let (a, c) = (p[i * n + k], y[k * n + j]);
+                for q in 0..LANES {
+                    s[q] += a[q] * c[q];
+                }
+            }
+            r[i * n + j] = s;
+        }
+    }
+    for q in 0..LANES {
+        let ldm = 2.0 * (pl[q].ln() + 0.0);
+        b.f[q] = (dy[q].ln() + 0.0) - ldm;
+    }
+    let mut scale = ZERO;
+    for (a, &(i, j)) in free.iter().enumerate() {
+        let (z, r) = (z[j * n + i], r[i * n + j]);
+        let mut g = ZERO;
+        for q in 0..LANES {
+            let (t1, t2) = (z[q], 2.0 * r[q]);
+            g[q] = t1 - t2;
+            scale[q] = scale[q].max(t1.abs()).max(t2.abs());
+        }
+        b.g[a] = g;
+    }
+    b.scale = scale;
+    // S = Y^T R (symmetric)
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = ZERO;
+            for k in 0..n {
+                let (a, c) = (y[k * n + i], r[k * n + j]);
+                for q in 0..LANES {
+                    s[q] += a[q] * c[q];
+                }
+            }
+            sm[i * n + j] = s;
+            sm[j * n + i] = s;
+        }
+    }
+    // the Hessian: every index comes from the pattern (< n, checked by the caller's `serves` and
+    // asserted here once), and a, bb < nv = h's side
+    assert!(free.iter().all(|&(i, j)| i < n && j < n) && b.h.len() >= nv * nv && free.len() == nv);
+    let (sm, r) = (&*sm, &*r);
+    let at = |m: &[V], i: usize| unsafe { *m.get_unchecked(i) };
+    for (a, &(i, j)) in free.iter().enumerate() {
+        for (bb, &(k, l)) in free.iter().enumerate().take(a + 1) {
+            let delta = if j == l { 1.0 } else { 0.0 };
+            let (zjk, zli, pik, slj, ril, rkj) = (
+                at(z, j * n + k),
+                at(z, l * n + i),
+                at(p, i * n + k),
+                at(sm, l * n + j),
+                at(r, i * n + l),
+                at(r, k * n + j),
+            );
+            let mut v = ZERO;
+            for q in 0..LANES {
+                v[q] = -zjk[q] * zli[q] - 2.0 * (pik[q] * (delta - slj[q]) - ril[q] * rkj[q]);
+            }
+            // SAFETY: a, bb < nv and h.len() >= nv * nv (asserted above)
+            unsafe {
+                *b.h.get_unchecked_mut(a * nv + bb) = v;
+                *b.h.get_unchecked_mut(bb * nv + a) = v;
+            }
+        }
+    }
+    b.gn = max_abs(&b.g[..nv]);
+    let hm = max_abs(&b.h[..nv * nv]);
+    for q in 0..LANES {
+        b.hmax[q] = hm[q].max(1e-300);
+    }
+    for q in 0..LANES {
+        b.res[q] = if !ok[q] {
+            NONE
+        } else if !plain[q] {
+            FALLBACK
+        } else {
+            OK
+        };
+    }
+}
+
+/// `Smooth::value` of the single-instance objective at `b.xt` = `b.x` + `b.step` `b.dir`, every
+/// lane, into `b.ft` and `b.res`.
+#[inline(always)]
+#[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free
+pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
+    let nv = b.nv;
+    debug_assert!(n == b.n);
+    for k in 0..nv {
+        let (x, p) = (b.x[k], b.dir[k]);
+        let mut v = ZERO;
+        for q in 0..LANES {
+            v[q] = x[q] + b.step[q] * p[q];
+        }
+        b.xt[k] = v;
+    }
+    fill_y(n, free, &b.xt, &mut b.y);
+    c_plus_yyt(n, &b.c, &b.y, &mut b.m);
+    // ldl_det(m, 0)
+    let m = &mut b.m[..n * n];
+    let mut ok = [true; LANES];
+    let mut plain = [true; LANES];
+    let mut dm = [1.0; LANES];
+    for j in 0..n {
+        let orig = m[j * n + j];
+        let mut d = orig;
+        for k in 0..j {
+            let (l, mkk) = (m[j * n + k], m[k * n + k]);
+            for q in 0..LANES {
+                d[q] -= l[q] * l[q] * mkk[q];
+            }
+        }
+        for q in 0..LANES {
+            ok[q] &= (d[q] > 0.0 * orig[q]) & d[q].is_finite();
+        }
+        m[j * n + j] = d;
+        plain_mul(&mut dm, &mut plain, &d);
+        let mut inv = ZERO;
+        for q in 0..LANES {
+            inv[q] = 1.0 / d[q];
+        }
+        for i in j + 1..n {
+            let mut s = m[i * n + j];
+            for k in 0..j {
+                let (a, c, e) = (m[i * n + k], m[j * n + k], m[k * n + k]);
+                for q in 0..LANES {
+                    s[q] -= a[q] * c[q] * e[q];
+                }
+            }
+            for q in 0..LANES {
+                s[q] *= inv[q];
+            }
+            m[i * n + j] = s;
+        }
+    }
+    // lu_abs_det(Y)
+    let t = &mut b.t[..n * n];
+    t.copy_from_slice(&b.y[..n * n]);
+    let mut dy = [1.0; LANES];
+    let mut nonzero = [true; LANES];
+    for k in 0..n {
+        let (best, piv) = pivot(n, t, k);
+        for q in 0..LANES {
+            nonzero[q] &= best[q] != 0.0;
+        }
+        exchange(n, t, k, &piv, k);
+        let pv = t[k * n + k];
+        plain_mul(&mut dy, &mut plain, &best);
+        for i in k + 1..n {
+            let a = t[i * n + k];
+            let mut l = ZERO;
+            for q in 0..LANES {
+                l[q] = a[q] / pv[q];
+            }
+            for j in k + 1..n {
+                let (u, v) = (t[i * n + j], t[k * n + j]);
+                let mut r = u;
+                for q in 0..LANES {
+                    let w = u[q] - l[q] * v[q];
+                    r[q] = if l[q] != 0.0 { w } else { u[q] };
+                }
+                t[i * n + j] = r;
+            }
+        }
+    }
+    // Scaled::div then ln
+    for q in 0..LANES {
+        let r = dy[q] * (1.0 / dm[q]);
+        b.ft[q] = r.ln() + 0.0;
+        b.res[q] = if !ok[q] || !nonzero[q] {
+            NONE
+        } else if !(plain[q] & (r >= RENORM_LO) & (r <= RENORM_HI)) {
+            FALLBACK
+        } else {
+            OK
+        };
+    }
+}
+
+/// Factors -H + mu I (`newton::chol_in_place`, rel 1e-13) and solves for the Newton direction
+/// `dir` (`newton::cholesky_solve`), every lane; `res` is OK where the factorisation succeeded.
+#[inline(always)]
+pub fn factor(b: &mut Bufs) {
+    let nv = b.nv;
+    // the factor is built from -H entry by entry as it is first read (`chol_in_place` copies -H
+    // first; negation is exact, so the values are the same)
+    let (a, h) = (&mut b.chol[..nv * nv], &b.h[..nv * nv]);
+    let neg = |v: V| {
+        let mut r = v;
+        for q in 0..LANES {
+            r[q] = -v[q];
+        }
+        r
+    };
+    let mu = b.mu;
+    let mut dmax = ZERO;
+    for i in 0..nv {
+        let d = neg(h[i * nv + i]);
+        for q in 0..LANES {
+            dmax[q] = dmax[q].max(d[q]);
+        }
+    }
+    let mut floor = ZERO;
+    for q in 0..LANES {
+        floor[q] = 1e-13 * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
+    }
+    let mut ok = [true; LANES];
+    for j in 0..nv {
+        let mut d = neg(h[j * nv + j]);
+        for q in 0..LANES {
+            d[q] += mu[q];
+        }
+        for k in 0..j {
+            let v = a[j * nv + k];
+            for q in 0..LANES {
+                d[q] -= v[q] * v[q];
+            }
+        }
+        let mut ljj = ZERO;
+        let mut inv = ZERO;
+        for q in 0..LANES {
+            ok[q] &= (d[q] > floor[q]) & d[q].is_finite();
+            ljj[q] = d[q].sqrt();
+            inv[q] = 1.0 / ljj[q];
+        }
+        a[j * nv + j] = ljj;
+        for i in j + 1..nv {
+            let mut s = neg(h[i * nv + j]);
+            for k in 0..j {
+                let (u, v) = (a[i * nv + k], a[j * nv + k]);
+                for q in 0..LANES {
+                    s[q] -= u[q] * v[q];
+                }
+            }
+            for q in 0..LANES {
+                s[q] *= inv[q];
+            }
+            a[i * nv + j] = s;
+        }
+    }
+    // L L^T p = g: forward (dot products first, as `cholesky_solve`), then backward
+    let p = &mut b.dir[..nv];
+    p.copy_from_slice(&b.g[..nv]);
+    for i in 0..nv {
+        let mut dot = ZERO;
+        for k in 0..i {
+            let (l, v) = (a[i * nv + k], p[k]);
+            for q in 0..LANES {
+                dot[q] += l[q] * v[q];
+            }
+        }
+        let d = a[i * nv + i];
+        let mut s = p[i];
+        for q in 0..LANES {
+            s[q] = (s[q] - dot[q]) / d[q];
+        }
+        p[i] = s;
+    }
+    for i in (0..nv).rev() {
+        let d = a[i * nv + i];
+        let mut xi = p[i];
+        for q in 0..LANES {
+            xi[q] /= d[q];
+        }
+        p[i] = xi;
+        for k in 0..i {
+            let l = a[i * nv + k];
+            for q in 0..LANES {
+                p[k][q] -= l[q] * xi[q];
+            }
+        }
+    }
+    for q in 0..LANES {
+        b.res[q] = if ok[q] { OK } else { NONE };
+    }
+}
