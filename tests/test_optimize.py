@@ -512,6 +512,26 @@ def test_raise_names_the_lowest_bad_index_across_lane_groups():
         gearcap.optimize(Mm, J, rot, P)
 
 
+@pytest.mark.parametrize("n,kind", [(3, "upper_zeros"), (4, "sparse"), (6, "cyclic"), (6, "full"), (8, "upper_zeros")])
+def test_same_pattern_groups_equal_one_by_one(n, kind):
+    # 21 instances of one general pattern are solved in lockstep, eight at a time (a partial last
+    # group); one instance alone takes the scalar path. Every field must agree exactly, also for an
+    # invalid instance inside the group and for mechanisms scaled by 1e-120 and 1e120.
+    Mm, J, rot = _batch(n, 21, 300 + n)
+    Mm[3] *= 1e-120
+    Mm[11] *= 1e120
+    rot[17] *= 1e30
+    Mm[9, 0, 1] += 1.0  # not symmetric: an error inside the group
+    P = pattern_of(kind, n, 3)
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    assert res.status[9] == 3 and np.isnan(res.ac[9])  # STATUS[3]: invalid mechanism
+    assert np.all(res.converged[np.arange(21) != 9])
+    for k in set(range(21)) - {9}:
+        assert_result_equal(res, k, gearcap.optimize(Mm[k], J[k], rot[k], P))
+    with pytest.raises(GearcapError, match=r"\[9\]"):
+        gearcap.optimize(Mm, J, rot, P)
+
+
 def _batch(n=3, m=6, seed=50):
     ins = [instance(n, seed + p) for p in range(m)]
     return tuple(np.array([i[c] for i in ins]) for c in range(3))

@@ -143,6 +143,13 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    /// Tests: a narrow plain range, so that lanes fall back to the scalar path.
+    #[cfg(test)]
+    fn narrow_plain_range(&mut self, lo: f64, hi: f64) {
+        self.bufs.lo = lo;
+        self.bufs.hi = hi;
+    }
+
     pub fn new(d: D, n: usize) -> Self {
         GroupWork {
             bufs: Bufs::new(),
@@ -721,6 +728,7 @@ mod tests {
         let mm = mechanisms(N, count, &mut seed);
         let op = Operand::new("Mm", &mm, vec![count], N * N).unwrap();
         let (tol, max_iter) = (1e-12, 100);
+        let mut fell = 0;
         for pat in patterns(N, &mut seed) {
             let Ok(info) = analyse("pattern", &pat, N) else {
                 continue;
@@ -743,7 +751,13 @@ mod tests {
             type Solver<'a, D> =
                 fn(&PatternInfo, usize, f64, u32, &mut GroupWork<D>, &mut Recorder<'a, D>);
             let solvers: [Solver<Const<N>>; 2] = [solve_group, solve_group_plain];
-            for solver in solvers {
+            // the production range, then a narrow one: lanes whose products leave it fall back
+            for (solver, narrow) in solvers.into_iter().flat_map(|s| [(s, false), (s, true)]) {
+                if narrow {
+                    gw.narrow_plain_range(0.9, 1.1);
+                } else {
+                    gw.narrow_plain_range(crate::linalg::RENORM_LO, crate::linalg::RENORM_HI);
+                }
                 // a full run, and a short one (a partial group: idle lanes)
                 for cnt in [count, 3.min(count)] {
                     let mut host = Recorder {
@@ -768,9 +782,24 @@ mod tests {
                             None => assert!(host.fell.contains(&k), "instance {k} lost"),
                         }
                     }
+                    assert!(
+                        narrow || host.fell.is_empty(),
+                        "fallback in the plain range"
+                    );
+                    // each fallen-back instance reported once, and not also solved
+                    let mut f = host.fell.clone();
+                    f.sort();
+                    f.dedup();
+                    assert_eq!(f.len(), host.fell.len());
+                    assert!(f.iter().all(|&k| host.got[k].is_none()));
+                    fell += f.len();
                 }
             }
         }
+        assert!(
+            fell > 0,
+            "n={N}: the narrow range never made a lane fall back"
+        );
     }
 
     #[test]

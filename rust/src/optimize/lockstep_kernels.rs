@@ -58,6 +58,9 @@ pub struct Bufs {
     pub step: V,
     pub ft: V,
     pub res: [u8; LANES],
+    /// the plain range, [RENORM_LO, RENORM_HI] (narrowed by tests to exercise the fallback)
+    pub lo: f64,
+    pub hi: f64,
 }
 
 impl Bufs {
@@ -89,6 +92,8 @@ impl Bufs {
             step: ZERO,
             ft: ZERO,
             res: [OK; LANES],
+            lo: RENORM_LO,
+            hi: RENORM_HI,
         }
     }
 
@@ -136,10 +141,10 @@ impl Default for Bufs {
 /// `Scaled::mul` on a plain mantissa: the product, and whether it stayed plain.
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
-fn plain_mul(acc: &mut V, plain: &mut [bool; LANES], x: &V) {
+fn plain_mul(acc: &mut V, plain: &mut [bool; LANES], x: &V, (lo, hi): (f64, f64)) {
     for q in 0..LANES {
         let p = acc[q] * x[q];
-        plain[q] &= (p >= RENORM_LO) & (p <= RENORM_HI);
+        plain[q] &= (p >= lo) & (p <= hi);
         acc[q] = p;
     }
 }
@@ -259,7 +264,7 @@ fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) 
     }
 }
 
-/// `linalg::gj_inverse`: z := y^{-1}, |det y| into `det`; lanes with a zero or non-finite pivot
+/// `linalg::gj_inverse`: z := y^{-1}, returns |det y|; lanes with a zero or non-finite pivot
 /// are cleared in `ok`, lanes whose determinant left the plain range in `plain`. Columns of the
 /// work matrix left of the pivot are never read again, so they are not updated.
 #[inline(always)]
@@ -268,18 +273,18 @@ fn gj_inverse(
     y: &[V],
     t: &mut [V],
     z: &mut [V],
-    det: &mut V,
     ok: &mut [bool; LANES],
     plain: &mut [bool; LANES],
-) {
+    range: (f64, f64),
+) -> V {
     let (y, t, z) = (&y[..n * n], &mut t[..n * n], &mut z[..n * n]);
+    let mut det = [1.0; LANES];
     t.copy_from_slice(y);
     for i in 0..n {
         for j in 0..n {
             z[i * n + j] = if i == j { [1.0; LANES] } else { ZERO };
         }
     }
-    *det = [1.0; LANES];
     for k in 0..n {
         let (best, piv) = pivot(n, t, k);
         for q in 0..LANES {
@@ -287,7 +292,7 @@ fn gj_inverse(
         }
         exchange(n, t, k, &piv, k);
         exchange(n, z, k, &piv, 0);
-        plain_mul(det, plain, &best);
+        plain_mul(&mut det, plain, &best, range);
         let tk = t[k * n + k];
         let mut ip = ZERO;
         for q in 0..LANES {
@@ -328,6 +333,7 @@ fn gj_inverse(
             }
         }
     }
+    det
 }
 
 /// `linalg::spd_inverse_from_chol`: p := (L L^T)^{-1}, t scratch.
@@ -385,6 +391,7 @@ fn max_abs(v: &[V]) -> V {
 #[inline(always)]
 pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     let nv = b.nv;
+    let range = (b.lo, b.hi);
     debug_assert!(n == b.n && free.iter().all(|&(i, j)| i < n && j < n));
     fill_y(n, free, &b.x, &mut b.y);
     c_plus_yyt(n, &b.c, &b.y, &mut b.m);
@@ -395,10 +402,9 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     let mut pl = [1.0; LANES];
     for i in 0..n {
         let d = b.l[i * n + i];
-        plain_mul(&mut pl, &mut plain, &d);
+        plain_mul(&mut pl, &mut plain, &d, range);
     }
-    let mut dy = ZERO;
-    gj_inverse(n, &b.y, &mut b.t, &mut b.z, &mut dy, &mut ok, &mut plain);
+    let dy = gj_inverse(n, &b.y, &mut b.t, &mut b.z, &mut ok, &mut plain, range);
     spd_inverse(n, &b.l, &mut b.p, &mut b.ti);
     let (p, y, r, z, sm) = (
         &b.p[..n * n],
@@ -499,6 +505,7 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free
 pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     let nv = b.nv;
+    let range = (b.lo, b.hi);
     debug_assert!(n == b.n);
     for k in 0..nv {
         let (x, p) = (b.x[k], b.dir[k]);
@@ -528,7 +535,7 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
             ok[q] &= (d[q] > 0.0 * orig[q]) & d[q].is_finite();
         }
         m[j * n + j] = d;
-        plain_mul(&mut dm, &mut plain, &d);
+        plain_mul(&mut dm, &mut plain, &d, range);
         let mut inv = ZERO;
         for q in 0..LANES {
             inv[q] = 1.0 / d[q];
@@ -559,7 +566,7 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
         }
         exchange(n, t, k, &piv, k);
         let pv = t[k * n + k];
-        plain_mul(&mut dy, &mut plain, &best);
+        plain_mul(&mut dy, &mut plain, &best, range);
         for i in k + 1..n {
             let a = t[i * n + k];
             let mut l = ZERO;
@@ -583,7 +590,7 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
         b.ft[q] = r.ln() + 0.0;
         b.res[q] = if !ok[q] || !nonzero[q] {
             NONE
-        } else if !(plain[q] & (r >= RENORM_LO) & (r <= RENORM_HI)) {
+        } else if !(plain[q] & (r >= range.0) & (r <= range.1)) {
             FALLBACK
         } else {
             OK
