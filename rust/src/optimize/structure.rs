@@ -86,40 +86,61 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
 pub const MAX_MATCHINGS: usize = 8;
 
 /// `first` and then further perfect matchings in depth-first order (rows in order, columns
-/// ascending), at most `MAX_MATCHINGS`, with a bounded search.
+/// ascending), at most `MAX_MATCHINGS`, with a bounded search. A branch is abandoned as soon as some
+/// unused column is free in none of the rows still to assign (no perfect matching can complete it:
+/// for a triangular pattern this makes the search linear instead of exploring dead branches).
 fn some_matchings(adj: &[Vec<usize>], n: usize, first: &[usize]) -> Vec<Vec<usize>> {
-    fn dfs(
-        i: usize,
-        adj: &[Vec<usize>],
-        used: u64,
-        cur: &mut Vec<usize>,
-        out: &mut Vec<Vec<usize>>,
-        budget: &mut u32,
-    ) {
-        if out.len() >= MAX_MATCHINGS || *budget == 0 {
+    struct Search<'a> {
+        adj: &'a [Vec<usize>],
+        /// rows in which column j is free, as a bit mask
+        col_rows: Vec<u64>,
+        cur: Vec<usize>,
+        out: Vec<Vec<usize>>,
+        budget: u32,
+    }
+    fn dfs(s: &mut Search, i: usize, used: u64) {
+        if s.out.len() >= MAX_MATCHINGS || s.budget == 0 {
             return;
         }
-        *budget -= 1;
-        if i == adj.len() {
-            if !out.contains(cur) {
-                out.push(cur.clone());
+        s.budget -= 1;
+        let n = s.adj.len();
+        if i == n {
+            if !s.out.contains(&s.cur) {
+                s.out.push(s.cur.clone());
             }
             return;
         }
-        for &j in &adj[i] {
+        // rows i.. are still to assign
+        let rest = if i == 0 { u64::MAX } else { u64::MAX << i };
+        let stranded = (0..n).any(|j| used & (1 << j) == 0 && s.col_rows[j] & rest == 0);
+        if stranded {
+            return;
+        }
+        for k in 0..s.adj[i].len() {
+            let j = s.adj[i][k];
             if used & (1 << j) == 0 {
-                cur.push(j);
-                dfs(i + 1, adj, used | (1 << j), cur, out, budget);
-                cur.pop();
+                s.cur.push(j);
+                dfs(s, i + 1, used | (1 << j));
+                s.cur.pop();
             }
         }
     }
-    let mut out = vec![first.to_vec()];
+    let mut s = Search {
+        adj,
+        col_rows: vec![0; n],
+        cur: Vec::with_capacity(n),
+        out: vec![first.to_vec()],
+        budget: 20_000,
+    };
     if n <= 64 {
-        let mut budget = 20_000;
-        dfs(0, adj, 0, &mut Vec::with_capacity(n), &mut out, &mut budget);
+        for (i, row) in adj.iter().enumerate() {
+            for &j in row {
+                s.col_rows[j] |= 1 << i;
+            }
+        }
+        dfs(&mut s, 0, 0);
     }
-    out
+    s.out
 }
 
 /// Kuhn's augmenting paths; prefers the identity when the diagonal is free.
