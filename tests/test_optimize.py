@@ -532,6 +532,38 @@ def test_same_pattern_groups_equal_one_by_one(n, kind):
         gearcap.optimize(Mm, J, rot, P)
 
 
+def _random_pattern_case(seed, n, density, cond, spread):
+    """The instance that `test_multistart_never_beats_gearcap_on_random_patterns` draws."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(n, n))
+    Mm = G @ G.T + 10**cond * np.eye(n)
+    Mm = _congruence(Mm, np.exp(rng.uniform(-spread, spread, n)))
+    J = ref.random_spd(rng, n)
+    rot = np.exp(rng.uniform(-5, 1, n))
+    return Mm, J, rot, R.random_sparse(rng, n, density=density)
+
+
+# Known limitations, found by sampling the distribution of the test above (about 0.1 % of dense
+# n = 6 patterns with 18-22 free entries): the structured starts all reach a poorer local maximum,
+# or Newton does not converge within max_iter. Strict: these fail loudly once the solver handles them.
+@pytest.mark.xfail(strict=True, reason="known: all starts reach a local maximum at 78 % of the bound; "
+                   "random starts find 98 %")
+def test_known_miss_dense_n6_pattern():
+    Mm, J, rot, P = _random_pattern_case(2901242, 6, 0.46875, 0.0, 0.0)
+    res = gearcap.optimize(Mm, J, rot, P)
+    _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=2901242, polish=False)
+    C, s = R.correlation(Mm)
+    assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
+
+
+@pytest.mark.xfail(strict=True, reason="known: not converged within max_iter = 100 on a dense n = 6 pattern")
+@pytest.mark.parametrize("case", [(1048067344, 6, 0.636795610859104, -1.3118582949067692, 1.0666793204706742),
+                                  (354630426, 6, 0.6184788357658765, -2.0804303766920818, 2.481646619111144)])
+def test_known_max_iter_dense_n6_pattern(case):
+    Mm, J, rot, P = _random_pattern_case(*case)
+    assert gearcap.optimize(Mm, J, rot, P, errors="nan").converged
+
+
 def _batch(n=3, m=6, seed=50):
     ins = [instance(n, seed + p) for p in range(m)]
     return tuple(np.array([i[c] for i in ins]) for c in range(3))
