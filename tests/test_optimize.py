@@ -543,25 +543,35 @@ def _random_pattern_case(seed, n, density, cond, spread):
     return Mm, J, rot, R.random_sparse(rng, n, density=density)
 
 
-# Known limitations, found by sampling the distribution of the test above (about 0.1 % of dense
-# n = 6 patterns with 18-22 free entries): the structured starts all reach a poorer local maximum,
-# or Newton does not converge within max_iter. Strict: these fail loudly once the solver handles them.
-@pytest.mark.xfail(strict=True, reason="known: all starts reach a local maximum at 78 % of the bound; "
-                   "random starts find 98 %")
-def test_known_miss_dense_n6_pattern():
+# Found by sampling the distribution of the test above: a dense n = 6 pattern where every start of
+# the first eight matchings in depth-first order (all through entry (0, 0)) reached a maximum at 78 %
+# of the bound, while random starts found 98 %. The matchings are now chosen to cover the pattern's
+# entries; this pins the fix (the reference must not beat gearcap, and gearcap must reach 98 %).
+def test_dense_n6_pattern_reaches_the_better_maximum():
     Mm, J, rot, P = _random_pattern_case(2901242, 6, 0.46875, 0.0, 0.0)
     res = gearcap.optimize(Mm, J, rot, P)
+    assert res.converged and res.ratio > 0.98
     _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=2901242, polish=False)
     C, s = R.correlation(Mm)
     assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
 
 
+# Known limitation (same sampling, about 1 in 4 000 instances): Newton does not converge within
+# max_iter on a dense n = 6 pattern. Strict: fails loudly once the solver handles it. (A second such
+# case converges since the matchings cover the pattern; kept as a regular test.)
 @pytest.mark.xfail(strict=True, reason="known: not converged within max_iter = 100 on a dense n = 6 pattern")
-@pytest.mark.parametrize("case", [(1048067344, 6, 0.636795610859104, -1.3118582949067692, 1.0666793204706742),
-                                  (354630426, 6, 0.6184788357658765, -2.0804303766920818, 2.481646619111144)])
-def test_known_max_iter_dense_n6_pattern(case):
-    Mm, J, rot, P = _random_pattern_case(*case)
+def test_known_max_iter_dense_n6_pattern():
+    Mm, J, rot, P = _random_pattern_case(1048067344, 6, 0.636795610859104, -1.3118582949067692, 1.0666793204706742)
     assert gearcap.optimize(Mm, J, rot, P, errors="nan").converged
+
+
+def test_dense_n6_pattern_converges():
+    Mm, J, rot, P = _random_pattern_case(354630426, 6, 0.6184788357658765, -2.0804303766920818, 2.481646619111144)
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    assert res.converged
+    _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=354630426, polish=False)
+    C, s = R.correlation(Mm)
+    assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
 
 
 def _batch(n=3, m=6, seed=50):

@@ -71,7 +71,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
     let matchings = if triangle.is_some() || free.len() == n {
         vec![matching.clone()]
     } else {
-        some_matchings(&adj, n, &matching)
+        diverse_matchings(&adj, &free, n, &matching)
     };
     Ok(PatternInfo {
         n,
@@ -84,6 +84,61 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
 
 /// At most this many perfect matchings are used as starting points.
 pub const MAX_MATCHINGS: usize = 8;
+
+/// `first`, then matchings through free entries that none of the chosen ones uses yet (row-major,
+/// each found by a matching with that entry forced), then further ones in depth-first order, at
+/// most `MAX_MATCHINGS` in all. Why cover the entries: local maxima differ in which transversal
+/// carries the large gear ratios, and the first matchings in depth-first order share their first
+/// rows' choices (measured: on a dense n = 6 pattern all eight used entry (0, 0) and every start
+/// reached a maximum at 78 % of the bound, while matchings through (0, 5) reach 98 %).
+fn diverse_matchings(
+    adj: &[Vec<usize>],
+    free: &[(usize, usize)],
+    n: usize,
+    first: &[usize],
+) -> Vec<Vec<usize>> {
+    let mut out = vec![first.to_vec()];
+    if n > 64 {
+        return out;
+    }
+    let mut covered: Vec<u64> = (0..n).map(|i| 1u64 << first[i]).collect();
+    for &(i, j) in free {
+        if out.len() >= MAX_MATCHINGS {
+            break;
+        }
+        if covered[i] & (1 << j) != 0 {
+            continue;
+        }
+        // a perfect matching with row i on column j: row i keeps only j, the others lose j
+        let forced: Vec<Vec<usize>> = (0..n)
+            .map(|r| {
+                if r == i {
+                    vec![j]
+                } else {
+                    adj[r].iter().copied().filter(|&c| c != j).collect()
+                }
+            })
+            .collect();
+        match perfect_matching(&forced, n) {
+            Some(m) => {
+                for (r, &c) in m.iter().enumerate() {
+                    covered[r] |= 1 << c;
+                }
+                out.push(m);
+            }
+            None => covered[i] |= 1 << j, // on no perfect matching
+        }
+    }
+    for m in some_matchings(adj, n, first) {
+        if out.len() >= MAX_MATCHINGS {
+            break;
+        }
+        if !out.contains(&m) {
+            out.push(m);
+        }
+    }
+    out
+}
 
 /// `first` and then further perfect matchings in depth-first order (rows in order, columns
 /// ascending), at most `MAX_MATCHINGS`, with a bounded search. A branch is abandoned as soon as some
