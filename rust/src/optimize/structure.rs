@@ -102,11 +102,37 @@ fn diverse_matchings(
         return out;
     }
     let mut covered: Vec<u64> = (0..n).map(|i| 1u64 << first[i]).collect();
+    // Entry (i, j) lies on some perfect matching iff it is on `first` or on an alternating cycle:
+    // a path from column j back to first[i] in the digraph c -> c' (the row matched to c has c'
+    // free). Reachability by bit sets; entries on no perfect matching need no search.
+    let mut reach = vec![0u64; n];
+    for (r, &c) in first.iter().enumerate() {
+        reach[c] = adj[r].iter().fold(0u64, |m, &k| m | (1 << k));
+    }
+    loop {
+        let mut changed = false;
+        for c in 0..n {
+            let mut r = reach[c];
+            let mut todo = r;
+            while todo != 0 {
+                let k = todo.trailing_zeros() as usize;
+                todo &= todo - 1;
+                r |= reach[k];
+            }
+            if r != reach[c] {
+                reach[c] = r;
+                changed = true;
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
     for &(i, j) in free {
         if out.len() >= MAX_MATCHINGS {
             break;
         }
-        if covered[i] & (1 << j) != 0 {
+        if covered[i] & (1 << j) != 0 || reach[j] & (1 << first[i]) == 0 {
             continue;
         }
         // a perfect matching with row i on column j: row i keeps only j, the others lose j
