@@ -320,6 +320,96 @@ mod tests {
             .collect()
     }
 
+    /// All perfect matchings by brute force over the permutations (n <= 6).
+    fn all_matchings(adj: &[Vec<usize>], n: usize) -> Vec<Vec<usize>> {
+        fn rec(
+            i: usize,
+            adj: &[Vec<usize>],
+            used: u64,
+            cur: &mut Vec<usize>,
+            out: &mut Vec<Vec<usize>>,
+        ) {
+            if i == adj.len() {
+                out.push(cur.clone());
+                return;
+            }
+            for j in 0..adj.len() {
+                if used & (1 << j) == 0 && adj[i].contains(&j) {
+                    cur.push(j);
+                    rec(i + 1, adj, used | (1 << j), cur, out);
+                    cur.pop();
+                }
+            }
+        }
+        let mut out = Vec::new();
+        rec(0, adj, 0, &mut Vec::with_capacity(n), &mut out);
+        out
+    }
+
+    #[test]
+    fn matchings_are_valid_distinct_and_cover_the_pattern() {
+        let mut seed = 7u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let mut checked = 0;
+        for trial in 0..20000 {
+            let n = 2 + trial % 5;
+            let density = 0.2 + 0.6 * rnd();
+            let mut e: Vec<f64> = (0..n * n).map(|_| (rnd() < density) as u8 as f64).collect();
+            let shift = trial % n;
+            for i in 0..n {
+                e[i * n + (i + shift) % n] = 1.0; // structurally nonsingular
+            }
+            let adj: Vec<Vec<usize>> = (0..n)
+                .map(|i| (0..n).filter(|&j| e[i * n + j] == 1.0).collect())
+                .collect();
+            let free: Vec<(usize, usize)> = (0..n * n)
+                .filter(|&k| e[k] == 1.0)
+                .map(|k| (k / n, k % n))
+                .collect();
+            let first = perfect_matching(&adj, n).unwrap();
+            let got = diverse_matchings(&adj, &free, n, &first);
+            let all = all_matchings(&adj, n);
+            assert_eq!(got[0], first);
+            assert_eq!(got.len(), all.len().min(MAX_MATCHINGS));
+            for (k, m) in got.iter().enumerate() {
+                assert!(all.contains(m), "not a perfect matching: {m:?}");
+                assert!(!got[..k].contains(m), "repeated: {m:?}");
+            }
+            // every entry on some perfect matching is used by a chosen one, unless the cap was reached
+            let on_some = |i: usize, j: usize| all.iter().any(|m| m[i] == j);
+            let used = |i: usize, j: usize| got.iter().any(|m| m[i] == j);
+            // the greedy covering takes row 0's entries first, and they fit under the cap (n <= 7)
+            for j in 0..n {
+                assert!(
+                    !on_some(0, j) || used(0, j),
+                    "n={n}: entry (0, {j}) unused: {got:?}"
+                );
+            }
+            let covering_done = free.iter().all(|&(i, j)| !on_some(i, j) || used(i, j));
+            // each matching after the first covers at least one new entry: the covering needs at
+            // most (entries on some perfect matching) - n + 1 of them
+            let admissible = free.iter().filter(|&&(i, j)| on_some(i, j)).count();
+            if admissible + 1 - n <= MAX_MATCHINGS {
+                assert!(
+                    covering_done,
+                    "n={n}: entries left uncovered: {free:?} -> {got:?}"
+                );
+                checked += (got.len() == MAX_MATCHINGS) as usize;
+            }
+        }
+        assert!(checked > 20, "too few capped cases checked: {checked}");
+        // the dense pattern where depth-first matchings all used (0, 0) and every start reached a
+        // maximum at 78 % of the bound (tests/test_optimize.py: the better one uses (0, 5))
+        let p = pat(&["100001", "110000", "101101", "110111", "101110", "111111"]);
+        let info = analyse("p", &p, 6).unwrap();
+        assert!(info.matchings.iter().any(|m| m[0] == 5) && info.matchings.len() == MAX_MATCHINGS);
+    }
+
     #[test]
     fn upper_and_permuted_triangles_are_found() {
         let info = analyse("p", &pat(&["111", "011", "001"]), 3).unwrap();
