@@ -209,13 +209,7 @@ def test_against_scipy_multistart(n, kind, seed):
        cond=st.floats(-3, 0), spread=st.floats(0, 3))
 def test_multistart_never_beats_gearcap_on_random_patterns(seed, n, density, cond, spread):
     """Random structurally nonsingular patterns, strongly correlated and badly scaled M_m."""
-    rng = np.random.default_rng(seed)
-    G = rng.normal(size=(n, n))
-    Mm = G @ G.T + 10**cond * np.eye(n)
-    Mm = _congruence(Mm, np.exp(rng.uniform(-spread, spread, n)))
-    J = ref.random_spd(rng, n)
-    rot = np.exp(rng.uniform(-5, 1, n))
-    P = R.random_sparse(rng, n, density=density)
+    Mm, J, rot, P = _random_pattern_case(seed, n, density, cond, spread)
     res = gearcap.optimize(Mm, J, rot, P)
     assert res.converged
     _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=seed, polish=False)
@@ -533,7 +527,8 @@ def test_same_pattern_groups_equal_one_by_one(n, kind):
 
 
 def _random_pattern_case(seed, n, density, cond, spread):
-    """The instance that `test_multistart_never_beats_gearcap_on_random_patterns` draws."""
+    """A random structurally nonsingular pattern with a strongly correlated, badly scaled M_m (the
+    instances of `test_multistart_never_beats_gearcap_on_random_patterns`)."""
     rng = np.random.default_rng(seed)
     G = rng.normal(size=(n, n))
     Mm = G @ G.T + 10**cond * np.eye(n)

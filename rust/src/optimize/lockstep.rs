@@ -189,43 +189,32 @@ pub fn solve_group<D: Size, H: Host<D>>(
 {
     #[cfg(target_arch = "x86_64")]
     {
+        // the same generic body compiled for an instruction set (no FMA: same results as `run`)
+        macro_rules! with_feature {
+            ($feature:literal, $($arg:expr),*) => {{
+                #[target_feature(enable = $feature)]
+                unsafe fn inner<D: Size, H: Host<D>>(
+                    i: &PatternInfo,
+                    c: usize,
+                    t: f64,
+                    m: u32,
+                    g: &mut GroupWork<D>,
+                    h: &mut H,
+                ) where
+                    DefaultAllocator: Allocator<D, D>,
+                    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+                {
+                    run(i, c, t, m, g, h)
+                }
+                // SAFETY: called only after the CPU check for this feature
+                unsafe { inner($($arg),*) }
+            }};
+        }
         if std::is_x86_feature_detected!("avx512f") {
-            #[target_feature(enable = "avx512f")]
-            unsafe fn inner<D: Size, H: Host<D>>(
-                i: &PatternInfo,
-                c: usize,
-                t: f64,
-                m: u32,
-                g: &mut GroupWork<D>,
-                h: &mut H,
-            ) where
-                DefaultAllocator: Allocator<D, D>,
-                <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-            {
-                run(i, c, t, m, g, h)
-            }
-            // SAFETY: the CPU has AVX-512F (checked above)
-            unsafe { inner(info, count, tol, max_iter, gw, host) };
-            return;
+            return with_feature!("avx512f", info, count, tol, max_iter, gw, host);
         }
         if std::is_x86_feature_detected!("avx2") {
-            #[target_feature(enable = "avx2")]
-            unsafe fn inner<D: Size, H: Host<D>>(
-                i: &PatternInfo,
-                c: usize,
-                t: f64,
-                m: u32,
-                g: &mut GroupWork<D>,
-                h: &mut H,
-            ) where
-                DefaultAllocator: Allocator<D, D>,
-                <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-            {
-                run(i, c, t, m, g, h)
-            }
-            // SAFETY: the CPU has AVX2 (checked above)
-            unsafe { inner(info, count, tol, max_iter, gw, host) };
-            return;
+            return with_feature!("avx2", info, count, tol, max_iter, gw, host);
         }
     }
     run(info, count, tol, max_iter, gw, host)

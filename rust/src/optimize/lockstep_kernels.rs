@@ -264,6 +264,21 @@ fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) 
     }
 }
 
+/// Row i -= f row k over columns from..n, in the lanes where f != 0 (the scalar code skips the
+/// update for a zero multiplier, which matters for signed zeros and non-finite entries).
+#[inline(always)]
+fn eliminate(n: usize, m: &mut [V], i: usize, k: usize, f: &V, from: usize) {
+    for j in from..n {
+        let (a, b) = (m[i * n + j], m[k * n + j]);
+        let mut r = a;
+        for q in 0..LANES {
+            let u = a[q] - f[q] * b[q];
+            r[q] = if f[q] != 0.0 { u } else { a[q] };
+        }
+        m[i * n + j] = r;
+    }
+}
+
 /// `linalg::gj_inverse`: z := y^{-1}, returns |det y|; lanes with a zero or non-finite pivot
 /// are cleared in `ok`, lanes whose determinant left the plain range in `plain`. Columns of the
 /// work matrix left of the pivot are never read again, so they are not updated.
@@ -313,24 +328,8 @@ fn gj_inverse(
                 continue;
             }
             let f = t[i * n + k];
-            for j in k + 1..n {
-                let (a, b) = (t[i * n + j], t[k * n + j]);
-                let mut r = a;
-                for q in 0..LANES {
-                    let u = a[q] - f[q] * b[q];
-                    r[q] = if f[q] != 0.0 { u } else { a[q] };
-                }
-                t[i * n + j] = r;
-            }
-            for j in 0..n {
-                let (a, b) = (z[i * n + j], z[k * n + j]);
-                let mut r = a;
-                for q in 0..LANES {
-                    let u = a[q] - f[q] * b[q];
-                    r[q] = if f[q] != 0.0 { u } else { a[q] };
-                }
-                z[i * n + j] = r;
-            }
+            eliminate(n, t, i, k, &f, k + 1);
+            eliminate(n, z, i, k, &f, 0);
         }
     }
     det
@@ -573,15 +572,7 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
             for q in 0..LANES {
                 l[q] = a[q] / pv[q];
             }
-            for j in k + 1..n {
-                let (u, v) = (t[i * n + j], t[k * n + j]);
-                let mut r = u;
-                for q in 0..LANES {
-                    let w = u[q] - l[q] * v[q];
-                    r[q] = if l[q] != 0.0 { w } else { u[q] };
-                }
-                t[i * n + j] = r;
-            }
+            eliminate(n, t, i, k, &l, k + 1);
         }
     }
     // Scaled::div then ln

@@ -155,12 +155,14 @@ fn diverse_matchings(
             None => covered[i] |= 1 << j, // on no perfect matching
         }
     }
-    for m in some_matchings(adj, n, first) {
-        if out.len() >= MAX_MATCHINGS {
-            break;
-        }
-        if !out.contains(&m) {
-            out.push(m);
+    if out.len() < MAX_MATCHINGS {
+        for m in some_matchings(adj, n, first) {
+            if out.len() >= MAX_MATCHINGS {
+                break;
+            }
+            if !out.contains(&m) {
+                out.push(m);
+            }
         }
     }
     out
