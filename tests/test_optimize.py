@@ -551,9 +551,33 @@ def test_dense_n6_pattern_reaches_the_better_maximum():
     assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
 
 
-# Known limitation (same sampling, about 1 in 4 000 instances): Newton does not converge within
-# max_iter on a dense n = 6 pattern. Strict: fails loudly once the solver handles it. (A second such
-# case converges since the matchings cover the pattern; kept as a regular test.)
+# Two more dense n = 6 instances of that sampling that used to end at max_iter: the best run shortened
+# its line search below the rounding of F, then accepted the same vanishing step again and again (and
+# in the first, that run beat seven converged ones by 5e-13 in F). The search now ends there and the
+# floor tests decide; a converged run wins a tie. Case one attains the bound, checked independently.
+def test_dense_n6_pattern_at_the_bound_converges():
+    Mm, J, rot, P = _random_pattern_case(124720410, 6, 0.621391551387366, -2.209280064060054, 2.6988479582774465)
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    assert res.converged and res.status == 0 and res.iterations < 100
+    lb = ref.log_bound(Mm, J, rot)
+    assert abs(ref.log_ac(Mm, J, rot, np.asarray(res.A)) - lb) < 1e-9
+    assert res.attains_bound
+
+
+def test_dense_n6_pattern_with_a_stalling_search_converges():
+    seed = 1563020659
+    Mm, J, rot, P = _random_pattern_case(seed, 6, 0.5608726730326268, -1.8555849997197678, 0.11313507367183306)
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    assert res.converged and res.iterations < 100
+    _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=seed, polish=False)
+    C, s = R.correlation(Mm)
+    assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
+
+
+# Known limitation (same sampling, about 1 in 10 000 instances): Newton does not converge within
+# max_iter on a dense n = 6 pattern (a nearly singular maximum, approached along a flat curved valley,
+# where Newton converges only linearly). Strict: fails loudly once the solver handles it. (A second
+# such case converges since the matchings cover the pattern; kept as a regular test.)
 @pytest.mark.xfail(strict=True, reason="known: not converged within max_iter = 100 on a dense n = 6 pattern")
 def test_known_max_iter_dense_n6_pattern():
     Mm, J, rot, P = _random_pattern_case(1048067344, 6, 0.636795610859104, -1.3118582949067692, 1.0666793204706742)

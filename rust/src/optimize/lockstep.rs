@@ -22,7 +22,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 use crate::linalg::{Scaled, Size};
 
 use super::lockstep_kernels::{self as kern, Bufs, FALLBACK, LANES, NONE, OK};
-use super::newton::{Outcome, Stop};
+use super::newton::{self, Outcome, Stop};
 use super::single::{self, Plan, ScaledMech, SolveWork, Solved};
 use super::structure::PatternInfo;
 
@@ -592,7 +592,7 @@ fn on_value<D: Size, H: Host<D>>(
     }
     st.t *= 0.5;
     st.tries += 1;
-    if st.tries < 50 {
+    if st.tries < 50 && !newton::stalled(st.t, st.dd, st.noise) {
         return; // evaluate again
     }
     let floor = st.dd <= 1e-10 * (1.0 + st.f.abs());
@@ -712,11 +712,8 @@ mod tests {
     /// Every lane's result equals the scalar solve of its instance bit for bit, for every build
     /// (AVX-512 / AVX2 where the CPU has them, and the plain one), whatever the group size.
     fn check<const N: usize>(count: usize, seed: u64) {
-        let d = Const::<N>;
         let mut seed = seed;
         let mm = mechanisms(N, count, &mut seed);
-        let op = Operand::new("Mm", &mm, vec![count], N * N).unwrap();
-        let (tol, max_iter) = (1e-12, 100);
         let mut fell = 0;
         for pat in patterns(N, &mut seed) {
             let Ok(info) = analyse("pattern", &pat, N) else {
@@ -725,70 +722,196 @@ mod tests {
             if !serves(&info) {
                 continue;
             }
-            // the scalar path, one instance at a time
-            let mut w = SolveWork::new(d, N);
-            let mut mech = ScaledMech::new(d, N);
-            let mut want = Vec::new();
-            for k in 0..count {
-                scaled_mech_into(d, &op, k, &mut mech).unwrap();
-                w.mech_key = usize::MAX;
-                let s = single::solve(&mech, &info, tol, max_iter, &mut w);
-                let y: Vec<f64> = (0..N * N).map(|e| w.y[(e / N, e % N)]).collect();
-                want.push((s, y));
-            }
-            let mut gw = GroupWork::new(d, N);
-            type Solver<'a, D> =
-                fn(&PatternInfo, usize, f64, u32, &mut GroupWork<D>, &mut Recorder<'a, D>);
-            let solvers: [Solver<Const<N>>; 2] = [solve_group, solve_group_plain];
-            // the production range, then a narrow one: lanes whose products leave it fall back
-            for (solver, narrow) in solvers.into_iter().flat_map(|s| [(s, false), (s, true)]) {
-                if narrow {
-                    gw.narrow_plain_range(0.9, 1.1);
-                } else {
-                    gw.narrow_plain_range(crate::linalg::RENORM_LO, crate::linalg::RENORM_HI);
-                }
-                // a full run, and a short one (a partial group: idle lanes)
-                for cnt in [count, 3.min(count)] {
-                    let mut host = Recorder {
-                        op: Operand::new("Mm", &mm, vec![count], N * N).unwrap(),
-                        d,
-                        n: N,
-                        got: vec![None; cnt],
-                        fell: Vec::new(),
-                    };
-                    solver(&info, cnt, tol, max_iter, &mut gw, &mut host);
-                    for k in 0..cnt {
-                        match &host.got[k] {
-                            Some((s, y)) => {
-                                let (ws, wy) = &want[k];
-                                assert!(
-                                    same(s, ws),
-                                    "n={N} pattern {pat:?} instance {k}: {s:?} vs {ws:?}"
-                                );
-                                let eq = y.iter().zip(wy).all(|(a, b)| a.to_bits() == b.to_bits());
-                                assert!(eq, "n={N} instance {k}: Y differs");
-                            }
-                            None => assert!(host.fell.contains(&k), "instance {k} lost"),
-                        }
-                    }
-                    assert!(
-                        narrow || host.fell.is_empty(),
-                        "fallback in the plain range"
-                    );
-                    // each fallen-back instance reported once, and not also solved
-                    let mut f = host.fell.clone();
-                    f.sort();
-                    f.dedup();
-                    assert_eq!(f.len(), host.fell.len());
-                    assert!(f.iter().all(|&k| host.got[k].is_none()));
-                    fell += f.len();
-                }
-            }
+            fell += compare::<N>(&mm, count, &info, &pat).1;
         }
         assert!(
             fell > 0,
             "n={N}: the narrow range never made a lane fall back"
         );
+    }
+
+    /// The `count` mechanisms `mm` against one pattern, by the scalar path and by each lockstep
+    /// build (full and partial groups, production and narrowed plain range), asserting bitwise
+    /// equality; the scalar results and how many lanes fell back.
+    fn compare<const N: usize>(
+        mm: &[f64],
+        count: usize,
+        info: &PatternInfo,
+        pat: &[f64],
+    ) -> (Vec<Solved>, usize) {
+        let d = Const::<N>;
+        let op = Operand::new("Mm", mm, vec![count], N * N).unwrap();
+        let (tol, max_iter) = (1e-12, 100);
+        let mut fell = 0;
+        // the scalar path, one instance at a time
+        let mut w = SolveWork::new(d, N);
+        let mut mech = ScaledMech::new(d, N);
+        let mut want = Vec::new();
+        for k in 0..count {
+            scaled_mech_into(d, &op, k, &mut mech).unwrap();
+            w.mech_key = usize::MAX;
+            let s = single::solve(&mech, info, tol, max_iter, &mut w);
+            let y: Vec<f64> = (0..N * N).map(|e| w.y[(e / N, e % N)]).collect();
+            want.push((s, y));
+        }
+        let mut gw = GroupWork::new(d, N);
+        type Solver<'a, D> =
+            fn(&PatternInfo, usize, f64, u32, &mut GroupWork<D>, &mut Recorder<'a, D>);
+        let solvers: [Solver<Const<N>>; 2] = [solve_group, solve_group_plain];
+        // the production range, then a narrow one: lanes whose products leave it fall back
+        for (solver, narrow) in solvers.into_iter().flat_map(|s| [(s, false), (s, true)]) {
+            if narrow {
+                gw.narrow_plain_range(0.9, 1.1);
+            } else {
+                gw.narrow_plain_range(crate::linalg::RENORM_LO, crate::linalg::RENORM_HI);
+            }
+            // a full run, and a short one (a partial group: idle lanes)
+            for cnt in [count, 3.min(count)] {
+                let mut host = Recorder {
+                    op: Operand::new("Mm", mm, vec![count], N * N).unwrap(),
+                    d,
+                    n: N,
+                    got: vec![None; cnt],
+                    fell: Vec::new(),
+                };
+                solver(info, cnt, tol, max_iter, &mut gw, &mut host);
+                for k in 0..cnt {
+                    match &host.got[k] {
+                        Some((s, y)) => {
+                            let (ws, wy) = &want[k];
+                            assert!(
+                                same(s, ws),
+                                "n={N} pattern {pat:?} instance {k}: {s:?} vs {ws:?}"
+                            );
+                            let eq = y.iter().zip(wy).all(|(a, b)| a.to_bits() == b.to_bits());
+                            assert!(eq, "n={N} instance {k}: Y differs");
+                        }
+                        None => assert!(host.fell.contains(&k), "instance {k} lost"),
+                    }
+                }
+                assert!(
+                    narrow || host.fell.is_empty(),
+                    "fallback in the plain range"
+                );
+                // each fallen-back instance reported once, and not also solved
+                let mut f = host.fell.clone();
+                f.sort();
+                f.dedup();
+                assert_eq!(f.len(), host.fell.len());
+                assert!(f.iter().all(|&k| host.got[k].is_none()));
+                fell += f.len();
+            }
+        }
+        (want.into_iter().map(|(s, _)| s).collect(), fell)
+    }
+
+    /// Two dense n = 6 instances (found by sampling the Python tests' random-pattern
+    /// distribution) whose best run used to shorten its line search below the rounding of F and
+    /// then repeat the same vanishing step until max_iter. The search now ends there, in the
+    /// scalar path and in the lanes alike: both converge, case 1 at the bound.
+    #[test]
+    fn searches_that_stall_at_the_rounding_of_f_end_alike_in_lanes() {
+        const CASE1: [f64; 36] = [
+            211.11881739332017,
+            -1.0632519857132519,
+            2.7203829510543884,
+            -0.5589410757642426,
+            -8.916286047860305,
+            65.45418496778736,
+            -1.0632519857132519,
+            0.4410765639643086,
+            0.08409611525501799,
+            -0.049988624388056256,
+            0.0028448521125048,
+            -7.12502343845474,
+            2.7203829510543884,
+            0.08409611525501799,
+            0.44600777209881576,
+            -0.2484832022122699,
+            -0.778106050706171,
+            -8.175535118833455,
+            -0.5589410757642426,
+            -0.049988624388056256,
+            -0.2484832022122699,
+            0.14405766542687146,
+            0.41247586211656473,
+            5.328855042726325,
+            -8.916286047860305,
+            0.0028448521125048,
+            -0.778106050706171,
+            0.41247586211656473,
+            2.031692767822292,
+            12.348575879575801,
+            65.45418496778736,
+            -7.12502343845474,
+            -8.175535118833455,
+            5.328855042726325,
+            12.348575879575801,
+            440.13382268861614,
+        ];
+        const CASE2: [f64; 36] = [
+            9.762512560247693,
+            3.106836944529748,
+            -0.7368966371330102,
+            3.8656759780089613,
+            0.8766277765275212,
+            -3.6269809193129356,
+            3.106836944529748,
+            6.185335488664774,
+            4.126678782709505,
+            2.860739912825924,
+            2.160309577244377,
+            5.4362691830976955,
+            -0.7368966371330102,
+            4.126678782709505,
+            8.869984557781418,
+            1.8827728349160295,
+            4.2816743149249525,
+            3.293827863492155,
+            3.8656759780089613,
+            2.860739912825924,
+            1.8827728349160295,
+            4.387734072554121,
+            0.7606275249287893,
+            -0.807876897018616,
+            0.8766277765275212,
+            2.160309577244377,
+            4.2816743149249525,
+            0.7606275249287893,
+            2.853488364837429,
+            1.4655401184032906,
+            -3.6269809193129356,
+            5.4362691830976955,
+            3.293827863492155,
+            -0.807876897018616,
+            1.4655401184032906,
+            12.045328450062206,
+        ];
+        let bits = |s: &str| -> Vec<f64> { s.bytes().map(|b| (b - b'0') as f64).collect() };
+        let cases = [
+            (CASE1, bits("001110111101011111011101111011111010"), true),
+            (CASE2, bits("111110100100110110010011000111101110"), false),
+        ];
+        let mut seed = 11;
+        for (mm, pat, attains) in cases {
+            // the case first, then random mechanisms: a full group of lanes
+            let mut all = mm.to_vec();
+            all.extend(mechanisms(6, 7, &mut seed));
+            let info = analyse("pattern", &pat, 6).unwrap();
+            let (scalar, _) = compare::<6>(&all, 8, &info, &pat);
+            let s = scalar[0];
+            assert_eq!(s.stop, Stop::Converged, "{s:?}");
+            assert!(s.iterations < 100, "{s:?}");
+            let op = Operand::new("Mm", &all, vec![8], 36).unwrap();
+            let mut mech = ScaledMech::new(Const::<6>, 6);
+            scaled_mech_into(Const::<6>, &op, 0, &mut mech).unwrap();
+            let fmax = single::f_max(&mech);
+            assert_eq!(
+                s.f >= fmax - 1e-12 * (1.0 + fmax.abs()),
+                attains,
+                "{s:?} {fmax}"
+            );
+        }
     }
 
     #[test]

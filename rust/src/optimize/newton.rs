@@ -213,6 +213,9 @@ pub fn maximize(
         let mut t = 1.0;
         let mut accepted = false;
         for _ in 0..50 {
+            if stalled(t, dd, noise) {
+                break;
+            }
             for k in 0..n {
                 xt[k] = x[k] + t * p[k];
             }
@@ -265,6 +268,15 @@ pub fn maximize(
     }
 }
 
+/// The line search has shortened the step until the gain it asks for, t g.p, is below the
+/// rounding noise of f: a step accepted now would move x by next to nothing and the iteration
+/// would repeat itself until `max_iter` (seen on dense n = 6 patterns, where the Hessian is nearly
+/// singular). The search ends as if no step had been found, and the caller's floor tests decide.
+#[inline(always)]
+pub fn stalled(t: f64, dd: f64, noise: f64) -> bool {
+    t < 1.0 && t * dd < noise
+}
+
 /// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L). Fails when a
 /// pivot is not above `rel` times the largest diagonal entry.
 fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
@@ -294,4 +306,57 @@ fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
         }
     }
     true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// -(x - 1)^4 with exact derivatives but values rounded to multiples of `q`: near the
+    /// maximum no step can show a gain, and the gradient never reaches a tolerance of 1e-30.
+    struct RoundedQuartic {
+        q: f64,
+        values: u32,
+    }
+
+    impl Smooth for RoundedQuartic {
+        fn nv(&self) -> usize {
+            1
+        }
+        fn value(&mut self, x: &[f64]) -> Option<f64> {
+            self.values += 1;
+            Some((-(x[0] - 1.0).powi(4) / self.q).round() * self.q)
+        }
+        fn derivs(&mut self, x: &[f64], g: &mut [f64], h: &mut [f64]) -> Option<(f64, f64)> {
+            let d = x[0] - 1.0;
+            g[0] = -4.0 * d.powi(3);
+            h[0] = -12.0 * d * d;
+            Some((self.value(x)?, 1.0))
+        }
+    }
+
+    #[test]
+    fn a_search_shortened_below_the_rounding_of_f_ends_the_run() {
+        let mut obj = RoundedQuartic { q: 1e-9, values: 0 };
+        let mut x = [3.0];
+        let mut w = NewtonWork::new(1);
+        let out = maximize(&mut obj, &mut x, 1e-30, 1000, &mut w, 0.0, None);
+        // Before: each search ended by accepting 2^-k of a Newton step on the noise test, x did
+        // not move measurably, and the run went on to max_iter = 1000. Now the search ends and
+        // the floor tests decide: the predicted gain (6e-10) is above the 1e-10 floor and the
+        // gradient above 1e-8, so the run reports a stalled search, at once.
+        assert_eq!(out.stop, Stop::LineSearch, "{out:?}");
+        assert!(out.iterations < 30, "{out:?}");
+        // the Newton phase ((2/3)^k convergence) got as close as the rounding of f allows
+        assert!((x[0] - 1.0).abs() < 1e-2, "{x:?}");
+        assert!(obj.values < 1000, "{}", obj.values);
+    }
+
+    #[test]
+    fn stalled_needs_a_shortened_step_and_a_gain_below_the_noise() {
+        assert!(!stalled(1.0, 1e-20, 1e-14)); // a full step is always tried
+        assert!(stalled(0.5, 1e-20, 1e-14));
+        assert!(!stalled(0.5, 1.0, 1e-14));
+        assert!(stalled(2f64.powi(-40), 1e-2, 1e-14));
+    }
 }

@@ -457,12 +457,27 @@ fn run_from_candidate<D: Size>(
     record(out, nv, w, best, unique);
 }
 
-/// Whether a run's outcome replaces the best so far.
+/// Values of F this close count as equal when a converged run competes with one that is not.
+const TIE_RTOL: f64 = 1e-10;
+
+/// Whether a run's outcome replaces the best so far. Between a converged run and one that ended
+/// otherwise (max_iter, a stalled search), values within TIE_RTOL are a tie, won by the converged
+/// run: several starts often reach the same maximum, and the one that did not certify it must
+/// not win by the rounding of F (seen: a max_iter run above seven converged ones by 5e-13).
 pub fn improves(out: &Outcome, best: &Option<Outcome>) -> bool {
     match best {
         _ if out.stop == Stop::Pruned => false,
         None => true,
-        Some(b) => out.stop != Stop::Infeasible && (b.stop == Stop::Infeasible || out.f > b.f),
+        Some(_) if out.stop == Stop::Infeasible => false,
+        Some(b) if b.stop == Stop::Infeasible => true,
+        Some(b) => {
+            let tie = TIE_RTOL * (1.0 + b.f.abs());
+            match (out.stop == Stop::Converged, b.stop == Stop::Converged) {
+                (true, false) => out.f >= b.f - tie,
+                (false, true) => out.f > b.f + tie,
+                _ => out.f > b.f,
+            }
+        }
     }
 }
 
@@ -481,5 +496,55 @@ pub fn record<D: Size>(
         *unique = out.stop != Stop::Infeasible && neg_definite(&w.nw.h, nv, 1e-10, &mut w.nw.chol);
         w.best[..nv].copy_from_slice(&w.cand[..nv]);
         *best = Some(out);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(f: f64, stop: Stop) -> Outcome {
+        Outcome {
+            f,
+            iterations: 1,
+            grad_norm: 0.0,
+            stop,
+        }
+    }
+
+    #[test]
+    fn a_converged_run_wins_a_tie_with_one_that_is_not() {
+        let f = -0.0278228252360284;
+        let lower = f - 5e-13; // the rounding gap seen on a dense n = 6 pattern
+        let best_unconverged = Some(run(f, Stop::MaxIter));
+        let best_converged = Some(run(lower, Stop::Converged));
+        // within the tie: the converged run replaces, the unconverged one does not
+        assert!(improves(&run(lower, Stop::Converged), &best_unconverged));
+        assert!(!improves(&run(f, Stop::MaxIter), &best_converged));
+        assert!(!improves(&run(f, Stop::LineSearch), &best_converged));
+        // beyond it, the value decides
+        assert!(improves(&run(lower + 1e-9, Stop::MaxIter), &best_converged));
+        assert!(!improves(
+            &run(f - 1e-9, Stop::Converged),
+            &best_unconverged
+        ));
+        // between runs of the same kind, strictly the value
+        assert!(improves(
+            &run(f + 1e-15, Stop::Converged),
+            &Some(run(f, Stop::Converged))
+        ));
+        assert!(!improves(
+            &run(f, Stop::Converged),
+            &Some(run(f, Stop::Converged))
+        ));
+        assert!(!improves(&run(f - 1e-15, Stop::MaxIter), &best_unconverged));
+        // infeasible and pruned runs never replace a feasible best; anything replaces nothing
+        assert!(!improves(&run(0.0, Stop::Infeasible), &best_converged));
+        assert!(!improves(&run(1.0, Stop::Pruned), &best_converged));
+        assert!(improves(
+            &run(f, Stop::MaxIter),
+            &Some(run(1.0, Stop::Infeasible))
+        ));
+        assert!(improves(&run(f, Stop::MaxIter), &None));
     }
 }
