@@ -846,3 +846,43 @@ def test_paper_units(n, kind, seed):
     res = gearcap.optimize(Mm, J, rot, P)
     _check_sane(res, Mm, J, rot, P)
 
+
+
+# ---- result buffers are reused between calls (rust/src/pool.rs) ------------------------------------
+
+
+def test_reused_result_buffers_never_carry_an_earlier_result():
+    import gc
+
+    rng = np.random.default_rng(77)
+    n, N = 2, 40_000  # every numeric column >= 256 KiB: all of them go through the pool
+    batches = []
+    for _ in range(2):
+        G = rng.normal(size=(N, n, n))
+        Mm = G @ G.transpose(0, 2, 1) + 0.5 * np.eye(n)
+        H = rng.normal(size=(N, n, n))
+        J = H @ H.transpose(0, 2, 1) + 0.5 * np.eye(n)
+        batches.append((Mm, J, np.exp(rng.uniform(-3, 0, size=(N, n)))))
+    names = ("A", "M_r", "ac", "log_ac", "bound", "ratio", "grad_norm", "iterations", "status")
+    first = gearcap.optimize(*batches[0], "diagonal")
+    keep = {k: np.array(getattr(first, k), copy=True) for k in names}
+    view = first.A  # a view outlives its result object
+    second = gearcap.optimize(*batches[1], "upper")
+    want = {k: np.array(getattr(second, k), copy=True) for k in names}
+    # the user scribbles over the second result, then frees it: its buffers go back to the pool
+    for k in names:
+        getattr(second, k)[...] = -7
+    del second, first
+    gc.collect()
+    # the next calls reuse those buffers: they must give exactly the fresh results
+    Mm, J, rot = batches[1]
+    Mm_bad = Mm.copy()
+    Mm_bad[5] = np.nan  # and an invalid instance among them (NaN results, a status)
+    third = gearcap.optimize(Mm_bad, J, rot, "upper", errors="nan")
+    again = gearcap.optimize(*batches[1], "upper")
+    for k in names:
+        np.testing.assert_array_equal(getattr(again, k), want[k], err_msg=k)
+        got = np.asarray(getattr(third, k))
+        np.testing.assert_array_equal(np.delete(got, 5, axis=0), np.delete(want[k], 5, axis=0), err_msg=k)
+    assert third.status[5] == 3 and np.isnan(third.A[5]).all()
+    np.testing.assert_array_equal(view, keep["A"])

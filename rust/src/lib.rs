@@ -17,6 +17,7 @@ pub mod linalg;
 pub mod mechanism;
 pub mod optimize;
 pub mod patterns;
+pub mod pool;
 pub mod shapes;
 
 #[cfg(feature = "python")]

@@ -2,6 +2,8 @@
 //! (f64, bool, i64): the binding wraps each column as a numpy array without copying, and no
 //! de-interleaving pass or dtype conversion touches the batch afterwards.
 
+use crate::pool;
+
 /// Results for a batch of `shape` (row-major), n x n matrices per instance.
 #[derive(Debug, Default)]
 pub struct OptimizeOutput {
@@ -55,22 +57,23 @@ pub struct Cols<'a> {
 }
 
 impl OptimizeOutput {
+    /// Zeroed columns; the numeric ones come from the buffer pool (see `pool`).
     pub fn new(shape: Vec<usize>, n: usize, total: usize) -> Self {
         OptimizeOutput {
             shape,
             n,
-            a: vec![0.0; total * n * n],
-            m_r: vec![0.0; total * n * n],
-            ac: vec![0.0; total],
-            log_ac: vec![0.0; total],
-            bound: vec![0.0; total],
-            ratio: vec![0.0; total],
-            grad_norm: vec![0.0; total],
+            a: pool::take(total * n * n, 0.0),
+            m_r: pool::take(total * n * n, 0.0),
+            ac: pool::take(total, 0.0),
+            log_ac: pool::take(total, 0.0),
+            bound: pool::take(total, 0.0),
+            ratio: pool::take(total, 0.0),
+            grad_norm: pool::take(total, 0.0),
             converged: vec![false; total],
             attains_bound: vec![false; total],
             unique: vec![false; total],
-            iterations: vec![0; total],
-            status: vec![0; total],
+            iterations: pool::take(total, 0),
+            status: pool::take(total, 0),
         }
     }
 
@@ -108,6 +111,26 @@ impl OptimizeOutput {
             });
         }
         out
+    }
+}
+
+/// The numeric columns go back to the pool (those moved out, e.g. into numpy arrays, are empty
+/// here and their new owner gives them back).
+impl Drop for OptimizeOutput {
+    fn drop(&mut self) {
+        for v in [
+            &mut self.a,
+            &mut self.m_r,
+            &mut self.ac,
+            &mut self.log_ac,
+            &mut self.bound,
+            &mut self.ratio,
+            &mut self.grad_norm,
+        ] {
+            pool::give(std::mem::take(v));
+        }
+        pool::give(std::mem::take(&mut self.iterations));
+        pool::give(std::mem::take(&mut self.status));
     }
 }
 

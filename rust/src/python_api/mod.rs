@@ -5,12 +5,14 @@
 
 use std::borrow::Cow;
 
-use numpy::{IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::ndarray::{ArrayViewD, IxDyn};
+use numpy::{PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use crate::error::Error;
+use crate::pool;
 
 mod capacity;
 mod optimize;
@@ -47,12 +49,66 @@ pub(crate) fn optional_vectors<'a>(
         .transpose()
 }
 
-pub(crate) fn out_array<'py>(
+/// The owner of result columns handed to numpy (the arrays' base object): gives each buffer back
+/// to `crate::pool` when numpy frees it, so that the next call reuses memory that is already
+/// mapped (see `pool` for why).
+#[pyclass(frozen, module = "gearcap._core")]
+pub(crate) struct ResultBuffer {
+    f: Vec<f64>,
+    i: Vec<i64>,
+}
+
+impl Drop for ResultBuffer {
+    fn drop(&mut self) {
+        pool::give(std::mem::take(&mut self.f));
+        pool::give(std::mem::take(&mut self.i));
+    }
+}
+
+/// Element types of pooled result columns.
+pub(crate) trait Pooled: pool::Word + numpy::Element {
+    fn wrap(v: Vec<Self>) -> ResultBuffer;
+    fn data(b: &ResultBuffer) -> &[Self];
+}
+
+impl Pooled for f64 {
+    fn wrap(v: Vec<f64>) -> ResultBuffer {
+        ResultBuffer {
+            f: v,
+            i: Vec::new(),
+        }
+    }
+    fn data(b: &ResultBuffer) -> &[f64] {
+        &b.f
+    }
+}
+
+impl Pooled for i64 {
+    fn wrap(v: Vec<i64>) -> ResultBuffer {
+        ResultBuffer {
+            f: Vec::new(),
+            i: v,
+        }
+    }
+    fn data(b: &ResultBuffer) -> &[i64] {
+        &b.i
+    }
+}
+
+/// A result column as a numpy array of `shape`, without a copy.
+pub(crate) fn out_array<'py, T: Pooled>(
     py: Python<'py>,
     shape: Vec<usize>,
-    data: Vec<f64>,
-) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
-    data.into_pyarray(py).reshape(shape)
+    data: Vec<T>,
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    let owner = Bound::new(py, T::wrap(data))?;
+    let base = owner.clone().into_any();
+    let view = ArrayViewD::from_shape(IxDyn(&shape), T::data(owner.get()))
+        .map_err(|e| PyValueError::new_err(format!("result shape {shape:?}: {e}")))?;
+    // SAFETY: the buffer is owned by `owner`, which becomes the array's base object, so it lives as
+    // long as the array; `owner` is frozen and its buffers are only touched again in its `Drop`,
+    // so they are never reallocated while the array exists.
+    Ok(unsafe { PyArrayDyn::borrow_from_array(&view, base) })
 }
 
 #[pymodule]

@@ -19,30 +19,40 @@ fn with_tail(shape: &[usize], tail: &[usize]) -> Vec<usize> {
 
 /// Packs an `OptimizeOutput` as a dict of numpy arrays of the batch shape (A and M_r with two
 /// trailing axes); every column is handed over without a copy.
-pub(crate) fn output_dict<'py>(py: Python<'py>, o: OptimizeOutput) -> PyResult<Bound<'py, PyDict>> {
+pub(crate) fn output_dict<'py>(
+    py: Python<'py>,
+    mut o: OptimizeOutput,
+) -> PyResult<Bound<'py, PyDict>> {
+    use std::mem::take;
     let d = PyDict::new(py);
     let n = o.n;
-    let shape = o.shape;
-    d.set_item("A", out_array(py, with_tail(&shape, &[n, n]), o.a)?)?;
-    d.set_item("M_r", out_array(py, with_tail(&shape, &[n, n]), o.m_r)?)?;
+    let shape = take(&mut o.shape);
+    d.set_item(
+        "A",
+        out_array(py, with_tail(&shape, &[n, n]), take(&mut o.a))?,
+    )?;
+    d.set_item(
+        "M_r",
+        out_array(py, with_tail(&shape, &[n, n]), take(&mut o.m_r))?,
+    )?;
     for (name, col) in [
-        ("ac", o.ac),
-        ("log_ac", o.log_ac),
-        ("bound", o.bound),
-        ("ratio", o.ratio),
-        ("grad_norm", o.grad_norm),
+        ("ac", &mut o.ac),
+        ("log_ac", &mut o.log_ac),
+        ("bound", &mut o.bound),
+        ("ratio", &mut o.ratio),
+        ("grad_norm", &mut o.grad_norm),
     ] {
-        d.set_item(name, out_array(py, shape.clone(), col)?)?;
+        d.set_item(name, out_array(py, shape.clone(), take(col))?)?;
     }
     for (name, col) in [
-        ("converged", o.converged),
-        ("attains_bound", o.attains_bound),
-        ("unique", o.unique),
+        ("converged", &mut o.converged),
+        ("attains_bound", &mut o.attains_bound),
+        ("unique", &mut o.unique),
     ] {
-        d.set_item(name, col.into_pyarray(py).reshape(shape.clone())?)?;
+        d.set_item(name, take(col).into_pyarray(py).reshape(shape.clone())?)?;
     }
-    for (name, col) in [("iterations", o.iterations), ("status", o.status)] {
-        d.set_item(name, col.into_pyarray(py).reshape(shape.clone())?)?;
+    for (name, col) in [("iterations", &mut o.iterations), ("status", &mut o.status)] {
+        d.set_item(name, out_array(py, shape.clone(), take(col))?)?;
     }
     Ok(d)
 }
