@@ -79,7 +79,14 @@ def contains_full_triangle(patterns) -> np.ndarray | bool:
     p = p.reshape((-1, n, n))
     K = p.shape[0]
     full = 1 << n
-    rows = np.packbits(p, axis=-1, bitorder="little")[..., 0].astype(np.intp)  # (K, n): row supports, column c = bit c
+    # (K, n): row supports, column c = bit c (a uint8 product: n <= 8 keeps every sum below 256)
+    if n <= 8:
+        rows = (p.reshape(K * n, n).view(np.uint8) @ (1 << np.arange(n)).astype(np.uint8)).reshape(K, n).astype(np.intp)
+    else:
+        rows = np.packbits(p, axis=-1, bitorder="little")[..., 0].astype(np.intp)
+    if n <= 6:
+        out = _triangle_bitsets(rows, n).reshape(batch)
+        return bool(out) if out.ndim == 0 else out
     # cnt[C, k] = number of rows of pattern k whose support contains C: a histogram of the row
     # supports followed by a superset-sum transform (subset-major layout: each step is a row op)
     cnt = np.zeros((full, K), dtype=np.int16)
@@ -104,6 +111,43 @@ def contains_full_triangle(patterns) -> np.ndarray | bool:
             reach[c] = enough & prev
     out = reach[full - 1].reshape(batch)
     return bool(out) if out.ndim == 0 else out
+
+
+def _subset_masks(n: int):
+    """For n <= 6, the 2^n column subsets fit the bits of one uint64: SUB[s] has bit c set for
+    every subset c of s; LAYER[p] every subset of p columns; NOBIT[b] every subset without b."""
+    full = 1 << n
+    sub = [sum(1 << c for c in range(full) if c & ~s == 0) for s in range(full)]
+    layer = [sum(1 << c for c in range(full) if bin(c).count("1") == p) for p in range(n + 1)]
+    nobit = [sum(1 << c for c in range(full) if not c >> b & 1) for b in range(n)]
+    u = lambda v: np.array(v, dtype=np.uint64)  # noqa: E731
+    return u(sub), [np.uint64(x) for x in layer], [np.uint64(x) for x in nobit]
+
+
+def _triangle_bitsets(rows: np.ndarray, n: int) -> np.ndarray:
+    """`contains_full_triangle`'s programme for n <= 6 with the subsets as the bits of a uint64
+    per pattern: about 100 whole-array operations instead of one per subset."""
+    sub, layer, nobit = _subset_masks(n)
+    K = rows.shape[0]
+    m = sub[rows]  # (K, n): the subsets each row's support contains
+    # at_least[t]: the subsets contained in at least t of the rows (t = 0..n)
+    at_least = [np.full(K, np.uint64(2**64 - 1) if n == 6 else np.uint64((1 << (1 << n)) - 1))]
+    at_least += [np.zeros(K, np.uint64) for _ in range(n)]
+    for i in range(n):
+        for t in range(i + 1, 0, -1):
+            at_least[t] |= at_least[t - 1] & m[:, i]
+    # enough rows for a subset of p columns: n - p + 1 (the rows for the later, larger sets)
+    enough = np.zeros(K, np.uint64)
+    for p in range(1, n + 1):
+        enough |= layer[p] & at_least[n - p + 1]
+    # reachable: a chain of subsets, one column more each, every one with enough rows
+    reach = enough & layer[1]
+    for p in range(2, n + 1):
+        grown = np.zeros(K, np.uint64)
+        for b in range(n):
+            grown |= (reach & nobit[b]) << np.uint64(1 << b)
+        reach |= grown & layer[p] & enough
+    return (reach >> np.uint64((1 << n) - 1)) & np.uint64(1) == 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -201,7 +245,7 @@ class SweepTable:
     def to_arrow(self):
         import pyarrow as pa
 
-        return pa.table({k: pa.array(v) for k, v in self.columns.items()})
+        return pa.table({k: pa.array(np.ascontiguousarray(v)) for k, v in self.columns.items()})
 
     def equals(self, other: "SweepTable") -> bool:
         """Bit-identical (NaN equal to NaN)."""
@@ -285,10 +329,12 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     for name, dt in _columns(n, problem.objective):
         if name in per_row:
             cols[name] = np.ascontiguousarray(np.broadcast_to(np.asarray(per_row[name]), (K, P)).reshape(rows).astype(dt))
-    At = np.ascontiguousarray(np.asarray(A, dtype=np.float64).reshape(rows, n * n).T)  # one pass; rows are columns
+    # strided views into the result's A (no transposing copy on the hot path; writers copy them
+    # to contiguous columns when a file needs it)
+    Af = np.asarray(A, dtype=np.float64).reshape(rows, n * n)
     for i in range(n):
         for j in range(n):
-            cols[f"a_{i}_{j}"] = At[i * n + j]
+            cols[f"a_{i}_{j}"] = Af[:, i * n + j]
     ordered = {name: cols[name] for name, _ in _columns(n, problem.objective)}
     return SweepTable(index, n, P, problem.objective, ordered)
 
@@ -429,8 +475,12 @@ class _Ranker:
                 s.theory_violations += [int(x) for x in pid[bad][:room]]
         bits = c["bits"][first]
         key = _score_key(score)
-        # the best pattern of each non-zero count: one sort by (nonzeros, -score, id)
-        order = np.lexsort((pid, -key, nz))
+        # the best pattern of each non-zero count: the highest key of each count, then among the
+        # patterns that have it (few) one sort by (nonzeros, -score, id)
+        gmax = np.full(int(nz.max()) + 1, -np.inf)
+        np.maximum.at(gmax, nz, key)
+        cand = np.flatnonzero(key == gmax[nz])
+        order = cand[np.lexsort((pid[cand], -key[cand], nz[cand]))]
         heads = order[np.r_[True, nz[order][1:] != nz[order][:-1]]]
         for best in heads:
             k = int(nz[best])
@@ -448,7 +498,14 @@ class _Ranker:
                    "ratio": pr, "attains_bound": attains, "triangle": tri, "converged": ok}
             if self._top is not None:
                 new = {k: np.concatenate([self._top[k], v]) for k, v in new.items()}
-            order = _rank_order(new["score"], new["nonzeros"], new["pattern_id"])[: self.top_k]
+            # only patterns scoring at least the top_k-th best key can rank: sort those alone
+            key = _score_key(new["score"])
+            m = len(key)
+            cand = np.arange(m)
+            if m > 4 * self.top_k:
+                thr = np.partition(key, m - self.top_k)[m - self.top_k]
+                cand = np.flatnonzero(key >= thr)
+            order = cand[_rank_order(new["score"][cand], new["nonzeros"][cand], new["pattern_id"][cand])][: self.top_k]
             self._top = {k: v[order] for k, v in new.items()}
 
     @staticmethod
