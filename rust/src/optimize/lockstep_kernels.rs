@@ -48,6 +48,8 @@ pub struct Bufs {
     /// Hessian (row-major nv x nv) and the factor of -H + mu I
     pub h: Vec<V>,
     chol: Vec<V>,
+    /// reciprocals of the factor's diagonal
+    dinv: Vec<V>,
     /// results of `derivs`: F, the gradient scale, max |g|, max |H| (floored as `maximize` does)
     pub f: V,
     pub scale: V,
@@ -84,6 +86,7 @@ impl Bufs {
             dir: Vec::new(),
             h: Vec::new(),
             chol: Vec::new(),
+            dinv: Vec::new(),
             f: ZERO,
             scale: ZERO,
             gn: ZERO,
@@ -121,7 +124,13 @@ impl Bufs {
         for i in 0..n {
             self.c[i * n + i] = [1.0; LANES];
         }
-        for b in [&mut self.x, &mut self.xt, &mut self.g, &mut self.dir] {
+        for b in [
+            &mut self.x,
+            &mut self.xt,
+            &mut self.g,
+            &mut self.dir,
+            &mut self.dinv,
+        ] {
             b.clear();
             b.resize(nv, [1.0; LANES]);
         }
@@ -596,7 +605,7 @@ pub fn factor(b: &mut Bufs) {
     let nv = b.nv;
     // the factor is built from -H entry by entry as it is first read (`chol_in_place` copies -H
     // first; negation is exact, so the values are the same)
-    let (a, h) = (&mut b.chol[..nv * nv], &b.h[..nv * nv]);
+    let (a, h, dinv) = (&mut b.chol[..nv * nv], &b.h[..nv * nv], &mut b.dinv[..nv]);
     let neg = |v: V| {
         let mut r = v;
         for q in 0..LANES {
@@ -617,6 +626,7 @@ pub fn factor(b: &mut Bufs) {
         floor[q] = 1e-13 * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
     }
     let mut ok = [true; LANES];
+    // the reciprocals of the diagonal go to `dinv`, for both sweeps (as in `cholesky_solve`)
     for j in 0..nv {
         let mut d = neg(h[j * nv + j]);
         for q in 0..LANES {
@@ -636,6 +646,7 @@ pub fn factor(b: &mut Bufs) {
             inv[q] = 1.0 / ljj[q];
         }
         a[j * nv + j] = ljj;
+        dinv[j] = inv;
         for i in j + 1..nv {
             let mut s = neg(h[i * nv + j]);
             for k in 0..j {
@@ -661,18 +672,18 @@ pub fn factor(b: &mut Bufs) {
                 dot[q] += l[q] * v[q];
             }
         }
-        let d = a[i * nv + i];
+        let d = dinv[i];
         let mut s = p[i];
         for q in 0..LANES {
-            s[q] = (s[q] - dot[q]) / d[q];
+            s[q] = (s[q] - dot[q]) * d[q];
         }
         p[i] = s;
     }
     for i in (0..nv).rev() {
-        let d = a[i * nv + i];
+        let d = dinv[i];
         let mut xi = p[i];
         for q in 0..LANES {
-            xi[q] /= d[q];
+            xi[q] *= d[q];
         }
         p[i] = xi;
         for k in 0..i {

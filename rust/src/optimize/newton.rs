@@ -20,6 +20,8 @@ pub struct NewtonWork {
     pub g: Vec<f64>,
     pub h: Vec<f64>,
     pub chol: Vec<f64>,
+    /// reciprocals of the factor's diagonal
+    dinv: Vec<f64>,
     p: Vec<f64>,
     xt: Vec<f64>,
 }
@@ -30,6 +32,7 @@ impl NewtonWork {
             g: vec![0.0; max_nv],
             h: vec![0.0; max_nv * max_nv],
             chol: vec![0.0; max_nv * max_nv],
+            dinv: vec![0.0; max_nv],
             p: vec![0.0; max_nv],
             xt: vec![0.0; max_nv],
         }
@@ -54,14 +57,17 @@ pub struct Outcome {
     pub stop: Stop,
 }
 
-/// Solves L L^T x = b in place (L lower, row-major). Both sweeps read rows of L, contiguously.
-pub fn cholesky_solve(l: &[f64], n: usize, b: &mut [f64]) {
+/// Solves L L^T x = b in place (L lower, row-major; `dinv` the reciprocals of its diagonal, as
+/// `chol_in_place` leaves them). Both sweeps read rows of L, contiguously, and multiply by the
+/// reciprocals: each sweep is a chain of dependent steps, and a multiplication is a third of the
+/// latency of a division.
+pub fn cholesky_solve(l: &[f64], dinv: &[f64], n: usize, b: &mut [f64]) {
     for i in 0..n {
         let s = b[i] - dot(&l[i * n..i * n + i], &b[..i]);
-        b[i] = s / l[i * n + i];
+        b[i] = s * dinv[i];
     }
     for i in (0..n).rev() {
-        let xi = b[i] / l[i * n + i];
+        let xi = b[i] * dinv[i];
         b[i] = xi;
         for (bk, lik) in b[..i].iter_mut().zip(&l[i * n..i * n + i]) {
             *bk -= lik * xi;
@@ -84,7 +90,7 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
     for (d, s) in scratch[..n * n].iter_mut().zip(&h[..n * n]) {
         *d = -*s;
     }
-    chol_in_place(&mut scratch[..n * n], n, 0.0, rel)
+    chol_in_place(&mut scratch[..n * n], n, 0.0, rel, None)
 }
 
 /// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also
@@ -140,7 +146,7 @@ pub fn maximize(
             for (dst, src) in neg_h.iter_mut().zip(h.iter()) {
                 *dst = -*src;
             }
-            if chol_in_place(neg_h, n, mu, 1e-13) {
+            if chol_in_place(neg_h, n, mu, 1e-13, Some(&mut w.dinv[..n])) {
                 ok = true;
                 break;
             }
@@ -160,7 +166,7 @@ pub fn maximize(
         }
         let p = &mut w.p[..n];
         p.copy_from_slice(g);
-        cholesky_solve(neg_h, n, p);
+        cholesky_solve(neg_h, &w.dinv[..n], n, p);
         let dd: f64 = g.iter().zip(p.iter()).map(|(a, b)| a * b).sum();
         // g.p (the squared Newton decrement) estimates twice the remaining gain: once that is
         // below the rounding of f, no step can improve f and the gradient is at its rounding
@@ -277,9 +283,10 @@ pub fn stalled(t: f64, dd: f64, noise: f64) -> bool {
     t < 1.0 && t * dd < noise
 }
 
-/// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L). Fails when a
-/// pivot is not above `rel` times the largest diagonal entry.
-fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
+/// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L; the reciprocals
+/// of its diagonal into `dinv` if given). Fails when a pivot is not above `rel` times the largest
+/// diagonal entry.
+fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64, mut dinv: Option<&mut [f64]>) -> bool {
     assert!(a.len() >= n * n);
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max) + mu;
     let floor = rel * dmax.max(f64::MIN_POSITIVE);
@@ -297,6 +304,9 @@ fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64) -> bool {
         let ljj = d.sqrt();
         a[j * n + j] = ljj;
         let inv = 1.0 / ljj;
+        if let Some(d) = dinv.as_deref_mut() {
+            d[j] = inv;
+        }
         for i in j + 1..n {
             let mut s = at(a, i, j);
             for k in 0..j {
