@@ -17,6 +17,7 @@ are merged in chunk order into OUT (nothing lost, nothing duplicated).
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import importlib
 import json
@@ -113,6 +114,7 @@ def contains_full_triangle(patterns) -> np.ndarray | bool:
     return bool(out) if out.ndim == 0 else out
 
 
+@functools.lru_cache(maxsize=None)
 def _subset_masks(n: int):
     """For n <= 6, the 2^n column subsets fit the bits of one uint64: SUB[s] has bit c set for
     every subset c of s; LAYER[p] every subset of p columns; NOBIT[b] every subset without b."""
@@ -320,15 +322,17 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
         }
     rows = K * P
     cols["chunk"] = np.full(rows, index, dtype=np.int64)
-    cols["pattern_id"] = np.repeat(ids, P)
-    cols["bits"] = np.repeat(np.atleast_1d(pattern_bits(ids, n)), P) if K else np.zeros(0, f"U{n * n}")
-    cols["nonzeros"] = np.repeat(pats.reshape(K, -1).sum(axis=1).astype(np.int64), P)
-    cols["multiplicity"] = np.repeat(np.asarray(mult, dtype=np.int64), P)
-    cols["triangle"] = np.repeat(np.atleast_1d(contains_full_triangle(pats)) if K else np.zeros(0, bool), P)
+    rep = (lambda x: x) if P == 1 else (lambda x: np.repeat(x, P))  # noqa: E731  (one posture: no copies)
+    cols["pattern_id"] = rep(ids)
+    cols["bits"] = rep(np.atleast_1d(pattern_bits(ids, n))) if K else np.zeros(0, f"U{n * n}")
+    cols["nonzeros"] = rep(pats.reshape(K, -1).sum(axis=1, dtype=np.int64))
+    cols["multiplicity"] = rep(np.asarray(mult, dtype=np.int64))
+    cols["triangle"] = rep(np.atleast_1d(contains_full_triangle(pats))) if K else np.zeros(0, bool)
     cols["posture"] = np.tile(np.arange(P, dtype=np.int64), K)
     for name, dt in _columns(n, problem.objective):
         if name in per_row:
-            cols[name] = np.ascontiguousarray(np.broadcast_to(np.asarray(per_row[name]), (K, P)).reshape(rows).astype(dt))
+            # a view of the result's column where dtype and layout already fit, else one copy
+            cols[name] = np.ascontiguousarray(np.broadcast_to(np.asarray(per_row[name]), (K, P)).reshape(rows), dtype=dt)
     # strided views into the result's A (no transposing copy on the hot path; writers copy them
     # to contiguous columns when a file needs it)
     Af = np.asarray(A, dtype=np.float64).reshape(rows, n * n)
