@@ -747,12 +747,14 @@ def _check_sane(res, Mm, J, rot, P):
     # the correctly rounded exp of the log
     lb = ref.log_bound(Mm, J, rot)
     for v, lv in ((res.ac, res.log_ac), (res.bound, lb)):
+        with np.errstate(over="ignore", under="ignore"):  # the over/underflow is the case checked
+            e = np.exp(lv)
         if abs(lv) < 700:
-            assert v == pytest.approx(np.exp(lv), rel=1e-9)
+            assert v == pytest.approx(e, rel=1e-9)
         else:
             # lb is this test's own log of the bound: its last-bit rounding (about |lv| eps) is
             # amplified by exp, so the two agree to a few |lv| ulps, not exactly
-            assert v == pytest.approx(np.exp(lv), rel=8 * abs(lv) * np.finfo(float).eps, abs=0)
+            assert v == pytest.approx(e, rel=8 * abs(lv) * np.finfo(float).eps, abs=0)
     assert res.ratio == pytest.approx(np.exp(res.log_ac - lb), rel=1e-9)
     assert 0 < res.ratio <= 1 + 1e-12
     assert res.log_ac == pytest.approx(R.log_ac_A(Mm, J, rot, res.A), abs=1e-9)
