@@ -888,3 +888,37 @@ def test_reused_result_buffers_never_carry_an_earlier_result():
         np.testing.assert_array_equal(np.delete(got, 5, axis=0), np.delete(want[k], 5, axis=0), err_msg=k)
     assert third.status[5] == 3 and np.isnan(third.A[5]).all()
     np.testing.assert_array_equal(view, keep["A"])
+
+
+def test_reused_result_buffers_under_concurrent_calls():
+    """Threads solving and freeing batches at once (the GIL is released while Rust works): every
+    result equals its one-thread computation."""
+    import threading
+
+    rng = np.random.default_rng(78)
+    n, N = 2, 40_000
+    batches, want = [], []
+    for _ in range(4):
+        G = rng.normal(size=(N, n, n))
+        Mm = G @ G.transpose(0, 2, 1) + 0.5 * np.eye(n)
+        b = (Mm, Mm + np.eye(n), np.exp(rng.uniform(-3, 0, size=(N, n))))
+        batches.append(b)
+        want.append(np.array(gearcap.optimize(*b, "diagonal").A, copy=True))
+    errors = []
+
+    def work(t):
+        try:
+            for _ in range(6):
+                r = gearcap.optimize(*batches[t], "diagonal")
+                if not np.array_equal(r.A, want[t]):
+                    errors.append(t)
+                del r
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert errors == []

@@ -322,11 +322,13 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
         }
     rows = K * P
     cols["chunk"] = np.full(rows, index, dtype=np.int64)
-    rep = (lambda x: x) if P == 1 else (lambda x: np.repeat(x, P))  # noqa: E731  (one posture: no copies)
-    cols["pattern_id"] = rep(ids)
+    # one posture: the arrays made here are the columns (no repeat); the caller's ids and
+    # multiplicities are copied, so that a table never aliases them
+    rep = (lambda x: x) if P == 1 else (lambda x: np.repeat(x, P))  # noqa: E731
+    cols["pattern_id"] = rep(np.array(ids, dtype=np.uint64))
     cols["bits"] = rep(np.atleast_1d(pattern_bits(ids, n))) if K else np.zeros(0, f"U{n * n}")
     cols["nonzeros"] = rep(pats.reshape(K, -1).sum(axis=1, dtype=np.int64))
-    cols["multiplicity"] = rep(np.asarray(mult, dtype=np.int64))
+    cols["multiplicity"] = rep(np.array(mult, dtype=np.int64))
     cols["triangle"] = rep(np.atleast_1d(contains_full_triangle(pats))) if K else np.zeros(0, bool)
     cols["posture"] = np.tile(np.arange(P, dtype=np.int64), K)
     for name, dt in _columns(n, problem.objective):
