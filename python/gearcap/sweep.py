@@ -133,7 +133,7 @@ def _triangle_bitsets(rows: np.ndarray, n: int) -> np.ndarray:
     K = rows.shape[0]
     m = sub[rows]  # (K, n): the subsets each row's support contains
     # at_least[t]: the subsets contained in at least t of the rows (t = 0..n)
-    at_least = [np.full(K, np.uint64(2**64 - 1) if n == 6 else np.uint64((1 << (1 << n)) - 1))]
+    at_least = [np.full(K, np.uint64((1 << (1 << n)) - 1))]  # every subset
     at_least += [np.zeros(K, np.uint64) for _ in range(n)]
     for i in range(n):
         for t in range(i + 1, 0, -1):
