@@ -890,6 +890,40 @@ def test_reused_result_buffers_never_carry_an_earlier_result():
     np.testing.assert_array_equal(view, keep["A"])
 
 
+def test_reused_result_buffers_are_rewritten_on_every_path():
+    """Result columns come from the pool unfilled and each chunk is cleared as it starts: every
+    slot is written on every path (matching lanes, lockstep lanes, one by one; valid, invalid,
+    not converged), so a scribbled-over earlier result never shows through."""
+    import gc
+
+    rng = np.random.default_rng(79)
+    n, N = 3, 34_000  # every numeric column >= 256 KiB
+    G = rng.normal(size=(N, n, n))
+    Mm = G @ G.transpose(0, 2, 1) + 0.3 * np.eye(n)
+    J = Mm + np.eye(n)
+    rot = np.exp(rng.uniform(-3, 0, size=(N, n)))
+    Mm[7] = np.nan
+    rot[11, 0] = -1.0
+    cyclic = np.eye(n, dtype=bool) | np.roll(np.eye(n, dtype=bool), 1, axis=1)
+    names = ("A", "M_r", "ac", "log_ac", "bound", "ratio", "grad_norm", "iterations", "status",
+             "converged", "attains_bound", "unique")
+    # max_iter where some instances stop there (status 1), others converge
+    for pattern, max_iter in (("diagonal", 3), (cyclic, 5), ("upper", 100)):
+        kw = dict(errors="nan", max_iter=max_iter)
+        first = gearcap.optimize(Mm, J, rot, pattern, **kw)
+        want = {k: np.array(getattr(first, k), copy=True) for k in names}
+        assert (want["status"] == 0).sum() > N // 3
+        assert (want["status"] == 1).any() or max_iter == 100
+        assert want["status"][7] == 3 and want["status"][11] == 3
+        for k in names:
+            getattr(first, k)[...] = True if want[k].dtype == bool and k != "converged" else -7
+        del first
+        gc.collect()
+        again = gearcap.optimize(Mm, J, rot, pattern, **kw)
+        for k in names:
+            np.testing.assert_array_equal(getattr(again, k), want[k], err_msg=f"{k}, pattern {pattern}")
+
+
 def test_reused_result_buffers_under_concurrent_calls():
     """Threads solving and freeing batches at once (the GIL is released while Rust works): every
     result equals its one-thread computation."""

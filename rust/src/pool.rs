@@ -9,9 +9,11 @@
 //! the next call that needs one of about their size.
 //!
 //! The budget is `GEARCAP_POOL_MB` megabytes (read once; default 128; 0 turns the pool off).
-//! Only freed buffers count against it, and the oldest go first when it is exceeded. A buffer is
-//! always refilled before it is handed out, so no result of an earlier call can leak into a later
-//! one.
+//! Only freed buffers count against it, and the oldest go first when it is exceeded. `take`
+//! refills a buffer before it hands it out; `take_unfilled` does not, for a caller that overwrites
+//! every element anyway (the optimizer clears each chunk of its columns just before it writes
+//! them, while that chunk is in cache: a separate fill pass over the whole batch first cost 12 %
+//! of an n = 2 diagonal batch). Either way no result of an earlier call can leak into a later one.
 
 use std::sync::{Mutex, OnceLock};
 
@@ -22,7 +24,7 @@ use rayon::prelude::*;
 ///
 /// # Safety
 /// Implement only for types that satisfy exactly that.
-pub unsafe trait Word: Copy + Send + Sync + 'static {}
+pub unsafe trait Word: Copy + Default + Send + Sync + 'static {}
 // SAFETY: plain 8-byte numbers, any bits valid.
 unsafe impl Word for f64 {}
 unsafe impl Word for i64 {}
@@ -75,35 +77,46 @@ fn fill<T: Word>(v: &mut [T], x: T) {
     }
 }
 
-/// A buffer of `len` elements, every one `x`: a kept one where one fits, else a new one.
+/// A buffer of `len` elements, every one `x`: a kept one if one fits, else a new one.
 pub fn take<T: Word>(len: usize, x: T) -> Vec<T> {
-    let bytes = len * 8;
-    if bytes >= MIN_BYTES {
-        let found = {
-            let mut k = lock();
-            // the smallest kept buffer that holds `len` without wasting most of itself
-            let best = k
-                .bufs
-                .iter()
-                .enumerate()
-                .filter(|(_, b)| b.capacity() >= len && b.capacity() <= MIN_FILL * len)
-                .min_by_key(|(_, b)| b.capacity())
-                .map(|(i, _)| i);
-            best.map(|i| {
-                let b = k.bufs.remove(i);
-                k.bytes -= b.capacity() * 8;
-                b
-            })
-        };
-        if let Some(b) = found {
-            let mut v: Vec<T> = cast(b);
-            v.truncate(len);
+    match take_kept::<T>(len) {
+        Some(mut v) => {
             fill(&mut v, x);
-            v.resize(len, x);
-            return v;
+            v
         }
+        None => vec![x; len],
     }
-    vec![x; len]
+}
+
+/// A buffer of `len` elements whose contents are unspecified (an earlier call's data, or the
+/// default): only for a caller that writes every element before anything reads it.
+pub fn take_unfilled<T: Word>(len: usize) -> Vec<T> {
+    take_kept(len).unwrap_or_else(|| vec![T::default(); len])
+}
+
+/// The smallest kept buffer that holds `len` without wasting most of itself, cut (or padded with
+/// the default) to length `len`.
+fn take_kept<T: Word>(len: usize) -> Option<Vec<T>> {
+    if len * 8 < MIN_BYTES {
+        return None;
+    }
+    let b = {
+        let mut k = lock();
+        let best = k
+            .bufs
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.capacity() >= len && b.capacity() <= MIN_FILL * len)
+            .min_by_key(|(_, b)| b.capacity())
+            .map(|(i, _)| i)?;
+        let b = k.bufs.remove(best);
+        k.bytes -= b.capacity() * 8;
+        b
+    };
+    let mut v: Vec<T> = cast(b);
+    v.truncate(len);
+    v.resize(len, T::default());
+    Some(v)
 }
 
 /// Gives a buffer back for a later `take` (dropped if small, or too large for the budget).

@@ -24,6 +24,8 @@ use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
 
 use super::ATTAIN_RTOL;
 
+mod two;
+
 /// Instances per group.
 pub const LANES: usize = 8;
 /// Largest n on this path.
@@ -48,12 +50,16 @@ pub struct Instance<'a> {
     pub matching: &'a [usize],
 }
 
-/// One instance's results (row-major n x n in the first n^2 entries); meaningful only if `ok`.
+/// One instance's results; meaningful only if `ok`. A has one non-zero per row, `entries[i]` at
+/// (i, matching[i]), and M_r = A D A^T is diagonal: only what is not zero is kept (the caller
+/// writes the full matrices once, straight into its output).
 #[derive(Clone)]
 pub struct LaneOut {
     pub ok: bool,
-    pub a: [f64; MAX_N * MAX_N],
-    pub m_r: [f64; MAX_N * MAX_N],
+    /// A_{i, matching[i]}
+    pub entries: [f64; MAX_N],
+    /// (M_r)_ii
+    pub m_r_diag: [f64; MAX_N],
     /// ac, log_ac, bound, ratio, grad_norm
     pub scalars: [f64; 5],
     pub iterations: u32,
@@ -65,11 +71,24 @@ impl Default for LaneOut {
     fn default() -> Self {
         LaneOut {
             ok: false,
-            a: [0.0; MAX_N * MAX_N],
-            m_r: [0.0; MAX_N * MAX_N],
+            entries: [0.0; MAX_N],
+            m_r_diag: [0.0; MAX_N],
             scalars: [0.0; 5],
             iterations: 0,
             attains: false,
+        }
+    }
+}
+
+impl LaneOut {
+    /// The full row-major A and M_r (n x n each) of this result into `a` and `m_r`.
+    pub fn write_matrices(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
+        let n = matching.len();
+        a[..n * n].fill(0.0);
+        m_r[..n * n].fill(0.0);
+        for i in 0..n {
+            a[i * n + matching[i]] = self.entries[i];
+            m_r[i * n + i] = self.m_r_diag[i];
         }
     }
 }
@@ -127,16 +146,6 @@ fn group_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: 
     unsafe { inner::<N>(insts, tol, max_iter, out) }
 }
 
-/// All entries finite and positive (no early exit: a branch-free loop).
-#[inline(always)]
-fn positive(v: &[f64]) -> bool {
-    let mut good = true;
-    for &x in v {
-        good &= (x > 0.0) & x.is_finite();
-    }
-    good
-}
-
 #[inline(always)]
 fn splat(x: f64) -> V {
     [x; LANES]
@@ -160,34 +169,46 @@ fn load_spd<'a, const N: usize>(
     item: impl Fn(usize) -> &'a [f64],
     ok: &mut Mask,
 ) -> (Sq<N>, Sq<N>) {
+    // the gather is lane by lane; the checks after it run across the lanes
     let mut m = [[splat(0.0); N]; N];
+    let mut good = [true; LANES];
     for q in 0..LANES {
         let src = item(q);
-        let mut good = src.len() == N * N && src.iter().all(|x| x.is_finite());
-        if good {
+        if src.len() == N * N {
             for i in 0..N {
                 for j in 0..N {
                     m[i][j][q] = src[i * N + j];
                 }
             }
+        } else {
+            good[q] = false;
         }
-        for i in 0..N {
-            for j in 0..i {
-                let scale = m[i][i][q].abs().sqrt() * m[j][j][q].abs().sqrt();
-                let (a, b) = (m[i][j][q], m[j][i][q]);
-                good &= !((a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE));
+    }
+    let mut root = [splat(0.0); N];
+    for i in 0..N {
+        for j in 0..N {
+            for q in 0..LANES {
+                good[q] &= m[i][j][q].is_finite();
             }
         }
-        ok[q] &= good;
+        for q in 0..LANES {
+            root[i][q] = m[i][i][q].abs().sqrt();
+        }
     }
     for i in 0..N {
         for j in 0..i {
             for q in 0..LANES {
-                let s = 0.5 * (m[i][j][q] + m[j][i][q]);
+                let scale = root[i][q] * root[j][q];
+                let (a, b) = (m[i][j][q], m[j][i][q]);
+                good[q] &= !((a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE));
+                let s = 0.5 * (a + b);
                 m[i][j][q] = s;
                 m[j][i][q] = s;
             }
         }
+    }
+    for q in 0..LANES {
+        ok[q] &= good[q];
     }
     let l = cholesky(&m, SPD_FLOOR, ok);
     (m, l)
@@ -226,20 +247,62 @@ fn cholesky<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Sq<N> {
     l
 }
 
-/// L^{-1} (lower), in the order of `linalg::spd_inverse_from_chol`.
+/// A lower Cholesky factor with the reciprocals of its diagonal.
+#[derive(Clone, Copy)]
+struct Fac<const N: usize> {
+    l: Sq<N>,
+    /// 1 / l_jj
+    r: [V; N],
+}
+
+/// The factor of the Newton internals: one division per column (a reciprocal), products after
+/// it. Divisions and square roots are what a lane iteration waits on; the operand checks keep
+/// `cholesky`, in the order of the general path, so that they decide exactly as it does.
 #[inline(always)]
-fn tri_inverse<const N: usize>(l: &Sq<N>) -> Sq<N> {
+fn cholesky_fac<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Fac<N> {
+    let mut l = [[splat(0.0); N]; N];
+    let mut r = [splat(0.0); N];
+    for j in 0..N {
+        let mut d = m[j][j];
+        for k in 0..j {
+            for q in 0..LANES {
+                d[q] -= l[j][k][q] * l[j][k][q];
+            }
+        }
+        for q in 0..LANES {
+            ok[q] &= (d[q] > rel_floor * m[j][j][q]) & d[q].is_finite();
+            l[j][j][q] = d[q].sqrt();
+            r[j][q] = 1.0 / l[j][j][q];
+        }
+        for i in j + 1..N {
+            let mut s = m[i][j];
+            for k in 0..j {
+                for q in 0..LANES {
+                    s[q] -= l[i][k][q] * l[j][k][q];
+                }
+            }
+            for q in 0..LANES {
+                l[i][j][q] = s[q] * r[j][q];
+            }
+        }
+    }
+    Fac { l, r }
+}
+
+/// L^{-1} (lower), column by column.
+#[inline(always)]
+fn tri_inverse<const N: usize>(f: &Fac<N>) -> Sq<N> {
     let mut t = [[splat(0.0); N]; N];
     for c in 0..N {
         for i in c..N {
             let mut s = splat(if i == c { 1.0 } else { 0.0 });
             for k in c..i {
                 for q in 0..LANES {
-                    s[q] -= l[i][k][q] * t[k][c][q];
+                    s[q] -= f.l[i][k][q] * t[k][c][q];
                 }
             }
             for q in 0..LANES {
-                t[i][c][q] = s[q] / l[i][i][q];
+                t[i][c][q] = s[q] * f.r[i][q];
             }
         }
     }
@@ -248,8 +311,8 @@ fn tri_inverse<const N: usize>(l: &Sq<N>) -> Sq<N> {
 
 /// (L L^T)^{-1} from the lower factor.
 #[inline(always)]
-fn inverse_from_chol<const N: usize>(l: &Sq<N>) -> Sq<N> {
-    let t = tri_inverse(l);
+fn inverse_from_chol<const N: usize>(f: &Fac<N>) -> Sq<N> {
+    let t = tri_inverse(f);
     let mut out = [[splat(0.0); N]; N];
     for i in 0..N {
         for j in 0..=i {
@@ -268,7 +331,7 @@ fn inverse_from_chol<const N: usize>(l: &Sq<N>) -> Sq<N> {
 
 /// Factor of C + diag(x); lanes with a non-positive x or a failed pivot are cleared in `ok`.
 #[inline(always)]
-fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Sq<N> {
+fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Fac<N> {
     let mut m = *c;
     for i in 0..N {
         for q in 0..LANES {
@@ -276,32 +339,74 @@ fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Sq<N> {
             m[i][i][q] += x[i][q];
         }
     }
-    cholesky(&m, 0.0, ok)
+    cholesky_fac(&m, 0.0, ok)
 }
 
-/// sqrt(prod x) / prod(l_ii)^2 (= exp G) per lane, with range tracking in `ok`.
+/// sqrt(prod x) / prod(l_ii)^2 (= exp G) per lane, with range tracking in `ok`: one square root
+/// per lane, the rest products.
 #[inline(always)]
-fn exp_g<const N: usize>(l: &Sq<N>, x: &[V; N], ok: &mut Mask) -> V {
-    let mut p = splat(1.0);
+fn exp_g<const N: usize>(f: &Fac<N>, x: &[V; N], ok: &mut Mask) -> V {
+    let mut px = splat(1.0);
+    let mut pr = splat(1.0);
     for i in 0..N {
-        let mut r = splat(0.0);
-        for q in 0..LANES {
-            r[q] = x[i][q].sqrt();
-        }
-        prod_mul(&mut p, ok, &r);
+        prod_mul(&mut px, ok, &x[i]);
+        prod_mul(&mut pr, ok, &f.r[i]);
     }
-    for i in 0..N {
-        let mut r = splat(0.0);
-        for q in 0..LANES {
-            r[q] = 1.0 / (l[i][i][q] * l[i][i][q]);
-        }
-        prod_mul(&mut p, ok, &r);
+    let mut e = splat(0.0);
+    for q in 0..LANES {
+        e[q] = px[q].sqrt() * (pr[q] * pr[q]);
     }
-    p
+    for q in 0..LANES {
+        ok[q] &= (e[q] > LO) & (e[q] < HI);
+    }
+    e
+}
+
+/// Square roots of the rotor inertias and of the weights (1 without weights) in lanes; lanes
+/// with an entry that is not finite and positive are cleared in `ok` (and get roots of 1).
+#[inline(always)]
+fn load_roots<'a, const N: usize>(
+    inst: &impl Fn(usize) -> &'a Instance<'a>,
+    ok: &mut Mask,
+) -> ([V; N], [V; N]) {
+    let mut rot = [splat(1.0); N];
+    let mut w = [splat(1.0); N];
+    let mut good = [true; LANES];
+    for q in 0..LANES {
+        let it = inst(q);
+        good[q] = it.rotor.len() == N && it.w_phi.is_none_or(|w| w.len() == N);
+        if good[q] {
+            for i in 0..N {
+                rot[i][q] = it.rotor[i];
+            }
+            if let Some(wq) = it.w_phi {
+                for i in 0..N {
+                    w[i][q] = wq[i];
+                }
+            }
+        }
+    }
+    for v in [&mut rot, &mut w] {
+        for i in 0..N {
+            for q in 0..LANES {
+                let x = v[i][q];
+                let pos = (x > 0.0) & x.is_finite();
+                good[q] &= pos;
+                v[i][q] = if pos { x.sqrt() } else { 1.0 };
+            }
+        }
+    }
+    for q in 0..LANES {
+        ok[q] &= good[q];
+    }
+    (rot, w)
 }
 
 #[inline(always)]
 fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+    if N == 2 {
+        return two::group(insts, tol, out);
+    }
     let cnt = insts.len();
     debug_assert!((1..=LANES).contains(&cnt) && out.len() >= cnt && N <= MAX_N);
     let inst = |q: usize| &insts[q.min(cnt - 1)];
@@ -317,31 +422,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     }
     // den = sqrt(prod I) sqrt(det M_m)
     let mut den = splat(1.0);
-    let mut sqrt_rot = [splat(0.0); N];
-    let mut sqrt_w = [splat(1.0); N];
-    for q in 0..LANES {
-        let r = inst(q).rotor;
-        let good = positive(r);
-        ok[q] &= good;
-        if good {
-            for i in 0..N {
-                sqrt_rot[i][q] = r[i].sqrt();
-            }
-        } else {
-            for i in 0..N {
-                sqrt_rot[i][q] = 1.0;
-            }
-        }
-        if let Some(w) = inst(q).w_phi {
-            let good = positive(w);
-            ok[q] &= good;
-            if good {
-                for i in 0..N {
-                    sqrt_w[i][q] = w[i].sqrt();
-                }
-            }
-        }
-    }
+    let (sqrt_rot, sqrt_w) = load_roots::<N>(&inst, &mut ok);
     for i in 0..N {
         prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
         prod_mul(&mut num, &mut in_range, &sqrt_w[i]);
@@ -370,7 +451,13 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         prod_mul(&mut sqrt_det_c, &mut in_range, &lc[i][i]);
     }
     // diag(C^-1)_i = sum_k (L^-1)_ki^2; the start x_i = diag(C^-1)_i^{-1/2} (exact at n = 2)
-    let t = tri_inverse(&lc);
+    let mut rc = [splat(0.0); N];
+    for i in 0..N {
+        for q in 0..LANES {
+            rc[i][q] = 1.0 / lc[i][i][q];
+        }
+    }
+    let t = tri_inverse(&Fac { l: lc, r: rc });
     let mut x = [splat(0.0); N];
     for i in 0..N {
         let mut d = splat(0.0);
@@ -409,14 +496,19 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         // the factor of C + diag(x) is current here
         let pm = inverse_from_chol(&l);
         let mut rel = splat(0.0);
-        let mut gn = splat(0.0);
+        // 1 / (2 x): the gradient's first term, and its square the Hessian's diagonal
+        let mut hx = [splat(0.0); N];
         for i in 0..N {
             for q in 0..LANES {
-                g[i][q] = 0.5 / x[i][q] - pm[i][i][q];
+                hx[i][q] = 0.5 / x[i][q];
+                g[i][q] = hx[i][q] - pm[i][i][q];
                 rel[q] = rel[q].max((x[i][q] * g[i][q]).abs());
-                gn[q] = gn[q].max((2.0 * x[i][q].sqrt() * g[i][q]).abs());
             }
         }
+        // the gradient norm in y = sqrt(x), only for a lane that stops (square roots are dear)
+        let gn = |q: usize, x: &[V; N], g: &[V; N]| {
+            (0..N).fold(0.0f64, |m, i| m.max((2.0 * x[i][q].sqrt() * g[i][q]).abs()))
+        };
         for q in 0..LANES {
             if !active[q] {
                 continue;
@@ -424,7 +516,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             if rel[q] <= tol {
                 done[q] = true;
                 active[q] = false;
-                gn_out[q] = gn[q];
+                gn_out[q] = gn(q, &x, &g);
             } else if it[q] >= max_iter {
                 ok[q] = false; // the general path reports MAX_ITER
                 active[q] = false;
@@ -444,7 +536,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
                     let pij = pm[i][j][q];
                     nh[i][j][q] = -pij * pij
                         + if i == j {
-                            0.5 / (x[i][q] * x[i][q])
+                            2.0 * (hx[i][q] * hx[i][q])
                         } else {
                             0.0
                         };
@@ -452,7 +544,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             }
         }
         let mut hok = [true; LANES];
-        let r = cholesky(&nh, 1e-14, &mut hok);
+        let r = cholesky_fac(&nh, 1e-14, &mut hok);
         for q in 0..LANES {
             if active[q] && !hok[q] {
                 ok[q] = false;
@@ -464,22 +556,22 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             let mut acc = g[i];
             for k in 0..i {
                 for q in 0..LANES {
-                    acc[q] -= r[i][k][q] * p[k][q];
+                    acc[q] -= r.l[i][k][q] * p[k][q];
                 }
             }
             for q in 0..LANES {
-                p[i][q] = acc[q] / r[i][i][q];
+                p[i][q] = acc[q] * r.r[i][q];
             }
         }
         for i in (0..N).rev() {
             let mut acc = p[i];
             for k in i + 1..N {
                 for q in 0..LANES {
-                    acc[q] -= r[k][i][q] * p[k][q];
+                    acc[q] -= r.l[k][i][q] * p[k][q];
                 }
             }
             for q in 0..LANES {
-                p[i][q] = acc[q] / r[i][i][q];
+                p[i][q] = acc[q] * r.r[i][q];
             }
         }
         let mut dd = splat(0.0);
@@ -517,7 +609,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
                 if tiny[q] >= 2 {
                     done[q] = true;
                     active[q] = false;
-                    gn_out[q] = gn[q];
+                    gn_out[q] = gn(q, &x, &g);
                     continue;
                 }
             } else {
@@ -525,15 +617,24 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             }
             noise[q] = 1e-14 * (1.0 + f[q].abs());
         }
-        // fraction to the boundary x > 0
+        // fraction to the boundary x > 0: a cap below the full step only where p_i < -0.95 x_i,
+        // so the divisions only when some lane has one (rarely, and the result is the same)
+        let mut capped = false;
         for i in 0..N {
             for q in 0..LANES {
-                let cap = if p[i][q] < 0.0 {
-                    -0.95 * x[i][q] / p[i][q]
-                } else {
-                    f64::INFINITY
-                };
-                tstep[q] = tstep[q].min(cap);
+                capped |= p[i][q] < -0.95 * x[i][q];
+            }
+        }
+        if capped {
+            for i in 0..N {
+                for q in 0..LANES {
+                    let cap = if p[i][q] < 0.0 {
+                        -0.95 * x[i][q] / p[i][q]
+                    } else {
+                        f64::INFINITY
+                    };
+                    tstep[q] = tstep[q].min(cap);
+                }
             }
         }
         // Armijo search, each lane on its own step length; lanes not searching stay at x
@@ -591,8 +692,11 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
                 }
                 for j in 0..=i {
                     for q in 0..LANES {
-                        l[i][j][q] = if acc[q] { lt[i][j][q] } else { l[i][j][q] };
+                        l.l[i][j][q] = if acc[q] { lt.l[i][j][q] } else { l.l[i][j][q] };
                     }
+                }
+                for q in 0..LANES {
+                    l.r[i][q] = if acc[q] { lt.r[i][q] } else { l.r[i][q] };
                 }
             }
         }
@@ -626,12 +730,9 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             continue;
         }
         let mt = inst(q).matching;
-        o.a[..N * N].fill(0.0);
-        o.m_r[..N * N].fill(0.0);
         for i in 0..N {
-            let j = mt[i];
-            o.a[i * N + j] = s[i][q] * x[i][q].sqrt() / sqrt_rot[j][q];
-            o.m_r[i * N + i] = s[i][q] * s[i][q] * x[i][q];
+            o.entries[i] = s[i][q] * x[i][q].sqrt() / sqrt_rot[mt[i]][q];
+            o.m_r_diag[i] = s[i][q] * s[i][q] * x[i][q];
         }
         o.scalars = [ac, ac.ln(), bound, ratio, gn_out[q]];
         o.iterations = it[q];
@@ -711,6 +812,14 @@ mod tests {
         }
     }
 
+    /// Full (A, M_r) of a lane result.
+    fn full(r: &LaneOut, o: &Owned) -> (Vec<f64>, Vec<f64>) {
+        let n = o.sigma.len();
+        let (mut a, mut mr) = (vec![0.0; n * n], vec![0.0; n * n]);
+        r.write_matrices(&o.sigma, &mut a, &mut mr);
+        (a, mr)
+    }
+
     fn run(n: usize, cases: &[&Owned]) -> Vec<LaneOut> {
         let insts: Vec<Instance> = cases.iter().map(|o| inst(o)).collect();
         let mut out = vec![LaneOut::default(); insts.len()];
@@ -740,7 +849,8 @@ mod tests {
                 let out = run(n, &cases.iter().collect::<Vec<_>>());
                 for (o, r) in cases.iter().zip(&out) {
                     assert!(r.ok, "n = {n}: valid instance not solved on the lane path");
-                    let a = dm(&r.a[..n * n], n);
+                    let (ra, rmr) = full(r, o);
+                    let a = dm(&ra, n);
                     // exactly one positive entry per row, in the matched column
                     for i in 0..n {
                         for j in 0..n {
@@ -756,7 +866,7 @@ mod tests {
                         let r_i = a[(i, j)].powi(2) * o.rot[j] * minv[(i, i)];
                         assert!((r_i - 0.5).abs() < 1e-9, "n = {n}: stationarity {r_i}");
                     }
-                    let mr = dm(&r.m_r[..n * n], n);
+                    let mr = dm(&rmr, n);
                     assert!((&mr - &a * &d * a.transpose()).norm() <= 1e-12 * mr.norm());
                     let ac = ac_direct(o, &a);
                     assert!(
@@ -781,14 +891,28 @@ mod tests {
     #[test]
     fn every_instruction_set_gives_the_same_bits() {
         let mut rng = Rng(13);
-        let cases: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 5)).collect();
-        let insts: Vec<Instance> = cases.iter().map(inst).collect();
-        let mut plain = vec![LaneOut::default(); LANES];
-        group::<5>(&insts, 1e-12, 100, &mut plain);
-        let fast = run(5, &cases.iter().collect::<Vec<_>>());
+        // n = 2 has its own kernel (`two`)
+        let c2: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 2)).collect();
+        let c5: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 5)).collect();
+        let mut plain = vec![LaneOut::default(); 2 * LANES];
+        group::<2>(
+            &c2.iter().map(inst).collect::<Vec<_>>(),
+            1e-12,
+            100,
+            &mut plain[..LANES],
+        );
+        group::<5>(
+            &c5.iter().map(inst).collect::<Vec<_>>(),
+            1e-12,
+            100,
+            &mut plain[LANES..],
+        );
+        let mut fast = run(2, &c2.iter().collect::<Vec<_>>());
+        fast.extend(run(5, &c5.iter().collect::<Vec<_>>()));
         for (p, f) in plain.iter().zip(&fast) {
             assert!(p.ok && f.ok);
-            assert_eq!(p.a, f.a);
+            assert_eq!(p.entries.map(f64::to_bits), f.entries.map(f64::to_bits));
+            assert_eq!(p.m_r_diag.map(f64::to_bits), f.m_r_diag.map(f64::to_bits));
             assert_eq!(p.scalars.map(f64::to_bits), f.scalars.map(f64::to_bits));
         }
     }
@@ -801,6 +925,7 @@ mod tests {
                 let o = random(&mut rng, n);
                 let r = &run(n, &[&o])[0];
                 assert!(r.ok);
+                let (ra, _) = full(r, &o);
                 let op = Operand::new("Mm", &o.mm, vec![], n * n).unwrap();
                 let mut mech = ScaledMech::new(Dyn(n), n);
                 scaled_mech_into(Dyn(n), &op, 0, &mut mech).unwrap();
@@ -817,10 +942,10 @@ mod tests {
                 unscale(&w.y, &mech.s, &sqrt_rot, &mut a, &mut mr);
                 for k in 0..n * n {
                     assert!(
-                        (a[k] - r.a[k]).abs() <= 1e-12 * a[k].abs(),
+                        (a[k] - ra[k]).abs() <= 1e-12 * a[k].abs(),
                         "n = {n}, entry {k}: general {} lanes {}",
                         a[k],
-                        r.a[k]
+                        ra[k]
                     );
                 }
             }
@@ -841,7 +966,10 @@ mod tests {
                 let moved = run(n, &rev);
                 let other = moved.last().unwrap();
                 for r in [alone, other] {
-                    assert_eq!(r.a, all[k].a);
+                    assert_eq!(
+                        r.entries.map(f64::to_bits),
+                        all[k].entries.map(f64::to_bits)
+                    );
                     assert_eq!(
                         r.scalars.map(f64::to_bits),
                         all[k].scalars.map(f64::to_bits)
@@ -876,7 +1004,7 @@ mod tests {
                     assert!(!out[q].ok, "spoiled lane {s} reported ok");
                 } else {
                     assert!(out[q].ok);
-                    assert_eq!(out[q].a, reference[q].a);
+                    assert_eq!(out[q].entries, reference[q].entries);
                 }
             }
         }

@@ -394,11 +394,13 @@ where
     /// it has one, else by the scalar general path.
     fn emit(&mut self, i: usize, o: &[usize; MAX_OPERANDS], fast: Option<&matching::LaneOut>) {
         let k = i - self.start;
-        let n2 = self.args.n * self.args.n;
         if let Some(r) = fast.filter(|r| r.ok) {
+            let matching = &self.patterns[o[3]]
+                .as_ref()
+                .expect("lane instances have valid patterns")
+                .matching;
             let (a, mr) = self.cols.matrices(k);
-            a.copy_from_slice(&r.a[..n2]);
-            mr.copy_from_slice(&r.m_r[..n2]);
+            r.write_matrices(matching, a, mr);
             let [ac, log_ac, bound, ratio, grad_norm] = r.scalars;
             self.cols.set(
                 k,
@@ -601,7 +603,8 @@ where
         .chunks(CHUNK)
         .into_par_iter()
         .enumerate()
-        .map(|(ci, cols)| {
+        .map(|(ci, mut cols)| {
+            cols.clear();
             let start = ci * CHUNK;
             let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(cols.len());
             bc.for_range(start, start + cols.len(), |i, o| items.push((i, *o)));

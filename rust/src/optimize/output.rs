@@ -57,27 +57,30 @@ pub struct Cols<'a> {
 }
 
 impl OptimizeOutput {
-    /// Zeroed columns; the numeric ones come from the buffer pool (see `pool`).
+    /// Columns for `total` instances; the numeric ones come from the buffer pool (see `pool`)
+    /// unfilled: they are written only through `chunks`, whose ranges come cleared.
     pub fn new(shape: Vec<usize>, n: usize, total: usize) -> Self {
         OptimizeOutput {
             shape,
             n,
-            a: pool::take(total * n * n, 0.0),
-            m_r: pool::take(total * n * n, 0.0),
-            ac: pool::take(total, 0.0),
-            log_ac: pool::take(total, 0.0),
-            bound: pool::take(total, 0.0),
-            ratio: pool::take(total, 0.0),
-            grad_norm: pool::take(total, 0.0),
+            a: pool::take_unfilled(total * n * n),
+            m_r: pool::take_unfilled(total * n * n),
+            ac: pool::take_unfilled(total),
+            log_ac: pool::take_unfilled(total),
+            bound: pool::take_unfilled(total),
+            ratio: pool::take_unfilled(total),
+            grad_norm: pool::take_unfilled(total),
             converged: vec![false; total],
             attains_bound: vec![false; total],
             unique: vec![false; total],
-            iterations: pool::take(total, 0),
-            status: pool::take(total, 0),
+            iterations: pool::take_unfilled(total),
+            status: pool::take_unfilled(total),
         }
     }
 
-    /// The columns cut into consecutive ranges of `chunk` instances.
+    /// The columns cut into consecutive ranges of `chunk` instances. Each range is cleared (zeros,
+    /// false) by `Cols::clear` when its task starts, not here: cleared while it is about to be
+    /// written, it is in cache, and the clearing runs in parallel.
     pub fn chunks(&mut self, chunk: usize) -> Vec<Cols<'_>> {
         let n2 = self.n * self.n;
         let mut a = self.a.chunks_mut(chunk * n2);
@@ -141,6 +144,30 @@ impl Cols<'_> {
 
     pub fn is_empty(&self) -> bool {
         self.status.is_empty()
+    }
+
+    /// Every column of this range to zero / false (the state a fresh output starts in).
+    pub fn clear(&mut self) {
+        for c in [
+            &mut *self.a,
+            &mut *self.m_r,
+            &mut *self.ac,
+            &mut *self.log_ac,
+            &mut *self.bound,
+            &mut *self.ratio,
+            &mut *self.grad_norm,
+        ] {
+            c.fill(0.0);
+        }
+        for c in [
+            &mut *self.converged,
+            &mut *self.attains_bound,
+            &mut *self.unique,
+        ] {
+            c.fill(false);
+        }
+        self.iterations.fill(0);
+        self.status.fill(0);
     }
 
     /// A and M_r of instance k (chunk-relative).
