@@ -712,31 +712,69 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     // results: ratio = 2^n sqrt(det C) |det Y| / det(C + diag x); l is the factor at the final x
     let e = exp_g(&l, &x, &mut in_range);
     let two_n = (N as f64).exp2();
-    for q in 0..cnt {
-        let o = &mut out[q];
-        let ratio = two_n * sqrt_det_c[q] * e[q];
+    let mut ratio = splat(0.0);
+    let mut bound = splat(0.0);
+    for q in 0..LANES {
+        ok[q] &= done[q] & in_range[q];
+        ratio[q] = two_n * sqrt_det_c[q] * e[q];
         // bound = sqrt(det J^T W J prod w) / (2^n sqrt(prod I) sqrt(det M_m))
-        let bound = num[q] / den[q] / two_n;
-        let ac = ratio * bound;
-        o.ok = ok[q]
-            && done[q]
-            && in_range[q]
-            && ratio > LO
-            && bound > LO
-            && bound < HI
-            && ac > LO
-            && ac < HI;
-        if !o.ok {
-            continue;
+        bound[q] = num[q] / den[q] / two_n;
+    }
+    let res = Settled {
+        ok,
+        ratio,
+        bound,
+        gn: gn_out,
+        iterations: it,
+    };
+    res.write(&inst, cnt, &x, &s, &sqrt_rot, out);
+}
+
+/// What the n >= 3 kernel hands back per lane, before it is written into `LaneOut`s.
+struct Settled {
+    /// the lane is settled here (else the general path takes it)
+    ok: Mask,
+    ratio: V,
+    bound: V,
+    gn: V,
+    iterations: [u32; LANES],
+}
+
+impl Settled {
+    /// The first `cnt` lanes into `out`: A's entries s_i sqrt(x_i) / sqrt(I_sigma(i)),
+    /// M_r = diag(s_i^2 x_i), the scalars; a lane whose A.C. or bound leaves [LO, HI] is not `ok`.
+    #[inline(always)]
+    fn write<'a, const N: usize>(
+        &self,
+        inst: &impl Fn(usize) -> &'a Instance<'a>,
+        cnt: usize,
+        x: &[V; N],
+        s: &[V; N],
+        sqrt_rot: &[V; N],
+        out: &mut [LaneOut],
+    ) {
+        let mut ac = splat(0.0);
+        let mut good = [false; LANES];
+        for q in 0..LANES {
+            let (r, b) = (self.ratio[q], self.bound[q]);
+            ac[q] = r * b;
+            good[q] = self.ok[q] & (r > LO) & (b > LO) & (b < HI) & (ac[q] > LO) & (ac[q] < HI);
         }
-        let mt = inst(q).matching;
-        for i in 0..N {
-            o.entries[i] = s[i][q] * x[i][q].sqrt() / sqrt_rot[mt[i]][q];
-            o.m_r_diag[i] = s[i][q] * s[i][q] * x[i][q];
+        for q in 0..cnt {
+            let o = &mut out[q];
+            o.ok = good[q];
+            if !o.ok {
+                continue;
+            }
+            let mt = inst(q).matching;
+            for i in 0..N {
+                o.entries[i] = s[i][q] * x[i][q].sqrt() / sqrt_rot[mt[i]][q];
+                o.m_r_diag[i] = s[i][q] * s[i][q] * x[i][q];
+            }
+            o.scalars = [ac[q], ac[q].ln(), self.bound[q], self.ratio[q], self.gn[q]];
+            o.iterations = self.iterations[q];
+            o.attains = self.ratio[q] >= 1.0 - ATTAIN_RTOL;
         }
-        o.scalars = [ac, ac.ln(), bound, ratio, gn_out[q]];
-        o.iterations = it[q];
-        o.attains = ratio >= 1.0 - ATTAIN_RTOL;
     }
 }
 
