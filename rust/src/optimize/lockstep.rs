@@ -541,7 +541,7 @@ fn on_factor<D: Size, H: Host<D>>(
         let bx = &lane.w.best[..nv];
         let near = (0..nv).all(|k| {
             let (xi, pi, bi) = (b.x[k][q], b.dir[k][q], bx[k]);
-            (xi + pi - bi).abs() <= 1e-3 * (1.0 + bi.abs())
+            (xi + pi - bi).abs() <= super::newton::PRUNE_RTOL * (1.0 + bi.abs())
         });
         if near {
             let out = outcome(st, Stop::Pruned);

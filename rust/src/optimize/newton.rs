@@ -39,6 +39,10 @@ impl NewtonWork {
     }
 }
 
+/// How close (relative, per entry) a run's Newton step must land to another start's optimum for
+/// the run to be pruned (see `Stop::Pruned`).
+pub const PRUNE_RTOL: f64 = 1e-3;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stop {
     Converged,
@@ -191,11 +195,10 @@ pub fn maximize(
         // scipy comparison and on whole pattern families: the optima agree to 1e-13)
         if let Some(bx) = beat_x {
             if mu == 0.0 {
-                let near = x
-                    .iter()
-                    .zip(p.iter())
-                    .zip(bx)
-                    .all(|((xi, pi), bi)| (xi + pi - bi).abs() <= 1e-3 * (1.0 + bi.abs()));
+                let near =
+                    x.iter().zip(p.iter()).zip(bx).all(|((xi, pi), bi)| {
+                        (xi + pi - bi).abs() <= PRUNE_RTOL * (1.0 + bi.abs())
+                    });
                 if near {
                     return Outcome {
                         f,
