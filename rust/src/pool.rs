@@ -174,6 +174,15 @@ mod tests {
         let d = take(len * 4, 2.0f64);
         assert_eq!(d.len(), len * 4);
         assert!(d.iter().all(|&x| x == 2.0));
+        // take_unfilled hands out kept memory as it is, at the length asked for
+        let e = take(len, 3.0f64);
+        let ptr_e = e.as_ptr() as usize;
+        give(e);
+        let f: Vec<f64> = take_unfilled(len - 1);
+        assert_eq!(f.as_ptr() as usize, ptr_e);
+        assert_eq!(f.len(), len - 1);
+        let g: Vec<i64> = take_unfilled(len * 8);
+        assert_eq!(g.len(), len * 8);
         // small buffers are not kept
         let k = kept_bytes();
         give(vec![0.0f64; 16]);

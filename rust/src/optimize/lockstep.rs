@@ -22,6 +22,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 use crate::linalg::{Scaled, Size};
 
 use super::lockstep_kernels::{self as kern, Bufs, FALLBACK, LANES, NONE, OK};
+use super::matching::{self, DiagInput, DiagLane};
 use super::newton::{self, Outcome, Stop};
 use super::single::{self, Plan, ScaledMech, SolveWork, Solved};
 use super::structure::PatternInfo;
@@ -40,6 +41,22 @@ where
     pub rot: Vec<f64>,
     pub rot_prod: Scaled,
     pub sw: Scaled,
+}
+
+impl<D: Size> Loaded<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fn new(d: D, n: usize) -> Self {
+        Loaded {
+            mech: ScaledMech::new(d, n),
+            sj: Scaled::ONE,
+            rot: vec![0.0; n],
+            rot_prod: Scaled::ONE,
+            sw: Scaled::ONE,
+        }
+    }
 }
 
 /// What the caller provides: instances by index within the group, and what to do with them.
@@ -136,6 +153,7 @@ where
 {
     bufs: Bufs,
     lanes: Vec<Lane<D>>,
+    pre: Prefetch<D>,
 }
 
 impl<D: Size> GroupWork<D>
@@ -156,16 +174,11 @@ where
             lanes: (0..LANES)
                 .map(|_| Lane {
                     w: SolveWork::new(d, n),
-                    data: Loaded {
-                        mech: ScaledMech::new(d, n),
-                        sj: Scaled::ONE,
-                        rot: vec![0.0; n],
-                        rot_prod: Scaled::ONE,
-                        sw: Scaled::ONE,
-                    },
+                    data: Loaded::new(d, n),
                     st: State::IDLE,
                 })
                 .collect(),
+            pre: Prefetch::new(d, n),
         }
     }
 }
@@ -235,12 +248,91 @@ pub fn solve_group_plain<D: Size, H: Host<D>>(
     run(info, count, tol, max_iter, gw, host)
 }
 
-struct Ctx<'a> {
+struct Ctx<'a, D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
     info: &'a PatternInfo,
     count: usize,
     next: usize,
     tol: f64,
     max_iter: u32,
+    pre: &'a mut Prefetch<D>,
+}
+
+/// The group's next instances, loaded ahead in batches of LANES so that their diagonal optima
+/// (every solve's first start) are solved side by side in lanes (`matching::diagonal_fn`).
+struct Prefetch<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// (instance index, mechanism key, data), the first `len` valid
+    items: Vec<(usize, usize, Loaded<D>)>,
+    diag: Vec<DiagLane>,
+    len: usize,
+    pos: usize,
+}
+
+impl<D: Size> Prefetch<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fn new(d: D, n: usize) -> Self {
+        Prefetch {
+            items: (0..LANES).map(|_| (0, 0, Loaded::new(d, n))).collect(),
+            diag: vec![DiagLane::default(); LANES],
+            len: 0,
+            pos: 0,
+        }
+    }
+}
+
+/// The position in `cx.pre` of the next valid instance of the group (loading and solving the
+/// diagonal optima of the next LANES when the prefetched ones are used up), or `None` at the end.
+fn next_loaded<D: Size, H: Host<D>>(cx: &mut Ctx<'_, D>, host: &mut H) -> Option<usize>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let pre = &mut *cx.pre;
+    if pre.pos == pre.len {
+        pre.pos = 0;
+        pre.len = 0;
+        while pre.len < LANES && cx.next < cx.count {
+            let idx = cx.next;
+            cx.next += 1;
+            let item = &mut pre.items[pre.len];
+            if let Some(key) = host.load(idx, &mut item.2) {
+                item.0 = idx;
+                item.1 = key;
+                pre.len += 1;
+            }
+        }
+        if pre.len == 0 {
+            return None;
+        }
+        let len = pre.len;
+        match matching::diagonal_fn(cx.info.n) {
+            Some(f) => {
+                let items = &pre.items;
+                let inputs: [DiagInput; LANES] = std::array::from_fn(|k| {
+                    let m = &items[k.min(len - 1)].2.mech;
+                    DiagInput {
+                        c: m.c.as_slice(),
+                        cinv_diag: &m.cinv_diag,
+                    }
+                });
+                f(&inputs[..len], cx.tol, cx.max_iter, &mut pre.diag[..len]);
+            }
+            None => pre.diag.iter_mut().for_each(|d| d.ok = false),
+        }
+    }
+    let k = pre.pos;
+    pre.pos += 1;
+    Some(k)
 }
 
 #[inline(always)]
@@ -261,14 +353,21 @@ fn run<D: Size, H: Host<D>>(
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
     assert_eq!(n, info.n);
     gw.bufs.resize(n, free.len());
+    let GroupWork {
+        bufs: b,
+        lanes,
+        pre,
+    } = gw;
+    pre.len = 0;
+    pre.pos = 0;
     let mut cx = Ctx {
         info,
         count,
         next: 0,
         tol,
         max_iter,
+        pre,
     };
-    let GroupWork { bufs: b, lanes } = gw;
     for (q, lane) in lanes.iter_mut().enumerate() {
         lane.st = State::IDLE;
         assign(q, lane, b, &mut cx, host);
@@ -326,20 +425,27 @@ fn assign<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     lane.st.need = Need::Nothing;
-    while cx.next < cx.count {
-        let idx = cx.next;
-        cx.next += 1;
-        let Some(key) = host.load(idx, &mut lane.data) else {
-            continue;
-        };
+    while let Some(k) = next_loaded(cx, host) {
+        let (idx, key, data) = &mut cx.pre.items[k];
+        let (idx, key) = (*idx, *key);
+        std::mem::swap(&mut lane.data, data);
         lane.w.mech_key = key;
+        let (tol, max_iter) = (cx.tol, cx.max_iter);
+        single::settle_diagonal(
+            &lane.data.mech,
+            &cx.pre.diag[k],
+            tol,
+            max_iter,
+            key,
+            &mut lane.w,
+        );
         let runs = match single::plan(&lane.data.mech, cx.info, cx.tol, cx.max_iter, &mut lane.w) {
             Plan::Solved(s) => {
                 host.done(idx, &lane.data, &s, &mut lane.w);
@@ -389,7 +495,7 @@ where
     true
 }
 
-fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx, host: &mut H)
+fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx<'_, D>, host: &mut H)
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -403,7 +509,7 @@ fn end_run<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
     out: Outcome,
 ) where
@@ -432,7 +538,7 @@ fn drop_to_scalar<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -456,7 +562,7 @@ fn on_derivs<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -504,7 +610,7 @@ fn on_factor<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -564,7 +670,7 @@ fn on_value<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,

@@ -472,8 +472,150 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     }
 
     // the diagonal Newton iteration, lane by lane (see `diagonal::solve`)
+    let Iterated {
+        l,
+        done,
+        it,
+        gn: gn_out,
+        ..
+    } = iterate(&c, &mut x, &mut ok, tol, max_iter);
+    // results: ratio = 2^n sqrt(det C) |det Y| / det(C + diag x); l is the factor at the final x
+    let e = exp_g(&l, &x, &mut in_range);
+    let two_n = (N as f64).exp2();
+    let mut ratio = splat(0.0);
+    let mut bound = splat(0.0);
+    for q in 0..LANES {
+        ok[q] &= done[q] & in_range[q];
+        ratio[q] = two_n * sqrt_det_c[q] * e[q];
+        // bound = sqrt(det J^T W J prod w) / (2^n sqrt(prod I) sqrt(det M_m))
+        bound[q] = num[q] / den[q] / two_n;
+    }
+    let res = Settled {
+        ok,
+        ratio,
+        bound,
+        gn: gn_out,
+        iterations: it,
+    };
+    res.write(&inst, cnt, &x, &s, &sqrt_rot, out);
+}
+
+/// One mechanism for `diagonal_fn`: its correlation matrix C (n x n, symmetric) and diag(C^-1).
+pub struct DiagInput<'a> {
+    pub c: &'a [f64],
+    pub cinv_diag: &'a [f64],
+}
+
+/// The diagonal optimum x (first n entries) of one `DiagInput`; meaningful only if `ok`.
+#[derive(Clone, Copy, Debug)]
+pub struct DiagLane {
+    pub ok: bool,
+    pub x: [f64; MAX_N],
+    /// G at x; NaN where the start was already optimal (as `diagonal::solve` reports it)
+    pub f: f64,
+    pub iterations: u32,
+    pub grad_norm: f64,
+}
+
+impl Default for DiagLane {
+    fn default() -> Self {
+        DiagLane {
+            ok: false,
+            x: [0.0; MAX_N],
+            f: f64::NAN,
+            iterations: 0,
+            grad_norm: f64::NAN,
+        }
+    }
+}
+
+/// Solves 1..=LANES `DiagInput`s into `out`.
+pub type DiagFn = fn(&[DiagInput], f64, u32, &mut [DiagLane]);
+
+/// The diagonal optimum (the start of every general-pattern solve) in lanes, or `None` outside
+/// the fixed sizes. Why: the lockstep solver needs it for eight mechanisms at once, and computed
+/// one by one it took 7-25 % of a general-pattern batch (n = 6 and n = 3). Built for the baseline
+/// instruction set only, so that the scalar path, which calls it for one mechanism at a time,
+/// computes exactly the same bits as the lockstep path; a lane not settled here (`ok` false) is
+/// solved by `diagonal::solve` on both paths alike.
+pub fn diagonal_fn(n: usize) -> Option<DiagFn> {
+    match n {
+        1 => Some(diagonal_group::<1>),
+        2 => Some(diagonal_group::<2>),
+        3 => Some(diagonal_group::<3>),
+        4 => Some(diagonal_group::<4>),
+        5 => Some(diagonal_group::<5>),
+        6 => Some(diagonal_group::<6>),
+        7 => Some(diagonal_group::<7>),
+        8 => Some(diagonal_group::<8>),
+        _ => None,
+    }
+}
+
+fn diagonal_group<const N: usize>(
+    ins: &[DiagInput],
+    tol: f64,
+    max_iter: u32,
+    out: &mut [DiagLane],
+) {
+    let cnt = ins.len();
+    debug_assert!((1..=LANES).contains(&cnt) && out.len() >= cnt && N <= MAX_N);
+    let mut c = [[splat(0.0); N]; N];
+    let mut x = [splat(0.0); N];
+    let mut ok = [true; LANES];
+    for q in 0..LANES {
+        let d = &ins[q.min(cnt - 1)];
+        ok[q] = d.c.len() == N * N && d.cinv_diag.len() == N;
+        if !ok[q] {
+            continue;
+        }
+        for i in 0..N {
+            for j in 0..N {
+                c[i][j][q] = d.c[i * N + j];
+            }
+            x[i][q] = 1.0 / d.cinv_diag[i].sqrt();
+        }
+    }
+    let r = iterate(&c, &mut x, &mut ok, tol, max_iter);
+    for q in 0..cnt {
+        let o = &mut out[q];
+        o.ok = ok[q] && r.done[q];
+        for i in 0..N {
+            o.x[i] = x[i][q];
+        }
+        o.f = r.f[q];
+        o.iterations = r.it[q];
+        o.grad_norm = r.gn[q];
+    }
+}
+
+/// How the lane iteration left each lane.
+struct Iterated<const N: usize> {
+    /// the factor of C + diag(x) at the final x
+    l: Fac<N>,
+    /// converged (`ok` is cleared for a lane the general path must judge)
+    done: Mask,
+    it: [u32; LANES],
+    /// the infinity norm of the gradient in y = sqrt(x), for converged lanes
+    gn: V,
+    /// G at the final x; NaN where no line search ran (converged at the start)
+    f: V,
+}
+
+/// The diagonal Newton iteration of `diagonal::solve`, lane by lane, from `x` (overwritten with
+/// the result) on the correlation matrices `c`; lanes not `ok` on entry stay idle.
+#[inline(always)]
+fn iterate<const N: usize>(
+    c: &Sq<N>,
+    x_io: &mut [V; N],
+    ok_io: &mut Mask,
+    tol: f64,
+    max_iter: u32,
+) -> Iterated<N> {
+    let mut x = *x_io;
+    let mut ok = *ok_io;
     let mut active = ok;
-    let mut l = factor(&c, &x, &mut active);
+    let mut l = factor(c, &x, &mut active);
     for q in 0..LANES {
         ok[q] &= active[q];
     }
@@ -651,7 +793,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             }
             // outside the domain: a shorter step; outside the plain range: the general path
             let mut fok = [true; LANES];
-            let lt = factor(&c, &xt, &mut fok);
+            let lt = factor(c, &xt, &mut fok);
             let mut rok = fok;
             let e = exp_g(&lt, &xt, &mut rok);
             let mut need = [false; LANES];
@@ -709,25 +851,15 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         }
     }
 
-    // results: ratio = 2^n sqrt(det C) |det Y| / det(C + diag x); l is the factor at the final x
-    let e = exp_g(&l, &x, &mut in_range);
-    let two_n = (N as f64).exp2();
-    let mut ratio = splat(0.0);
-    let mut bound = splat(0.0);
-    for q in 0..LANES {
-        ok[q] &= done[q] & in_range[q];
-        ratio[q] = two_n * sqrt_det_c[q] * e[q];
-        // bound = sqrt(det J^T W J prod w) / (2^n sqrt(prod I) sqrt(det M_m))
-        bound[q] = num[q] / den[q] / two_n;
-    }
-    let res = Settled {
-        ok,
-        ratio,
-        bound,
+    *x_io = x;
+    *ok_io = ok;
+    Iterated {
+        l,
+        done,
+        it,
         gn: gn_out,
-        iterations: it,
-    };
-    res.write(&inst, cnt, &x, &s, &sqrt_rot, out);
+        f,
+    }
 }
 
 /// What the n >= 3 kernel hands back per lane, before it is written into `LaneOut`s.

@@ -88,13 +88,55 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
-/// Is -H (row-major n x n) positive definite with every Cholesky pivot above `rel` times the
+/// Is -H (row-major n x n) positive definite with its smallest eigenvalue above `rel` times its
 /// largest diagonal entry? False at a singular Hessian, i.e. on a family of optima.
+///
+/// Why the eigenvalue and not only the Cholesky pivots: every pivot is at least the smallest
+/// eigenvalue, but can be far above it. On a sparse n = 6 pattern whose optima form a family, the
+/// pivots all passed 1e-10 at one member while the smallest eigenvalue was 6e-12 of the largest,
+/// and the solve reported the optimum unique. After the factorisation, a few steps of inverse
+/// iteration (two triangular solves each) estimate the smallest eigenvalue from above.
 pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool {
     for (d, s) in scratch[..n * n].iter_mut().zip(&h[..n * n]) {
         *d = -*s;
     }
-    chol_in_place(&mut scratch[..n * n], n, 0.0, rel, None)
+    let dmax = (0..n).map(|i| scratch[i * n + i]).fold(0.0f64, f64::max);
+    if !chol_in_place(&mut scratch[..n * n], n, 0.0, rel, None) {
+        return false;
+    }
+    let l = &scratch[..n * n];
+    let mut small = [0.0f64; 64];
+    let mut big = vec![0.0f64; if n > 64 { n } else { 0 }];
+    let v: &mut [f64] = if n > 64 { &mut big } else { &mut small[..n] };
+    // a fixed start with no special direction (golden-ratio sequence), normalised
+    for (i, vi) in v.iter_mut().enumerate() {
+        *vi = 0.5 + (i as f64 * 0.618_033_988_749_894_9).fract();
+    }
+    let mut lambda = f64::INFINITY;
+    for _ in 0..4 {
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|x| *x /= norm);
+        // w = (L L^T)^{-1} v in place: forward, then backward substitution
+        for i in 0..n {
+            let mut s = v[i];
+            for k in 0..i {
+                s -= l[i * n + k] * v[k];
+            }
+            v[i] = s / l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            let mut s = v[i];
+            for k in i + 1..n {
+                s -= l[k * n + i] * v[k];
+            }
+            v[i] = s / l[i * n + i];
+        }
+        // for a unit v, ||A^{-1} v|| <= 1 / lambda_min: 1 / ||A^{-1} v|| bounds lambda_min from
+        // above, tight once v has turned towards the smallest eigenvector
+        let w = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        lambda = lambda.min(1.0 / w);
+    }
+    lambda > rel * dmax && lambda.is_finite()
 }
 
 /// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also
@@ -346,6 +388,34 @@ mod tests {
             h[0] = -12.0 * d * d;
             Some((self.value(x)?, 1.0))
         }
+    }
+
+    #[test]
+    fn a_nearly_singular_hessian_with_large_pivots_is_not_definite() {
+        // -H = (I - u u^T) + delta u u^T, u = 1/sqrt(n): eigenvalues 1 (n - 1 times) and delta;
+        // the Cholesky pivots are all about n delta or larger, above the floor for delta = 1e-11
+        let n = 36;
+        let mut h = vec![0.0; n * n];
+        let build = |h: &mut [f64], delta: f64| {
+            for i in 0..n {
+                for j in 0..n {
+                    let uu = 1.0 / n as f64;
+                    h[i * n + j] = -((if i == j { 1.0 } else { 0.0 }) - uu + delta * uu);
+                }
+            }
+        };
+        let mut scratch = vec![0.0; n * n];
+        build(&mut h, 1e-11);
+        let mut pivots_only = h.iter().map(|x| -x).collect::<Vec<_>>();
+        assert!(
+            chol_in_place(&mut pivots_only, n, 0.0, 1e-10, None),
+            "pivots pass the floor"
+        );
+        assert!(!neg_definite(&h, n, 1e-10, &mut scratch));
+        build(&mut h, 1e-6);
+        assert!(neg_definite(&h, n, 1e-10, &mut scratch));
+        build(&mut h, -1e-6);
+        assert!(!neg_definite(&h, n, 1e-10, &mut scratch));
     }
 
     #[test]

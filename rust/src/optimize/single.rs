@@ -12,6 +12,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 use crate::linalg::{cholesky_into, Mat, Scaled, Size};
 
 use super::diagonal::{self, DiagOutcome};
+use super::matching::{self, DiagInput, DiagLane};
 use super::newton::{maximize, neg_definite, NewtonWork, Outcome, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::structure::PatternInfo;
@@ -226,17 +227,53 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     if w.mech_key == usize::MAX || w.diag_key != w.mech_key {
-        w.diag_out = diagonal::solve(
+        let mut lane = [DiagLane::default()];
+        if let Some(f) = matching::diagonal_fn(mech.c.nrows()) {
+            let input = DiagInput {
+                c: mech.c.as_slice(),
+                cinv_diag: &mech.cinv_diag,
+            };
+            f(&[input], tol, max_iter, &mut lane);
+        }
+        settle_diagonal(mech, &lane[0], tol, max_iter, w.mech_key, w);
+    }
+    w.diag_out
+}
+
+/// The diagonal optimum of mechanism `key` from its lane result into `w` (`xdiag`, and the
+/// cache that `plan` reads), by `diagonal::solve` where the lane did not settle it: one rule for
+/// the scalar and the lockstep path, so that both get the same bits.
+pub(crate) fn settle_diagonal<D: Size>(
+    mech: &ScaledMech<D>,
+    lane: &DiagLane,
+    tol: f64,
+    max_iter: u32,
+    key: usize,
+    w: &mut SolveWork<D>,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = mech.c.nrows();
+    w.diag_out = if lane.ok {
+        w.xdiag.copy_from_slice(&lane.x[..n]);
+        DiagOutcome {
+            f: lane.f,
+            iterations: lane.iterations,
+            grad_norm: lane.grad_norm,
+            stop: Stop::Converged,
+        }
+    } else {
+        diagonal::solve(
             &mech.c,
             &mech.cinv_diag,
             &mut w.xdiag,
             tol,
             max_iter,
             &mut w.yw,
-        );
-        w.diag_key = w.mech_key;
-    }
-    w.diag_out
+        )
+    };
+    w.diag_key = key;
 }
 
 /// How a solve proceeds after `plan`.
