@@ -94,49 +94,62 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// Why the eigenvalue and not only the Cholesky pivots: every pivot is at least the smallest
 /// eigenvalue, but can be far above it. On a sparse n = 6 pattern whose optima form a family, the
 /// pivots all passed 1e-10 at one member while the smallest eigenvalue was 6e-12 of the largest,
-/// and the solve reported the optimum unique. After the factorisation, a few steps of inverse
-/// iteration (two triangular solves each) estimate the smallest eigenvalue from above.
+/// and the solve reported the optimum unique. After the factorisation, two steps of inverse
+/// iteration estimate the smallest eigenvalue from above.
 pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool {
     for (d, s) in scratch[..n * n].iter_mut().zip(&h[..n * n]) {
         *d = -*s;
     }
     let dmax = (0..n).map(|i| scratch[i * n + i]).fold(0.0f64, f64::max);
-    if !chol_in_place(&mut scratch[..n * n], n, 0.0, rel, None) {
+    // stack space for the usual sizes (n <= 64 free entries), the heap above
+    let mut small = [0.0f64; 128];
+    let mut big = vec![0.0f64; if n > 64 { 2 * n } else { 0 }];
+    let (v, dinv) = if n > 64 {
+        big.split_at_mut(n)
+    } else {
+        small[..2 * n].split_at_mut(n)
+    };
+    if !chol_in_place(&mut scratch[..n * n], n, 0.0, rel, Some(&mut *dinv)) {
         return false;
     }
     let l = &scratch[..n * n];
-    let mut small = [0.0f64; 64];
-    let mut big = vec![0.0f64; if n > 64 { n } else { 0 }];
-    let v: &mut [f64] = if n > 64 { &mut big } else { &mut small[..n] };
-    // a fixed start with no special direction (golden-ratio sequence), normalised
+    // a fixed start with no special direction (golden-ratio sequence)
     for (i, vi) in v.iter_mut().enumerate() {
         *vi = 0.5 + (i as f64 * 0.618_033_988_749_894_9).fract();
     }
-    let mut lambda = f64::INFINITY;
-    for _ in 0..4 {
-        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        v.iter_mut().for_each(|x| *x /= norm);
-        // w = (L L^T)^{-1} v in place: forward, then backward substitution
-        for i in 0..n {
-            let mut s = v[i];
-            for k in 0..i {
-                s -= l[i * n + k] * v[k];
-            }
-            v[i] = s / l[i * n + i];
+    // w1 = A^{-1} v, w2 = A^{-1} w1; for u = w1 / |w1|, |A^{-1} u| <= 1 / lambda_min, so
+    // |w1| / |w2| bounds lambda_min from above, tight once w1 has turned towards the smallest
+    // eigenvector: a direction below the floor is amplified over the others by their ratio
+    // (>= 1e10 at the floor) at each solve. Compared squared: no square root, no division.
+    let n1 = solve_ll_in_place(l, dinv, v);
+    let n2 = solve_ll_in_place(l, dinv, v);
+    let floor = rel * dmax;
+    n1 > floor * floor * n2 && n1.is_finite()
+}
+
+/// v <- (L L^T)^{-1} v (L lower, row-major, `dinv` the reciprocals of its diagonal); returns
+/// |v|^2 of the result. Both substitutions go column by column: the updates of one column are
+/// independent, so they pipeline (a dot product per row would be one chain of dependent additions).
+fn solve_ll_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
+    let n = v.len();
+    for k in 0..n {
+        v[k] *= dinv[k];
+        let vk = v[k];
+        for i in k + 1..n {
+            v[i] -= l[i * n + k] * vk;
         }
-        for i in (0..n).rev() {
-            let mut s = v[i];
-            for k in i + 1..n {
-                s -= l[k * n + i] * v[k];
-            }
-            v[i] = s / l[i * n + i];
-        }
-        // for a unit v, ||A^{-1} v|| <= 1 / lambda_min: 1 / ||A^{-1} v|| bounds lambda_min from
-        // above, tight once v has turned towards the smallest eigenvector
-        let w = v.iter().map(|x| x * x).sum::<f64>().sqrt();
-        lambda = lambda.min(1.0 / w);
     }
-    lambda > rel * dmax && lambda.is_finite()
+    let mut sq = 0.0;
+    for k in (0..n).rev() {
+        v[k] *= dinv[k];
+        let vk = v[k];
+        sq += vk * vk;
+        let row = &l[k * n..k * n + k];
+        for (vi, lki) in v[..k].iter_mut().zip(row) {
+            *vi -= lki * vk;
+        }
+    }
+    sq
 }
 
 /// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also

@@ -75,6 +75,8 @@ where
     pub yw: YWork<D>,
     pub nw: NewtonWork,
     pub best: Vec<f64>,
+    /// the Hessian at `best` (row-major nv x nv), for the uniqueness test once the solve ends
+    best_h: Vec<f64>,
     pub cand: Vec<f64>,
     xdiag: Vec<f64>,
     /// starting points (concatenated) and their objective values; the identity permutation
@@ -106,6 +108,7 @@ where
             yw: YWork::new(d),
             nw: NewtonWork::new(nv + 1),
             best: vec![0.0; nv],
+            best_h: vec![0.0; nv * nv],
             cand: vec![0.0; nv],
             xdiag: vec![0.0; n],
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
@@ -405,7 +408,10 @@ where
         grad_norm: f64::NAN,
         stop: Stop::Infeasible,
     });
-    fill_y(free, &w.best[..free.len()], &mut w.y);
+    let nv = free.len();
+    fill_y(free, &w.best[..nv], &mut w.y);
+    // unique: the best run was feasible (`record`) and its Hessian is negative definite
+    let unique = unique && neg_definite(&w.best_h[..nv * nv], nv, 1e-10, &mut w.nw.chol);
     Solved {
         f: out.f,
         iterations: out.iterations,
@@ -530,7 +536,10 @@ pub fn record<D: Size>(
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     if improves(&out, best) {
-        *unique = out.stop != Stop::Infeasible && neg_definite(&w.nw.h, nv, 1e-10, &mut w.nw.chol);
+        // the uniqueness test itself (a factorisation and inverse iteration) waits for
+        // `conclude`: runs that improve on each other would each pay for it
+        *unique = out.stop != Stop::Infeasible;
+        w.best_h[..nv * nv].copy_from_slice(&w.nw.h[..nv * nv]);
         w.best[..nv].copy_from_slice(&w.cand[..nv]);
         *best = Some(out);
     }
