@@ -215,36 +215,12 @@ fn load_spd<'a, const N: usize>(
 }
 
 /// Lower Cholesky factor, lane by lane, in the order of `linalg::cholesky_into`; lanes whose
-/// pivot is not above `rel_floor` times its diagonal entry are cleared in `ok`.
+/// pivot is not above `rel_floor` times its diagonal entry are cleared in `ok`. The operand checks
+/// use this one: it divides as the general path does, so they decide exactly as it does.
 #[inline(always)]
 fn cholesky<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Sq<N> {
-    let mut l = [[splat(0.0); N]; N];
-    for j in 0..N {
-        let mut d = m[j][j];
-        for k in 0..j {
-            for q in 0..LANES {
-                d[q] -= l[j][k][q] * l[j][k][q];
-            }
-        }
-        let mut ljj = splat(0.0);
-        for q in 0..LANES {
-            ok[q] &= (d[q] > rel_floor * m[j][j][q]) & d[q].is_finite();
-            ljj[q] = d[q].sqrt();
-        }
-        l[j][j] = ljj;
-        for i in j + 1..N {
-            let mut s = m[i][j];
-            for k in 0..j {
-                for q in 0..LANES {
-                    s[q] -= l[i][k][q] * l[j][k][q];
-                }
-            }
-            for q in 0..LANES {
-                l[i][j][q] = s[q] / ljj[q];
-            }
-        }
-    }
-    l
+    let mut unused = [splat(0.0); N];
+    cholesky_lanes::<N, false>(m, rel_floor, ok, &mut unused)
 }
 
 /// A lower Cholesky factor with the reciprocals of its diagonal.
@@ -256,12 +232,24 @@ struct Fac<const N: usize> {
 }
 
 /// The factor of the Newton internals: one division per column (a reciprocal), products after
-/// it. Divisions and square roots are what a lane iteration waits on; the operand checks keep
-/// `cholesky`, in the order of the general path, so that they decide exactly as it does.
+/// it. Divisions and square roots are what a lane iteration waits on.
 #[inline(always)]
 fn cholesky_fac<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Fac<N> {
-    let mut l = [[splat(0.0); N]; N];
     let mut r = [splat(0.0); N];
+    let l = cholesky_lanes::<N, true>(m, rel_floor, ok, &mut r);
+    Fac { l, r }
+}
+
+/// The two factorisations above: with `RECIP` the reciprocals of the pivots go into `r` and the
+/// entries below them are multiplied by them; without, they are divided (and `r` is untouched).
+#[inline(always)]
+fn cholesky_lanes<const N: usize, const RECIP: bool>(
+    m: &Sq<N>,
+    rel_floor: f64,
+    ok: &mut Mask,
+    r: &mut [V; N],
+) -> Sq<N> {
+    let mut l = [[splat(0.0); N]; N];
     for j in 0..N {
         let mut d = m[j][j];
         for k in 0..j {
@@ -272,7 +260,9 @@ fn cholesky_fac<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Fac
         for q in 0..LANES {
             ok[q] &= (d[q] > rel_floor * m[j][j][q]) & d[q].is_finite();
             l[j][j][q] = d[q].sqrt();
-            r[j][q] = 1.0 / l[j][j][q];
+            if RECIP {
+                r[j][q] = 1.0 / l[j][j][q];
+            }
         }
         for i in j + 1..N {
             let mut s = m[i][j];
@@ -282,11 +272,15 @@ fn cholesky_fac<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Fac
                 }
             }
             for q in 0..LANES {
-                l[i][j][q] = s[q] * r[j][q];
+                l[i][j][q] = if RECIP {
+                    s[q] * r[j][q]
+                } else {
+                    s[q] / l[j][j][q]
+                };
             }
         }
     }
-    Fac { l, r }
+    l
 }
 
 /// L^{-1} (lower), column by column.
