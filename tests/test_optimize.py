@@ -891,7 +891,7 @@ def test_reused_result_buffers_never_carry_an_earlier_result():
 
 
 def test_reused_result_buffers_are_rewritten_on_every_path():
-    """Result columns come from the pool unfilled and each chunk is cleared as it starts: every
+    """Result columns come from the pool unfilled and nothing clears them: every
     slot is written on every path (matching lanes, lockstep lanes, one by one; valid, invalid,
     not converged), so a scribbled-over earlier result never shows through."""
     import gc

@@ -663,19 +663,16 @@ fn iterate<const N: usize>(
         if !active.iter().any(|&a| a) {
             break;
         }
-        // -H = diag(1/(2 x^2)) - P o P, positive definite by strict concavity; a lane whose
-        // factorisation says otherwise (roundoff) needs the damped step of the general path
+        // Newton in u = log x, written in x (see `diagonal::solve`): the negated Hessian of G in
+        // u, scaled by X^-1 on both sides, is diag(P_ii / x_i) - P o P, positive definite by the
+        // strict concavity in u; a lane whose factorisation says otherwise (roundoff) needs the
+        // damped step of the general path
         let mut nh = [[splat(0.0); N]; N];
         for i in 0..N {
             for j in 0..N {
                 for q in 0..LANES {
                     let pij = pm[i][j][q];
-                    nh[i][j][q] = -pij * pij
-                        + if i == j {
-                            2.0 * (hx[i][q] * hx[i][q])
-                        } else {
-                            0.0
-                        };
+                    nh[i][j][q] = -pij * pij + if i == j { 2.0 * (hx[i][q] * pij) } else { 0.0 };
                 }
             }
         }
@@ -753,35 +750,18 @@ fn iterate<const N: usize>(
             }
             noise[q] = 1e-14 * (1.0 + f[q].abs());
         }
-        // fraction to the boundary x > 0: a cap below the full step only where p_i < -0.95 x_i,
-        // so the divisions only when some lane has one (rarely, and the result is the same)
-        let mut capped = false;
-        for i in 0..N {
-            for q in 0..LANES {
-                capped |= p[i][q] < -0.95 * x[i][q];
-            }
-        }
-        if capped {
-            for i in 0..N {
-                for q in 0..LANES {
-                    let cap = if p[i][q] < 0.0 {
-                        -0.95 * x[i][q] / p[i][q]
-                    } else {
-                        f64::INFINITY
-                    };
-                    tstep[q] = tstep[q].min(cap);
-                }
-            }
-        }
         // Armijo search, each lane on its own step length; lanes not searching stay at x
         let mut searching = active;
         for _ in 0..50 {
             if !searching.iter().any(|&b| b) {
                 break;
             }
+            // along x (1 + u + u^2 / 2), u = t p / x: exp(u) to second order, positive for
+            // every u (no fraction-to-the-boundary rule), and the step of Newton in log x
             for i in 0..N {
                 for q in 0..LANES {
-                    let v = x[i][q] + tstep[q] * p[i][q];
+                    let u = 2.0 * (tstep[q] * p[i][q]) * hx[i][q];
+                    let v = x[i][q] * (1.0 + u * (1.0 + 0.5 * u));
                     xt[i][q] = if searching[q] { v } else { x[i][q] };
                 }
             }

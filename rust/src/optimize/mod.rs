@@ -475,7 +475,6 @@ where
         w: &mut SolveWork<D>,
     ) {
         let (opts, mech) = (self.opts, self.mech);
-        cols.set_iterations(k, solved.iterations);
         let code = status_of_stop(solved.stop);
         w.yw.y.copy_from(&w.y);
         let ratio_y = objective::ratio_at_y(&mech.c, &mut w.yw);
@@ -490,6 +489,7 @@ where
                     code
                 },
             );
+            cols.set_iterations(k, solved.iterations);
             return;
         };
         let (a, mr) = cols.matrices(k);
@@ -603,8 +603,7 @@ where
         .chunks(CHUNK)
         .into_par_iter()
         .enumerate()
-        .map(|(ci, mut cols)| {
-            cols.clear();
+        .map(|(ci, cols)| {
             let start = ci * CHUNK;
             let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(cols.len());
             bc.for_range(start, start + cols.len(), |i, o| items.push((i, *o)));

@@ -91,28 +91,58 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// Is -H (row-major n x n) positive definite with its smallest eigenvalue above `rel` times its
 /// largest diagonal entry? False at a singular Hessian, i.e. on a family of optima.
 ///
-/// Why the eigenvalue and not only the Cholesky pivots: every pivot is at least the smallest
-/// eigenvalue, but can be far above it. On a sparse n = 6 pattern whose optima form a family, the
-/// pivots all passed 1e-10 at one member while the smallest eigenvalue was 6e-12 of the largest,
-/// and the solve reported the optimum unique. After the factorisation, two steps of inverse
-/// iteration estimate the smallest eigenvalue from above.
+/// Why the eigenvalue and not only the pivots: every pivot is at least the smallest eigenvalue,
+/// but can be far above it. On a sparse n = 6 pattern whose optima form a family, the pivots all
+/// passed 1e-10 at one member while the smallest eigenvalue was 6e-12 of the largest, and the
+/// solve reported the optimum unique. After the factorisation, two steps of inverse iteration
+/// estimate the smallest eigenvalue from above.
+///
+/// The factorisation is L D L^T, not Cholesky: its pivots d_j are the squares of Cholesky's, and
+/// a column costs one division instead of a square root and a division in the chain of dependent
+/// columns (the whole test is latency-bound at the usual sizes; once per solve, 5-10 % of an
+/// n = 3 general-pattern solve before).
 pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool {
-    for (d, s) in scratch[..n * n].iter_mut().zip(&h[..n * n]) {
+    let a = &mut scratch[..n * n];
+    for (d, s) in a.iter_mut().zip(&h[..n * n]) {
         *d = -*s;
     }
-    let dmax = (0..n).map(|i| scratch[i * n + i]).fold(0.0f64, f64::max);
+    let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max);
+    // the pivot test of `chol_in_place`: its d before the square root is this d_j
+    let floor = rel * dmax.max(f64::MIN_POSITIVE);
     // stack space for the usual sizes (n <= 64 free entries), the heap above
-    let mut small = [0.0f64; 128];
-    let mut big = vec![0.0f64; if n > 64 { 2 * n } else { 0 }];
-    let (v, dinv) = if n > 64 {
-        big.split_at_mut(n)
+    const SMALL: usize = 64;
+    let mut small = [[0.0f64; SMALL]; 3];
+    let mut big = vec![0.0f64; if n > SMALL { 3 * n } else { 0 }];
+    let (v, wk, dinv) = if n > SMALL {
+        let (v, rest) = big.split_at_mut(n);
+        let (wk, dinv) = rest.split_at_mut(n);
+        (v, wk, dinv)
     } else {
-        small[..2 * n].split_at_mut(n)
+        let [v, wk, dinv] = &mut small;
+        (&mut v[..n], &mut wk[..n], &mut dinv[..n])
     };
-    if !chol_in_place(&mut scratch[..n * n], n, 0.0, rel, Some(&mut *dinv)) {
-        return false;
+    // a = L D L^T in place: unit L strictly below the diagonal, D on it
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            wk[k] = a[j * n + k] * a[k * n + k];
+            d -= a[j * n + k] * wk[k];
+        }
+        if !(d > floor) || !d.is_finite() {
+            return false;
+        }
+        a[j * n + j] = d;
+        let inv = 1.0 / d;
+        dinv[j] = inv;
+        for i in j + 1..n {
+            let row = &a[i * n..i * n + j];
+            let s = row
+                .iter()
+                .zip(&wk[..j])
+                .fold(a[i * n + j], |s, (l, w)| s - l * w);
+            a[i * n + j] = s * inv;
+        }
     }
-    let l = &scratch[..n * n];
     // a fixed start with no special direction (golden-ratio sequence)
     for (i, vi) in v.iter_mut().enumerate() {
         *vi = 0.5 + (i as f64 * 0.618_033_988_749_894_9).fract();
@@ -121,27 +151,29 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
     // |w1| / |w2| bounds lambda_min from above, tight once w1 has turned towards the smallest
     // eigenvector: a direction below the floor is amplified over the others by their ratio
     // (>= 1e10 at the floor) at each solve. Compared squared: no square root, no division.
-    let n1 = solve_ll_in_place(l, dinv, v);
-    let n2 = solve_ll_in_place(l, dinv, v);
-    let floor = rel * dmax;
-    n1 > floor * floor * n2 && n1.is_finite()
+    let n1 = solve_ldl_in_place(a, dinv, v);
+    let n2 = solve_ldl_in_place(a, dinv, v);
+    let efloor = rel * dmax;
+    n1 > efloor * efloor * n2 && n1.is_finite()
 }
 
-/// v <- (L L^T)^{-1} v (L lower, row-major, `dinv` the reciprocals of its diagonal); returns
-/// |v|^2 of the result. Both substitutions go column by column: the updates of one column are
-/// independent, so they pipeline (a dot product per row would be one chain of dependent additions).
-fn solve_ll_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
+/// v <- (L D L^T)^{-1} v (unit L strictly below the diagonal of the row-major `l`, `dinv` the
+/// reciprocals of D); returns |v|^2 of the result. Both substitutions go column by column: the
+/// updates of one column are independent, so they pipeline (a dot product per row would be one
+/// chain of dependent additions).
+fn solve_ldl_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
     let n = v.len();
     for k in 0..n {
-        v[k] *= dinv[k];
         let vk = v[k];
         for i in k + 1..n {
             v[i] -= l[i * n + k] * vk;
         }
     }
+    for k in 0..n {
+        v[k] *= dinv[k];
+    }
     let mut sq = 0.0;
     for k in (0..n).rev() {
-        v[k] *= dinv[k];
         let vk = v[k];
         sq += vk * vk;
         let row = &l[k * n..k * n + k];

@@ -58,7 +58,8 @@ pub struct Cols<'a> {
 
 impl OptimizeOutput {
     /// Columns for `total` instances; the numeric ones come from the buffer pool (see `pool`)
-    /// unfilled: they are written only through `chunks`, whose ranges come cleared.
+    /// unfilled: every slot is written exactly once, by `Cols::set` with `Cols::matrices` or by
+    /// `Cols::fail`, so no clearing pass touches the batch (it had cost 8-10 % of a matching batch).
     pub fn new(shape: Vec<usize>, n: usize, total: usize) -> Self {
         OptimizeOutput {
             shape,
@@ -78,9 +79,7 @@ impl OptimizeOutput {
         }
     }
 
-    /// The columns cut into consecutive ranges of `chunk` instances. Each range is cleared (zeros,
-    /// false) by `Cols::clear` when its task starts, not here: cleared while it is about to be
-    /// written, it is in cache, and the clearing runs in parallel.
+    /// The columns cut into consecutive ranges of `chunk` instances (one per rayon task).
     pub fn chunks(&mut self, chunk: usize) -> Vec<Cols<'_>> {
         let n2 = self.n * self.n;
         let mut a = self.a.chunks_mut(chunk * n2);
@@ -146,30 +145,6 @@ impl Cols<'_> {
         self.status.is_empty()
     }
 
-    /// Every column of this range to zero / false (the state a fresh output starts in).
-    pub fn clear(&mut self) {
-        for c in [
-            &mut *self.a,
-            &mut *self.m_r,
-            &mut *self.ac,
-            &mut *self.log_ac,
-            &mut *self.bound,
-            &mut *self.ratio,
-            &mut *self.grad_norm,
-        ] {
-            c.fill(0.0);
-        }
-        for c in [
-            &mut *self.converged,
-            &mut *self.attains_bound,
-            &mut *self.unique,
-        ] {
-            c.fill(false);
-        }
-        self.iterations.fill(0);
-        self.status.fill(0);
-    }
-
     /// A and M_r of instance k (chunk-relative).
     pub fn matrices(&mut self, k: usize) -> (&mut [f64], &mut [f64]) {
         let r = k * self.n2..(k + 1) * self.n2;
@@ -189,7 +164,8 @@ impl Cols<'_> {
         self.status[k] = r.status as i64;
     }
 
-    /// Instance k failed with status `code`: NaN results, flags false; its iteration count stays.
+    /// Instance k failed with status `code`: NaN results, flags false, no iterations (a failed
+    /// solve sets its count afterwards with `set_iterations`).
     pub fn fail(&mut self, k: usize, code: u8) {
         let (a, m_r) = self.matrices(k);
         a.fill(f64::NAN);
@@ -206,6 +182,7 @@ impl Cols<'_> {
         self.converged[k] = false;
         self.attains_bound[k] = false;
         self.unique[k] = false;
+        self.iterations[k] = 0;
         self.status[k] = code as i64;
     }
 
