@@ -219,36 +219,6 @@ fn load_spd<'a, const N: usize>(
 /// use this one: it divides as the general path does, so they decide exactly as it does.
 #[inline(always)]
 fn cholesky<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Sq<N> {
-    let mut unused = [splat(0.0); N];
-    cholesky_lanes::<N, false>(m, rel_floor, ok, &mut unused)
-}
-
-/// A lower Cholesky factor with the reciprocals of its diagonal.
-#[derive(Clone, Copy)]
-struct Fac<const N: usize> {
-    l: Sq<N>,
-    /// 1 / l_jj
-    r: [V; N],
-}
-
-/// The factor of the Newton internals: one division per column (a reciprocal), products after
-/// it. Divisions and square roots are what a lane iteration waits on.
-#[inline(always)]
-fn cholesky_fac<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Fac<N> {
-    let mut r = [splat(0.0); N];
-    let l = cholesky_lanes::<N, true>(m, rel_floor, ok, &mut r);
-    Fac { l, r }
-}
-
-/// The two factorisations above: with `RECIP` the reciprocals of the pivots go into `r` and the
-/// entries below them are multiplied by them; without, they are divided (and `r` is untouched).
-#[inline(always)]
-fn cholesky_lanes<const N: usize, const RECIP: bool>(
-    m: &Sq<N>,
-    rel_floor: f64,
-    ok: &mut Mask,
-    r: &mut [V; N],
-) -> Sq<N> {
     let mut l = [[splat(0.0); N]; N];
     for j in 0..N {
         let mut d = m[j][j];
@@ -260,9 +230,6 @@ fn cholesky_lanes<const N: usize, const RECIP: bool>(
         for q in 0..LANES {
             ok[q] &= (d[q] > rel_floor * m[j][j][q]) & d[q].is_finite();
             l[j][j][q] = d[q].sqrt();
-            if RECIP {
-                r[j][q] = 1.0 / l[j][j][q];
-            }
         }
         for i in j + 1..N {
             let mut s = m[i][j];
@@ -272,48 +239,93 @@ fn cholesky_lanes<const N: usize, const RECIP: bool>(
                 }
             }
             for q in 0..LANES {
-                l[i][j][q] = if RECIP {
-                    s[q] * r[j][q]
-                } else {
-                    s[q] / l[j][j][q]
-                };
+                l[i][j][q] = s[q] / l[j][j][q];
             }
         }
     }
     l
 }
 
-/// L^{-1} (lower), column by column.
+/// L D L^T with unit lower L and the reciprocals of the pivots D: the factor of the Newton
+/// internals. One division per column and no square root (Cholesky's pivots are the square roots
+/// of these): divisions and square roots are what a lane iteration waits on.
+#[derive(Clone, Copy)]
+struct Fac<const N: usize> {
+    /// unit lower triangle (the diagonal is not read)
+    l: Sq<N>,
+    /// 1 / d_j
+    r: [V; N],
+}
+
+/// L D L^T of m, lane by lane; lanes whose pivot is not above `rel_floor` times its diagonal
+/// entry (the test of `cholesky` on the same pivot, before its square root) are cleared in `ok`.
 #[inline(always)]
-fn tri_inverse<const N: usize>(f: &Fac<N>) -> Sq<N> {
+fn ldl_fac<const N: usize>(m: &Sq<N>, rel_floor: f64, ok: &mut Mask) -> Fac<N> {
+    let mut l = [[splat(0.0); N]; N];
+    let mut d = [splat(0.0); N];
+    let mut r = [splat(0.0); N];
+    for j in 0..N {
+        // w_k = l_jk d_k, shared by the pivot and the column below it
+        let mut w = [splat(0.0); N];
+        let mut dj = m[j][j];
+        for k in 0..j {
+            for q in 0..LANES {
+                w[k][q] = l[j][k][q] * d[k][q];
+                dj[q] -= l[j][k][q] * w[k][q];
+            }
+        }
+        for q in 0..LANES {
+            ok[q] &= (dj[q] > rel_floor * m[j][j][q]) & dj[q].is_finite();
+            d[j][q] = dj[q];
+            r[j][q] = 1.0 / dj[q];
+        }
+        for i in j + 1..N {
+            let mut s = m[i][j];
+            for k in 0..j {
+                for q in 0..LANES {
+                    s[q] -= l[i][k][q] * w[k][q];
+                }
+            }
+            for q in 0..LANES {
+                l[i][j][q] = s[q] * r[j][q];
+            }
+        }
+    }
+    Fac { l, r }
+}
+
+/// L^{-1} (lower), column by column: of a Cholesky factor (`r` the reciprocals of its diagonal)
+/// or, with `UNIT`, of the unit factor of `ldl_fac` (`r` not read).
+#[inline(always)]
+fn tri_inverse<const N: usize, const UNIT: bool>(l: &Sq<N>, r: &[V; N]) -> Sq<N> {
     let mut t = [[splat(0.0); N]; N];
     for c in 0..N {
         for i in c..N {
             let mut s = splat(if i == c { 1.0 } else { 0.0 });
             for k in c..i {
                 for q in 0..LANES {
-                    s[q] -= f.l[i][k][q] * t[k][c][q];
+                    s[q] -= l[i][k][q] * t[k][c][q];
                 }
             }
             for q in 0..LANES {
-                t[i][c][q] = s[q] * f.r[i][q];
+                t[i][c][q] = if UNIT { s[q] } else { s[q] * r[i][q] };
             }
         }
     }
     t
 }
 
-/// (L L^T)^{-1} from the lower factor.
+/// (L D L^T)^{-1} = T^T D^{-1} T, T = L^{-1}.
 #[inline(always)]
-fn inverse_from_chol<const N: usize>(f: &Fac<N>) -> Sq<N> {
-    let t = tri_inverse(f);
+fn inverse_from_ldl<const N: usize>(f: &Fac<N>) -> Sq<N> {
+    let t = tri_inverse::<N, true>(&f.l, &f.r);
     let mut out = [[splat(0.0); N]; N];
     for i in 0..N {
         for j in 0..=i {
             let mut s = splat(0.0);
             for k in i..N {
                 for q in 0..LANES {
-                    s[q] += t[k][i][q] * t[k][j][q];
+                    s[q] += (t[k][i][q] * f.r[k][q]) * t[k][j][q];
                 }
             }
             out[i][j] = s;
@@ -333,10 +345,10 @@ fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Fac<N> {
             m[i][i][q] += x[i][q];
         }
     }
-    cholesky_fac(&m, 0.0, ok)
+    ldl_fac(&m, 0.0, ok)
 }
 
-/// sqrt(prod x) / prod(l_ii)^2 (= exp G) per lane, with range tracking in `ok`: one square root
+/// sqrt(prod x) / prod(d_j) (= exp G) per lane, with range tracking in `ok`: one square root
 /// per lane, the rest products.
 #[inline(always)]
 fn exp_g<const N: usize>(f: &Fac<N>, x: &[V; N], ok: &mut Mask) -> V {
@@ -348,7 +360,7 @@ fn exp_g<const N: usize>(f: &Fac<N>, x: &[V; N], ok: &mut Mask) -> V {
     }
     let mut e = splat(0.0);
     for q in 0..LANES {
-        e[q] = px[q].sqrt() * (pr[q] * pr[q]);
+        e[q] = px[q].sqrt() * pr[q];
     }
     for q in 0..LANES {
         ok[q] &= (e[q] > LO) & (e[q] < HI);
@@ -451,7 +463,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
             rc[i][q] = 1.0 / lc[i][i][q];
         }
     }
-    let t = tri_inverse(&Fac { l: lc, r: rc });
+    let t = tri_inverse::<N, false>(&lc, &rc);
     let mut x = [splat(0.0); N];
     for i in 0..N {
         let mut d = splat(0.0);
@@ -577,7 +589,12 @@ fn diagonal_group<const N: usize>(
         for i in 0..N {
             o.x[i] = x[i][q];
         }
-        o.f = r.f[q];
+        // G as `diagonal::solve` reports it: NaN where the start was already optimal
+        o.f = if r.searched[q] {
+            r.ex[q].ln()
+        } else {
+            f64::NAN
+        };
         o.iterations = r.it[q];
         o.grad_norm = r.gn[q];
     }
@@ -592,12 +609,15 @@ struct Iterated<const N: usize> {
     it: [u32; LANES],
     /// the infinity norm of the gradient in y = sqrt(x), for converged lanes
     gn: V,
-    /// G at the final x; NaN where no line search ran (converged at the start)
-    f: V,
+    /// exp G at the final x, where a line search ran (`searched`; not where the start converged)
+    ex: V,
+    searched: Mask,
 }
 
 /// The diagonal Newton iteration of `diagonal::solve`, lane by lane, from `x` (overwritten with
-/// the result) on the correlation matrices `c`; lanes not `ok` on entry stay idle.
+/// the result) on the correlation matrices `c`; lanes not `ok` on entry stay idle. Two
+/// differences, both for speed: the factors are L D L^T (no square roots), and the line search
+/// tests a ratio of exp G values instead of G (no logarithm per trial; see there).
 #[inline(always)]
 fn iterate<const N: usize>(
     c: &Sq<N>,
@@ -613,7 +633,8 @@ fn iterate<const N: usize>(
     for q in 0..LANES {
         ok[q] &= active[q];
     }
-    let mut f = splat(f64::NAN);
+    let mut f0 = splat(f64::NAN);
+    let mut ex = splat(f64::NAN);
     let mut it = [0u32; LANES];
     let mut tiny = [0u8; LANES];
     let mut done = [false; LANES];
@@ -630,7 +651,7 @@ fn iterate<const N: usize>(
     };
     while active.iter().any(|&a| a) {
         // the factor of C + diag(x) is current here
-        let pm = inverse_from_chol(&l);
+        let pm = inverse_from_ldl(&l);
         let mut rel = splat(0.0);
         // 1 / (2 x): the gradient's first term, and its square the Hessian's diagonal
         let mut hx = [splat(0.0); N];
@@ -677,14 +698,14 @@ fn iterate<const N: usize>(
             }
         }
         let mut hok = [true; LANES];
-        let r = cholesky_fac(&nh, 1e-14, &mut hok);
+        let r = ldl_fac(&nh, 1e-14, &mut hok);
         for q in 0..LANES {
             if active[q] && !hok[q] {
                 ok[q] = false;
                 active[q] = false;
             }
         }
-        // p = (-H)^{-1} g
+        // p = (-H)^{-1} g = L^{-T} D^{-1} L^{-1} g
         for i in 0..N {
             let mut acc = g[i];
             for k in 0..i {
@@ -692,8 +713,11 @@ fn iterate<const N: usize>(
                     acc[q] -= r.l[i][k][q] * p[k][q];
                 }
             }
+            p[i] = acc;
+        }
+        for i in 0..N {
             for q in 0..LANES {
-                p[i][q] = acc[q] * r.r[i][q];
+                p[i][q] *= r.r[i][q];
             }
         }
         for i in (0..N).rev() {
@@ -703,9 +727,7 @@ fn iterate<const N: usize>(
                     acc[q] -= r.l[k][i][q] * p[k][q];
                 }
             }
-            for q in 0..LANES {
-                p[i][q] = acc[q] * r.r[i][q];
-            }
+            p[i] = acc;
         }
         let mut dd = splat(0.0);
         for i in 0..N {
@@ -713,10 +735,12 @@ fn iterate<const N: usize>(
                 dd[q] += g[i][q] * p[i][q];
             }
         }
-        // the value (a logarithm) only once a line search runs, from the factor at x
+        // exp G at x once a line search runs, from the factor at x (later searches start where
+        // an accepted step left it), and G there once per lane: its size scales the rounding
+        // tests below. The searches compare exp G (products), not G: no logarithm per trial.
         let mut need = [false; LANES];
         for q in 0..LANES {
-            need[q] = active[q] && f[q].is_nan();
+            need[q] = active[q] && f0[q].is_nan();
         }
         if need.iter().any(|&b| b) {
             let mut vok = [true; LANES];
@@ -727,17 +751,20 @@ fn iterate<const N: usize>(
                     active[q] = false;
                     need[q] = false;
                 }
+                if need[q] {
+                    ex[q] = e[q];
+                }
             }
-            ln_lanes(&e, &need, &mut f);
+            ln_lanes(&e, &need, &mut f0);
         }
-        // remaining gain below the rounding of f twice in a row: converged to machine precision
+        // remaining gain below the rounding of G twice in a row: converged to machine precision
         let mut tstep = splat(1.0);
         let mut noise = splat(0.0);
         for q in 0..LANES {
             if !active[q] {
                 continue;
             }
-            if dd[q] <= 8.0 * f64::EPSILON * (1.0 + f[q].abs()) {
+            if dd[q] <= 8.0 * f64::EPSILON * (1.0 + f0[q].abs()) {
                 tiny[q] += 1;
                 if tiny[q] >= 2 {
                     done[q] = true;
@@ -748,7 +775,7 @@ fn iterate<const N: usize>(
             } else {
                 tiny[q] = 0;
             }
-            noise[q] = 1e-14 * (1.0 + f[q].abs());
+            noise[q] = 1e-14 * (1.0 + f0[q].abs());
         }
         // Armijo search, each lane on its own step length; lanes not searching stay at x
         let mut searching = active;
@@ -779,8 +806,10 @@ fn iterate<const N: usize>(
                 }
                 need[q] = searching[q] && fok[q];
             }
-            let mut ft = splat(f64::NAN);
-            ln_lanes(&e, &need, &mut ft);
+            // Armijo's G_t >= G + 1e-4 t g.p, through rho = exp(G_t - G) and ln rho >= 1 - 1/rho:
+            // accepted where rho (1 - 1e-4 t g.p) >= 1, a sufficient decrease that is stricter
+            // only at second order in the gain; the noise test G_t >= G - noise likewise as
+            // rho (1 + noise) >= 1
             let mut acc = [false; LANES];
             for q in 0..LANES {
                 if !searching[q] {
@@ -789,14 +818,14 @@ fn iterate<const N: usize>(
                 let td = tstep[q] * dd[q];
                 let good = need[q]
                     && if td < noise[q] {
-                        ft[q] >= f[q] - noise[q]
+                        e[q] * (1.0 + noise[q]) >= ex[q]
                     } else {
-                        ft[q] >= f[q] + 1e-4 * td
+                        e[q] * (1.0 - 1e-4 * td) >= ex[q]
                     };
                 if good {
                     acc[q] = true;
                     searching[q] = false;
-                    f[q] = ft[q];
+                    ex[q] = e[q];
                 } else {
                     tstep[q] *= 0.5;
                 }
@@ -832,7 +861,8 @@ fn iterate<const N: usize>(
         done,
         it,
         gn: gn_out,
-        f,
+        ex,
+        searched: f0.map(|f| !f.is_nan()),
     }
 }
 
