@@ -163,12 +163,13 @@ fn prod_mul(p: &mut V, ok: &mut Mask, x: &V) {
 
 /// Loads an (N, N) operand into lanes and applies the checks of `mechanism::spd_item_nolog`
 /// (finite, symmetric to SYM_RTOL, Cholesky pivots above SPD_FLOOR): the symmetrized matrix and its
-/// lower factor. Lanes that fail are cleared in `ok`.
+/// lower factor, and the square roots of its diagonal (of the operand's, for lanes that fail). Lanes
+/// that fail are cleared in `ok`.
 #[inline(always)]
 fn load_spd<'a, const N: usize>(
     item: impl Fn(usize) -> &'a [f64],
     ok: &mut Mask,
-) -> (Sq<N>, Sq<N>) {
+) -> (Sq<N>, Sq<N>, [V; N]) {
     // the gather is lane by lane; the checks after it run across the lanes
     let mut m = [[splat(0.0); N]; N];
     let mut good = [true; LANES];
@@ -211,7 +212,7 @@ fn load_spd<'a, const N: usize>(
         ok[q] &= good[q];
     }
     let l = cholesky(&m, SPD_FLOOR, ok);
-    (m, l)
+    (m, l, root)
 }
 
 /// Lower Cholesky factor, lane by lane, in the order of `linalg::cholesky_into`; lanes whose
@@ -392,7 +393,12 @@ fn load_roots<'a, const N: usize>(
             }
         }
     }
-    for v in [&mut rot, &mut w] {
+    // the weights' square roots only where some lane has weights (they are 1 otherwise)
+    let any_w = (0..LANES).any(|q| inst(q).w_phi.is_some());
+    for v in [&mut rot, &mut w]
+        .into_iter()
+        .take(if any_w { 2 } else { 1 })
+    {
         for i in 0..N {
             for q in 0..LANES {
                 let x = v[i][q];
@@ -421,7 +427,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     let mut in_range = [true; LANES];
 
     // J^T W J: sqrt(det) = prod of its Cholesky pivots; num = sqrt(det J^T W J prod w)
-    let (_, lj) = load_spd::<N>(|q| inst(q).jtwj, &mut ok);
+    let (_, lj, _) = load_spd::<N>(|q| inst(q).jtwj, &mut ok);
     let mut num = splat(1.0);
     for i in 0..N {
         prod_mul(&mut num, &mut in_range, &lj[i][i]);
@@ -435,20 +441,25 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     }
 
     // M_m: C = diag(s)^-1 M_m diag(s)^-1, its factor diag(s)^-1 L, sqrt(det C) and diag(C^-1)
-    let (m, mut lc) = load_spd::<N>(|q| inst(q).mm, &mut ok);
-    let mut s = [splat(0.0); N];
+    // s_i = sqrt(M_m,ii): the roots of the checks (the diagonal of a valid M_m is positive)
+    let (m, mut lc, s) = load_spd::<N>(|q| inst(q).mm, &mut ok);
+    for i in 0..N {
+        prod_mul(&mut den, &mut in_range, &lc[i][i]);
+    }
+    // by the reciprocals of s: N divisions, not N^2 (C differs from the general path's
+    // quotients in the last bit at most, within the tolerance the tests hold the two to)
+    let mut rs = [splat(0.0); N];
     for i in 0..N {
         for q in 0..LANES {
-            s[i][q] = m[i][i][q].sqrt();
+            rs[i][q] = 1.0 / s[i][q];
         }
-        prod_mul(&mut den, &mut in_range, &lc[i][i]);
     }
     let mut c = [[splat(0.0); N]; N];
     for i in 0..N {
         for j in 0..N {
             for q in 0..LANES {
-                c[i][j][q] = m[i][j][q] / (s[i][q] * s[j][q]);
-                lc[i][j][q] /= s[i][q];
+                c[i][j][q] = m[i][j][q] * (rs[i][q] * rs[j][q]);
+                lc[i][j][q] *= rs[i][q];
             }
         }
     }

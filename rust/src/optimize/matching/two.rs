@@ -21,9 +21,10 @@ pub(super) fn group(insts: &[Instance], tol: f64, out: &mut [LaneOut]) {
     // every plain product below stayed inside [LO, HI]
     let mut in_range: Mask = [true; LANES];
 
-    let (_, lj) = load_spd::<2>(|q| inst(q).jtwj, &mut ok);
+    let (_, lj, _) = load_spd::<2>(|q| inst(q).jtwj, &mut ok);
     let (sqrt_rot, sqrt_w) = load_roots::<2>(&inst, &mut ok);
-    let (m, lm) = load_spd::<2>(|q| inst(q).mm, &mut ok);
+    // s_i = sqrt(M_m,ii): the roots of the checks (the diagonal of a valid M_m is positive)
+    let (m, lm, s) = load_spd::<2>(|q| inst(q).mm, &mut ok);
     // bound = sqrt(det J^T W J prod w) / (4 sqrt(prod I) sqrt(det M_m))
     let mut num = splat(1.0);
     let mut den = splat(1.0);
@@ -33,11 +34,9 @@ pub(super) fn group(insts: &[Instance], tol: f64, out: &mut [LaneOut]) {
         prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
         prod_mul(&mut den, &mut in_range, &lm[i][i]);
     }
-    let mut s = [splat(0.0); 2];
     let mut lc = [splat(0.0); 2];
     for i in 0..2 {
         for q in 0..LANES {
-            s[i][q] = m[i][i][q].sqrt();
             // C's factor is diag(s)^-1 L
             lc[i][q] = lm[i][i][q] / s[i][q];
         }
