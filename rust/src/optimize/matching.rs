@@ -644,7 +644,6 @@ fn iterate<const N: usize>(
     for q in 0..LANES {
         ok[q] &= active[q];
     }
-    let mut f0 = splat(f64::NAN);
     let mut ex = splat(f64::NAN);
     let mut it = [0u32; LANES];
     let mut tiny = [0u8; LANES];
@@ -653,13 +652,6 @@ fn iterate<const N: usize>(
     let mut p = [splat(0.0); N];
     let mut g = [splat(0.0); N];
     let mut xt = x;
-    let ln_lanes = |e: &V, need: &Mask, f: &mut V| {
-        for q in 0..LANES {
-            if need[q] {
-                f[q] = e[q].ln();
-            }
-        }
-    };
     while active.iter().any(|&a| a) {
         // the factor of C + diag(x) is current here
         let pm = inverse_from_ldl(&l);
@@ -747,11 +739,11 @@ fn iterate<const N: usize>(
             }
         }
         // exp G at x once a line search runs, from the factor at x (later searches start where
-        // an accepted step left it), and G there once per lane: its size scales the rounding
-        // tests below. The searches compare exp G (products), not G: no logarithm per trial.
+        // an accepted step left it). The searches compare exp G values (products), not G: no
+        // logarithm per trial.
         let mut need = [false; LANES];
         for q in 0..LANES {
-            need[q] = active[q] && f0[q].is_nan();
+            need[q] = active[q] && ex[q].is_nan();
         }
         if need.iter().any(|&b| b) {
             let mut vok = [true; LANES];
@@ -766,7 +758,13 @@ fn iterate<const N: usize>(
                     ex[q] = e[q];
                 }
             }
-            ln_lanes(&e, &need, &mut f0);
+        }
+        // |G| to within ln 2, from the binary exponent of exp G (a normal number, by the range
+        // checks): it only scales the rounding tests below, so no logarithm is needed for it
+        let mut gmag = splat(0.0);
+        for q in 0..LANES {
+            let k = ((ex[q].to_bits() >> 52) & 0x7ff) as i64 - 1023;
+            gmag[q] = (k as f64).abs() * std::f64::consts::LN_2;
         }
         // remaining gain below the rounding of G twice in a row: converged to machine precision
         let mut tstep = splat(1.0);
@@ -775,7 +773,7 @@ fn iterate<const N: usize>(
             if !active[q] {
                 continue;
             }
-            if dd[q] <= 8.0 * f64::EPSILON * (1.0 + f0[q].abs()) {
+            if dd[q] <= 8.0 * f64::EPSILON * (1.0 + gmag[q]) {
                 tiny[q] += 1;
                 if tiny[q] >= 2 {
                     done[q] = true;
@@ -786,7 +784,7 @@ fn iterate<const N: usize>(
             } else {
                 tiny[q] = 0;
             }
-            noise[q] = 1e-14 * (1.0 + f0[q].abs());
+            noise[q] = 1e-14 * (1.0 + gmag[q]);
         }
         // Armijo search, each lane on its own step length; lanes not searching stay at x
         let mut searching = active;
@@ -873,7 +871,7 @@ fn iterate<const N: usize>(
         it,
         gn: gn_out,
         ex,
-        searched: f0.map(|f| !f.is_nan()),
+        searched: ex.map(|e| !e.is_nan()),
     }
 }
 
