@@ -83,12 +83,38 @@ impl Default for LaneOut {
 impl LaneOut {
     /// The full row-major A and M_r (n x n each) of this result into `a` and `m_r`.
     pub fn write_matrices(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
-        let n = matching.len();
-        a[..n * n].fill(0.0);
-        m_r[..n * n].fill(0.0);
-        for i in 0..n {
-            a[i * n + matching[i]] = self.entries[i];
-            m_r[i * n + i] = self.m_r_diag[i];
+        // n fixed at compile time: a few stores per row, not two `memset` calls per instance
+        match matching.len() {
+            2 => self.write_n::<2>(matching, a, m_r),
+            3 => self.write_n::<3>(matching, a, m_r),
+            4 => self.write_n::<4>(matching, a, m_r),
+            5 => self.write_n::<5>(matching, a, m_r),
+            6 => self.write_n::<6>(matching, a, m_r),
+            7 => self.write_n::<7>(matching, a, m_r),
+            8 => self.write_n::<8>(matching, a, m_r),
+            n => {
+                a[..n * n].fill(0.0);
+                m_r[..n * n].fill(0.0);
+                for i in 0..n {
+                    a[i * n + matching[i]] = self.entries[i];
+                    m_r[i * n + i] = self.m_r_diag[i];
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn write_n<const N: usize>(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
+        let (matching, a, m_r) = (&matching[..N], &mut a[..N * N], &mut m_r[..N * N]);
+        for i in 0..N {
+            for j in 0..N {
+                a[i * N + j] = if j == matching[i] {
+                    self.entries[i]
+                } else {
+                    0.0
+                };
+                m_r[i * N + j] = if i == j { self.m_r_diag[i] } else { 0.0 };
+            }
         }
     }
 }
