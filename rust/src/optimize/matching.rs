@@ -25,6 +25,7 @@ use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
 use super::ATTAIN_RTOL;
 
 mod two;
+mod vlog;
 
 /// Instances per group.
 pub const LANES: usize = 8;
@@ -931,18 +932,33 @@ impl Settled {
             ac[q] = r * b;
             good[q] = self.ok[q] & (r > LO) & (b > LO) & (b < HI) & (ac[q] > LO) & (ac[q] < HI);
         }
+        // A's entries in lanes (the square roots and divisions vectorise): sqrt(I) gathered along
+        // each lane's matching first; not-ok lanes compute on placeholders and are not written
+        let mut rot_m = [splat(1.0); N];
+        for q in 0..cnt {
+            let mt = inst(q).matching;
+            for i in 0..N {
+                rot_m[i][q] = sqrt_rot[mt[i]][q];
+            }
+        }
+        let mut ent = [splat(0.0); N];
+        for i in 0..N {
+            for q in 0..LANES {
+                ent[i][q] = s[i][q] * x[i][q].sqrt() / rot_m[i][q];
+            }
+        }
+        let log_ac = vlog::ln_lanes(&ac);
         for q in 0..cnt {
             let o = &mut out[q];
             o.ok = good[q];
             if !o.ok {
                 continue;
             }
-            let mt = inst(q).matching;
             for i in 0..N {
-                o.entries[i] = s[i][q] * x[i][q].sqrt() / sqrt_rot[mt[i]][q];
+                o.entries[i] = ent[i][q];
                 o.m_r_diag[i] = s[i][q] * s[i][q] * x[i][q];
             }
-            o.scalars = [ac[q], ac[q].ln(), self.bound[q], self.ratio[q], self.gn[q]];
+            o.scalars = [ac[q], log_ac[q], self.bound[q], self.ratio[q], self.gn[q]];
             o.iterations = self.iterations[q];
             o.attains = self.ratio[q] >= 1.0 - ATTAIN_RTOL;
         }
@@ -1083,7 +1099,10 @@ mod tests {
                         "ac {} vs {ac}",
                         r.scalars[0]
                     );
-                    assert!((r.scalars[1] - r.scalars[0].ln()).abs() < 1e-12);
+                    assert!(
+                        (r.scalars[1] - r.scalars[0].ln()).abs()
+                            <= 1e-15 * (1.0 + r.scalars[1].abs())
+                    );
                     let pw: f64 = o.w.as_ref().map_or(1.0, |w| w.iter().product());
                     let pi: f64 = o.rot.iter().product();
                     let bound =

@@ -9,6 +9,7 @@
 //! the rounding of the closed form) is reported not `ok` and the caller runs the general path on
 //! it, as for every lane the kernel does not settle.
 
+use super::vlog::ln_lanes;
 use super::{
     load_roots, load_spd, prod_mul, splat, Instance, LaneOut, Mask, ATTAIN_RTOL, HI, LANES, LO, V,
 };
@@ -65,23 +66,44 @@ pub(super) fn group(insts: &[Instance], tol: f64, out: &mut [LaneOut]) {
     for q in 0..LANES {
         in_range[q] &= (e[q] > LO) & (e[q] < HI);
     }
+    // the outputs in lanes (square roots, divisions and the logarithm vectorise), then per lane
+    let (mut ratio, mut bound, mut ac, mut good) = (splat(0.0), splat(0.0), splat(0.0), ok);
+    let mut rot_m = [splat(1.0); 2];
+    for q in 0..cnt {
+        let mt = inst(q).matching;
+        for i in 0..2 {
+            rot_m[i][q] = sqrt_rot[mt[i]][q];
+        }
+    }
+    let mut ent = [splat(0.0); 2];
+    for q in 0..LANES {
+        ratio[q] = 4.0 * sqrt_det_c[q] * e[q];
+        bound[q] = num[q] / den[q] / 4.0;
+        ac[q] = ratio[q] * bound[q];
+        good[q] &= in_range[q]
+            & (ratio[q] > LO)
+            & (bound[q] > LO)
+            & (bound[q] < HI)
+            & (ac[q] > LO)
+            & (ac[q] < HI);
+        let rx = x[q].sqrt();
+        for i in 0..2 {
+            ent[i][q] = s[i][q] * rx / rot_m[i][q];
+        }
+    }
+    let log_ac = ln_lanes(&ac);
     for q in 0..cnt {
         let o = &mut out[q];
-        let ratio = 4.0 * sqrt_det_c[q] * e[q];
-        let bound = num[q] / den[q] / 4.0;
-        let ac = ratio * bound;
-        o.ok = ok[q] && in_range[q] && ratio > LO && bound > LO && bound < HI && ac > LO && ac < HI;
+        o.ok = good[q];
         if !o.ok {
             continue;
         }
-        let mt = inst(q).matching;
-        let rx = x[q].sqrt();
         for i in 0..2 {
-            o.entries[i] = s[i][q] * rx / sqrt_rot[mt[i]][q];
+            o.entries[i] = ent[i][q];
             o.m_r_diag[i] = s[i][q] * s[i][q] * x[q];
         }
-        o.scalars = [ac, ac.ln(), bound, ratio, gn[q]];
+        o.scalars = [ac[q], log_ac[q], bound[q], ratio[q], gn[q]];
         o.iterations = 0;
-        o.attains = ratio >= 1.0 - ATTAIN_RTOL;
+        o.attains = ratio[q] >= 1.0 - ATTAIN_RTOL;
     }
 }
