@@ -68,16 +68,20 @@ pub struct LaneOut {
     pub attains: bool,
 }
 
+impl LaneOut {
+    pub const EMPTY: LaneOut = LaneOut {
+        ok: false,
+        entries: [0.0; MAX_N],
+        m_r_diag: [0.0; MAX_N],
+        scalars: [0.0; 5],
+        iterations: 0,
+        attains: false,
+    };
+}
+
 impl Default for LaneOut {
     fn default() -> Self {
-        LaneOut {
-            ok: false,
-            entries: [0.0; MAX_N],
-            m_r_diag: [0.0; MAX_N],
-            scalars: [0.0; 5],
-            iterations: 0,
-            attains: false,
-        }
+        LaneOut::EMPTY
     }
 }
 

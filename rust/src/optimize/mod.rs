@@ -619,35 +619,46 @@ where
                 w: SolveWork::new(d, n),
                 first: None,
             };
-            // matching instances in groups of LANES through the matching kernel; general ones that
-            // share a pattern through the lockstep solver; the rest one by one
-            let mut lane_items = Vec::new();
+            // matching instances in groups of LANES through the matching kernel (each group as soon
+            // as it is full); general ones that share a pattern through the lockstep solver; the
+            // rest one by one
             let mut general: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::new();
+            // the matching kernel's group being filled: its instances and their (i, o)
+            let mut insts = Vec::with_capacity(matching::LANES);
+            let mut who = [(0usize, [0usize; MAX_OPERANDS]); matching::LANES];
+            let mut lane_out = [const { matching::LaneOut::EMPTY }; matching::LANES];
+            let mut flush = |insts: &mut Vec<matching::Instance>,
+                             who: &[(usize, [usize; MAX_OPERANDS])],
+                             cx: &mut Chunk<D>| {
+                if let (Some(gf), false) = (group, insts.is_empty()) {
+                    let cnt = insts.len();
+                    gf(insts, opts.tol, opts.max_iter, &mut lane_out[..cnt]);
+                    for ((i, o), r) in who.iter().zip(&lane_out).take(cnt) {
+                        cx.emit(*i, o, Some(r));
+                    }
+                    insts.clear();
+                }
+            };
             for &(i, o) in &items {
                 match &patterns[o[3]] {
-                    Ok(p) if group.is_some() && p.is_matching_only() => lane_items.push((i, o, p)),
+                    Ok(p) if group.is_some() && p.is_matching_only() => {
+                        who[insts.len()] = (i, o);
+                        insts.push(matching::Instance {
+                            mm: args.mm.item(o[0]),
+                            jtwj: args.jtwj.item(o[1]),
+                            rotor: args.rotor.item(o[2]),
+                            w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
+                            matching: &p.matching,
+                        });
+                        if insts.len() == matching::LANES {
+                            flush(&mut insts, &who, &mut cx);
+                        }
+                    }
                     Ok(p) if lockstep::serves(p) => general.push((i, o)),
                     _ => cx.emit(i, &o, None),
                 }
             }
-            if let Some(gf) = group {
-                let mut insts = Vec::with_capacity(matching::LANES);
-                let mut lane_out = vec![matching::LaneOut::default(); matching::LANES];
-                for g in lane_items.chunks(matching::LANES) {
-                    insts.clear();
-                    insts.extend(g.iter().map(|(_, o, p)| matching::Instance {
-                        mm: args.mm.item(o[0]),
-                        jtwj: args.jtwj.item(o[1]),
-                        rotor: args.rotor.item(o[2]),
-                        w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
-                        matching: &p.matching,
-                    }));
-                    gf(&insts, opts.tol, opts.max_iter, &mut lane_out[..g.len()]);
-                    for ((i, o, _), r) in g.iter().zip(&lane_out) {
-                        cx.emit(*i, o, Some(r));
-                    }
-                }
-            }
+            flush(&mut insts, &who, &mut cx);
             if !general.is_empty() {
                 // runs of one pattern item (stable: the order within a run is the batch order)
                 general.sort_by_key(|&(i, o)| (o[3], i));
