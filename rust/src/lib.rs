@@ -13,6 +13,7 @@ pub mod broadcast;
 pub mod capacity;
 pub mod dispatch;
 pub mod error;
+pub mod fdlog;
 pub mod linalg;
 pub mod mechanism;
 pub mod optimize;

@@ -123,6 +123,13 @@ impl Scaled {
         self.m.ln() + self.e
     }
 
+    /// ln of the value by `fdlog::ln` (within 1 ulp of libm): the optimizer's objective, whose
+    /// lockstep lanes compute the same logarithm eight at a time and must match it bit for bit.
+    #[inline(always)]
+    pub fn ln_fd(self) -> f64 {
+        crate::fdlog::ln(self.m) + self.e
+    }
+
     /// The value as an f64 (may over- or underflow, which is then the honest answer).
     #[inline(always)]
     pub fn value(self) -> f64 {

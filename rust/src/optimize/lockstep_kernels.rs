@@ -9,6 +9,7 @@
 //! checked instead, and a lane whose product would have been renormalised is reported `FALLBACK`:
 //! its instance is then solved by the scalar path.
 
+use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
 /// Instances per group.
@@ -434,9 +435,11 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
             r[i * n + j] = s;
         }
     }
+    // `Scaled::ln_fd` of plain products (exponent 0); lanes that are not plain fall back anyway
+    let (lpl, ldy) = (ln_lanes(&pl), ln_lanes(&dy));
     for q in 0..LANES {
-        let ldm = 2.0 * (pl[q].ln() + 0.0);
-        b.f[q] = (dy[q].ln() + 0.0) - ldm;
+        let ldm = 2.0 * (lpl[q] + 0.0);
+        b.f[q] = (ldy[q] + 0.0) - ldm;
     }
     let mut scale = ZERO;
     for (a, &(i, j)) in free.iter().enumerate() {
@@ -585,9 +588,14 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
         }
     }
     // Scaled::div then ln
+    let mut r = ZERO;
     for q in 0..LANES {
-        let r = dy[q] * (1.0 / dm[q]);
-        b.ft[q] = r.ln() + 0.0;
+        r[q] = dy[q] * (1.0 / dm[q]);
+    }
+    let lr = ln_lanes(&r);
+    for q in 0..LANES {
+        let r = r[q];
+        b.ft[q] = lr[q] + 0.0;
         b.res[q] = if !ok[q] || !nonzero[q] {
             NONE
         } else if !(plain[q] & (r >= range.0) & (r <= range.1)) {

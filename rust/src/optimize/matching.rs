@@ -25,7 +25,6 @@ use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
 use super::ATTAIN_RTOL;
 
 mod two;
-mod vlog;
 
 /// Instances per group.
 pub const LANES: usize = 8;
@@ -951,7 +950,7 @@ impl Settled {
                 ent[i][q] = s[i][q] * x[i][q].sqrt() / rot_m[i][q];
             }
         }
-        let log_ac = vlog::ln_lanes(&ac);
+        let log_ac = crate::fdlog::ln_lanes(&ac);
         for q in 0..cnt {
             let o = &mut out[q];
             o.ok = good[q];

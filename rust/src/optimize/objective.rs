@@ -117,7 +117,7 @@ where
     if dy.m == 0.0 {
         return None;
     }
-    Some(dy.div(dm).ln())
+    Some(dy.div(dm).ln_fd())
 }
 
 /// F, its gradient `g` and Hessian `h` (row-major, free x free) at `vars`; also returns the size of
@@ -139,7 +139,13 @@ where
     fill_y(free, vars, &mut w.y);
     c_plus_yyt(c, &w.y, &mut w.m);
     cholesky_into(&w.m, &mut w.l, 0.0)?;
-    let ldm = crate::linalg::chol_logdet(&w.l);
+    // log det M = 2 ln(prod l_ii), one logarithm of the overflow-safe product (`fdlog`, as the
+    // lockstep lanes take it)
+    let mut pl = crate::linalg::Scaled::ONE;
+    for i in 0..n {
+        pl.mul(w.l[(i, i)]);
+    }
+    let ldm = 2.0 * pl.ln_fd();
     let dy = gj_inverse(&w.y, &mut w.t, &mut w.z)?;
     spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
     // R = P Y
@@ -152,7 +158,7 @@ where
             w.r[(i, j)] = s;
         }
     }
-    let f = dy.ln() - ldm; // derivs is never on the hot path of a 0-iteration solve
+    let f = dy.ln_fd() - ldm; // derivs is never on the hot path of a 0-iteration solve
     let mut scale: f64 = 0.0;
     for (a, &(i, j)) in free.iter().enumerate() {
         let (t1, t2) = (w.z[(j, i)], 2.0 * w.r[(i, j)]);

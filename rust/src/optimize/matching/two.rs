@@ -9,10 +9,10 @@
 //! the rounding of the closed form) is reported not `ok` and the caller runs the general path on
 //! it, as for every lane the kernel does not settle.
 
-use super::vlog::ln_lanes;
 use super::{
     load_roots, load_spd, prod_mul, splat, Instance, LaneOut, Mask, ATTAIN_RTOL, HI, LANES, LO, V,
 };
+use crate::fdlog::ln_lanes;
 
 #[inline(always)]
 pub(super) fn group(insts: &[Instance], tol: f64, out: &mut [LaneOut]) {
