@@ -1,6 +1,6 @@
 //! The arithmetic of one Newton iteration for `LANES` instances of one pattern at once, lane by lane
 //! in the exact operation order of the scalar code (`objective::derivs`, `objective::value`,
-//! `newton::chol_in_place` and `newton::cholesky_solve`, `linalg`'s factorisations), so that every
+//! `newton::ldl_in_place` and `newton::ldl_solve`, `linalg`'s factorisations), so that every
 //! lane computes bit for bit what the scalar path computes for its instance. No FMA contraction.
 //!
 //! Matrices are lane-major: entry (i, j) of an n x n matrix is `buf[i * n + j]`, one value per
@@ -49,8 +49,9 @@ pub struct Bufs {
     /// Hessian (row-major nv x nv) and the factor of -H + mu I
     pub h: Vec<V>,
     chol: Vec<V>,
-    /// reciprocals of the factor's diagonal
+    /// reciprocals of the factor's pivots, and a row of L D (the factorisation's scratch)
     dinv: Vec<V>,
+    wk: Vec<V>,
     /// results of `derivs`: F, the gradient scale, max |g|, max |H| (floored as `maximize` does)
     pub f: V,
     pub scale: V,
@@ -88,6 +89,7 @@ impl Bufs {
             h: Vec::new(),
             chol: Vec::new(),
             dinv: Vec::new(),
+            wk: Vec::new(),
             f: ZERO,
             scale: ZERO,
             gn: ZERO,
@@ -131,6 +133,7 @@ impl Bufs {
             &mut self.g,
             &mut self.dir,
             &mut self.dinv,
+            &mut self.wk,
         ] {
             b.clear();
             b.resize(nv, [1.0; LANES]);
@@ -606,14 +609,19 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     }
 }
 
-/// Factors -H + mu I (`newton::chol_in_place`, rel 1e-13) and solves for the Newton direction
-/// `dir` (`newton::cholesky_solve`), every lane; `res` is OK where the factorisation succeeded.
+/// Factors -H + mu I (`newton::ldl_in_place`, rel 1e-13) and solves for the Newton direction
+/// `dir` (`newton::ldl_solve`), every lane; `res` is OK where the factorisation succeeded.
 #[inline(always)]
 pub fn factor(b: &mut Bufs) {
     let nv = b.nv;
-    // the factor is built from -H entry by entry as it is first read (`chol_in_place` copies -H
+    // the factor is built from -H entry by entry as it is first read (`ldl_in_place` gets a copy of -H
     // first; negation is exact, so the values are the same)
-    let (a, h, dinv) = (&mut b.chol[..nv * nv], &b.h[..nv * nv], &mut b.dinv[..nv]);
+    let (a, h, dinv, wk) = (
+        &mut b.chol[..nv * nv],
+        &b.h[..nv * nv],
+        &mut b.dinv[..nv],
+        &mut b.wk[..nv],
+    );
     let neg = |v: V| {
         let mut r = v;
         for q in 0..LANES {
@@ -634,33 +642,32 @@ pub fn factor(b: &mut Bufs) {
         floor[q] = 1e-13 * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
     }
     let mut ok = [true; LANES];
-    // the reciprocals of the diagonal go to `dinv`, for both sweeps (as in `cholesky_solve`)
+    // L D L^T: the pivots on the diagonal, their reciprocals to `dinv` (as `ldl_in_place`)
     for j in 0..nv {
         let mut d = neg(h[j * nv + j]);
         for q in 0..LANES {
             d[q] += mu[q];
         }
         for k in 0..j {
-            let v = a[j * nv + k];
+            let (l, dk) = (a[j * nv + k], a[k * nv + k]);
             for q in 0..LANES {
-                d[q] -= v[q] * v[q];
+                wk[k][q] = l[q] * dk[q];
+                d[q] -= l[q] * wk[k][q];
             }
         }
-        let mut ljj = ZERO;
         let mut inv = ZERO;
         for q in 0..LANES {
             ok[q] &= (d[q] > floor[q]) & d[q].is_finite();
-            ljj[q] = d[q].sqrt();
-            inv[q] = 1.0 / ljj[q];
+            inv[q] = 1.0 / d[q];
         }
-        a[j * nv + j] = ljj;
+        a[j * nv + j] = d;
         dinv[j] = inv;
         for i in j + 1..nv {
             let mut s = neg(h[i * nv + j]);
             for k in 0..j {
-                let (u, v) = (a[i * nv + k], a[j * nv + k]);
+                let (u, w) = (a[i * nv + k], wk[k]);
                 for q in 0..LANES {
-                    s[q] -= u[q] * v[q];
+                    s[q] -= u[q] * w[q];
                 }
             }
             for q in 0..LANES {
@@ -669,7 +676,7 @@ pub fn factor(b: &mut Bufs) {
             a[i * nv + j] = s;
         }
     }
-    // L L^T p = g: forward (dot products first, as `cholesky_solve`), then backward
+    // L D L^T p = g (`ldl_solve`): forward with dot products, D^-1, backward by columns
     let p = &mut b.dir[..nv];
     p.copy_from_slice(&b.g[..nv]);
     for i in 0..nv {
@@ -680,20 +687,18 @@ pub fn factor(b: &mut Bufs) {
                 dot[q] += l[q] * v[q];
             }
         }
-        let d = dinv[i];
-        let mut s = p[i];
         for q in 0..LANES {
-            s[q] = (s[q] - dot[q]) * d[q];
+            p[i][q] -= dot[q];
         }
-        p[i] = s;
+    }
+    for i in 0..nv {
+        let d = dinv[i];
+        for q in 0..LANES {
+            p[i][q] *= d[q];
+        }
     }
     for i in (0..nv).rev() {
-        let d = dinv[i];
-        let mut xi = p[i];
-        for q in 0..LANES {
-            xi[q] *= d[q];
-        }
-        p[i] = xi;
+        let xi = p[i];
         for k in 0..i {
             let l = a[i * nv + k];
             for q in 0..LANES {

@@ -20,8 +20,9 @@ pub struct NewtonWork {
     pub g: Vec<f64>,
     pub h: Vec<f64>,
     pub chol: Vec<f64>,
-    /// reciprocals of the factor's diagonal
+    /// reciprocals of the factor's pivots, and a row of L D (the factorisation's scratch)
     dinv: Vec<f64>,
+    wk: Vec<f64>,
     p: Vec<f64>,
     xt: Vec<f64>,
 }
@@ -33,6 +34,7 @@ impl NewtonWork {
             h: vec![0.0; max_nv * max_nv],
             chol: vec![0.0; max_nv * max_nv],
             dinv: vec![0.0; max_nv],
+            wk: vec![0.0; max_nv],
             p: vec![0.0; max_nv],
             xt: vec![0.0; max_nv],
         }
@@ -61,18 +63,18 @@ pub struct Outcome {
     pub stop: Stop,
 }
 
-/// Solves L L^T x = b in place (L lower, row-major; `dinv` the reciprocals of its diagonal, as
-/// `chol_in_place` leaves them). Both sweeps read rows of L, contiguously, and multiply by the
-/// reciprocals: each sweep is a chain of dependent steps, and a multiplication is a third of the
-/// latency of a division.
-pub fn cholesky_solve(l: &[f64], dinv: &[f64], n: usize, b: &mut [f64]) {
+/// Solves L D L^T x = b in place (unit L strictly below the diagonal of the row-major `l`,
+/// `dinv` the reciprocals of D, as `ldl_in_place` leaves them). The forward sweep reads rows of L
+/// contiguously; the backward sweep goes column by column (independent updates, which pipeline).
+pub fn ldl_solve(l: &[f64], dinv: &[f64], n: usize, b: &mut [f64]) {
     for i in 0..n {
-        let s = b[i] - dot(&l[i * n..i * n + i], &b[..i]);
-        b[i] = s * dinv[i];
+        b[i] -= dot(&l[i * n..i * n + i], &b[..i]);
+    }
+    for i in 0..n {
+        b[i] *= dinv[i];
     }
     for i in (0..n).rev() {
-        let xi = b[i] * dinv[i];
-        b[i] = xi;
+        let xi = b[i];
         for (bk, lik) in b[..i].iter_mut().zip(&l[i * n..i * n + i]) {
             *bk -= lik * xi;
         }
@@ -97,18 +99,14 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// solve reported the optimum unique. After the factorisation, two steps of inverse iteration
 /// estimate the smallest eigenvalue from above.
 ///
-/// The factorisation is L D L^T, not Cholesky: its pivots d_j are the squares of Cholesky's, and
-/// a column costs one division instead of a square root and a division in the chain of dependent
-/// columns (the whole test is latency-bound at the usual sizes; once per solve, 5-10 % of an
-/// n = 3 general-pattern solve before).
+/// The factorisation is `ldl_in_place` (see there; once per solve, 5-10 % of an n = 3
+/// general-pattern solve with a Cholesky factor).
 pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool {
     let a = &mut scratch[..n * n];
     for (d, s) in a.iter_mut().zip(&h[..n * n]) {
         *d = -*s;
     }
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max);
-    // the pivot test of `chol_in_place`: its d before the square root is this d_j
-    let floor = rel * dmax.max(f64::MIN_POSITIVE);
     // stack space for the usual sizes (n <= 64 free entries), the heap above
     const SMALL: usize = 64;
     let mut small = [[0.0f64; SMALL]; 3];
@@ -121,27 +119,8 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
         let [v, wk, dinv] = &mut small;
         (&mut v[..n], &mut wk[..n], &mut dinv[..n])
     };
-    // a = L D L^T in place: unit L strictly below the diagonal, D on it
-    for j in 0..n {
-        let mut d = a[j * n + j];
-        for k in 0..j {
-            wk[k] = a[j * n + k] * a[k * n + k];
-            d -= a[j * n + k] * wk[k];
-        }
-        if !(d > floor) || !d.is_finite() {
-            return false;
-        }
-        a[j * n + j] = d;
-        let inv = 1.0 / d;
-        dinv[j] = inv;
-        for i in j + 1..n {
-            let row = &a[i * n..i * n + j];
-            let s = row
-                .iter()
-                .zip(&wk[..j])
-                .fold(a[i * n + j], |s, (l, w)| s - l * w);
-            a[i * n + j] = s * inv;
-        }
+    if !ldl_in_place(a, n, 0.0, rel, dinv, wk) {
+        return false;
     }
     // a fixed start with no special direction (golden-ratio sequence)
     for (i, vi) in v.iter_mut().enumerate() {
@@ -237,7 +216,7 @@ pub fn maximize(
             for (dst, src) in neg_h.iter_mut().zip(h.iter()) {
                 *dst = -*src;
             }
-            if chol_in_place(neg_h, n, mu, 1e-13, Some(&mut w.dinv[..n])) {
+            if ldl_in_place(neg_h, n, mu, 1e-13, &mut w.dinv[..n], &mut w.wk[..n]) {
                 ok = true;
                 break;
             }
@@ -257,7 +236,7 @@ pub fn maximize(
         }
         let p = &mut w.p[..n];
         p.copy_from_slice(g);
-        cholesky_solve(neg_h, &w.dinv[..n], n, p);
+        ldl_solve(neg_h, &w.dinv[..n], n, p);
         let dd: f64 = g.iter().zip(p.iter()).map(|(a, b)| a * b).sum();
         // g.p (the squared Newton decrement) estimates twice the remaining gain: once that is
         // below the rounding of f, no step can improve f and the gradient is at its rounding
@@ -373,36 +352,45 @@ pub fn stalled(t: f64, dd: f64, noise: f64) -> bool {
     t < 1.0 && t * dd < noise
 }
 
-/// In-place Cholesky of `a + mu I` (row-major; lower triangle overwritten by L; the reciprocals
-/// of its diagonal into `dinv` if given). Fails when a pivot is not above `rel` times the largest
-/// diagonal entry.
-fn chol_in_place(a: &mut [f64], n: usize, mu: f64, rel: f64, mut dinv: Option<&mut [f64]>) -> bool {
-    assert!(a.len() >= n * n);
+/// In-place L D L^T of `a + mu I` (row-major; unit L strictly below the diagonal, the pivots d_j
+/// on it, their reciprocals into `dinv`; `wk` scratch of n). Fails when a pivot is not above `rel`
+/// times the largest diagonal entry (d_j is the square of Cholesky's pivot l_jj: the test is the
+/// one Cholesky makes before its square root).
+///
+/// Why not Cholesky: the solver's most frequent factorisation is latency-bound (each column waits
+/// for the one before), and a column costs here one division instead of a square root and a
+/// division.
+fn ldl_in_place(
+    a: &mut [f64],
+    n: usize,
+    mu: f64,
+    rel: f64,
+    dinv: &mut [f64],
+    wk: &mut [f64],
+) -> bool {
+    assert!(a.len() >= n * n && dinv.len() >= n && wk.len() >= n);
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max) + mu;
     let floor = rel * dmax.max(f64::MIN_POSITIVE);
-    // the solver's most frequent factorisation: indices are in range by the assert above
-    let at = |a: &[f64], i: usize, j: usize| unsafe { *a.get_unchecked(i * n + j) };
     for j in 0..n {
-        let mut d = at(a, j, j) + mu;
+        // wk_k = l_jk d_k, shared by the pivot and the column below it
+        let mut d = a[j * n + j] + mu;
         for k in 0..j {
-            let v = at(a, j, k);
-            d -= v * v;
+            wk[k] = a[j * n + k] * a[k * n + k];
+            d -= a[j * n + k] * wk[k];
         }
         if !(d > floor) || !d.is_finite() {
             return false;
         }
-        let ljj = d.sqrt();
-        a[j * n + j] = ljj;
-        let inv = 1.0 / ljj;
-        if let Some(d) = dinv.as_deref_mut() {
-            d[j] = inv;
-        }
+        a[j * n + j] = d;
+        let inv = 1.0 / d;
+        dinv[j] = inv;
         for i in j + 1..n {
-            let mut s = at(a, i, j);
-            for k in 0..j {
-                s -= at(a, i, k) * at(a, j, k);
-            }
-            unsafe { *a.get_unchecked_mut(i * n + j) = s * inv };
+            let row = &a[i * n..i * n + j];
+            let s = row
+                .iter()
+                .zip(&wk[..j])
+                .fold(a[i * n + j], |s, (l, w)| s - l * w);
+            a[i * n + j] = s * inv;
         }
     }
     true
@@ -453,7 +441,14 @@ mod tests {
         build(&mut h, 1e-11);
         let mut pivots_only = h.iter().map(|x| -x).collect::<Vec<_>>();
         assert!(
-            chol_in_place(&mut pivots_only, n, 0.0, 1e-10, None),
+            ldl_in_place(
+                &mut pivots_only,
+                n,
+                0.0,
+                1e-10,
+                &mut vec![0.0; n],
+                &mut vec![0.0; n]
+            ),
             "pivots pass the floor"
         );
         assert!(!neg_definite(&h, n, 1e-10, &mut scratch));
