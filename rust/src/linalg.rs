@@ -275,12 +275,20 @@ pub fn chol_logdet<D: Size>(l: &Mat<D>) -> f64
 where
     DefaultAllocator: Allocator<D, D>,
 {
-    // one logarithm of the (overflow-safe) product rather than n logarithms
+    2.0 * chol_pivot_product(l).ln()
+}
+
+/// prod l_ii of a Cholesky factor, overflow-safe: sqrt(det). One logarithm of it (`chol_logdet`,
+/// or `Scaled::ln_fd` in the optimizer's objective) rather than n logarithms.
+pub fn chol_pivot_product<D: Size>(l: &Mat<D>) -> Scaled
+where
+    DefaultAllocator: Allocator<D, D>,
+{
     let mut p = Scaled::ONE;
     for i in 0..l.nrows() {
         p.mul(l[(i, i)]);
     }
-    2.0 * p.ln()
+    p
 }
 
 /// Solves L X = B in place (B := L^{-1} B) for lower-triangular L.

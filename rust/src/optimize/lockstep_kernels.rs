@@ -614,8 +614,8 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
 #[inline(always)]
 pub fn factor(b: &mut Bufs) {
     let nv = b.nv;
-    // the factor is built from -H entry by entry as it is first read (`ldl_in_place` gets a copy of -H
-    // first; negation is exact, so the values are the same)
+    // the factor is built from -H entry by entry as it is first read (`ldl_in_place` gets a copy
+    // of -H first; negation is exact, so the values are the same)
     let (a, h, dinv, wk) = (
         &mut b.chol[..nv * nv],
         &b.h[..nv * nv],

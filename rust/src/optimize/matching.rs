@@ -630,12 +630,8 @@ fn diagonal_group<const N: usize>(
         for i in 0..N {
             o.x[i] = x[i][q];
         }
-        // G as `diagonal::solve` reports it: NaN where the start was already optimal
-        o.f = if r.searched[q] {
-            r.ex[q].ln()
-        } else {
-            f64::NAN
-        };
+        // G as `diagonal::solve` reports it: NaN where the start was already optimal (ex is NaN)
+        o.f = r.ex[q].ln();
         o.iterations = r.it[q];
         o.grad_norm = r.gn[q];
     }
@@ -650,9 +646,8 @@ struct Iterated<const N: usize> {
     it: [u32; LANES],
     /// the infinity norm of the gradient in y = sqrt(x), for converged lanes
     gn: V,
-    /// exp G at the final x, where a line search ran (`searched`; not where the start converged)
+    /// exp G at the final x where a line search ran; NaN where the start converged
     ex: V,
-    searched: Mask,
 }
 
 /// The diagonal Newton iteration of `diagonal::solve`, lane by lane, from `x` (overwritten with
@@ -686,7 +681,7 @@ fn iterate<const N: usize>(
         // the factor of C + diag(x) is current here
         let pm = inverse_from_ldl(&l);
         let mut rel = splat(0.0);
-        // 1 / (2 x): the gradient's first term, and its square the Hessian's diagonal
+        // 1 / (2 x): the gradient's first term; it also scales the Hessian's diagonal and u = t p / x
         let mut hx = [splat(0.0); N];
         for i in 0..N {
             for q in 0..LANES {
@@ -831,7 +826,8 @@ fn iterate<const N: usize>(
                     xt[i][q] = if searching[q] { v } else { x[i][q] };
                 }
             }
-            // outside the domain: a shorter step; outside the plain range: the general path
+            // a failed factor (roundoff; every trial x is positive): a shorter step; outside the
+            // plain range: the general path
             let mut fok = [true; LANES];
             let lt = factor(c, &xt, &mut fok);
             let mut rok = fok;
@@ -901,7 +897,6 @@ fn iterate<const N: usize>(
         it,
         gn: gn_out,
         ex,
-        searched: ex.map(|e| !e.is_nan()),
     }
 }
 

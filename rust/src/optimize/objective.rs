@@ -139,13 +139,8 @@ where
     fill_y(free, vars, &mut w.y);
     c_plus_yyt(c, &w.y, &mut w.m);
     cholesky_into(&w.m, &mut w.l, 0.0)?;
-    // log det M = 2 ln(prod l_ii), one logarithm of the overflow-safe product (`fdlog`, as the
-    // lockstep lanes take it)
-    let mut pl = crate::linalg::Scaled::ONE;
-    for i in 0..n {
-        pl.mul(w.l[(i, i)]);
-    }
-    let ldm = 2.0 * pl.ln_fd();
+    // log det M by `fdlog`, as the lockstep lanes take it
+    let ldm = 2.0 * crate::linalg::chol_pivot_product(&w.l).ln_fd();
     let dy = gj_inverse(&w.y, &mut w.t, &mut w.z)?;
     spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
     // R = P Y
