@@ -222,6 +222,44 @@ def test_multistart_never_beats_gearcap_on_random_patterns(seed, n, density, con
         assert not res.attains_bound
 
 
+def _pattern(bits: str) -> np.ndarray:
+    n = int(round(len(bits) ** 0.5))
+    return np.array([c == "1" for c in bits]).reshape(n, n)
+
+
+def _missed_maximum_cases():
+    """Instances with two local maxima where the solver once returned the poorer one (found by
+    comparing it with `R.multistart` on random sparse patterns): the starts then embedded the
+    matching optimum along each perfect matching, and on these both embeddings ran to the same,
+    poorer maximum, which was up to 0.008 below the best in log A.C."""
+    rng = np.random.default_rng(7)
+    for _ in range(11):
+        Mm, J, rot = R.random_instance(rng, 6)
+    yield Mm, J, rot, _pattern("100010000110010100010010001000000111")
+    Mm = np.array([
+        [55.19694102917182, -8.518030762771645, 6.235558705763407, -0.2157738177283428, 6.180028838946258],
+        [-8.518030762771645, 14.144369733995074, -9.090440715372525, 3.6727136839121703, -5.929046824187657],
+        [6.235558705763407, -9.090440715372525, 28.893593958995492, -21.172863249832552, -4.88603133777048],
+        [-0.2157738177283428, 3.6727136839121703, -21.172863249832552, 30.895276975541535, 12.349312437102592],
+        [6.180028838946258, -5.929046824187657, -4.88603133777048, 12.349312437102592, 32.045607983951236]])
+    rot = np.array([0.22579880649451317, 0.5075250533368104, 0.04999007896699363, 0.5119718995459908,
+                    0.09460472553180099])
+    yield Mm, np.eye(5), rot, _pattern("1101010001011010110010100")
+
+
+@pytest.mark.parametrize("case", range(2))
+def test_the_best_of_several_local_maxima_is_found(case):
+    Mm, J, rot, P = list(_missed_maximum_cases())[case]
+    res = gearcap.optimize(Mm, J, rot, P)
+    assert res.converged and res.unique
+    _, _, vals = R.multistart(Mm, rot, P, starts=30, seed=case, polish=False)
+    C, s = R.correlation(Mm)
+    f_gc = R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0]
+    # the instance has (at least) two maxima, so picking one at random can fail this test
+    assert np.max(vals) - np.min(vals[np.isfinite(vals)]) > 1e-3
+    assert np.max(vals) <= f_gc + 1e-11
+
+
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
 def test_diagonal_optimality_conditions(n):
     """ERRATA: for the diagonal pattern, x_i (M^-1)_ii = 1/2 with x_i = I_i g_ii^2 and M = M_m + diag(x)."""
@@ -574,14 +612,18 @@ def test_dense_n6_pattern_with_a_stalling_search_converges():
     assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
 
 
-# Known limitation (same sampling, about 1 in 10 000 instances): Newton does not converge within
-# max_iter on a dense n = 6 pattern (a nearly singular maximum, approached along a flat curved valley,
-# where Newton converges only linearly). Strict: fails loudly once the solver handles it. (A second
-# such case converges since the matchings cover the pattern; kept as a regular test.)
-@pytest.mark.xfail(strict=True, reason="known: not converged within max_iter = 100 on a dense n = 6 pattern")
-def test_known_max_iter_dense_n6_pattern():
-    Mm, J, rot, P = _random_pattern_case(1048067344, 6, 0.636795610859104, -1.3118582949067692, 1.0666793204706742)
-    assert gearcap.optimize(Mm, J, rot, P, errors="nan").converged
+# Formerly a known limitation (same sampling): Newton ran into max_iter on this dense n = 6 pattern (a
+# nearly singular maximum, approached along a flat curved valley, where Newton converges only
+# linearly). Since the starts are factors of C aligned with the pattern's matchings, the best run
+# starts in that maximum's quadratic basin. Checked against an independent multistart.
+def test_dense_n6_pattern_that_ran_into_max_iter_converges():
+    seed = 1048067344
+    Mm, J, rot, P = _random_pattern_case(seed, 6, 0.636795610859104, -1.3118582949067692, 1.0666793204706742)
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    assert res.converged and res.status == 0 and res.iterations < 100
+    _, _, vals = R.multistart(Mm, rot, P, starts=6, seed=seed, polish=False)
+    C, s = R.correlation(Mm)
+    assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
 
 
 def test_dense_n6_pattern_converges():

@@ -22,7 +22,6 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 use crate::linalg::{Scaled, Size};
 
 use super::lockstep_kernels::{self as kern, Bufs, FALLBACK, LANES, NONE, OK};
-use super::matching::{self, DiagInput, DiagLane};
 use super::newton::{self, Outcome, Stop};
 use super::single::{self, Plan, ScaledMech, SolveWork, Solved};
 use super::structure::PatternInfo;
@@ -153,7 +152,6 @@ where
 {
     bufs: Bufs,
     lanes: Vec<Lane<D>>,
-    pre: Prefetch<D>,
 }
 
 impl<D: Size> GroupWork<D>
@@ -178,7 +176,6 @@ where
                     st: State::IDLE,
                 })
                 .collect(),
-            pre: Prefetch::new(d, n),
         }
     }
 }
@@ -248,91 +245,32 @@ pub fn solve_group_plain<D: Size, H: Host<D>>(
     run(info, count, tol, max_iter, gw, host)
 }
 
-struct Ctx<'a, D: Size>
-where
-    DefaultAllocator: Allocator<D, D>,
-    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-{
+struct Ctx<'a> {
     info: &'a PatternInfo,
     count: usize,
     next: usize,
     tol: f64,
     max_iter: u32,
-    pre: &'a mut Prefetch<D>,
 }
 
-/// The group's next instances, loaded ahead in batches of LANES so that their diagonal optima
-/// (every solve's first start) are solved side by side in lanes (`matching::diagonal_fn`).
-struct Prefetch<D: Size>
+/// Loads the group's next valid instance into `into`: (index, mechanism key), or `None` at the end.
+fn next_loaded<D: Size, H: Host<D>>(
+    cx: &mut Ctx<'_>,
+    host: &mut H,
+    into: &mut Loaded<D>,
+) -> Option<(usize, usize)>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    /// (instance index, mechanism key, data), the first `len` valid
-    items: Vec<(usize, usize, Loaded<D>)>,
-    diag: Vec<DiagLane>,
-    len: usize,
-    pos: usize,
-}
-
-impl<D: Size> Prefetch<D>
-where
-    DefaultAllocator: Allocator<D, D>,
-    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-{
-    fn new(d: D, n: usize) -> Self {
-        Prefetch {
-            items: (0..LANES).map(|_| (0, 0, Loaded::new(d, n))).collect(),
-            diag: vec![DiagLane::default(); LANES],
-            len: 0,
-            pos: 0,
+    while cx.next < cx.count {
+        let idx = cx.next;
+        cx.next += 1;
+        if let Some(key) = host.load(idx, into) {
+            return Some((idx, key));
         }
     }
-}
-
-/// The position in `cx.pre` of the next valid instance of the group (loading and solving the
-/// diagonal optima of the next LANES when the prefetched ones are used up), or `None` at the end.
-fn next_loaded<D: Size, H: Host<D>>(cx: &mut Ctx<'_, D>, host: &mut H) -> Option<usize>
-where
-    DefaultAllocator: Allocator<D, D>,
-    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-{
-    let pre = &mut *cx.pre;
-    if pre.pos == pre.len {
-        pre.pos = 0;
-        pre.len = 0;
-        while pre.len < LANES && cx.next < cx.count {
-            let idx = cx.next;
-            cx.next += 1;
-            let item = &mut pre.items[pre.len];
-            if let Some(key) = host.load(idx, &mut item.2) {
-                item.0 = idx;
-                item.1 = key;
-                pre.len += 1;
-            }
-        }
-        if pre.len == 0 {
-            return None;
-        }
-        let len = pre.len;
-        match matching::diagonal_fn(cx.info.n) {
-            Some(f) => {
-                let items = &pre.items;
-                let inputs: [DiagInput; LANES] = std::array::from_fn(|k| {
-                    let m = &items[k.min(len - 1)].2.mech;
-                    DiagInput {
-                        c: m.c.as_slice(),
-                        cinv_diag: &m.cinv_diag,
-                    }
-                });
-                f(&inputs[..len], cx.tol, cx.max_iter, &mut pre.diag[..len]);
-            }
-            None => pre.diag.iter_mut().for_each(|d| d.ok = false),
-        }
-    }
-    let k = pre.pos;
-    pre.pos += 1;
-    Some(k)
+    None
 }
 
 #[inline(always)]
@@ -353,20 +291,13 @@ fn run<D: Size, H: Host<D>>(
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
     assert_eq!(n, info.n);
     gw.bufs.resize(n, free.len());
-    let GroupWork {
-        bufs: b,
-        lanes,
-        pre,
-    } = gw;
-    pre.len = 0;
-    pre.pos = 0;
+    let GroupWork { bufs: b, lanes } = gw;
     let mut cx = Ctx {
         info,
         count,
         next: 0,
         tol,
         max_iter,
-        pre,
     };
     for (q, lane) in lanes.iter_mut().enumerate() {
         lane.st = State::IDLE;
@@ -425,27 +356,15 @@ fn assign<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx<'_, D>,
+    cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     lane.st.need = Need::Nothing;
-    while let Some(k) = next_loaded(cx, host) {
-        let (idx, key, data) = &mut cx.pre.items[k];
-        let (idx, key) = (*idx, *key);
-        std::mem::swap(&mut lane.data, data);
+    while let Some((idx, key)) = next_loaded(cx, host, &mut lane.data) {
         lane.w.mech_key = key;
-        let (tol, max_iter) = (cx.tol, cx.max_iter);
-        single::settle_diagonal(
-            &lane.data.mech,
-            &cx.pre.diag[k],
-            tol,
-            max_iter,
-            key,
-            &mut lane.w,
-        );
         let runs = match single::plan(&lane.data.mech, cx.info, cx.tol, cx.max_iter, &mut lane.w) {
             Plan::Solved(s) => {
                 host.done(idx, &lane.data, &s, &mut lane.w);
@@ -495,7 +414,7 @@ where
     true
 }
 
-fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx<'_, D>, host: &mut H)
+fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx<'_>, host: &mut H)
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -509,7 +428,7 @@ fn end_run<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx<'_, D>,
+    cx: &mut Ctx<'_>,
     host: &mut H,
     out: Outcome,
 ) where
@@ -538,7 +457,7 @@ fn drop_to_scalar<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx<'_, D>,
+    cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -562,7 +481,7 @@ fn on_derivs<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx<'_, D>,
+    cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -610,7 +529,7 @@ fn on_factor<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx<'_, D>,
+    cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -645,11 +564,12 @@ fn on_factor<D: Size, H: Host<D>>(
     }
     if st.best.is_some() && st.mu == 0.0 {
         let bx = &lane.w.best[..nv];
-        let near = (0..nv).all(|k| {
-            let (xi, pi, bi) = (b.x[k][q], b.dir[k][q], bx[k]);
-            (xi + pi - bi).abs() <= super::newton::PRUNE_RTOL * (1.0 + bi.abs())
-        });
-        if near {
+        let beat = newton::Beat {
+            x: bx,
+            free: &cx.info.free,
+            n: cx.info.n,
+        };
+        if newton::near_best(|k| b.x[k][q] + b.dir[k][q], beat) {
             let out = outcome(st, Stop::Pruned);
             return end_run(q, lane, b, cx, host, out);
         }
@@ -670,7 +590,7 @@ fn on_value<D: Size, H: Host<D>>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs,
-    cx: &mut Ctx<'_, D>,
+    cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,

@@ -45,13 +45,54 @@ impl NewtonWork {
 /// the run to be pruned (see `Stop::Pruned`).
 pub const PRUNE_RTOL: f64 = 1e-3;
 
+/// The optimum of an earlier start, against which a run may be pruned (see `Stop::Pruned`):
+/// its free entries `x` of an n x n Y, entry k at `free[k]`.
+#[derive(Clone, Copy)]
+pub struct Beat<'a> {
+    pub x: &'a [f64],
+    pub free: &'a [(usize, usize)],
+    pub n: usize,
+}
+
+/// Whether the point z (free entry k at `z(k)`) has Y Y^T within PRUNE_RTOL (relative, per
+/// entry) of the earlier optimum's. F depends on Y only through Y Y^T (log|det Y| is half of
+/// log det Y Y^T), so a run heading there would only repeat that optimum's value. Why not compare
+/// Y itself: besides sign-flipped columns, the earlier optimum's Y Y^T often has a second Y on the
+/// pattern (seen: on the cyclic band every second run converged to one, never pruned).
+pub fn near_best(z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
+    let Beat { x: bx, free, n } = beat;
+    // stack space for n <= 8, the heap above
+    let mut small = [0.0f64; 128];
+    let mut big = Vec::new();
+    let (pz, pb) = if n <= 8 {
+        small[..2 * n * n].split_at_mut(n * n)
+    } else {
+        big.resize(2 * n * n, 0.0);
+        big.split_at_mut(n * n)
+    };
+    // (Y Y^T)_ik, i <= k, from pairs of free entries in one column (row-major: i <= k for a <= c)
+    for (a, &(i, j)) in free.iter().enumerate() {
+        let (za, ba) = (z(a), bx[a]);
+        for (c, &(k, l)) in free.iter().enumerate().skip(a) {
+            if l == j {
+                pz[i * n + k] += za * z(c);
+                pb[i * n + k] += ba * bx[c];
+            }
+        }
+    }
+    pz.iter()
+        .zip(pb.iter())
+        .all(|(u, v)| (u - v).abs() <= PRUNE_RTOL * (1.0 + v.abs()))
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stop {
     Converged,
     MaxIter,
     LineSearch,
     Infeasible,
-    /// Stopped early: converging to the point another start already reached.
+    /// Stopped early: converging to a point with the Y Y^T (so the F) that another start
+    /// already reached.
     Pruned,
 }
 
@@ -166,7 +207,7 @@ fn solve_ldl_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
 /// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also
 /// accepts a point whose model-predicted remaining gain g.p is below dec_tol (1 + |f|), damped or
 /// not: for the barrier subproblems, where a family of optima keeps the Hessian singular.
-/// `beat_x` is the best point found from other starts, if any: see `Stop::Pruned`.
+/// `beat` is the best point found from other starts, if any: see `Stop::Pruned`.
 pub fn maximize(
     obj: &mut impl Smooth,
     x: &mut [f64],
@@ -174,7 +215,7 @@ pub fn maximize(
     max_iter: u32,
     w: &mut NewtonWork,
     dec_tol: f64,
-    beat_x: Option<&[f64]>,
+    beat: Option<Beat<'_>>,
 ) -> Outcome {
     let n = obj.nv();
     let (g, h) = (&mut w.g[..n], &mut w.h[..n * n]);
@@ -255,17 +296,14 @@ pub fn maximize(
         } else {
             tiny_steps = 0;
         }
-        // multi-start pruning: a run whose (undamped) Newton step lands within 1e-3 (relative) of the
-        // point another start converged to is inside that point's quadratic-convergence basin:
-        // finishing it would only repeat that result (checked against unpruned runs in the tests'
-        // scipy comparison and on whole pattern families: the optima agree to 1e-13)
-        if let Some(bx) = beat_x {
+        // multi-start pruning: a run whose (undamped) Newton step lands within 1e-3 (relative, in
+        // Y Y^T) of the point another start converged to is inside the quadratic-convergence basin
+        // of that point or of a Y with its Y Y^T: finishing it would only repeat that result
+        // (checked against unpruned runs in the tests' scipy comparison and on whole pattern
+        // families: the optima agree to 1e-13)
+        if let Some(beat) = beat {
             if mu == 0.0 {
-                let near =
-                    x.iter().zip(p.iter()).zip(bx).all(|((xi, pi), bi)| {
-                        (xi + pi - bi).abs() <= PRUNE_RTOL * (1.0 + bi.abs())
-                    });
-                if near {
+                if near_best(|k| x[k] + p[k], beat) {
                     return Outcome {
                         f,
                         iterations: it,

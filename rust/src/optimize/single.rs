@@ -4,8 +4,9 @@
 //! - the pattern contains a full triangle after reordering: the reverse-Cholesky factor of the
 //!   reordered C (eq. 54 generalised to n) attains Y Y^T = C, the bound, exactly;
 //! - one free entry per row and column: the concave diagonal problem (`diagonal`), global;
-//! - otherwise: the matching (diagonal) optimum and the pattern-masked Cholesky and reverse-Cholesky
-//!   factors of C; Newton runs from each and the best is kept.
+//! - otherwise: along each of a few perfect matchings m, the reverse-Cholesky factor of C in an
+//!   ordering whose triangle has m on its diagonal, restricted to the pattern; Newton runs from
+//!   each and the best is kept.
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
@@ -13,7 +14,7 @@ use crate::linalg::{cholesky_into, Mat, Scaled, Size};
 
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
-use super::newton::{maximize, neg_definite, NewtonWork, Outcome, Smooth, Stop};
+use super::newton::{maximize, neg_definite, Beat, NewtonWork, Outcome, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::structure::PatternInfo;
 
@@ -79,12 +80,11 @@ where
     best_h: Vec<f64>,
     pub cand: Vec<f64>,
     xdiag: Vec<f64>,
-    /// starting points (concatenated) and their objective values; the identity permutation
+    /// starting points (concatenated) and their objective values
     starts: Vec<f64>,
     start_f: Vec<f64>,
     /// the run order of the starts (indices into `starts`)
     order: Vec<usize>,
-    identity: Vec<usize>,
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
@@ -114,7 +114,6 @@ where
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
-            identity: (0..n).collect(),
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
@@ -331,39 +330,13 @@ where
             return Plan::Runs(1);
         }
     }
-    // candidates, run best initial value first (so that later runs can be pruned against it)
-    // the matching optimum, embedded in the pattern along each of a few perfect matchings
-    if diagonal_optimum(mech, tol, max_iter, w).stop != Stop::Infeasible {
-        for m in &info.matchings {
-            w.y.fill(0.0);
-            for i in 0..n {
-                w.y[(i, m[i])] = w.xdiag[i].sqrt();
-            }
+    // one start along each of a few perfect matchings (see `PatternInfo::aligned`), run best
+    // initial value first (so that later runs can be pruned against it)
+    for (p, q) in &info.aligned {
+        if triangle_factor(mech, p, q, w) {
             gather(&w.y, free, &mut w.cand[..nv]);
             push_start(mech, free, w);
         }
-    }
-    // masked triangular factors of C: reverse Cholesky (upper) and Cholesky (lower)
-    for which in 0..2 {
-        if which == 0 {
-            // taken out and put back: no allocation per instance
-            let identity = std::mem::take(&mut w.identity);
-            let ok = triangle_factor(mech, &identity, &identity, w);
-            w.identity = identity;
-            if !ok {
-                continue;
-            }
-        } else {
-            w.y.copy_from(&mech.lc);
-        }
-        for (k, &(i, j)) in free.iter().enumerate() {
-            w.cand[k] = w.y[(i, j)];
-        }
-        // a masked factor left with one entry per row is a poorer copy of a matching start
-        if w.cand[..nv].iter().filter(|v| **v != 0.0).count() <= n {
-            continue;
-        }
-        push_start(mech, free, w);
     }
     w.order.extend(0..w.start_f.len());
     let sf = &w.start_f;
@@ -486,16 +459,12 @@ fn run_from_candidate<D: Size>(
         free,
         w: &mut w.yw,
     };
-    let beat_x = best.as_ref().map(|_| &w.best[..nv]);
-    let out = maximize(
-        &mut obj,
-        &mut x[..nv],
-        tol,
-        max_iter,
-        &mut w.nw,
-        0.0,
-        beat_x,
-    );
+    let beat = best.as_ref().map(|_| Beat {
+        x: &w.best[..nv],
+        free,
+        n: mech.s.len(),
+    });
+    let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0, beat);
     w.cand = x;
     record(out, nv, w, best, unique);
 }

@@ -15,10 +15,16 @@ pub struct PatternInfo {
     pub free: Vec<(usize, usize)>,
     /// A perfect matching: row i uses column `matching[i]`. Identity when the diagonal is free.
     pub matching: Vec<usize>,
-    /// Up to `MAX_MATCHINGS` distinct perfect matchings (the first is `matching`): the optimizer
-    /// starts from the diagonal optimum on each, since local maxima differ in which transversal
-    /// of the pattern carries the large gear ratios.
+    /// Up to `MAX_MATCHINGS` distinct perfect matchings (the first is `matching`): local maxima
+    /// differ in which transversal of the pattern carries the large gear ratios, so the optimizer
+    /// starts once along each (see `aligned`).
     pub matchings: Vec<Vec<usize>>,
+    /// For each of `matchings` (same order), a row order p and the column order q = m(p): the
+    /// start along matching m is the reverse-Cholesky factor of C in the orders (p, q) (upper
+    /// triangular there, its diagonal on m), restricted to the pattern. p keeps as many free
+    /// entries inside that triangle as a greedy ordering finds (all when the pattern has no
+    /// cycle through m).
+    pub aligned: Vec<(Vec<usize>, Vec<usize>)>,
     /// Row order p and column order q such that (p[a], q[b]) is free for all a <= b.
     pub triangle: Option<(Vec<usize>, Vec<usize>)>,
 }
@@ -73,13 +79,72 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
     } else {
         diverse_matchings(&adj, &free, n, &matching)
     };
+    let aligned = matchings
+        .iter()
+        .map(|m| {
+            let p = aligned_order(&adj, m);
+            let q = p.iter().map(|&r| m[r]).collect();
+            (p, q)
+        })
+        .collect();
     Ok(PatternInfo {
         n,
         free,
         matching,
         matchings,
+        aligned,
         triangle,
     })
+}
+
+/// A row order p for the start along perfect matching m (see `PatternInfo::aligned`): the free
+/// entry (i, m[k]), i != k, lies inside the start's triangle iff row i comes before row k in p.
+/// That is an ordering of the digraph i -> k with as few backward edges as possible (a minimum
+/// feedback arc set); found greedily (Eades, Lin and Smyth): next the row with no incoming
+/// edge from the rows left if there is one, else the one with the most outgoing minus incoming,
+/// ties to the lowest index. An acyclic digraph is sorted topologically, keeping every entry.
+///
+/// Why this start: its Newton run ends at the local maximum in which m carries the large gear
+/// ratios (seen on every ordering of every matching tried, n = 5 and 6), while the matching
+/// optimum embedded along m (the former start) can run off to another matching's maximum and
+/// miss the best one (found: 3 sparse patterns in 480 random instances, up to 0.03 in log A.C.).
+fn aligned_order(adj: &[Vec<usize>], m: &[usize]) -> Vec<usize> {
+    let n = m.len();
+    let row_of: Vec<usize> = {
+        let mut r = vec![0; n];
+        for (i, &c) in m.iter().enumerate() {
+            r[c] = i;
+        }
+        r
+    };
+    // edge[i][k]: (i, m[k]) is free, i != k
+    let edge: Vec<Vec<bool>> = (0..n)
+        .map(|i| {
+            let mut e = vec![false; n];
+            for &c in &adj[i] {
+                let k = row_of[c];
+                e[k] = k != i;
+            }
+            e
+        })
+        .collect();
+    let mut left: Vec<usize> = (0..n).collect();
+    let mut p = Vec::with_capacity(n);
+    while !left.is_empty() {
+        let mut pick = 0;
+        let mut best = (false, i64::MIN);
+        for (pos, &v) in left.iter().enumerate() {
+            let inc = left.iter().filter(|&&u| edge[u][v]).count() as i64;
+            let out = left.iter().filter(|&&u| edge[v][u]).count() as i64;
+            let key = (inc == 0, out - inc);
+            if key > best {
+                best = key;
+                pick = pos;
+            }
+        }
+        p.push(left.remove(pick));
+    }
+    p
 }
 
 /// At most this many perfect matchings are used as starting points.
@@ -410,6 +475,62 @@ mod tests {
         let p = pat(&["100001", "110000", "101101", "110111", "101110", "111111"]);
         let info = analyse("p", &p, 6).unwrap();
         assert!(info.matchings.iter().any(|m| m[0] == 5) && info.matchings.len() == MAX_MATCHINGS);
+    }
+
+    #[test]
+    fn aligned_orders_put_each_matching_on_the_diagonal() {
+        let mut seed = 11u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let mut acyclic = 0;
+        for trial in 0..5000 {
+            let n = 2 + trial % 5;
+            let density = 0.1 + 0.5 * rnd();
+            let mut e: Vec<f64> = (0..n * n).map(|_| (rnd() < density) as u8 as f64).collect();
+            let shift = trial % n;
+            for i in 0..n {
+                e[i * n + (i + shift) % n] = 1.0;
+            }
+            let info = analyse("p", &e, n).unwrap();
+            let adj: Vec<Vec<usize>> = (0..n)
+                .map(|i| (0..n).filter(|&j| e[i * n + j] == 1.0).collect())
+                .collect();
+            let unique = all_matchings(&adj, n).len() == 1;
+            assert_eq!(info.aligned.len(), info.matchings.len());
+            for (m, (p, q)) in info.matchings.iter().zip(&info.aligned) {
+                let mut sorted = p.clone();
+                sorted.sort_unstable();
+                assert_eq!(
+                    sorted,
+                    (0..n).collect::<Vec<_>>(),
+                    "not a permutation: {p:?}"
+                );
+                for a in 0..n {
+                    assert_eq!(q[a], m[p[a]], "the triangle's diagonal is not the matching");
+                }
+                // a pattern with one perfect matching has no cycle through it: every free entry
+                // lies inside the start's triangle
+                let pos = |r: usize| p.iter().position(|&x| x == r).unwrap();
+                let colpos = |c: usize| q.iter().position(|&x| x == c).unwrap();
+                let inside = info
+                    .free
+                    .iter()
+                    .filter(|&&(i, j)| pos(i) <= colpos(j))
+                    .count();
+                if unique {
+                    assert_eq!(inside, info.free.len(), "{e:?}: {p:?} {q:?}");
+                    acyclic += 1;
+                }
+            }
+        }
+        assert!(acyclic > 100, "too few acyclic cases: {acyclic}");
+        // the "upper" family: the identity order
+        let info = analyse("p", &pat(&["1101", "0110", "0011", "0001"]), 4).unwrap();
+        assert_eq!(info.aligned, vec![(vec![0, 1, 2, 3], vec![0, 1, 2, 3])]);
     }
 
     #[test]
