@@ -302,15 +302,13 @@ pub fn maximize(
         // (checked against unpruned runs in the tests' scipy comparison and on whole pattern
         // families: the optima agree to 1e-13)
         if let Some(beat) = beat {
-            if mu == 0.0 {
-                if near_best(|k| x[k] + p[k], beat) {
-                    return Outcome {
-                        f,
-                        iterations: it,
-                        grad_norm: gn,
-                        stop: Stop::Pruned,
-                    };
-                }
+            if mu == 0.0 && near_best(|k| x[k] + p[k], beat) {
+                return Outcome {
+                    f,
+                    iterations: it,
+                    grad_norm: gn,
+                    stop: Stop::Pruned,
+                };
             }
         }
         if dd <= dec_tol * (1.0 + f.abs()) {
