@@ -332,10 +332,18 @@ where
     }
     // one start along each of a few perfect matchings (see `PatternInfo::aligned`), run best
     // initial value first (so that later runs can be pruned against it)
+    let only = info.aligned.len() == 1;
     for (p, q) in &info.aligned {
         if triangle_factor(mech, p, q, w) {
             gather(&w.y, free, &mut w.cand[..nv]);
-            push_start(mech, free, w);
+            if only {
+                // a start's value only orders the starts (and it is triangular with a positive
+                // diagonal in its orders, so nonsingular); the run's first step evaluates it
+                w.starts.extend_from_slice(&w.cand[..nv]);
+                w.start_f.push(f64::NAN);
+            } else {
+                push_start(mech, free, w);
+            }
         }
     }
     w.order.extend(0..w.start_f.len());
