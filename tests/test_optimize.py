@@ -260,6 +260,28 @@ def test_the_best_of_several_local_maxima_is_found(case):
     assert np.max(vals) <= f_gc + 1e-11
 
 
+# Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
+# about 1 300 sampled instances; docs/solver.md). The aligned start of the better maximum's matching
+# starts in its basin, but a long damped Newton step carries the run over to the other one. Strict:
+# fails loudly once the solver finds the better maximum.
+@pytest.mark.xfail(strict=True, reason="known: a long Newton step leaves the better maximum's basin")
+def test_known_missed_maximum_sparse_n6():
+    Mm = np.array([
+        [54.745281025866504, 7.240610125648048, 0.9231009633965774, -0.5751290030895633, -6.47098222202101, 1.7236686975496913],
+        [7.240610125648048, 5.772401980805045, 1.6676054965547553, -1.9336838461486434, 0.04307178660624634, 2.900901281514399],
+        [0.9231009633965774, 1.6676054965547553, 1.1415728604702426, -1.2724640573460033, 0.6983319973341153, 1.8999828224079631],
+        [-0.5751290030895633, -1.9336838461486434, -1.2724640573460033, 6.559032775226345, -1.427613418222977, -10.436561986752915],
+        [-6.47098222202101, 0.04307178660624634, 0.6983319973341153, -1.427613418222977, 2.1619795739193033, 3.523503214207588],
+        [1.7236686975496913, 2.900901281514399, 1.8999828224079631, -10.436561986752915, 3.523503214207588, 36.01702702067828]])
+    rot = np.array([0.021435900846784015, 0.03475129826456755, 0.03744727898971658, 0.12450160384787674,
+                    0.2673773021253572, 0.033189960760173116])
+    P = _pattern("011001101000110001001010000100000001")
+    res = gearcap.optimize(Mm, np.eye(6), rot, P)
+    _, _, vals = R.multistart(Mm, rot, P, starts=30, seed=6, polish=False)
+    C, s = R.correlation(Mm)
+    assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
+
+
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
 def test_diagonal_optimality_conditions(n):
     """ERRATA: for the diagonal pattern, x_i (M^-1)_ii = 1/2 with x_i = I_i g_ii^2 and M = M_m + diag(x)."""

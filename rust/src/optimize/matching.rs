@@ -579,12 +579,11 @@ impl Default for DiagLane {
 /// Solves 1..=LANES `DiagInput`s into `out`.
 pub type DiagFn = fn(&[DiagInput], f64, u32, &mut [DiagLane]);
 
-/// The diagonal optimum (the start of every general-pattern solve) in lanes, or `None` outside
-/// the fixed sizes. Why: the lockstep solver needs it for eight mechanisms at once, and computed
-/// one by one it took 7-25 % of a general-pattern batch (n = 6 and n = 3). Built for the baseline
-/// instruction set only, so that the scalar path, which calls it for one mechanism at a time,
-/// computes exactly the same bits as the lockstep path; a lane not settled here (`ok` false) is
-/// solved by `diagonal::solve` on both paths alike.
+/// The diagonal optimum in lanes, or `None` outside the fixed sizes: the iteration of the lane
+/// kernel, started from C. Once the start of every general-pattern solve, computed for eight
+/// mechanisms at once by the lockstep solver; now the scalar path's diagonal optimum for matching
+/// patterns (`single::plan`), one mechanism at a time. Built for the baseline instruction set only;
+/// a lane not settled here (`ok` false) is solved by `diagonal::solve`.
 pub fn diagonal_fn(n: usize) -> Option<DiagFn> {
     match n {
         1 => Some(diagonal_group::<1>),

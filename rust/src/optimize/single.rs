@@ -243,9 +243,8 @@ where
 }
 
 /// The diagonal optimum of mechanism `key` from its lane result into `w` (`xdiag`, and the
-/// cache that `plan` reads), by `diagonal::solve` where the lane did not settle it: one rule for
-/// the scalar and the lockstep path, so that both get the same bits.
-pub(crate) fn settle_diagonal<D: Size>(
+/// cache that `plan` reads), by `diagonal::solve` where the lane did not settle it.
+fn settle_diagonal<D: Size>(
     mech: &ScaledMech<D>,
     lane: &DiagLane,
     tol: f64,
