@@ -260,6 +260,23 @@ def test_the_best_of_several_local_maxima_is_found(case):
     assert np.max(vals) <= f_gc + 1e-11
 
 
+def test_more_starts_for_large_n():
+    """n = 10, random sparse: with the 8 starts of n <= 8 the solver reached a maximum 5.8e-3 below
+    the best in log A.C.; with 24 (n >= 9) it finds the best."""
+    rng = np.random.default_rng(3)
+    for n in (7, 8, 9, 10):
+        for _ in range(3):
+            P = R.random_sparse(rng, n, density=0.3)
+            Mm, J, rot = R.random_instance(rng, n)
+            if n == 10:
+                break
+    res = gearcap.optimize(Mm, J, rot, P)
+    assert res.converged
+    _, _, vals = R.multistart(Mm, rot, P, starts=8, seed=0, polish=False)
+    C, s = R.correlation(Mm)
+    assert np.max(vals) <= R.f_and_grad(R.Y_from_A(res.A, s, rot), C)[0] + 1e-11
+
+
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
 # about 1 300 sampled instances; docs/solver.md). The aligned start of the better maximum's matching
 # starts in its basin, but a long damped Newton step carries the run over to the other one. Strict:

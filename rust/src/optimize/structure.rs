@@ -15,7 +15,7 @@ pub struct PatternInfo {
     pub free: Vec<(usize, usize)>,
     /// A perfect matching: row i uses column `matching[i]`. Identity when the diagonal is free.
     pub matching: Vec<usize>,
-    /// Up to `MAX_MATCHINGS` distinct perfect matchings (the first is `matching`): local maxima
+    /// Up to `max_matchings(n)` distinct perfect matchings (the first is `matching`): local maxima
     /// differ in which transversal of the pattern carries the large gear ratios, so the optimizer
     /// starts once along each (see `aligned`).
     pub matchings: Vec<Vec<usize>>,
@@ -147,12 +147,25 @@ fn aligned_order(adj: &[Vec<usize>], m: &[usize]) -> Vec<usize> {
     p
 }
 
-/// At most this many perfect matchings are used as starting points.
-pub const MAX_MATCHINGS: usize = 8;
+/// At most this many perfect matchings are used as starting points (`max_matchings`).
+pub const MAX_MATCHINGS: usize = 24;
+
+/// How many perfect matchings an n x n pattern starts from, at most: 8 up to n = 8, 24 above.
+/// Why more for large n: against an 8-start scipy search on random sparse patterns (density 0.3),
+/// 8 starts missed the best maximum on 2 of 3 instances at n = 10 (by 4e-4 and 6e-3 in log A.C.),
+/// 24 on none of 21 at n = 8..10, at 2-6x the time per solve. Up to n = 8 (the sizes of every test
+/// and benchmark, and of the lockstep solver), 8 found every maximum the comparisons found.
+pub fn max_matchings(n: usize) -> usize {
+    if n <= 8 {
+        8
+    } else {
+        MAX_MATCHINGS
+    }
+}
 
 /// `first`, then matchings through free entries that none of the chosen ones uses yet (row-major,
 /// each found by a matching with that entry forced), then further ones in depth-first order, at
-/// most `MAX_MATCHINGS` in all. Why cover the entries: local maxima differ in which transversal
+/// most `max_matchings(n)` in all. Why cover the entries: local maxima differ in which transversal
 /// carries the large gear ratios, and the first matchings in depth-first order share their first
 /// rows' choices (measured: on a dense n = 6 pattern all eight used entry (0, 0) and every start
 /// reached a maximum at 78 % of the bound, while matchings through (0, 5) reach 98 %).
@@ -162,6 +175,7 @@ fn diverse_matchings(
     n: usize,
     first: &[usize],
 ) -> Vec<Vec<usize>> {
+    let cap = max_matchings(n);
     let mut out = vec![first.to_vec()];
     if n > 64 {
         return out;
@@ -194,7 +208,7 @@ fn diverse_matchings(
         }
     }
     for &(i, j) in free {
-        if out.len() >= MAX_MATCHINGS {
+        if out.len() >= cap {
             break;
         }
         if covered[i] & (1 << j) != 0 || reach[j] & (1 << first[i]) == 0 {
@@ -220,9 +234,9 @@ fn diverse_matchings(
             None => covered[i] |= 1 << j, // on no perfect matching
         }
     }
-    if out.len() < MAX_MATCHINGS {
+    if out.len() < cap {
         for m in some_matchings(adj, n, first) {
-            if out.len() >= MAX_MATCHINGS {
+            if out.len() >= cap {
                 break;
             }
             if !out.contains(&m) {
@@ -234,7 +248,7 @@ fn diverse_matchings(
 }
 
 /// `first` and then further perfect matchings in depth-first order (rows in order, columns
-/// ascending), at most `MAX_MATCHINGS`, with a bounded search. A branch is abandoned as soon as some
+/// ascending), at most `max_matchings(n)`, with a bounded search. A branch is abandoned as soon as some
 /// unused column is free in none of the rows still to assign (no perfect matching can complete it:
 /// for a triangular pattern this makes the search linear instead of exploring dead branches).
 fn some_matchings(adj: &[Vec<usize>], n: usize, first: &[usize]) -> Vec<Vec<usize>> {
@@ -244,10 +258,11 @@ fn some_matchings(adj: &[Vec<usize>], n: usize, first: &[usize]) -> Vec<Vec<usiz
         col_rows: Vec<u64>,
         cur: Vec<usize>,
         out: Vec<Vec<usize>>,
+        cap: usize,
         budget: u32,
     }
     fn dfs(s: &mut Search, i: usize, used: u64) {
-        if s.out.len() >= MAX_MATCHINGS || s.budget == 0 {
+        if s.out.len() >= s.cap || s.budget == 0 {
             return;
         }
         s.budget -= 1;
@@ -278,6 +293,7 @@ fn some_matchings(adj: &[Vec<usize>], n: usize, first: &[usize]) -> Vec<Vec<usiz
         col_rows: vec![0; n],
         cur: Vec::with_capacity(n),
         out: vec![first.to_vec()],
+        cap: max_matchings(n),
         budget: 20_000,
     };
     if n <= 64 {
@@ -442,7 +458,7 @@ mod tests {
             let got = diverse_matchings(&adj, &free, n, &first);
             let all = all_matchings(&adj, n);
             assert_eq!(got[0], first);
-            assert_eq!(got.len(), all.len().min(MAX_MATCHINGS));
+            assert_eq!(got.len(), all.len().min(max_matchings(n)));
             for (k, m) in got.iter().enumerate() {
                 assert!(all.contains(m), "not a perfect matching: {m:?}");
                 assert!(!got[..k].contains(m), "repeated: {m:?}");
@@ -461,12 +477,12 @@ mod tests {
             // each matching after the first covers at least one new entry: the covering needs at
             // most (entries on some perfect matching) - n + 1 of them
             let admissible = free.iter().filter(|&&(i, j)| on_some(i, j)).count();
-            if admissible + 1 - n <= MAX_MATCHINGS {
+            if admissible + 1 - n <= max_matchings(n) {
                 assert!(
                     covering_done,
                     "n={n}: entries left uncovered: {free:?} -> {got:?}"
                 );
-                checked += (got.len() == MAX_MATCHINGS) as usize;
+                checked += (got.len() == max_matchings(n)) as usize;
             }
         }
         assert!(checked > 20, "too few capped cases checked: {checked}");
@@ -474,7 +490,9 @@ mod tests {
         // maximum at 78 % of the bound (tests/test_optimize.py: the better one uses (0, 5))
         let p = pat(&["100001", "110000", "101101", "110111", "101110", "111111"]);
         let info = analyse("p", &p, 6).unwrap();
-        assert!(info.matchings.iter().any(|m| m[0] == 5) && info.matchings.len() == MAX_MATCHINGS);
+        assert!(
+            info.matchings.iter().any(|m| m[0] == 5) && info.matchings.len() == max_matchings(6)
+        );
     }
 
     #[test]
