@@ -153,7 +153,7 @@ pub const MAX_MATCHINGS: usize = 24;
 /// How many perfect matchings an n x n pattern starts from, at most: 8 up to n = 8, 24 above.
 /// Why more for large n: against an 8-start scipy search on random sparse patterns (density 0.3),
 /// 8 starts missed the best maximum on 2 of 3 instances at n = 10 (by 4e-4 and 6e-3 in log A.C.),
-/// 24 on none of 21 at n = 8..10, at 2-6x the time per solve. Up to n = 8 (the sizes of every test
+/// 24 on none of 27 at n = 8..10, at 2-6x the time per solve. Up to n = 8 (the sizes of every test
 /// and benchmark, and of the lockstep solver), 8 found every maximum the comparisons found.
 pub fn max_matchings(n: usize) -> usize {
     if n <= 8 {
