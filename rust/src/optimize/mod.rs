@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use crate::broadcast::{Broadcast, Operand, MAX_OPERANDS};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, ErrorKind, Result};
-use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
+use crate::linalg::{cholesky_into, Mat, Scaled, Size};
 use crate::mechanism::{check_finite, check_positive, earliest, spd_item_nolog};
 
 use newton::Stop;
@@ -146,11 +146,6 @@ where
         det_c.mul(l * l);
     }
     out.det_c = det_c;
-    // diag(C^-1), for the diagonal solver's starting point
-    spd_inverse_from_chol(&out.lc, &mut out.cinv, &mut out.scratch);
-    for i in 0..n {
-        out.cinv_diag[i] = out.cinv[(i, i)];
-    }
     Ok(())
 }
 

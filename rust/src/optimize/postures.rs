@@ -17,7 +17,7 @@ use rayon::prelude::*;
 use crate::broadcast::{Broadcast, Operand};
 use crate::dispatch::CHUNK;
 use crate::error::{Error, Result};
-use crate::linalg::{cholesky_into, spd_inverse_from_chol, zeros, Mat, Scaled, Size};
+use crate::linalg::{cholesky_into, zeros, Mat, Scaled, Size};
 use crate::mechanism::spd_item_nolog;
 
 use super::newton::{maximize, NewtonWork, Smooth, Stop};
@@ -471,10 +471,6 @@ where
     }
     m.det_c = det;
     m.prod_s = Scaled::ONE;
-    spd_inverse_from_chol(&m.lc, &mut m.cinv, &mut m.scratch);
-    for i in 0..n {
-        m.cinv_diag[i] = m.cinv[(i, i)];
-    }
     true
 }
 

@@ -10,7 +10,7 @@
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
-use crate::linalg::{cholesky_into, Mat, Scaled, Size};
+use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
@@ -31,11 +31,8 @@ where
     pub det_c: Scaled,
     /// C = diag(s)^-1 M_m diag(s)^-1
     pub c: Mat<D>,
-    /// Cholesky factor of C (lower), C^-1, and scratch space
+    /// Cholesky factor of C (lower)
     pub lc: Mat<D>,
-    pub cinv: Mat<D>,
-    pub scratch: Mat<D>,
-    pub cinv_diag: Vec<f64>,
 }
 
 impl<D: Size> ScaledMech<D>
@@ -50,9 +47,6 @@ where
             det_c: Scaled::ONE,
             c: crate::linalg::zeros(d),
             lc: crate::linalg::zeros(d),
-            cinv: crate::linalg::zeros(d),
-            scratch: crate::linalg::zeros(d),
-            cinv_diag: vec![0.0; n],
         }
     }
 
@@ -63,8 +57,6 @@ where
         self.det_c = o.det_c;
         self.c.copy_from(&o.c);
         self.lc.copy_from(&o.lc);
-        self.cinv.copy_from(&o.cinv);
-        self.cinv_diag.copy_from_slice(&o.cinv_diag);
     }
 }
 
@@ -79,6 +71,8 @@ where
     /// the Hessian at `best` (row-major nv x nv), for the uniqueness test once the solve ends
     best_h: Vec<f64>,
     pub cand: Vec<f64>,
+    /// diag(C^-1), the diagonal solver's start, and the diagonal optimum
+    cinv_diag: Vec<f64>,
     xdiag: Vec<f64>,
     /// starting points (concatenated) and their objective values
     starts: Vec<f64>,
@@ -110,6 +104,7 @@ where
             best: vec![0.0; nv],
             best_h: vec![0.0; nv * nv],
             cand: vec![0.0; nv],
+            cinv_diag: vec![0.0; n],
             xdiag: vec![0.0; n],
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
@@ -217,7 +212,9 @@ where
     true
 }
 
-/// The diagonal optimum of the mechanism into `w.xdiag`, solved once per `w.mech_key`.
+/// The diagonal optimum of the mechanism into `w.xdiag`, solved once per `w.mech_key`: by the
+/// lane iteration (`matching::diagonal_fn`) for one mechanism, and by `diagonal::solve` where that
+/// does not settle it. Both start from diag(C^-1), computed here: only matching patterns need it.
 fn diagonal_optimum<D: Size>(
     mech: &ScaledMech<D>,
     tol: f64,
@@ -229,52 +226,41 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     if w.mech_key == usize::MAX || w.diag_key != w.mech_key {
-        let mut lane = [DiagLane::default()];
-        if let Some(f) = matching::diagonal_fn(mech.c.nrows()) {
+        let n = mech.c.nrows();
+        spd_inverse_from_chol(&mech.lc, &mut w.tmp, &mut w.tmp2);
+        for i in 0..n {
+            w.cinv_diag[i] = w.tmp[(i, i)];
+        }
+        let mut lanes = [DiagLane::default()];
+        if let Some(f) = matching::diagonal_fn(n) {
             let input = DiagInput {
                 c: mech.c.as_slice(),
-                cinv_diag: &mech.cinv_diag,
+                cinv_diag: &w.cinv_diag,
             };
-            f(&[input], tol, max_iter, &mut lane);
+            f(&[input], tol, max_iter, &mut lanes);
         }
-        settle_diagonal(mech, &lane[0], tol, max_iter, w.mech_key, w);
+        let lane = &lanes[0];
+        w.diag_out = if lane.ok {
+            w.xdiag.copy_from_slice(&lane.x[..n]);
+            DiagOutcome {
+                f: lane.f,
+                iterations: lane.iterations,
+                grad_norm: lane.grad_norm,
+                stop: Stop::Converged,
+            }
+        } else {
+            diagonal::solve(
+                &mech.c,
+                &w.cinv_diag,
+                &mut w.xdiag,
+                tol,
+                max_iter,
+                &mut w.yw,
+            )
+        };
+        w.diag_key = w.mech_key;
     }
     w.diag_out
-}
-
-/// The diagonal optimum of mechanism `key` from its lane result into `w` (`xdiag`, and the
-/// cache that `plan` reads), by `diagonal::solve` where the lane did not settle it.
-fn settle_diagonal<D: Size>(
-    mech: &ScaledMech<D>,
-    lane: &DiagLane,
-    tol: f64,
-    max_iter: u32,
-    key: usize,
-    w: &mut SolveWork<D>,
-) where
-    DefaultAllocator: Allocator<D, D>,
-    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-{
-    let n = mech.c.nrows();
-    w.diag_out = if lane.ok {
-        w.xdiag.copy_from_slice(&lane.x[..n]);
-        DiagOutcome {
-            f: lane.f,
-            iterations: lane.iterations,
-            grad_norm: lane.grad_norm,
-            stop: Stop::Converged,
-        }
-    } else {
-        diagonal::solve(
-            &mech.c,
-            &mech.cinv_diag,
-            &mut w.xdiag,
-            tol,
-            max_iter,
-            &mut w.yw,
-        )
-    };
-    w.diag_key = key;
 }
 
 /// How a solve proceeds after `plan`.

@@ -429,27 +429,43 @@ mod tests {
         out
     }
 
-    #[test]
-    fn matchings_are_valid_distinct_and_cover_the_pattern() {
-        let mut seed = 7u64;
-        let mut rnd = || {
-            seed = seed
+    /// Random structurally nonsingular patterns, one per trial: n = 2 + trial % 5, density
+    /// lo + span u (u uniform), and one shifted diagonal forced free. Returns n, the 0/1 entries
+    /// and the free columns of each row.
+    struct RandomPatterns(u64);
+
+    impl RandomPatterns {
+        fn rnd(&mut self) -> f64 {
+            self.0 = self
+                .0
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
-            (seed >> 33) as f64 / (1u64 << 31) as f64
-        };
-        let mut checked = 0;
-        for trial in 0..20000 {
+            (self.0 >> 33) as f64 / (1u64 << 31) as f64
+        }
+
+        fn next(&mut self, trial: usize, lo: f64, span: f64) -> (usize, Vec<f64>, Vec<Vec<usize>>) {
             let n = 2 + trial % 5;
-            let density = 0.2 + 0.6 * rnd();
-            let mut e: Vec<f64> = (0..n * n).map(|_| (rnd() < density) as u8 as f64).collect();
+            let density = lo + span * self.rnd();
+            let mut e: Vec<f64> = (0..n * n)
+                .map(|_| (self.rnd() < density) as u8 as f64)
+                .collect();
             let shift = trial % n;
             for i in 0..n {
                 e[i * n + (i + shift) % n] = 1.0; // structurally nonsingular
             }
-            let adj: Vec<Vec<usize>> = (0..n)
+            let adj = (0..n)
                 .map(|i| (0..n).filter(|&j| e[i * n + j] == 1.0).collect())
                 .collect();
+            (n, e, adj)
+        }
+    }
+
+    #[test]
+    fn matchings_are_valid_distinct_and_cover_the_pattern() {
+        let mut pats = RandomPatterns(7);
+        let mut checked = 0;
+        for trial in 0..20000 {
+            let (n, e, adj) = pats.next(trial, 0.2, 0.6);
             let free: Vec<(usize, usize)> = (0..n * n)
                 .filter(|&k| e[k] == 1.0)
                 .map(|k| (k / n, k % n))
@@ -497,26 +513,11 @@ mod tests {
 
     #[test]
     fn aligned_orders_put_each_matching_on_the_diagonal() {
-        let mut seed = 11u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as f64 / (1u64 << 31) as f64
-        };
+        let mut pats = RandomPatterns(11);
         let mut acyclic = 0;
         for trial in 0..5000 {
-            let n = 2 + trial % 5;
-            let density = 0.1 + 0.5 * rnd();
-            let mut e: Vec<f64> = (0..n * n).map(|_| (rnd() < density) as u8 as f64).collect();
-            let shift = trial % n;
-            for i in 0..n {
-                e[i * n + (i + shift) % n] = 1.0;
-            }
+            let (n, e, adj) = pats.next(trial, 0.1, 0.5);
             let info = analyse("p", &e, n).unwrap();
-            let adj: Vec<Vec<usize>> = (0..n)
-                .map(|i| (0..n).filter(|&j| e[i * n + j] == 1.0).collect())
-                .collect();
             let unique = all_matchings(&adj, n).len() == 1;
             assert_eq!(info.aligned.len(), info.matchings.len());
             for (m, (p, q)) in info.matchings.iter().zip(&info.aligned) {
