@@ -166,9 +166,15 @@ impl Broadcast {
         let k = self.strides.len();
         let mut offs = [0usize; MAX_OPERANDS];
         if self.kinds.iter().all(|&t| t < 2) {
+            // each operand either follows the batch (offset i) or is one item (offset 0): a mask
+            // per operand, so the loop has no branch (it runs once per instance of a batch)
+            let mut sel = [0usize; MAX_OPERANDS];
+            for j in 0..k {
+                sel[j] = if self.kinds[j] == 1 { usize::MAX } else { 0 };
+            }
             for i in start..end {
-                for j in 0..k {
-                    offs[j] = if self.kinds[j] == 1 { i } else { 0 };
+                for j in 0..MAX_OPERANDS {
+                    offs[j] = i & sel[j];
                 }
                 f(i, &offs);
             }

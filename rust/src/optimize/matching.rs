@@ -123,8 +123,124 @@ impl LaneOut {
     }
 }
 
-/// Solves `insts` (1..=LANES of them) into `out[..insts.len()]`.
-pub type GroupFn = fn(&[Instance], f64, u32, &mut [LaneOut]);
+/// A group's results as the kernels compute them, lane by lane (lane q is instance q of the
+/// group): the caller stores whole lanes into consecutive output slots when it can (`Block::
+/// store`), and takes single lanes (`Block::lane`) otherwise. Only lanes with `ok` are meaningful.
+#[derive(Clone)]
+pub struct Block {
+    pub ok: Mask,
+    /// A_{i, matching[i]} per lane
+    pub entries: [V; MAX_N],
+    /// (M_r)_ii per lane
+    pub m_r_diag: [V; MAX_N],
+    pub ac: V,
+    pub log_ac: V,
+    pub bound: V,
+    pub ratio: V,
+    pub grad_norm: V,
+    pub iterations: [u32; LANES],
+}
+
+/// Where `Block::store` writes: the output columns of `LANES` consecutive instances, each matrix
+/// column holding `LANES` row-major n x n matrices.
+pub struct BlockDest<'a> {
+    pub a: &'a mut [f64],
+    pub m_r: &'a mut [f64],
+    pub ac: &'a mut [f64],
+    pub log_ac: &'a mut [f64],
+    pub bound: &'a mut [f64],
+    pub ratio: &'a mut [f64],
+    pub grad_norm: &'a mut [f64],
+    pub converged: &'a mut [bool],
+    pub attains_bound: &'a mut [bool],
+    pub unique: &'a mut [bool],
+    pub iterations: &'a mut [i64],
+    pub status: &'a mut [i64],
+}
+
+impl Block {
+    pub const EMPTY: Block = Block {
+        ok: [false; LANES],
+        entries: [[0.0; LANES]; MAX_N],
+        m_r_diag: [[0.0; LANES]; MAX_N],
+        ac: [0.0; LANES],
+        log_ac: [0.0; LANES],
+        bound: [0.0; LANES],
+        ratio: [0.0; LANES],
+        grad_norm: [0.0; LANES],
+        iterations: [0; LANES],
+    };
+
+    /// Lane q alone.
+    pub fn lane(&self, q: usize) -> LaneOut {
+        LaneOut {
+            ok: self.ok[q],
+            entries: std::array::from_fn(|i| self.entries[i][q]),
+            m_r_diag: std::array::from_fn(|i| self.m_r_diag[i][q]),
+            scalars: [
+                self.ac[q],
+                self.log_ac[q],
+                self.bound[q],
+                self.ratio[q],
+                self.grad_norm[q],
+            ],
+            iterations: self.iterations[q],
+            attains: self.ratio[q] >= 1.0 - ATTAIN_RTOL,
+        }
+    }
+
+    /// Every lane, all `ok` and sharing one `matching`, into `d` (instance q of the group at
+    /// slot q): the same values `lane(q)` and `LaneOut::write_matrices` give, written as whole
+    /// lanes (why: at n = 2 storing results one instance at a time cost as much as the solve).
+    pub fn store(&self, matching: &[usize], d: BlockDest) {
+        debug_assert!(self.ok.iter().all(|&o| o));
+        match matching.len() {
+            1 => self.store_n::<1>(matching, d),
+            2 => self.store_n::<2>(matching, d),
+            3 => self.store_n::<3>(matching, d),
+            4 => self.store_n::<4>(matching, d),
+            5 => self.store_n::<5>(matching, d),
+            6 => self.store_n::<6>(matching, d),
+            7 => self.store_n::<7>(matching, d),
+            8 => self.store_n::<8>(matching, d),
+            n => unreachable!("matching kernels serve n <= {MAX_N}, not {n}"),
+        }
+    }
+
+    #[inline(always)]
+    fn store_n<const N: usize>(&self, matching: &[usize], d: BlockDest) {
+        let matching = &matching[..N];
+        let (a, m_r) = (&mut d.a[..LANES * N * N], &mut d.m_r[..LANES * N * N]);
+        for q in 0..LANES {
+            for i in 0..N {
+                for j in 0..N {
+                    let k = (q * N + i) * N + j;
+                    a[k] = if j == matching[i] {
+                        self.entries[i][q]
+                    } else {
+                        0.0
+                    };
+                    m_r[k] = if i == j { self.m_r_diag[i][q] } else { 0.0 };
+                }
+            }
+        }
+        d.ac[..LANES].copy_from_slice(&self.ac);
+        d.log_ac[..LANES].copy_from_slice(&self.log_ac);
+        d.bound[..LANES].copy_from_slice(&self.bound);
+        d.ratio[..LANES].copy_from_slice(&self.ratio);
+        d.grad_norm[..LANES].copy_from_slice(&self.grad_norm);
+        d.converged[..LANES].fill(true);
+        d.unique[..LANES].fill(true);
+        for q in 0..LANES {
+            d.attains_bound[q] = self.ratio[q] >= 1.0 - ATTAIN_RTOL;
+            d.iterations[q] = self.iterations[q] as i64;
+        }
+        d.status[..LANES].fill(super::status::OK as i64);
+    }
+}
+
+/// Solves `insts` (1..=LANES of them) into the first `insts.len()` lanes of the block.
+pub type GroupFn = fn(&[Instance], f64, u32, &mut Block);
 
 /// The kernel for this n and CPU, or `None` when n is outside the fixed-size range.
 pub fn group_fn(n: usize) -> Option<GroupFn> {
@@ -157,9 +273,9 @@ fn pick<const N: usize>() -> GroupFn {
 // Safe wrappers, handed out by `pick` only after the CPU check. The body is the same generic code;
 // only the instruction set differs (no FMA: results are bit for bit those of `group`).
 #[cfg(target_arch = "x86_64")]
-fn group_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+fn group_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
     #[target_feature(enable = "avx512f")]
-    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut [LaneOut]) {
+    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut Block) {
         group::<N>(i, t, m, o)
     }
     // SAFETY: returned by `pick` only when the CPU has AVX-512F
@@ -167,9 +283,9 @@ fn group_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out
 }
 
 #[cfg(target_arch = "x86_64")]
-fn group_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+fn group_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
     #[target_feature(enable = "avx2")]
-    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut [LaneOut]) {
+    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut Block) {
         group::<N>(i, t, m, o)
     }
     // SAFETY: returned by `pick` only when the CPU has AVX2
@@ -191,16 +307,10 @@ fn prod_mul(p: &mut V, ok: &mut Mask, x: &V) {
     }
 }
 
-/// Loads an (N, N) operand into lanes and applies the checks of `mechanism::spd_item_nolog`
-/// (finite, symmetric to SYM_RTOL, Cholesky pivots above SPD_FLOOR): the symmetrized matrix and its
-/// lower factor, and the square roots of its diagonal (of the operand's, for lanes that fail). Lanes
-/// that fail are cleared in `ok`.
+/// An (N, N) operand in lanes, and per lane whether it has N * N entries, all finite (lanes that
+/// do not are not meaningful). The gather is lane by lane; the checks run across the lanes.
 #[inline(always)]
-fn load_spd<'a, const N: usize>(
-    item: impl Fn(usize) -> &'a [f64],
-    ok: &mut Mask,
-) -> (Sq<N>, Sq<N>, [V; N]) {
-    // the gather is lane by lane; the checks after it run across the lanes
+fn gather<'a, const N: usize>(item: impl Fn(usize) -> &'a [f64]) -> (Sq<N>, Mask) {
     let mut m = [[splat(0.0); N]; N];
     let mut good = [true; LANES];
     for q in 0..LANES {
@@ -215,13 +325,28 @@ fn load_spd<'a, const N: usize>(
             good[q] = false;
         }
     }
-    let mut root = [splat(0.0); N];
     for i in 0..N {
         for j in 0..N {
             for q in 0..LANES {
                 good[q] &= m[i][j][q].is_finite();
             }
         }
+    }
+    (m, good)
+}
+
+/// Loads an (N, N) operand into lanes and applies the checks of `mechanism::spd_item_nolog`
+/// (finite, symmetric to SYM_RTOL, Cholesky pivots above SPD_FLOOR): the symmetrized matrix and its
+/// lower factor, and the square roots of its diagonal (of the operand's, for lanes that fail). Lanes
+/// that fail are cleared in `ok`.
+#[inline(always)]
+fn load_spd<'a, const N: usize>(
+    item: impl Fn(usize) -> &'a [f64],
+    ok: &mut Mask,
+) -> (Sq<N>, Sq<N>, [V; N]) {
+    let (mut m, mut good) = gather::<N>(item);
+    let mut root = [splat(0.0); N];
+    for i in 0..N {
         for q in 0..LANES {
             root[i][q] = m[i][i][q].abs().sqrt();
         }
@@ -424,19 +549,9 @@ fn load_roots<'a, const N: usize>(
         }
     }
     // the weights' square roots only where some lane has weights (they are 1 otherwise)
-    let any_w = (0..LANES).any(|q| inst(q).w_phi.is_some());
-    for v in [&mut rot, &mut w]
-        .into_iter()
-        .take(if any_w { 2 } else { 1 })
-    {
-        for i in 0..N {
-            for q in 0..LANES {
-                let x = v[i][q];
-                let pos = (x > 0.0) & x.is_finite();
-                good[q] &= pos;
-                v[i][q] = if pos { x.sqrt() } else { 1.0 };
-            }
-        }
+    roots_checked(&mut rot, &mut good);
+    if (0..LANES).any(|q| inst(q).w_phi.is_some()) {
+        roots_checked(&mut w, &mut good);
     }
     for q in 0..LANES {
         ok[q] &= good[q];
@@ -444,13 +559,53 @@ fn load_roots<'a, const N: usize>(
     (rot, w)
 }
 
+/// Square roots in place; a lane with an entry that is not finite and positive is cleared in
+/// `good` (its entry becomes 1). Branch-free, so that it vectorises.
 #[inline(always)]
-fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut [LaneOut]) {
+fn roots_checked<const N: usize>(v: &mut [V; N], good: &mut Mask) {
+    for vi in v.iter_mut() {
+        for q in 0..LANES {
+            let x = vi[q];
+            let pos = (x > 0.0) & (x < f64::INFINITY);
+            good[q] &= pos;
+            vi[q] = if pos { x.sqrt() } else { 1.0 };
+        }
+    }
+}
+
+/// `v` permuted along each lane's matching: entry i of lane q is `v[matching_q[i]][q]`. Lanes
+/// past `cnt` (padding) keep `fill`. One permutation of whole lanes when every lane has the
+/// same matching (one pattern: the common case), else lane by lane.
+#[inline(always)]
+fn along_matching<'a, const N: usize>(
+    inst: &impl Fn(usize) -> &'a Instance<'a>,
+    cnt: usize,
+    v: &[V; N],
+    fill: f64,
+) -> [V; N] {
+    let first = &inst(0).matching[..N];
+    let shared =
+        cnt == LANES && (1..LANES).all(|q| std::ptr::eq(inst(q).matching, inst(0).matching));
+    if shared {
+        return std::array::from_fn(|i| v[first[i]]);
+    }
+    let mut out = [splat(fill); N];
+    for q in 0..cnt {
+        let mt = &inst(q).matching[..N];
+        for i in 0..N {
+            out[i][q] = v[mt[i]][q];
+        }
+    }
+    out
+}
+
+#[inline(always)]
+fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
     if N == 2 {
         return two::group(insts, tol, out);
     }
     let cnt = insts.len();
-    debug_assert!((1..=LANES).contains(&cnt) && out.len() >= cnt && N <= MAX_N);
+    debug_assert!((1..=LANES).contains(&cnt) && N <= MAX_N);
     let inst = |q: usize| &insts[q.min(cnt - 1)];
     let mut ok = [true; LANES];
     // every plain product below stayed inside [LO, HI]
@@ -899,7 +1054,7 @@ fn iterate<const N: usize>(
     }
 }
 
-/// What the n >= 3 kernel hands back per lane, before it is written into `LaneOut`s.
+/// What the n >= 3 kernel hands back per lane, before it is written into the `Block`.
 struct Settled {
     /// the lane is settled here (else the general path takes it)
     ok: Mask,
@@ -910,8 +1065,9 @@ struct Settled {
 }
 
 impl Settled {
-    /// The first `cnt` lanes into `out`: A's entries s_i sqrt(x_i) / sqrt(I_sigma(i)),
-    /// M_r = diag(s_i^2 x_i), the scalars; a lane whose A.C. or bound leaves [LO, HI] is not `ok`.
+    /// Every lane into `out`: A's entries s_i sqrt(x_i) / sqrt(I_sigma(i)), M_r = diag(s_i^2 x_i),
+    /// the scalars; a lane whose A.C. or bound leaves [LO, HI] is not `ok`. Lanes past `cnt`
+    /// (padding) are computed on placeholders and never read.
     #[inline(always)]
     fn write<'a, const N: usize>(
         &self,
@@ -920,7 +1076,7 @@ impl Settled {
         x: &[V; N],
         s: &[V; N],
         sqrt_rot: &[V; N],
-        out: &mut [LaneOut],
+        out: &mut Block,
     ) {
         let mut ac = splat(0.0);
         let mut good = [false; LANES];
@@ -930,35 +1086,21 @@ impl Settled {
             good[q] = self.ok[q] & (r > LO) & (b > LO) & (b < HI) & (ac[q] > LO) & (ac[q] < HI);
         }
         // A's entries in lanes (the square roots and divisions vectorise): sqrt(I) gathered along
-        // each lane's matching first; not-ok lanes compute on placeholders and are not written
-        let mut rot_m = [splat(1.0); N];
-        for q in 0..cnt {
-            let mt = inst(q).matching;
-            for i in 0..N {
-                rot_m[i][q] = sqrt_rot[mt[i]][q];
-            }
-        }
-        let mut ent = [splat(0.0); N];
+        // each lane's matching first
+        let rot_m = along_matching(inst, cnt, sqrt_rot, 1.0);
         for i in 0..N {
             for q in 0..LANES {
-                ent[i][q] = s[i][q] * x[i][q].sqrt() / rot_m[i][q];
+                out.entries[i][q] = s[i][q] * x[i][q].sqrt() / rot_m[i][q];
+                out.m_r_diag[i][q] = s[i][q] * s[i][q] * x[i][q];
             }
         }
-        let log_ac = crate::fdlog::ln_lanes(&ac);
-        for q in 0..cnt {
-            let o = &mut out[q];
-            o.ok = good[q];
-            if !o.ok {
-                continue;
-            }
-            for i in 0..N {
-                o.entries[i] = ent[i][q];
-                o.m_r_diag[i] = s[i][q] * s[i][q] * x[i][q];
-            }
-            o.scalars = [ac[q], log_ac[q], self.bound[q], self.ratio[q], self.gn[q]];
-            o.iterations = self.iterations[q];
-            o.attains = self.ratio[q] >= 1.0 - ATTAIN_RTOL;
-        }
+        out.log_ac = crate::fdlog::ln_lanes(&ac);
+        out.ok = good;
+        out.ac = ac;
+        out.bound = self.bound;
+        out.ratio = self.ratio;
+        out.grad_norm = self.gn;
+        out.iterations = self.iterations;
     }
 }
 
@@ -1044,9 +1186,9 @@ mod tests {
 
     fn run(n: usize, cases: &[&Owned]) -> Vec<LaneOut> {
         let insts: Vec<Instance> = cases.iter().map(|o| inst(o)).collect();
-        let mut out = vec![LaneOut::default(); insts.len()];
+        let mut out = Block::EMPTY;
         group_fn(n).unwrap()(&insts, 1e-12, 100, &mut out);
-        out
+        (0..insts.len()).map(|q| out.lane(q)).collect()
     }
 
     fn dm(v: &[f64], n: usize) -> DMatrix<f64> {
@@ -1119,19 +1261,23 @@ mod tests {
         // n = 2 has its own kernel (`two`)
         let c2: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 2)).collect();
         let c5: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 5)).collect();
-        let mut plain = vec![LaneOut::default(); 2 * LANES];
+        let (mut p2, mut p5) = (Block::EMPTY, Block::EMPTY);
         group::<2>(
             &c2.iter().map(inst).collect::<Vec<_>>(),
             1e-12,
             100,
-            &mut plain[..LANES],
+            &mut p2,
         );
         group::<5>(
             &c5.iter().map(inst).collect::<Vec<_>>(),
             1e-12,
             100,
-            &mut plain[LANES..],
+            &mut p5,
         );
+        let plain: Vec<LaneOut> = (0..LANES)
+            .map(|q| p2.lane(q))
+            .chain((0..LANES).map(|q| p5.lane(q)))
+            .collect();
         let mut fast = run(2, &c2.iter().collect::<Vec<_>>());
         fast.extend(run(5, &c5.iter().collect::<Vec<_>>()));
         for (p, f) in plain.iter().zip(&fast) {
@@ -1233,5 +1379,73 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The n = 2 kernel tests symmetry and definiteness in its own arithmetic (squares, 2 x 2
+    /// determinants): near either threshold a lane it keeps must be one the general path's checks
+    /// (`spd_item_nolog`) accept, and one they reject must never be kept; well inside, lanes are
+    /// kept (else the test would pass with a kernel that keeps nothing).
+    #[test]
+    fn two_dof_checks_never_keep_what_the_general_path_rejects() {
+        use crate::mechanism::{spd_item_nolog, SPD_FLOOR, SYM_RTOL};
+        let mut rng = Rng(17);
+        let (mut kept, mut rejected) = (0, 0);
+        for round in 0..400 {
+            let cases: Vec<Owned> = (0..LANES)
+                .map(|q| {
+                    let mut o = random(&mut rng, 2);
+                    // which operand to push to a threshold, and how far
+                    let f = 0.5 + rng.unit();
+                    let m = if (round + q) % 2 == 0 {
+                        &mut o.j
+                    } else {
+                        &mut o.mm
+                    };
+                    let scale = (m[0] * m[3]).sqrt();
+                    match q % 4 {
+                        // asymmetry of f times the tolerance
+                        0 => m[1] = m[2] + f * SYM_RTOL * scale,
+                        // det / (m00 m11) = f times 10^k SPD_FLOOR, k = 0..3
+                        1 => {
+                            let k = 10f64.powi((round % 4) as i32);
+                            let r = (1.0 - f * k * SPD_FLOOR).sqrt();
+                            let sign = if rng.unit() < 0.5 { -1.0 } else { 1.0 };
+                            m[1] = sign * r * scale;
+                            m[2] = m[1];
+                        }
+                        // both
+                        2 => {
+                            let r = (1.0 - f * 100.0 * SPD_FLOOR).sqrt();
+                            m[1] = r * scale;
+                            m[2] = m[1] * (1.0 + f * SYM_RTOL / r);
+                        }
+                        _ => {}
+                    }
+                    o
+                })
+                .collect();
+            let out = run(2, &cases.iter().collect::<Vec<_>>());
+            for (o, r) in cases.iter().zip(&out) {
+                let general = [&o.j, &o.mm].iter().all(|m| {
+                    let op = Operand::new("M", m, vec![], 4).unwrap();
+                    spd_item_nolog(Dyn(2), &op, 0).is_ok()
+                });
+                if r.ok {
+                    assert!(
+                        general,
+                        "kept a lane the general path rejects: {:?} {:?}",
+                        o.j, o.mm
+                    );
+                    kept += 1;
+                } else if !general {
+                    rejected += 1;
+                }
+            }
+        }
+        // both outcomes occur near the thresholds, and the untouched lanes are all kept
+        assert!(
+            kept > 1000 && rejected > 300,
+            "kept {kept}, rejected {rejected}"
+        );
     }
 }

@@ -600,8 +600,7 @@ where
         .enumerate()
         .map(|(ci, cols)| {
             let start = ci * CHUNK;
-            let mut items: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::with_capacity(cols.len());
-            bc.for_range(start, start + cols.len(), |i, o| items.push((i, *o)));
+            let end = start + cols.len();
             let mut cx = Chunk {
                 d,
                 args,
@@ -621,20 +620,36 @@ where
             // the matching kernel's group being filled: its instances and their (i, o)
             let mut insts = Vec::with_capacity(matching::LANES);
             let mut who = [(0usize, [0usize; MAX_OPERANDS]); matching::LANES];
-            let mut lane_out = [const { matching::LaneOut::EMPTY }; matching::LANES];
+            let mut block = matching::Block::EMPTY;
             let mut flush = |insts: &mut Vec<matching::Instance>,
                              who: &[(usize, [usize; MAX_OPERANDS])],
                              cx: &mut Chunk<D>| {
                 if let (Some(gf), false) = (group, insts.is_empty()) {
                     let cnt = insts.len();
-                    gf(insts, opts.tol, opts.max_iter, &mut lane_out[..cnt]);
-                    for ((i, o), r) in who.iter().zip(&lane_out).take(cnt) {
-                        cx.emit(*i, o, Some(r));
+                    gf(insts, opts.tol, opts.max_iter, &mut block);
+                    // the common case, a full group of consecutive instances of one matching that
+                    // all settled, is stored lane-wise; anything else instance by instance
+                    let first = who[0].0;
+                    let whole = cnt == matching::LANES
+                        && block.ok.iter().all(|&o| o)
+                        && who.iter().enumerate().all(|(q, w)| w.0 == first + q)
+                        && insts.iter().all(|t| {
+                            // one pattern item: the same slice (no comparison of contents)
+                            std::ptr::eq(t.matching, insts[0].matching)
+                                || t.matching == insts[0].matching
+                        });
+                    if whole {
+                        block.store(insts[0].matching, cx.cols.block(first - cx.start));
+                    } else {
+                        for (q, (i, o)) in who.iter().enumerate().take(cnt) {
+                            cx.emit(*i, o, Some(&block.lane(q)));
+                        }
                     }
                     insts.clear();
                 }
             };
-            for &(i, o) in &items {
+            bc.for_range(start, end, |i, o| {
+                let o = *o;
                 match &patterns[o[3]] {
                     Ok(p) if group.is_some() && p.is_matching_only() => {
                         who[insts.len()] = (i, o);
@@ -652,7 +667,7 @@ where
                     Ok(p) if lockstep::serves(p) => general.push((i, o)),
                     _ => cx.emit(i, &o, None),
                 }
-            }
+            });
             flush(&mut insts, &who, &mut cx);
             if !general.is_empty() {
                 // runs of one pattern item (stable: the order within a run is the batch order)

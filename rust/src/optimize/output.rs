@@ -151,6 +151,27 @@ impl Cols<'_> {
         (&mut self.a[r.clone()], &mut self.m_r[r])
     }
 
+    /// The slots of the `matching::LANES` instances from k on (chunk-relative), for
+    /// `matching::Block::store`.
+    pub fn block(&mut self, k: usize) -> crate::optimize::matching::BlockDest<'_> {
+        let l = crate::optimize::matching::LANES;
+        let (r, m) = (k..k + l, k * self.n2..(k + l) * self.n2);
+        crate::optimize::matching::BlockDest {
+            a: &mut self.a[m.clone()],
+            m_r: &mut self.m_r[m],
+            ac: &mut self.ac[r.clone()],
+            log_ac: &mut self.log_ac[r.clone()],
+            bound: &mut self.bound[r.clone()],
+            ratio: &mut self.ratio[r.clone()],
+            grad_norm: &mut self.grad_norm[r.clone()],
+            converged: &mut self.converged[r.clone()],
+            attains_bound: &mut self.attains_bound[r.clone()],
+            unique: &mut self.unique[r.clone()],
+            iterations: &mut self.iterations[r.clone()],
+            status: &mut self.status[r],
+        }
+    }
+
     pub fn set(&mut self, k: usize, r: Row) {
         self.ac[k] = r.ac;
         self.log_ac[k] = r.log_ac;

@@ -8,77 +8,109 @@
 //! P_ii = (1 + x) / ((1 + x)^2 - c^2). A lane whose gradient is not within `tol` (a `tol` below
 //! the rounding of the closed form) is reported not `ok` and the caller runs the general path on
 //! it, as for every lane the kernel does not settle.
+//!
+//! Why 2 x 2 determinants instead of Cholesky factors: what is left of a solve is a chain of
+//! square roots and divisions, and they set the pace even in lanes. sqrt(det J^T W J) is one
+//! square root of p r - q^2 (not three roots and a division), sqrt(det C) is the optimum x itself,
+//! and the reciprocals the outputs need share one division: 11 roots and divisions per lane, not 24.
+//! The operand checks decide as `mechanism::spd_item_nolog` does, with a margin where the
+//! arithmetic differs: a lane near a threshold is left to the general path, which decides it.
 
 use super::{
-    load_roots, load_spd, prod_mul, splat, Instance, LaneOut, Mask, ATTAIN_RTOL, HI, LANES, LO, V,
+    along_matching, gather, load_roots, prod_mul, splat, Block, Instance, Mask, HI, LANES, LO,
 };
 use crate::fdlog::ln_lanes;
+use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
+
+/// The symmetry test without its square roots: (a - b)^2 <= SYM_RTOL^2 p r, shrunk far beyond
+/// the rounding of either form, so that every lane passing it passes the general path's test.
+const SYM2: f64 = SYM_RTOL * SYM_RTOL * (1.0 - 1e-6);
+/// Lanes pass the positive-definiteness test only if det / (p r) exceeds this. The general path
+/// tests the second Cholesky pivot r - q^2 / p against SPD_FLOOR r; both forms carry a rounding
+/// error of a few units of 1e-16 relative to p r, far below the gap between the two thresholds.
+const DET_FLOOR: f64 = 100.0 * SPD_FLOOR;
 
 #[inline(always)]
-pub(super) fn group(insts: &[Instance], tol: f64, out: &mut [LaneOut]) {
+pub(super) fn group(insts: &[Instance], tol: f64, out: &mut Block) {
     let cnt = insts.len();
     let inst = |q: usize| &insts[q.min(cnt - 1)];
-    let mut ok: Mask = [true; LANES];
     // every plain product below stayed inside [LO, HI]
     let mut in_range: Mask = [true; LANES];
 
-    let (_, lj, _) = load_spd::<2>(|q| inst(q).jtwj, &mut ok);
-    let (sqrt_rot, sqrt_w) = load_roots::<2>(&inst, &mut ok);
-    // s_i = sqrt(M_m,ii): the roots of the checks (the diagonal of a valid M_m is positive)
-    let (m, lm, s) = load_spd::<2>(|q| inst(q).mm, &mut ok);
-    // bound = sqrt(det J^T W J prod w) / (4 sqrt(prod I) sqrt(det M_m))
-    let mut num = splat(1.0);
-    let mut den = splat(1.0);
-    for i in 0..2 {
-        prod_mul(&mut num, &mut in_range, &lj[i][i]);
-        prod_mul(&mut num, &mut in_range, &sqrt_w[i]);
-        prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
-        prod_mul(&mut den, &mut in_range, &lm[i][i]);
-    }
-    let mut lc = [splat(0.0); 2];
-    for i in 0..2 {
-        for q in 0..LANES {
-            // C's factor is diag(s)^-1 L
-            lc[i][q] = lm[i][i][q] / s[i][q];
-        }
-    }
-    let mut sqrt_det_c = splat(1.0);
-    for i in 0..2 {
-        prod_mul(&mut sqrt_det_c, &mut in_range, &lc[i]);
-    }
-    let (mut x, mut e, mut gn, mut rel): (V, V, V, V) =
-        (splat(0.0), splat(0.0), splat(0.0), splat(0.0));
+    // J^T W J = [[p, q], [q, r]]: symmetric, positive definite; sqrt(det)
+    let (j, mut ok) = gather::<2>(|q| inst(q).jtwj);
+    let mut sqrt_det_j = splat(0.0);
     for q in 0..LANES {
-        let c = m[0][1][q] / (s[0][q] * s[1][q]);
-        let xq = ((1.0 - c) * (1.0 + c)).sqrt();
+        let (p, r, a, b) = (j[0][0][q], j[1][1][q], j[0][1][q], j[1][0][q]);
+        let pr = p * r;
+        let (d, h) = (a - b, 0.5 * (a + b));
+        let det = pr - h * h;
+        ok[q] &= (pr > LO) & (pr < HI) & (d * d <= SYM2 * pr) & (p > 0.0) & (det > DET_FLOOR * pr);
+        sqrt_det_j[q] = det.sqrt();
+    }
+    let (sqrt_rot, sqrt_w) = load_roots::<2>(&inst, &mut ok);
+
+    // M_m: s_i = sqrt(M_m,ii), the symmetry test of the general path (the same roots), the
+    // correlation c, and the positive-definiteness test on det C = (1 - c)(1 + c)
+    let (m, good_m) = gather::<2>(|q| inst(q).mm);
+    let (mut s, mut x, mut corr) = ([splat(0.0); 2], splat(0.0), splat(0.0));
+    for q in 0..LANES {
+        let (m00, m11, a, b) = (m[0][0][q], m[1][1][q], m[0][1][q], m[1][0][q]);
+        let (s0, s1) = (m00.abs().sqrt(), m11.abs().sqrt());
+        let scale = s0 * s1;
+        let c = (0.5 * (a + b)) / scale;
+        let det_c = (1.0 - c) * (1.0 + c);
+        ok[q] &= good_m[q]
+            & !((a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE))
+            & (m00 > 0.0)
+            & (m11 > 0.0)
+            & (det_c > DET_FLOOR);
+        (s[0][q], s[1][q], corr[q]) = (s0, s1, c);
+        // the optimum x_1 = x_2, also sqrt(det C)
+        x[q] = det_c.sqrt();
+    }
+
+    // the gradient test at x, exp G = sqrt(x_1 x_2) / det(C + X), and the gradient norm in y = sqrt(x)
+    let (mut e, mut gn, mut rel, mut rx) = (splat(0.0), splat(0.0), splat(0.0), splat(0.0));
+    for q in 0..LANES {
+        let (xq, c) = (x[q], corr[q]);
         // det(C + x I), factored so that it keeps its accuracy when c is near +-1
         let det = (1.0 + xq - c) * (1.0 + xq + c);
-        let g = 0.5 / xq - (1.0 + xq) / det;
-        x[q] = xq;
-        rel[q] = (xq * g).abs();
-        gn[q] = (2.0 * xq.sqrt() * g).abs();
-        // exp G = sqrt(x_1 x_2) / det(C + X)
-        e[q] = xq / det;
+        let u = 1.0 / det;
+        // x g, g = 1 / (2 x) - P_ii
+        let xg = 0.5 - xq * (1.0 + xq) * u;
+        rx[q] = xq.sqrt();
+        rel[q] = xg.abs();
+        gn[q] = (2.0 * xg / rx[q]).abs();
+        e[q] = xq * u;
     }
     for q in 0..LANES {
         ok[q] &= rel[q] <= tol;
-    }
-    for q in 0..LANES {
         in_range[q] &= (e[q] > LO) & (e[q] < HI);
     }
-    // the outputs in lanes (square roots, divisions and the logarithm vectorise), then per lane
-    let (mut ratio, mut bound, mut ac, mut good) = (splat(0.0), splat(0.0), splat(0.0), ok);
-    let mut rot_m = [splat(1.0); 2];
-    for q in 0..cnt {
-        let mt = inst(q).matching;
-        for i in 0..2 {
-            rot_m[i][q] = sqrt_rot[mt[i]][q];
-        }
+
+    // bound = sqrt(det J^T W J prod w) / (4 sqrt(prod I) sqrt(det M_m)), sqrt(det M_m) = s_1 s_2 x
+    let mut num = sqrt_det_j;
+    let mut den = x;
+    for i in 0..2 {
+        prod_mul(&mut num, &mut in_range, &sqrt_w[i]);
+        prod_mul(&mut den, &mut in_range, &s[i]);
     }
-    let mut ent = [splat(0.0); 2];
+    let mut sm = den;
+    for i in 0..2 {
+        prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
+    }
+    // 1 / den: the bound's division, and the reciprocal roots of A's entries (1 / sqrt(I_1) =
+    // sqrt(I_2) s_1 s_2 x / den)
+    let mut inv_rot = [splat(0.0); 2];
+    let (mut ratio, mut bound, mut ac, mut good) = (splat(0.0), splat(0.0), splat(0.0), ok);
     for q in 0..LANES {
-        ratio[q] = 4.0 * sqrt_det_c[q] * e[q];
-        bound[q] = num[q] / den[q] / 4.0;
+        let t = 1.0 / den[q];
+        sm[q] *= t;
+        inv_rot[0][q] = sqrt_rot[1][q] * sm[q];
+        inv_rot[1][q] = sqrt_rot[0][q] * sm[q];
+        ratio[q] = 4.0 * x[q] * e[q];
+        bound[q] = 0.25 * (num[q] * t);
         ac[q] = ratio[q] * bound[q];
         good[q] &= in_range[q]
             & (ratio[q] > LO)
@@ -86,24 +118,20 @@ pub(super) fn group(insts: &[Instance], tol: f64, out: &mut [LaneOut]) {
             & (bound[q] < HI)
             & (ac[q] > LO)
             & (ac[q] < HI);
-        let rx = x[q].sqrt();
+    }
+    // A's entries s_i sqrt(x) / sqrt(I_sigma(i)), gathered along each lane's matching
+    let inv_m = along_matching(&inst, cnt, &inv_rot, 1.0);
+    for q in 0..LANES {
         for i in 0..2 {
-            ent[i][q] = s[i][q] * rx / rot_m[i][q];
+            out.entries[i][q] = s[i][q] * rx[q] * inv_m[i][q];
+            out.m_r_diag[i][q] = s[i][q] * s[i][q] * x[q];
         }
     }
-    let log_ac = ln_lanes(&ac);
-    for q in 0..cnt {
-        let o = &mut out[q];
-        o.ok = good[q];
-        if !o.ok {
-            continue;
-        }
-        for i in 0..2 {
-            o.entries[i] = ent[i][q];
-            o.m_r_diag[i] = s[i][q] * s[i][q] * x[q];
-        }
-        o.scalars = [ac[q], log_ac[q], bound[q], ratio[q], gn[q]];
-        o.iterations = 0;
-        o.attains = ratio[q] >= 1.0 - ATTAIN_RTOL;
-    }
+    out.log_ac = ln_lanes(&ac);
+    out.ok = good;
+    out.ac = ac;
+    out.bound = bound;
+    out.ratio = ratio;
+    out.grad_norm = gn;
+    out.iterations = [0; LANES];
 }
