@@ -297,13 +297,41 @@ fn splat(x: f64) -> V {
     [x; LANES]
 }
 
-/// A running product per lane that remembers whether it ever left [LO, HI].
-#[inline(always)]
-fn prod_mul(p: &mut V, ok: &mut Mask, x: &V) {
-    for q in 0..LANES {
-        p[q] *= x[q];
-        // `&`, not `&&`: no branch, so the loop vectorises
-        ok[q] &= (p[q] > LO) & (p[q] < HI);
+/// The running bounds of the factors of plain products, per lane: `check` clears the lanes
+/// where a product of up to `factors` of them could have left [LO, HI]. Why bounds on the
+/// factors and not a test of each partial product: a lane mask per product cost more than the
+/// product; the test is stricter, and a lane it clears goes to the general path.
+#[derive(Clone, Copy)]
+struct Factors {
+    lo: V,
+    hi: V,
+}
+
+impl Factors {
+    const NONE: Factors = Factors {
+        lo: [f64::INFINITY; LANES],
+        hi: [0.0; LANES],
+    };
+
+    /// p *= x, lane by lane, with x recorded.
+    #[inline(always)]
+    fn mul(&mut self, p: &mut V, x: &V) {
+        for q in 0..LANES {
+            p[q] *= x[q];
+            // a NaN escapes min and max, but then so does the product, which the output tests catch
+            self.lo[q] = self.lo[q].min(x[q]);
+            self.hi[q] = self.hi[q].max(x[q]);
+        }
+    }
+
+    /// Clears the lanes with a factor outside [1 / b, b], b = 10^floor(280 / factors): no product
+    /// of up to `factors` of them leaves [LO, HI].
+    #[inline(always)]
+    fn check(&self, factors: usize, ok: &mut Mask) {
+        let b = 10f64.powi(280 / factors.max(1) as i32);
+        for q in 0..LANES {
+            ok[q] &= (self.lo[q] >= 1.0 / b) & (self.hi[q] <= b);
+        }
     }
 }
 
@@ -504,22 +532,37 @@ fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Fac<N> {
     ldl_fac(&m, 0.0, ok)
 }
 
+/// Factors inside [FACTOR_LO, FACTOR_HI] keep every partial product of up to MAX_N of them
+/// inside [LO, HI].
+const FACTOR_LO: f64 = 1e-35;
+const FACTOR_HI: f64 = 1e35;
+const _: () = assert!(MAX_N <= 8 && LO <= 1e-280 && HI >= 1e280);
+
 /// sqrt(prod x) / prod(d_j) (= exp G) per lane, with range tracking in `ok`: one square root
-/// per lane, the rest products.
+/// per lane, the rest products. The range test is on the factors (a running minimum and
+/// maximum, not a mask per partial product: it runs in every line-search trial); it is stricter
+/// than one on the partial products, and a lane it clears goes to the general path.
 #[inline(always)]
 fn exp_g<const N: usize>(f: &Fac<N>, x: &[V; N], ok: &mut Mask) -> V {
     let mut px = splat(1.0);
     let mut pr = splat(1.0);
+    let mut lo = splat(f64::INFINITY);
+    let mut hi = splat(0.0);
     for i in 0..N {
-        prod_mul(&mut px, ok, &x[i]);
-        prod_mul(&mut pr, ok, &f.r[i]);
+        for q in 0..LANES {
+            px[q] *= x[i][q];
+            pr[q] *= f.r[i][q];
+            lo[q] = lo[q].min(x[i][q]).min(f.r[i][q]);
+            hi[q] = hi[q].max(x[i][q]).max(f.r[i][q]);
+        }
     }
     let mut e = splat(0.0);
     for q in 0..LANES {
         e[q] = px[q].sqrt() * pr[q];
     }
     for q in 0..LANES {
-        ok[q] &= (e[q] > LO) & (e[q] < HI);
+        // a NaN factor escapes min and max but makes e NaN, which fails its test
+        ok[q] &= (lo[q] >= FACTOR_LO) & (hi[q] <= FACTOR_HI) & (e[q] > LO) & (e[q] < HI);
     }
     e
 }
@@ -608,28 +651,29 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     debug_assert!((1..=LANES).contains(&cnt) && N <= MAX_N);
     let inst = |q: usize| &insts[q.min(cnt - 1)];
     let mut ok = [true; LANES];
-    // every plain product below stayed inside [LO, HI]
-    let mut in_range = [true; LANES];
+    // every plain product below stays inside [LO, HI]: the bounds of their factors (at most 2N
+    // per product)
+    let mut fac = Factors::NONE;
 
     // J^T W J: sqrt(det) = prod of its Cholesky pivots; num = sqrt(det J^T W J prod w)
     let (_, lj, _) = load_spd::<N>(|q| inst(q).jtwj, &mut ok);
     let mut num = splat(1.0);
     for i in 0..N {
-        prod_mul(&mut num, &mut in_range, &lj[i][i]);
+        fac.mul(&mut num, &lj[i][i]);
     }
     // den = sqrt(prod I) sqrt(det M_m)
     let mut den = splat(1.0);
     let (sqrt_rot, sqrt_w) = load_roots::<N>(&inst, &mut ok);
     for i in 0..N {
-        prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
-        prod_mul(&mut num, &mut in_range, &sqrt_w[i]);
+        fac.mul(&mut den, &sqrt_rot[i]);
+        fac.mul(&mut num, &sqrt_w[i]);
     }
 
     // M_m: C = diag(s)^-1 M_m diag(s)^-1, its factor diag(s)^-1 L, sqrt(det C) and diag(C^-1)
     // s_i = sqrt(M_m,ii): the roots of the checks (the diagonal of a valid M_m is positive)
     let (m, mut lc, s) = load_spd::<N>(|q| inst(q).mm, &mut ok);
     for i in 0..N {
-        prod_mul(&mut den, &mut in_range, &lc[i][i]);
+        fac.mul(&mut den, &lc[i][i]);
     }
     // by the reciprocals of s: N divisions, not N^2 (C differs from the general path's
     // quotients in the last bit at most, within the tolerance the tests hold the two to)
@@ -650,7 +694,7 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
     }
     let mut sqrt_det_c = splat(1.0);
     for i in 0..N {
-        prod_mul(&mut sqrt_det_c, &mut in_range, &lc[i][i]);
+        fac.mul(&mut sqrt_det_c, &lc[i][i]);
     }
     // diag(C^-1)_i = sum_k (L^-1)_ki^2; the start x_i = diag(C^-1)_i^{-1/2} (exact at n = 2)
     let mut rc = [splat(0.0); N];
@@ -682,6 +726,8 @@ fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut 
         ..
     } = iterate(&c, &mut x, &mut ok, tol, max_iter);
     // results: ratio = 2^n sqrt(det C) |det Y| / det(C + diag x); l is the factor at the final x
+    let mut in_range = [true; LANES];
+    fac.check(2 * N, &mut in_range);
     let e = exp_g(&l, &x, &mut in_range);
     let two_n = (N as f64).exp2();
     let mut ratio = splat(0.0);

@@ -17,7 +17,7 @@
 //! arithmetic differs: a lane near a threshold is left to the general path, which decides it.
 
 use super::{
-    along_matching, gather, load_roots, prod_mul, splat, Block, Instance, Mask, HI, LANES, LO,
+    along_matching, gather, load_roots, splat, Block, Factors, Instance, Mask, HI, LANES, LO,
 };
 use crate::fdlog::ln_lanes;
 use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
@@ -34,7 +34,7 @@ const DET_FLOOR: f64 = 100.0 * SPD_FLOOR;
 pub(super) fn group(insts: &[Instance], tol: f64, out: &mut Block) {
     let cnt = insts.len();
     let inst = |q: usize| &insts[q.min(cnt - 1)];
-    // every plain product below stayed inside [LO, HI]
+    // exp G and the products of the outputs inside [LO, HI]
     let mut in_range: Mask = [true; LANES];
 
     // J^T W J = [[p, q], [q, r]]: symmetric, positive definite; sqrt(det)
@@ -90,16 +90,20 @@ pub(super) fn group(insts: &[Instance], tol: f64, out: &mut Block) {
     }
 
     // bound = sqrt(det J^T W J prod w) / (4 sqrt(prod I) sqrt(det M_m)), sqrt(det M_m) = s_1 s_2 x
-    let mut num = sqrt_det_j;
-    let mut den = x;
+    // (plain products of at most 5 factors, all recorded in `fac`)
+    let mut fac = Factors::NONE;
+    let (mut num, mut den) = (splat(1.0), splat(1.0));
+    fac.mul(&mut num, &sqrt_det_j);
+    fac.mul(&mut den, &x);
     for i in 0..2 {
-        prod_mul(&mut num, &mut in_range, &sqrt_w[i]);
-        prod_mul(&mut den, &mut in_range, &s[i]);
+        fac.mul(&mut num, &sqrt_w[i]);
+        fac.mul(&mut den, &s[i]);
     }
     let mut sm = den;
     for i in 0..2 {
-        prod_mul(&mut den, &mut in_range, &sqrt_rot[i]);
+        fac.mul(&mut den, &sqrt_rot[i]);
     }
+    fac.check(5, &mut in_range);
     // 1 / den: the bound's division, and the reciprocal roots of A's entries (1 / sqrt(I_1) =
     // sqrt(I_2) s_1 s_2 x / den)
     let mut inv_rot = [splat(0.0); 2];
