@@ -211,17 +211,14 @@ impl Block {
     fn store_n<const N: usize>(&self, matching: &[usize], d: BlockDest) {
         let matching = &matching[..N];
         let (a, m_r) = (&mut d.a[..LANES * N * N], &mut d.m_r[..LANES * N * N]);
-        for q in 0..LANES {
-            for i in 0..N {
-                for j in 0..N {
-                    let k = (q * N + i) * N + j;
-                    a[k] = if j == matching[i] {
-                        self.entries[i][q]
-                    } else {
-                        0.0
-                    };
-                    m_r[k] = if i == j { self.m_r_diag[i][q] } else { 0.0 };
-                }
+        // zeros in whole vectors, then the N non-zeros of each matrix (no test per element)
+        a.fill(0.0);
+        m_r.fill(0.0);
+        for i in 0..N {
+            let (pa, pm) = (i * N + matching[i], i * N + i);
+            for q in 0..LANES {
+                a[q * N * N + pa] = self.entries[i][q];
+                m_r[q * N * N + pm] = self.m_r_diag[i][q];
             }
         }
         d.ac[..LANES].copy_from_slice(&self.ac);
