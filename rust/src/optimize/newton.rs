@@ -32,7 +32,8 @@ impl NewtonWork {
         NewtonWork {
             g: vec![0.0; max_nv],
             h: vec![0.0; max_nv * max_nv],
-            chol: vec![0.0; max_nv * max_nv],
+            // also `neg_definite`'s scratch
+            chol: vec![0.0; max_nv * (max_nv + 3)],
             dinv: vec![0.0; max_nv],
             wk: vec![0.0; max_nv],
             p: vec![0.0; max_nv],
@@ -142,24 +143,18 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 ///
 /// The factorisation is `ldl_in_place` (see there; once per solve, 5-10 % of an n = 3
 /// general-pattern solve with a Cholesky factor).
+///
+/// `scratch` holds at least n (n + 3) numbers (`NewtonWork::chol` does): the factor and three
+/// vectors, none cleared first (every one is written before it is read; zeroing stack arrays for
+/// them had cost 1 % of an n = 3 general-pattern solve).
 pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool {
-    let a = &mut scratch[..n * n];
+    let (a, rest) = scratch[..n * (n + 3)].split_at_mut(n * n);
     for (d, s) in a.iter_mut().zip(&h[..n * n]) {
         *d = -*s;
     }
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max);
-    // stack space for the usual sizes (n <= 64 free entries), the heap above
-    const SMALL: usize = 64;
-    let mut small = [[0.0f64; SMALL]; 3];
-    let mut big = vec![0.0f64; if n > SMALL { 3 * n } else { 0 }];
-    let (v, wk, dinv) = if n > SMALL {
-        let (v, rest) = big.split_at_mut(n);
-        let (wk, dinv) = rest.split_at_mut(n);
-        (v, wk, dinv)
-    } else {
-        let [v, wk, dinv] = &mut small;
-        (&mut v[..n], &mut wk[..n], &mut dinv[..n])
-    };
+    let (v, rest) = rest.split_at_mut(n);
+    let (wk, dinv) = rest.split_at_mut(n);
     if !ldl_in_place(a, n, 0.0, rel, dinv, wk) {
         return false;
     }
@@ -473,7 +468,7 @@ mod tests {
                 }
             }
         };
-        let mut scratch = vec![0.0; n * n];
+        let mut scratch = vec![0.0; n * (n + 3)];
         build(&mut h, 1e-11);
         let mut pivots_only = h.iter().map(|x| -x).collect::<Vec<_>>();
         assert!(
