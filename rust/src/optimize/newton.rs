@@ -177,7 +177,22 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
 /// updates of one column are independent, so they pipeline (a dot product per row would be one
 /// chain of dependent additions).
 fn solve_ldl_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
-    let n = v.len();
+    // the body with n a constant for the usual sizes (loops unrolled, no bounds checks): the same
+    // operations in the same order, so the same bits
+    match v.len() {
+        1 => solve_ldl_n(l, dinv, v, 1),
+        2 => solve_ldl_n(l, dinv, v, 2),
+        3 => solve_ldl_n(l, dinv, v, 3),
+        4 => solve_ldl_n(l, dinv, v, 4),
+        5 => solve_ldl_n(l, dinv, v, 5),
+        6 => solve_ldl_n(l, dinv, v, 6),
+        n => solve_ldl_n(l, dinv, v, n),
+    }
+}
+
+#[inline(always)]
+fn solve_ldl_n(l: &[f64], dinv: &[f64], v: &mut [f64], n: usize) -> f64 {
+    let (l, dinv, v) = (&l[..n * n], &dinv[..n], &mut v[..n]);
     for k in 0..n {
         let vk = v[k];
         for i in k + 1..n {
@@ -399,7 +414,22 @@ fn ldl_in_place(
     dinv: &mut [f64],
     wk: &mut [f64],
 ) -> bool {
+    // as in `solve_ldl_in_place`: constant n for the usual sizes, the same bits
+    match n {
+        1 => ldl_n(a, 1, mu, rel, dinv, wk),
+        2 => ldl_n(a, 2, mu, rel, dinv, wk),
+        3 => ldl_n(a, 3, mu, rel, dinv, wk),
+        4 => ldl_n(a, 4, mu, rel, dinv, wk),
+        5 => ldl_n(a, 5, mu, rel, dinv, wk),
+        6 => ldl_n(a, 6, mu, rel, dinv, wk),
+        n => ldl_n(a, n, mu, rel, dinv, wk),
+    }
+}
+
+#[inline(always)]
+fn ldl_n(a: &mut [f64], n: usize, mu: f64, rel: f64, dinv: &mut [f64], wk: &mut [f64]) -> bool {
     assert!(a.len() >= n * n && dinv.len() >= n && wk.len() >= n);
+    let (a, dinv, wk) = (&mut a[..n * n], &mut dinv[..n], &mut wk[..n]);
     let dmax = (0..n).map(|i| a[i * n + i]).fold(0.0f64, f64::max) + mu;
     let floor = rel * dmax.max(f64::MIN_POSITIVE);
     for j in 0..n {
