@@ -15,6 +15,24 @@ pub trait Smooth {
     fn derivs(&mut self, x: &[f64], g: &mut [f64], h: &mut [f64]) -> Option<(f64, f64)>;
 }
 
+/// `with_const_n!(n, |k| body)`: `body` with `k` the literal n for n = 1..=21 (the free entries of
+/// any pattern up to n = 6 "upper"), and the variable n above. For `#[inline(always)]` bodies
+/// whose loops run over k: each size gets its own unrolled copy, without bounds checks.
+macro_rules! with_const_n {
+    ($n:expr, |$k:ident| $body:expr) => {
+        with_const_n!(@arms $n, $k, $body; 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21)
+    };
+    (@arms $n:expr, $k:ident, $body:expr; $($lit:literal)*) => {
+        match $n {
+            $($lit => {
+                let $k: usize = $lit;
+                $body
+            })*
+            $k => $body,
+        }
+    };
+}
+
 /// Scratch vectors, sized once per thread for the largest problem.
 pub struct NewtonWork {
     pub g: Vec<f64>,
@@ -177,17 +195,9 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
 /// updates of one column are independent, so they pipeline (a dot product per row would be one
 /// chain of dependent additions).
 fn solve_ldl_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
-    // the body with n a constant for the usual sizes (loops unrolled, no bounds checks): the same
-    // operations in the same order, so the same bits
-    match v.len() {
-        1 => solve_ldl_n(l, dinv, v, 1),
-        2 => solve_ldl_n(l, dinv, v, 2),
-        3 => solve_ldl_n(l, dinv, v, 3),
-        4 => solve_ldl_n(l, dinv, v, 4),
-        5 => solve_ldl_n(l, dinv, v, 5),
-        6 => solve_ldl_n(l, dinv, v, 6),
-        n => solve_ldl_n(l, dinv, v, n),
-    }
+    // the body with n a constant up to 21 (loops unrolled, no bounds checks): the same operations
+    // in the same order, so the same bits
+    with_const_n!(v.len(), |n| solve_ldl_n(l, dinv, v, n))
 }
 
 #[inline(always)]
@@ -414,16 +424,8 @@ fn ldl_in_place(
     dinv: &mut [f64],
     wk: &mut [f64],
 ) -> bool {
-    // as in `solve_ldl_in_place`: constant n for the usual sizes, the same bits
-    match n {
-        1 => ldl_n(a, 1, mu, rel, dinv, wk),
-        2 => ldl_n(a, 2, mu, rel, dinv, wk),
-        3 => ldl_n(a, 3, mu, rel, dinv, wk),
-        4 => ldl_n(a, 4, mu, rel, dinv, wk),
-        5 => ldl_n(a, 5, mu, rel, dinv, wk),
-        6 => ldl_n(a, 6, mu, rel, dinv, wk),
-        n => ldl_n(a, n, mu, rel, dinv, wk),
-    }
+    // as in `solve_ldl_in_place`: constant n up to 21, the same bits
+    with_const_n!(n, |n| ldl_n(a, n, mu, rel, dinv, wk))
 }
 
 #[inline(always)]
