@@ -141,23 +141,6 @@ pub struct Block {
     pub iterations: [u32; LANES],
 }
 
-/// Where `Block::store` writes: the output columns of `LANES` consecutive instances, each matrix
-/// column holding `LANES` row-major n x n matrices.
-pub struct BlockDest<'a> {
-    pub a: &'a mut [f64],
-    pub m_r: &'a mut [f64],
-    pub ac: &'a mut [f64],
-    pub log_ac: &'a mut [f64],
-    pub bound: &'a mut [f64],
-    pub ratio: &'a mut [f64],
-    pub grad_norm: &'a mut [f64],
-    pub converged: &'a mut [bool],
-    pub attains_bound: &'a mut [bool],
-    pub unique: &'a mut [bool],
-    pub iterations: &'a mut [i64],
-    pub status: &'a mut [i64],
-}
-
 impl Block {
     pub const EMPTY: Block = Block {
         ok: [false; LANES],
@@ -185,54 +168,31 @@ impl Block {
                 self.grad_norm[q],
             ],
             iterations: self.iterations[q],
-            attains: self.ratio[q] >= 1.0 - ATTAIN_RTOL,
+            attains: self.attains(q),
         }
     }
 
-    /// Every lane, all `ok` and sharing one `matching`, into `d` (instance q of the group at
-    /// slot q): the same values `lane(q)` and `LaneOut::write_matrices` give, written as whole
-    /// lanes (why: at n = 2 storing results one instance at a time cost as much as the solve).
-    pub fn store(&self, matching: &[usize], d: BlockDest) {
-        debug_assert!(self.ok.iter().all(|&o| o));
-        match matching.len() {
-            1 => self.store_n::<1>(matching, d),
-            2 => self.store_n::<2>(matching, d),
-            3 => self.store_n::<3>(matching, d),
-            4 => self.store_n::<4>(matching, d),
-            5 => self.store_n::<5>(matching, d),
-            6 => self.store_n::<6>(matching, d),
-            7 => self.store_n::<7>(matching, d),
-            8 => self.store_n::<8>(matching, d),
-            n => unreachable!("matching kernels serve n <= {MAX_N}, not {n}"),
-        }
+    /// Whether lane q attains the bound.
+    pub fn attains(&self, q: usize) -> bool {
+        self.ratio[q] >= 1.0 - ATTAIN_RTOL
     }
 
-    #[inline(always)]
-    fn store_n<const N: usize>(&self, matching: &[usize], d: BlockDest) {
-        let matching = &matching[..N];
-        let (a, m_r) = (&mut d.a[..LANES * N * N], &mut d.m_r[..LANES * N * N]);
-        // zeros in whole vectors, then the N non-zeros of each matrix (no test per element)
+    /// A and M_r of every lane, all sharing one `matching`, into `a` and `m_r` (LANES row-major
+    /// n x n matrices each, lane q's at q): the matrices `lane(q)` and `LaneOut::write_matrices`
+    /// give, written as whole lanes (`output::Cols::store_block`).
+    pub fn write_matrices(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
+        let n = matching.len();
+        let (a, m_r) = (&mut a[..LANES * n * n], &mut m_r[..LANES * n * n]);
+        // zeros in whole vectors, then the n non-zeros of each matrix (no test per element)
         a.fill(0.0);
         m_r.fill(0.0);
-        for i in 0..N {
-            let (pa, pm) = (i * N + matching[i], i * N + i);
+        for (i, &j) in matching.iter().enumerate() {
+            let (pa, pm) = (i * n + j, i * n + i);
             for q in 0..LANES {
-                a[q * N * N + pa] = self.entries[i][q];
-                m_r[q * N * N + pm] = self.m_r_diag[i][q];
+                a[q * n * n + pa] = self.entries[i][q];
+                m_r[q * n * n + pm] = self.m_r_diag[i][q];
             }
         }
-        d.ac[..LANES].copy_from_slice(&self.ac);
-        d.log_ac[..LANES].copy_from_slice(&self.log_ac);
-        d.bound[..LANES].copy_from_slice(&self.bound);
-        d.ratio[..LANES].copy_from_slice(&self.ratio);
-        d.grad_norm[..LANES].copy_from_slice(&self.grad_norm);
-        d.converged[..LANES].fill(true);
-        d.unique[..LANES].fill(true);
-        for q in 0..LANES {
-            d.attains_bound[q] = self.ratio[q] >= 1.0 - ATTAIN_RTOL;
-            d.iterations[q] = self.iterations[q] as i64;
-        }
-        d.status[..LANES].fill(super::status::OK as i64);
     }
 }
 
@@ -529,37 +489,26 @@ fn factor<const N: usize>(c: &Sq<N>, x: &[V; N], ok: &mut Mask) -> Fac<N> {
     ldl_fac(&m, 0.0, ok)
 }
 
-/// Factors inside [FACTOR_LO, FACTOR_HI] keep every partial product of up to MAX_N of them
-/// inside [LO, HI].
-const FACTOR_LO: f64 = 1e-35;
-const FACTOR_HI: f64 = 1e35;
-const _: () = assert!(MAX_N <= 8 && LO <= 1e-280 && HI >= 1e280);
-
 /// sqrt(prod x) / prod(d_j) (= exp G) per lane, with range tracking in `ok`: one square root
 /// per lane, the rest products. The range test is on the factors (a running minimum and
 /// maximum, not a mask per partial product: it runs in every line-search trial); it is stricter
 /// than one on the partial products, and a lane it clears goes to the general path.
 #[inline(always)]
 fn exp_g<const N: usize>(f: &Fac<N>, x: &[V; N], ok: &mut Mask) -> V {
-    let mut px = splat(1.0);
-    let mut pr = splat(1.0);
-    let mut lo = splat(f64::INFINITY);
-    let mut hi = splat(0.0);
+    let (mut px, mut pr) = (splat(1.0), splat(1.0));
+    let mut fac = Factors::NONE;
     for i in 0..N {
-        for q in 0..LANES {
-            px[q] *= x[i][q];
-            pr[q] *= f.r[i][q];
-            lo[q] = lo[q].min(x[i][q]).min(f.r[i][q]);
-            hi[q] = hi[q].max(x[i][q]).max(f.r[i][q]);
-        }
+        fac.mul(&mut px, &x[i]);
+        fac.mul(&mut pr, &f.r[i]);
     }
+    // bounds for MAX_N factors (each product has N <= MAX_N): the same for every N
+    fac.check(MAX_N, ok);
     let mut e = splat(0.0);
     for q in 0..LANES {
         e[q] = px[q].sqrt() * pr[q];
     }
     for q in 0..LANES {
-        // a NaN factor escapes min and max but makes e NaN, which fails its test
-        ok[q] &= (lo[q] >= FACTOR_LO) & (hi[q] <= FACTOR_HI) & (e[q] > LO) & (e[q] < HI);
+        ok[q] &= (e[q] > LO) & (e[q] < HI);
     }
     e
 }

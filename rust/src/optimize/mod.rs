@@ -639,7 +639,8 @@ where
                                 || t.matching == insts[0].matching
                         });
                     if whole {
-                        block.store(insts[0].matching, cx.cols.block(first - cx.start));
+                        cx.cols
+                            .store_block(first - cx.start, &block, insts[0].matching);
                     } else {
                         for (q, (i, o)) in who.iter().enumerate().take(cnt) {
                             cx.emit(*i, o, Some(&block.lane(q)));

@@ -2,6 +2,8 @@
 //! (f64, bool, i64): the binding wraps each column as a numpy array without copying, and no
 //! de-interleaving pass or dtype conversion touches the batch afterwards.
 
+use crate::optimize::matching::{Block, LANES};
+use crate::optimize::status;
 use crate::pool;
 
 /// Results for a batch of `shape` (row-major), n x n matrices per instance.
@@ -151,24 +153,29 @@ impl Cols<'_> {
         (&mut self.a[r.clone()], &mut self.m_r[r])
     }
 
-    /// The slots of the `matching::LANES` instances from k on (chunk-relative), for
-    /// `matching::Block::store`.
-    pub fn block(&mut self, k: usize) -> crate::optimize::matching::BlockDest<'_> {
-        let l = crate::optimize::matching::LANES;
-        let (r, m) = (k..k + l, k * self.n2..(k + l) * self.n2);
-        crate::optimize::matching::BlockDest {
-            a: &mut self.a[m.clone()],
-            m_r: &mut self.m_r[m],
-            ac: &mut self.ac[r.clone()],
-            log_ac: &mut self.log_ac[r.clone()],
-            bound: &mut self.bound[r.clone()],
-            ratio: &mut self.ratio[r.clone()],
-            grad_norm: &mut self.grad_norm[r.clone()],
-            converged: &mut self.converged[r.clone()],
-            attains_bound: &mut self.attains_bound[r.clone()],
-            unique: &mut self.unique[r.clone()],
-            iterations: &mut self.iterations[r.clone()],
-            status: &mut self.status[r],
+    /// The results of a whole lane group of the matching kernel, every lane settled and sharing
+    /// `matching`, into the `matching::LANES` slots from k on (chunk-relative): what `set` and
+    /// `matrices` with `LaneOut::write_matrices` write lane by lane, stored as whole lanes (at
+    /// n = 2 storing results one instance at a time cost as much as the solve).
+    pub fn store_block(&mut self, k: usize, b: &Block, matching: &[usize]) {
+        debug_assert!(b.ok.iter().all(|&o| o));
+        let r = k..k + LANES;
+        b.write_matrices(
+            matching,
+            &mut self.a[k * self.n2..],
+            &mut self.m_r[k * self.n2..],
+        );
+        self.ac[r.clone()].copy_from_slice(&b.ac);
+        self.log_ac[r.clone()].copy_from_slice(&b.log_ac);
+        self.bound[r.clone()].copy_from_slice(&b.bound);
+        self.ratio[r.clone()].copy_from_slice(&b.ratio);
+        self.grad_norm[r.clone()].copy_from_slice(&b.grad_norm);
+        self.converged[r.clone()].fill(true);
+        self.unique[r.clone()].fill(true);
+        self.status[r].fill(status::OK as i64);
+        for q in 0..LANES {
+            self.attains_bound[k + q] = b.attains(q);
+            self.iterations[k + q] = b.iterations[q] as i64;
         }
     }
 
