@@ -43,7 +43,7 @@ impl PatternInfo {
 /// Reads a 0/1 (n x n, row-major) pattern. `Err` names the argument and the problem; `index` is
 /// filled in by the caller.
 pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternInfo> {
-    let mut free = Vec::new();
+    let mut free = Vec::with_capacity(entries.iter().filter(|&&v| v == 1.0).count());
     for i in 0..n {
         for j in 0..n {
             let v = entries[i * n + j];
@@ -60,9 +60,13 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
             }
         }
     }
-    let adj: Vec<Vec<usize>> = (0..n)
-        .map(|i| (0..n).filter(|&j| entries[i * n + j] == 1.0).collect())
+    // the free columns of each row, each list allocated once at its length
+    let mut adj: Vec<Vec<usize>> = (0..n)
+        .map(|i| Vec::with_capacity(free.iter().filter(|e| e.0 == i).count()))
         .collect();
+    for &(i, j) in &free {
+        adj[i].push(j);
+    }
     let matching = perfect_matching(&adj, n).ok_or_else(|| {
         Error::new(
             ErrorKind::StructurallySingular,
@@ -110,39 +114,47 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
 /// miss the best one (found: 3 sparse patterns in 480 random instances, up to 0.03 in log A.C.).
 fn aligned_order(adj: &[Vec<usize>], m: &[usize]) -> Vec<usize> {
     let n = m.len();
-    let row_of: Vec<usize> = {
-        let mut r = vec![0; n];
-        for (i, &c) in m.iter().enumerate() {
-            r[c] = i;
+    let mut row_of = vec![0; n];
+    for (i, &c) in m.iter().enumerate() {
+        row_of[c] = i;
+    }
+    // edge[i * n + k]: (i, m[k]) is free, i != k
+    let mut edge = vec![false; n * n];
+    for (i, row) in adj.iter().enumerate() {
+        for &c in row {
+            let k = row_of[c];
+            edge[i * n + k] = k != i;
         }
-        r
-    };
-    // edge[i][k]: (i, m[k]) is free, i != k
-    let edge: Vec<Vec<bool>> = (0..n)
-        .map(|i| {
-            let mut e = vec![false; n];
-            for &c in &adj[i] {
-                let k = row_of[c];
-                e[k] = k != i;
+    }
+    // in- and out-degrees within the rows left, kept up to date as rows leave (O(n^2) in all)
+    let (mut inc, mut out) = (vec![0i64; n], vec![0i64; n]);
+    for u in 0..n {
+        for v in 0..n {
+            if edge[u * n + v] {
+                out[u] += 1;
+                inc[v] += 1;
             }
-            e
-        })
-        .collect();
-    let mut left: Vec<usize> = (0..n).collect();
+        }
+    }
+    let mut left = vec![true; n];
     let mut p = Vec::with_capacity(n);
-    while !left.is_empty() {
-        let mut pick = 0;
+    for _ in 0..n {
+        // the rows left in ascending order; the first with the largest key wins
+        let mut pick = usize::MAX;
         let mut best = (false, i64::MIN);
-        for (pos, &v) in left.iter().enumerate() {
-            let inc = left.iter().filter(|&&u| edge[u][v]).count() as i64;
-            let out = left.iter().filter(|&&u| edge[v][u]).count() as i64;
-            let key = (inc == 0, out - inc);
-            if key > best {
+        for v in (0..n).filter(|&v| left[v]) {
+            let key = (inc[v] == 0, out[v] - inc[v]);
+            if pick == usize::MAX || key > best {
                 best = key;
-                pick = pos;
+                pick = v;
             }
         }
-        p.push(left.remove(pick));
+        left[pick] = false;
+        p.push(pick);
+        for v in (0..n).filter(|&v| left[v]) {
+            inc[v] -= edge[pick * n + v] as i64;
+            out[v] -= edge[v * n + pick] as i64;
+        }
     }
     p
 }
@@ -206,6 +218,13 @@ fn diverse_matchings(
         if !changed {
             break;
         }
+    }
+    // no free entry off `first` on an alternating cycle: `first` is the only perfect matching
+    if free
+        .iter()
+        .all(|&(i, j)| first[i] == j || reach[j] & (1 << first[i]) == 0)
+    {
+        return out;
     }
     for &(i, j) in free {
         if out.len() >= cap {
@@ -343,6 +362,37 @@ fn perfect_matching(adj: &[Vec<usize>], n: usize) -> Option<Vec<usize>> {
     Some(m)
 }
 
+/// Hashes the (rows, columns) mask pairs of `find_triangle`'s memo by one multiplication (the
+/// default SipHash cost more than the search it memoises).
+#[derive(Default, Clone, Copy)]
+struct MaskPairHash;
+
+impl std::hash::BuildHasher for MaskPairHash {
+    type Hasher = MaskPairHasher;
+    fn build_hasher(&self) -> MaskPairHasher {
+        MaskPairHasher(0)
+    }
+}
+
+struct MaskPairHasher(u64);
+
+impl std::hash::Hasher for MaskPairHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u32(&mut self, v: u32) {
+        self.write_u64(v as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(26) ^ v).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+    fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
 /// Searches row order p and column order q with (p[a], q[b]) free for a <= b. Peels the top row:
 /// it must be full on the remaining columns (any full row will do: restricted to those columns
 /// all full rows are alike); then one column leaves with it. Failed (rows, cols) states are memoised.
@@ -353,7 +403,7 @@ fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
         cmask: u32,
         p: &mut Vec<usize>,
         q: &mut Vec<usize>,
-        failed: &mut HashSet<(u32, u32)>,
+        failed: &mut HashSet<(u32, u32), MaskPairHash>,
     ) -> bool {
         if rmask == 0 {
             return true;
@@ -379,12 +429,15 @@ fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
         failed.insert((rmask, cmask));
         false
     }
-    if n > 31 {
+    // a full triangle has n (n + 1) / 2 entries and a full row: without both there is none (the
+    // common case in a family sweep, settled without a search)
+    let all = if n == 32 { u32::MAX } else { (1u32 << n) - 1 };
+    let entries: u32 = rows.iter().map(|r| r.count_ones()).sum();
+    if n > 31 || (entries as usize) < n * (n + 1) / 2 || !rows.iter().any(|&r| r & all == all) {
         return None;
     }
-    let all = if n == 32 { u32::MAX } else { (1u32 << n) - 1 };
     let (mut p, mut q) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let mut failed = HashSet::new();
+    let mut failed = HashSet::with_hasher(MaskPairHash::default());
     if go(rows, all, all, &mut p, &mut q, &mut failed) {
         // q was built first-column-first: row p[a] owns columns q[a..]
         Some((p, q))
