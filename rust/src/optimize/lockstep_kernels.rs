@@ -384,16 +384,29 @@ fn spd_inverse(n: usize, l: &[V], p: &mut [V], t: &mut [V]) {
     }
 }
 
-/// max |v| over the entries, folded from 0 as `maximize` does.
+/// max |v| over the entries, per lane, as `newton::max_abs` (four running maxima: the same
+/// value as one fold from 0, without one chain of dependent comparisons).
 #[inline(always)]
 fn max_abs(v: &[V]) -> V {
-    let mut m = ZERO;
-    for e in v {
-        for q in 0..LANES {
-            m[q] = m[q].max(e[q].abs());
+    let mut m = [ZERO; 4];
+    let mut quads = v.chunks_exact(4);
+    for c in &mut quads {
+        for k in 0..4 {
+            for q in 0..LANES {
+                m[k][q] = m[k][q].max(c[k][q].abs());
+            }
         }
     }
-    m
+    for (k, e) in quads.remainder().iter().enumerate() {
+        for q in 0..LANES {
+            m[k][q] = m[k][q].max(e[q].abs());
+        }
+    }
+    let mut r = ZERO;
+    for q in 0..LANES {
+        r[q] = m[0][q].max(m[1][q]).max(m[2][q].max(m[3][q]));
+    }
+    r
 }
 
 /// `n` is `b.n`, passed by the caller as a compile-time constant where it can be (then every loop

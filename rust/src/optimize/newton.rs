@@ -141,6 +141,24 @@ pub fn ldl_solve(l: &[f64], dinv: &[f64], n: usize, b: &mut [f64]) {
     }
 }
 
+/// max |v_k|, folded from 0. Four running maxima, merged at the end: the same number as one
+/// sequential fold (a maximum does not depend on the order; NaN is skipped by `f64::max` either
+/// way), without one chain of dependent comparisons through the whole Hessian.
+#[inline]
+pub fn max_abs(v: &[f64]) -> f64 {
+    let mut m = [0.0f64; 4];
+    let mut quads = v.chunks_exact(4);
+    for c in &mut quads {
+        for k in 0..4 {
+            m[k] = m[k].max(c[k].abs());
+        }
+    }
+    for (k, x) in quads.remainder().iter().enumerate() {
+        m[k] = m[k].max(x.abs());
+    }
+    m[0].max(m[1]).max(m[2].max(m[3]))
+}
+
 #[inline(always)]
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     let mut s = 0.0;
@@ -250,7 +268,7 @@ pub fn maximize(
     let mut it = 0u32;
     let mut tiny_steps = 0;
     loop {
-        let gn = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let gn = max_abs(g);
         if gn <= tol * scale.max(1.0) {
             return Outcome {
                 f,
@@ -270,7 +288,7 @@ pub fn maximize(
         it += 1;
         // factor -H + mu I (a fresh copy per attempt: a failed attempt leaves it half overwritten)
         let neg_h: &mut [f64] = &mut w.chol[..n * n];
-        let hmax = h.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-300);
+        let hmax = max_abs(h).max(1e-300);
         let mut mu = 0.0;
         let mut ok = false;
         for _ in 0..40 {

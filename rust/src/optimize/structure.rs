@@ -114,46 +114,45 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
 /// miss the best one (found: 3 sparse patterns in 480 random instances, up to 0.03 in log A.C.).
 fn aligned_order(adj: &[Vec<usize>], m: &[usize]) -> Vec<usize> {
     let n = m.len();
-    let mut row_of = vec![0; n];
+    // one scratch allocation: the row matched to each column, in- and out-degrees within the rows
+    // left (kept up to date as rows leave: O(n^2) in all), which rows are left, and the edges
+    let mut scratch = vec![0i64; 4 * n + n * n];
+    let (row_of, rest) = scratch.split_at_mut(n);
+    let (inc, rest) = rest.split_at_mut(n);
+    let (out, rest) = rest.split_at_mut(n);
+    let (left, edge) = rest.split_at_mut(n);
     for (i, &c) in m.iter().enumerate() {
-        row_of[c] = i;
+        row_of[c] = i as i64;
     }
-    // edge[i * n + k]: (i, m[k]) is free, i != k
-    let mut edge = vec![false; n * n];
+    // edge[i * n + k] = 1: (i, m[k]) is free, i != k
     for (i, row) in adj.iter().enumerate() {
         for &c in row {
-            let k = row_of[c];
-            edge[i * n + k] = k != i;
-        }
-    }
-    // in- and out-degrees within the rows left, kept up to date as rows leave (O(n^2) in all)
-    let (mut inc, mut out) = (vec![0i64; n], vec![0i64; n]);
-    for u in 0..n {
-        for v in 0..n {
-            if edge[u * n + v] {
-                out[u] += 1;
-                inc[v] += 1;
+            let k = row_of[c] as usize;
+            if k != i {
+                edge[i * n + k] = 1;
+                out[i] += 1;
+                inc[k] += 1;
             }
         }
     }
-    let mut left = vec![true; n];
+    left.fill(1);
     let mut p = Vec::with_capacity(n);
     for _ in 0..n {
         // the rows left in ascending order; the first with the largest key wins
         let mut pick = usize::MAX;
         let mut best = (false, i64::MIN);
-        for v in (0..n).filter(|&v| left[v]) {
+        for v in (0..n).filter(|&v| left[v] == 1) {
             let key = (inc[v] == 0, out[v] - inc[v]);
             if pick == usize::MAX || key > best {
                 best = key;
                 pick = v;
             }
         }
-        left[pick] = false;
+        left[pick] = 0;
         p.push(pick);
-        for v in (0..n).filter(|&v| left[v]) {
-            inc[v] -= edge[pick * n + v] as i64;
-            out[v] -= edge[v * n + pick] as i64;
+        for v in (0..n).filter(|&v| left[v] == 1) {
+            inc[v] -= edge[pick * n + v];
+            out[v] -= edge[v * n + pick];
         }
     }
     p
@@ -192,11 +191,14 @@ fn diverse_matchings(
     if n > 64 {
         return out;
     }
-    let mut covered: Vec<u64> = (0..n).map(|i| 1u64 << first[i]).collect();
+    let mut masks = vec![0u64; 2 * n];
+    let (covered, reach) = masks.split_at_mut(n);
+    for i in 0..n {
+        covered[i] = 1u64 << first[i];
+    }
     // Entry (i, j) lies on some perfect matching iff it is on `first` or on an alternating cycle:
     // a path from column j back to first[i] in the digraph c -> c' (the row matched to c has c'
     // free). Reachability by bit sets; entries on no perfect matching need no search.
-    let mut reach = vec![0u64; n];
     for (r, &c) in first.iter().enumerate() {
         reach[c] = adj[r].iter().fold(0u64, |m, &k| m | (1 << k));
     }
