@@ -439,7 +439,7 @@ fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
         return None;
     }
     let (mut p, mut q) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let mut failed = HashSet::with_hasher(MaskPairHash::default());
+    let mut failed = HashSet::with_hasher(MaskPairHash);
     if go(rows, all, all, &mut p, &mut q, &mut failed) {
         // q was built first-column-first: row p[a] owns columns q[a..]
         Some((p, q))
