@@ -621,6 +621,48 @@ mod tests {
         assert!(info.triangle.is_some());
     }
 
+    /// All permutations of 0..n (n <= 4).
+    fn permutations(n: usize) -> Vec<Vec<usize>> {
+        if n == 0 {
+            return vec![vec![]];
+        }
+        let mut out = Vec::new();
+        for p in permutations(n - 1) {
+            for pos in 0..n {
+                let mut q = p.clone();
+                q.insert(pos, n - 1);
+                out.push(q);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn triangles_agree_with_a_search_over_all_row_and_column_orders() {
+        // every pattern up to n = 3 and every 7th at n = 4, against all (p, q) pairs
+        let mut found = 0;
+        for n in 1..=4usize {
+            let perms = permutations(n);
+            let step = if n == 4 { 7 } else { 1 };
+            for id in (0u32..1 << (n * n)).step_by(step) {
+                let rows: Vec<u32> = (0..n).map(|i| (id >> (i * n)) & ((1 << n) - 1)).collect();
+                let free = |i: usize, j: usize| rows[i] & (1 << j) != 0;
+                let brute = perms.iter().any(|p| {
+                    perms
+                        .iter()
+                        .any(|q| (0..n).all(|a| (a..n).all(|b| free(p[a], q[b]))))
+                });
+                let got = find_triangle(&rows, n);
+                assert_eq!(got.is_some(), brute, "n={n} rows={rows:?}");
+                if let Some((p, q)) = got {
+                    assert!((0..n).all(|a| (a..n).all(|b| free(p[a], q[b]))));
+                    found += 1;
+                }
+            }
+        }
+        assert!(found > 500, "too few triangles: {found}");
+    }
+
     #[test]
     fn band_has_no_triangle_but_a_matching() {
         let info = analyse("p", &pat(&["110", "011", "101"]), 3).unwrap();
