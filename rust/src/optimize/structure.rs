@@ -60,12 +60,10 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
             }
         }
     }
-    // the free columns of each row, each list allocated once at its length
-    let mut adj: Vec<Vec<usize>> = (0..n)
-        .map(|i| Vec::with_capacity(free.iter().filter(|e| e.0 == i).count()))
-        .collect();
-    for &(i, j) in &free {
-        adj[i].push(j);
+    // the free columns of each row: a run of the row-major free list, collected at its length
+    let mut adj: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for run in free.chunk_by(|a, b| a.0 == b.0) {
+        adj[run[0].0] = run.iter().map(|e| e.1).collect();
     }
     let matching = perfect_matching(&adj, n).ok_or_else(|| {
         Error::new(
@@ -74,10 +72,16 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
             format!("pattern is structurally singular: no ({n}, {n}) structure matrix with these non-zero entries is invertible (no perfect matching of rows to columns), so A.C. = 0 for every choice of gear ratios"),
         )
     })?;
-    let rows: Vec<u32> = (0..n)
-        .map(|i| adj[i].iter().fold(0u32, |m, &j| m | (1 << j)))
-        .collect();
-    let triangle = find_triangle(&rows, n);
+    // rows as u32 masks, which hold n <= 31 columns (`find_triangle`'s limit; above it a shift
+    // by n would overflow)
+    let triangle = if n <= 31 {
+        let rows: Vec<u32> = (0..n)
+            .map(|i| adj[i].iter().fold(0u32, |m, &j| m | (1 << j)))
+            .collect();
+        find_triangle(&rows, n)
+    } else {
+        None
+    };
     let matchings = if triangle.is_some() || free.len() == n {
         vec![matching.clone()]
     } else {
@@ -139,11 +143,11 @@ fn aligned_order(adj: &[Vec<usize>], m: &[usize]) -> Vec<usize> {
     let mut p = Vec::with_capacity(n);
     for _ in 0..n {
         // the rows left in ascending order; the first with the largest key wins
-        let mut pick = usize::MAX;
+        let mut pick = 0;
         let mut best = (false, i64::MIN);
         for v in (0..n).filter(|&v| left[v] == 1) {
             let key = (inc[v] == 0, out[v] - inc[v]);
-            if pick == usize::MAX || key > best {
+            if key > best {
                 best = key;
                 pick = v;
             }
@@ -366,7 +370,7 @@ fn perfect_matching(adj: &[Vec<usize>], n: usize) -> Option<Vec<usize>> {
 
 /// Hashes the (rows, columns) mask pairs of `find_triangle`'s memo by one multiplication (the
 /// default SipHash cost more than the search it memoises).
-#[derive(Default, Clone, Copy)]
+#[derive(Clone, Copy)]
 struct MaskPairHash;
 
 impl std::hash::BuildHasher for MaskPairHash {
@@ -431,11 +435,14 @@ fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
         failed.insert((rmask, cmask));
         false
     }
+    if n > 31 {
+        return None;
+    }
     // a full triangle has n (n + 1) / 2 entries and a full row: without both there is none (the
     // common case in a family sweep, settled without a search)
-    let all = if n == 32 { u32::MAX } else { (1u32 << n) - 1 };
+    let all = (1u32 << n) - 1;
     let entries: u32 = rows.iter().map(|r| r.count_ones()).sum();
-    if n > 31 || (entries as usize) < n * (n + 1) / 2 || !rows.iter().any(|&r| r & all == all) {
+    if (entries as usize) < n * (n + 1) / 2 || !rows.iter().any(|&r| r & all == all) {
         return None;
     }
     let (mut p, mut q) = (Vec::with_capacity(n), Vec::with_capacity(n));
