@@ -154,6 +154,39 @@ impl Broadcast {
         self.strides.len()
     }
 
+    /// Per operand, whether it follows the batch (item i for output index i) rather than being one
+    /// item for all, when every operand is one or the other (`None` for any other broadcast).
+    pub fn direct_kinds(&self) -> Option<[bool; MAX_OPERANDS]> {
+        let mut follows = [false; MAX_OPERANDS];
+        for (f, &k) in follows.iter_mut().zip(&self.kinds) {
+            match k {
+                0 => {}
+                1 => *f = true,
+                _ => return None,
+            }
+        }
+        Some(follows)
+    }
+
+    /// The item offset of each operand for output index `i`: what `for_range` passes for `i`,
+    /// for the rare instance whose offsets were not kept (copying the array `for_range` has just
+    /// written, a word at a time, stalls on its wider reads: store forwarding fails).
+    pub fn offsets(&self, mut i: usize) -> [usize; MAX_OPERANDS] {
+        let mut offs = [0usize; MAX_OPERANDS];
+        for d in (0..self.shape.len()).rev() {
+            let size = self.shape[d];
+            if size == 0 {
+                continue;
+            }
+            let x = i % size;
+            i /= size;
+            for (o, st) in offs.iter_mut().zip(&self.strides) {
+                *o += x * st[d];
+            }
+        }
+        offs
+    }
+
     /// Calls `f(i, offsets)` for every output index `i` in `start..end`, with the item offset of
     /// each operand. Amortised O(1) per index: an odometer, no division in the loop.
     #[inline]
@@ -233,6 +266,56 @@ mod tests {
             assert_eq!(ox, i);
             assert_eq!(oy, (i / 4) % 3);
         }
+    }
+
+    #[test]
+    fn offsets_of_one_index_are_those_of_the_odometer() {
+        // every kind of operand: the batch itself, one item, and broadcast along some axes
+        let cases: [&[(&str, &[usize])]; 3] = [
+            &[
+                ("x", &[2, 3, 4]),
+                ("y", &[3, 1]),
+                ("z", &[]),
+                ("w", &[2, 1, 4]),
+            ],
+            &[("x", &[5]), ("y", &[5]), ("z", &[1])],
+            &[("x", &[0, 3]), ("y", &[3])],
+        ];
+        for ops in cases {
+            let b = Broadcast::new(ops).unwrap();
+            let mut seen = 0;
+            b.for_range(0, b.total, |i, o| {
+                assert_eq!(&b.offsets(i), o, "index {i} of {ops:?}");
+                // and by hand: the multi-index, each operand's own row-major offset
+                let ix = unravel(i, &b.shape);
+                for (j, (_, s)) in ops.iter().enumerate() {
+                    let pad = b.shape.len() - s.len();
+                    let mut own = 0;
+                    for (d, &size) in s.iter().enumerate() {
+                        own = own * size + if size == 1 { 0 } else { ix[pad + d] };
+                    }
+                    assert_eq!(o[j], own, "operand {j}, index {i} of {ops:?}");
+                }
+                seen += 1;
+            });
+            assert_eq!(seen, b.total);
+        }
+    }
+
+    #[test]
+    fn direct_kinds_only_where_offsets_are_the_index_or_zero() {
+        let b = Broadcast::new(&[("x", &[4, 3]), ("y", &[]), ("z", &[1, 1])]).unwrap();
+        let f = b.direct_kinds().unwrap();
+        assert_eq!(&f[..3], &[true, false, false]);
+        b.for_range(0, b.total, |i, o| {
+            for j in 0..3 {
+                assert_eq!(o[j], if f[j] { i } else { 0 });
+            }
+        });
+        assert!(Broadcast::new(&[("x", &[4, 3]), ("y", &[3])])
+            .unwrap()
+            .direct_kinds()
+            .is_none());
     }
 
     #[test]

@@ -20,6 +20,7 @@
 //! lane's result depends only on its own instance (padding lanes repeat the last instance and are
 //! discarded), so results do not depend on how instances are grouped or on the thread count.
 
+use crate::broadcast::{Operand, MAX_OPERANDS};
 use crate::mechanism::{SPD_FLOOR, SYM_RTOL};
 
 use super::ATTAIN_RTOL;
@@ -41,6 +42,7 @@ const LO: f64 = 1e-280;
 const HI: f64 = 1e280;
 
 /// One instance's operands (items of the broadcast).
+#[derive(Clone, Copy)]
 pub struct Instance<'a> {
     pub mm: &'a [f64],
     pub jtwj: &'a [f64],
@@ -198,9 +200,98 @@ impl Block {
 
 /// Solves `insts` (1..=LANES of them) into the first `insts.len()` lanes of the block.
 pub type GroupFn = fn(&[Instance], f64, u32, &mut Block);
+/// Solves the first `cnt` (1..=LANES) instances of a `Run` into the first `cnt` lanes.
+pub type RunFn = fn(&Run, usize, f64, u32, &mut Block);
 
-/// The kernel for this n and CPU, or `None` when n is outside the fixed-size range.
+/// Consecutive instances of a batch whose operands each follow the batch (item i for instance
+/// i) or are one item for all (`Broadcast::direct_kinds`), all of one matching: the instances
+/// a group takes, read from the operands inside the kernel. Why: building a group's `Instance`s
+/// first cost a fifth of an n = 2 diagonal solve.
+#[derive(Clone, Copy)]
+pub struct Run<'a> {
+    ops: [&'a Operand<'a>; 3],
+    w_phi: Option<&'a Operand<'a>>,
+    follows: [bool; MAX_OPERANDS],
+    first: usize,
+    matching: &'a [usize],
+}
+
+impl<'a> Run<'a> {
+    /// Instances `first..first + LANES` (or to the operands' end) of operands (mm, jtwj, rotor,
+    /// w_phi); `follows` as `Broadcast::direct_kinds` gives it for (mm, jtwj, rotor, pattern,
+    /// w_phi). `None` if some operand lacks an item the run would read.
+    pub fn new(
+        [mm, jtwj, rotor]: [&'a Operand<'a>; 3],
+        w_phi: Option<&'a Operand<'a>>,
+        follows: [bool; MAX_OPERANDS],
+        first: usize,
+        matching: &'a [usize],
+    ) -> Option<Run<'a>> {
+        let ops = [Some(mm), Some(jtwj), Some(rotor), None, w_phi];
+        let has_items = ops
+            .iter()
+            .zip(follows)
+            .all(|(op, f)| op.is_none_or(|op| op.count() > if f { first } else { 0 }));
+        has_items.then_some(Run {
+            ops: [mm, jtwj, rotor],
+            w_phi,
+            follows,
+            first,
+            matching,
+        })
+    }
+
+    /// How many instances from `first` on the operands hold (at most `LANES`).
+    pub fn available(&self) -> usize {
+        let ops = [
+            Some(self.ops[0]),
+            Some(self.ops[1]),
+            Some(self.ops[2]),
+            None,
+            self.w_phi,
+        ];
+        ops.iter()
+            .zip(self.follows)
+            .filter_map(|(op, f)| op.filter(|_| f).map(|op| op.count() - self.first))
+            .fold(LANES, usize::min)
+    }
+
+    /// Instance q of the run, q < `available()`.
+    #[inline(always)]
+    pub fn instance(&self, q: usize) -> Instance<'a> {
+        debug_assert!(q < self.available());
+        let i = self.first + q;
+        let item = |op: &'a Operand<'a>, follows: bool| {
+            let k = if follows { i } else { 0 };
+            // SAFETY: `new` checked that the run's operands hold item first (or 0), and the
+            // caller keeps q < available(), so item k is inside `data` (whose length `Operand::
+            // new` checked). Unchecked, so that what a kernel does not read is not computed.
+            unsafe {
+                op.data
+                    .get_unchecked(k * op.item_len..(k + 1) * op.item_len)
+            }
+        };
+        Instance {
+            mm: item(self.ops[0], self.follows[0]),
+            jtwj: item(self.ops[1], self.follows[1]),
+            rotor: item(self.ops[2], self.follows[2]),
+            w_phi: self.w_phi.map(|w| item(w, self.follows[4])),
+            matching: self.matching,
+        }
+    }
+}
+
+/// The kernels for this n and CPU, or `None` when n is outside the fixed-size range.
 pub fn group_fn(n: usize) -> Option<GroupFn> {
+    kernels(n).map(|k| k.0)
+}
+
+/// The run kernel for this n and CPU (see `group_fn`).
+pub fn run_fn(n: usize) -> Option<RunFn> {
+    kernels(n).map(|k| k.1)
+}
+
+fn kernels(n: usize) -> Option<(GroupFn, RunFn)> {
     match n {
         1 => Some(pick::<1>()),
         2 => Some(pick::<2>()),
@@ -214,39 +305,104 @@ pub fn group_fn(n: usize) -> Option<GroupFn> {
     }
 }
 
-fn pick<const N: usize>() -> GroupFn {
+fn pick<const N: usize>() -> (GroupFn, RunFn) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::is_x86_feature_detected!("avx512f") {
-            return group_avx512::<N>;
+            return (slice_avx512::<N>, run_avx512::<N>);
         }
         if std::is_x86_feature_detected!("avx2") {
-            return group_avx2::<N>;
+            return (slice_avx2::<N>, run_avx2::<N>);
         }
     }
-    group::<N>
+    (slice_plain::<N>, run_plain::<N>)
+}
+
+/// Where a group's instances come from: a slice of them, or a `Run`.
+trait Source {
+    fn count(&self) -> usize;
+    fn get(&self, q: usize) -> Instance<'_>;
+}
+
+impl Source for [Instance<'_>] {
+    #[inline(always)]
+    fn count(&self) -> usize {
+        self.len()
+    }
+    #[inline(always)]
+    fn get(&self, q: usize) -> Instance<'_> {
+        self[q]
+    }
+}
+
+/// A run and its length (at most `available()`, asserted by the run kernels).
+struct Counted<'r, 'a>(&'r Run<'a>, usize);
+
+impl Source for Counted<'_, '_> {
+    #[inline(always)]
+    fn count(&self) -> usize {
+        self.1
+    }
+    #[inline(always)]
+    fn get(&self, q: usize) -> Instance<'_> {
+        self.0.instance(q)
+    }
+}
+
+/// The kernel on any source: padding lanes (past the count) repeat the last instance.
+#[inline(always)]
+fn solve<S: Source + ?Sized, const N: usize>(src: &S, tol: f64, max_iter: u32, out: &mut Block) {
+    let cnt = src.count();
+    group::<N>(|q| src.get(q.min(cnt - 1)), cnt, tol, max_iter, out)
 }
 
 // Safe wrappers, handed out by `pick` only after the CPU check. The body is the same generic code;
-// only the instruction set differs (no FMA: results are bit for bit those of `group`).
+// only the instruction set differs (no FMA: results are bit for bit those of the plain build).
 #[cfg(target_arch = "x86_64")]
-fn group_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
-    #[target_feature(enable = "avx512f")]
-    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut Block) {
-        group::<N>(i, t, m, o)
-    }
-    // SAFETY: returned by `pick` only when the CPU has AVX-512F
-    unsafe { inner::<N>(insts, tol, max_iter, out) }
+#[target_feature(enable = "avx512f")]
+unsafe fn solve_avx512<S: Source + ?Sized, const N: usize>(s: &S, t: f64, m: u32, o: &mut Block) {
+    solve::<S, N>(s, t, m, o)
 }
 
 #[cfg(target_arch = "x86_64")]
-fn group_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
-    #[target_feature(enable = "avx2")]
-    unsafe fn inner<const N: usize>(i: &[Instance], t: f64, m: u32, o: &mut Block) {
-        group::<N>(i, t, m, o)
-    }
+#[target_feature(enable = "avx2")]
+unsafe fn solve_avx2<S: Source + ?Sized, const N: usize>(s: &S, t: f64, m: u32, o: &mut Block) {
+    solve::<S, N>(s, t, m, o)
+}
+
+#[cfg(target_arch = "x86_64")]
+fn slice_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
+    // SAFETY: returned by `pick` only when the CPU has AVX-512F
+    unsafe { solve_avx512::<_, N>(insts, tol, max_iter, out) }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn run_avx512<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
+    assert!((1..=run.available()).contains(&cnt));
+    // SAFETY: as `slice_avx512`
+    unsafe { solve_avx512::<_, N>(&Counted(run, cnt), tol, max_iter, out) }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn slice_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
     // SAFETY: returned by `pick` only when the CPU has AVX2
-    unsafe { inner::<N>(insts, tol, max_iter, out) }
+    unsafe { solve_avx2::<_, N>(insts, tol, max_iter, out) }
+}
+
+#[cfg(target_arch = "x86_64")]
+fn run_avx2<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
+    assert!((1..=run.available()).contains(&cnt));
+    // SAFETY: as `slice_avx2`
+    unsafe { solve_avx2::<_, N>(&Counted(run, cnt), tol, max_iter, out) }
+}
+
+fn slice_plain<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
+    solve::<_, N>(insts, tol, max_iter, out)
+}
+
+fn run_plain<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
+    assert!((1..=run.available()).contains(&cnt));
+    solve::<_, N>(&Counted(run, cnt), tol, max_iter, out)
 }
 
 #[inline(always)]
@@ -517,7 +673,7 @@ fn exp_g<const N: usize>(f: &Fac<N>, x: &[V; N], ok: &mut Mask) -> V {
 /// with an entry that is not finite and positive are cleared in `ok` (and get roots of 1).
 #[inline(always)]
 fn load_roots<'a, const N: usize>(
-    inst: &impl Fn(usize) -> &'a Instance<'a>,
+    inst: &impl Fn(usize) -> Instance<'a>,
     ok: &mut Mask,
 ) -> ([V; N], [V; N]) {
     let mut rot = [splat(1.0); N];
@@ -567,7 +723,7 @@ fn roots_checked<const N: usize>(v: &mut [V; N], good: &mut Mask) {
 /// same matching (one pattern: the common case), else lane by lane.
 #[inline(always)]
 fn along_matching<'a, const N: usize>(
-    inst: &impl Fn(usize) -> &'a Instance<'a>,
+    inst: &impl Fn(usize) -> Instance<'a>,
     cnt: usize,
     v: &[V; N],
     fill: f64,
@@ -589,13 +745,17 @@ fn along_matching<'a, const N: usize>(
 }
 
 #[inline(always)]
-fn group<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
+fn group<'a, const N: usize>(
+    inst: impl Fn(usize) -> Instance<'a>,
+    cnt: usize,
+    tol: f64,
+    max_iter: u32,
+    out: &mut Block,
+) {
     if N == 2 {
-        return two::group(insts, tol, out);
+        return two::group(inst, cnt, tol, out);
     }
-    let cnt = insts.len();
     debug_assert!((1..=LANES).contains(&cnt) && N <= MAX_N);
-    let inst = |q: usize| &insts[q.min(cnt - 1)];
     let mut ok = [true; LANES];
     // every plain product below stays inside [LO, HI]: the bounds of their factors (at most 2N
     // per product)
@@ -1063,7 +1223,7 @@ impl Settled {
     #[inline(always)]
     fn write<'a, const N: usize>(
         &self,
-        inst: &impl Fn(usize) -> &'a Instance<'a>,
+        inst: &impl Fn(usize) -> Instance<'a>,
         cnt: usize,
         x: &[V; N],
         s: &[V; N],
@@ -1254,13 +1414,13 @@ mod tests {
         let c2: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 2)).collect();
         let c5: Vec<Owned> = (0..LANES).map(|_| random(&mut rng, 5)).collect();
         let (mut p2, mut p5) = (Block::EMPTY, Block::EMPTY);
-        group::<2>(
+        slice_plain::<2>(
             &c2.iter().map(inst).collect::<Vec<_>>(),
             1e-12,
             100,
             &mut p2,
         );
-        group::<5>(
+        slice_plain::<5>(
             &c5.iter().map(inst).collect::<Vec<_>>(),
             1e-12,
             100,
@@ -1278,6 +1438,83 @@ mod tests {
             assert_eq!(p.m_r_diag.map(f64::to_bits), f.m_r_diag.map(f64::to_bits));
             assert_eq!(p.scalars.map(f64::to_bits), f.scalars.map(f64::to_bits));
         }
+    }
+
+    #[test]
+    fn a_run_gives_the_bits_of_its_instances() {
+        // a run reads its instances from the operands: stacked ones at first + q, one-item ones
+        // at 0; the slice kernel on the same instances is the reference
+        let mut rng = Rng(17);
+        for n in [2, 3, 5] {
+            let cases: Vec<Owned> = (0..11).map(|_| random(&mut rng, n)).collect();
+            let one = random(&mut rng, n);
+            let stack = |f: &dyn Fn(&Owned) -> &[f64]| -> Vec<f64> {
+                cases.iter().flat_map(|o| f(o).to_vec()).collect()
+            };
+            let (mm, rot, w) = (stack(&|o| &o.mm), stack(&|o| &o.rot), vec![0.75; 11 * n]);
+            let op = |name, data: &'static [f64], count: usize, len| {
+                Operand::new(name, data, vec![count], len).unwrap()
+            };
+            let leak = |v: Vec<f64>| -> &'static [f64] { Vec::leak(v) };
+            let mm = op("Mm", leak(mm), 11, n * n);
+            let jtwj = op("JtWJ", leak(one.j.clone()), 1, n * n);
+            let rotor = op("rotor_inertia", leak(rot), 11, n);
+            let w_phi = op("w_phi", leak(w), 11, n);
+            for with_w in [false, true] {
+                for (first, cnt) in [(0, LANES), (3, LANES), (8, 3), (10, 1)] {
+                    let follows = [true, false, true, false, true, false];
+                    let (ops, w) = ([&mm, &jtwj, &rotor], with_w.then_some(&w_phi));
+                    let run = Run::new(ops, w, follows, first, &one.sigma).unwrap();
+                    assert_eq!(run.available(), (11 - first).min(LANES));
+                    let insts: Vec<Instance> = (0..cnt).map(|q| run.instance(q)).collect();
+                    // the instances are those of the cases (a check of `instance` itself)
+                    for (q, t) in insts.iter().enumerate() {
+                        assert_eq!(t.mm, &cases[first + q].mm[..]);
+                        assert_eq!(t.rotor, &cases[first + q].rot[..]);
+                        assert_eq!(t.jtwj, &one.j[..]);
+                    }
+                    let (mut by_slice, mut by_run) = (Block::EMPTY, Block::EMPTY);
+                    group_fn(n).unwrap()(&insts, 1e-12, 100, &mut by_slice);
+                    run_fn(n).unwrap()(&run, cnt, 1e-12, 100, &mut by_run);
+                    for q in 0..cnt {
+                        let (a, b) = (by_slice.lane(q), by_run.lane(q));
+                        assert!(a.ok, "n {n}, lane {q}");
+                        assert_eq!(a.ok, b.ok);
+                        assert_eq!(a.entries.map(f64::to_bits), b.entries.map(f64::to_bits));
+                        assert_eq!(a.m_r_diag.map(f64::to_bits), b.m_r_diag.map(f64::to_bits));
+                        assert_eq!(a.scalars.map(f64::to_bits), b.scalars.map(f64::to_bits));
+                        assert_eq!(a.iterations, b.iterations);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_run_only_where_its_operands_hold_its_items() {
+        let data: &'static [f64] = Vec::leak(vec![1.0; 3 * 4]);
+        let three = Operand::new("Mm", data, vec![3], 4).unwrap();
+        let one = Operand::new("JtWJ", &data[..4], vec![1], 4).unwrap();
+        let none = Operand::new("w_phi", &data[..0], vec![0], 4).unwrap();
+        let f = [true, false, true, false, true, false];
+        let sigma = [0, 1];
+        assert_eq!(
+            Run::new([&three, &one, &three], None, f, 2, &sigma)
+                .unwrap()
+                .available(),
+            1
+        );
+        assert!(Run::new([&three, &one, &three], None, f, 3, &sigma).is_none());
+        assert!(Run::new([&three, &one, &three], Some(&none), f, 0, &sigma).is_none());
+        assert!(Run::new([&three, &none, &three], None, f, 0, &sigma).is_none());
+        let run = Run::new([&three, &one, &three], None, f, 1, &sigma).unwrap();
+        let mut block = Block::EMPTY;
+        let too_many =
+            std::panic::catch_unwind(move || run_fn(2).unwrap()(&run, 3, 1e-12, 9, &mut block));
+        assert!(
+            too_many.is_err(),
+            "a run kernel must refuse more instances than the run holds"
+        );
     }
 
     #[test]

@@ -387,6 +387,35 @@ where
 
     /// Instance i (operand items o) into its output slot: from the matching kernel's result when
     /// it has one, else by the scalar general path.
+    /// The chunk's instances (up to `end`), all of one matching, a `matching::Run` of LANES at a
+    /// time through the run kernel `rf`; a group is stored whole when all its lanes settled.
+    fn matching_runs(
+        &mut self,
+        rf: matching::RunFn,
+        bc: &Broadcast,
+        follows: [bool; MAX_OPERANDS],
+        matching: &[usize],
+        end: usize,
+    ) {
+        let mut block = matching::Block::EMPTY;
+        for first in (self.start..end).step_by(matching::LANES) {
+            let cnt = (end - first).min(matching::LANES);
+            let a = self.args;
+            let ops = [&a.mm, &a.jtwj, &a.rotor];
+            let run = matching::Run::new(ops, a.w_phi.as_ref(), follows, first, matching)
+                .expect("the broadcast's operands hold every instance of the batch");
+            rf(&run, cnt, self.opts.tol, self.opts.max_iter, &mut block);
+            if cnt == matching::LANES && block.ok.iter().all(|&o| o) {
+                self.cols.store_block(first - self.start, &block, matching);
+            } else {
+                for q in 0..cnt {
+                    let i = first + q;
+                    self.emit(i, &bc.offsets(i), Some(&block.lane(q)));
+                }
+            }
+        }
+    }
+
     fn emit(&mut self, i: usize, o: &[usize; MAX_OPERANDS], fast: Option<&matching::LaneOut>) {
         let k = i - self.start;
         if let Some(r) = fast.filter(|r| r.ok) {
@@ -594,6 +623,17 @@ where
     let mut out = OptimizeOutput::new(bc.shape.clone(), n, total);
     let two_n = Scaled::from_f64((n as f64).exp2());
     let group = matching::group_fn(n);
+    // the common batch: one matching pattern for all, every other operand following the batch or
+    // one item; its groups are runs of consecutive instances, read by the run kernel without the
+    // per-instance dispatch of `for_range` and without building `Instance`s (together a third of
+    // an n = 2 diagonal batch)
+    let run_kernel = matching::run_fn(n);
+    let one_matching = match (bc.direct_kinds(), &patterns[..]) {
+        (Some(follows), [Ok(p)]) if !follows[3] && p.is_matching_only() => {
+            Some((follows, &p.matching[..]))
+        }
+        _ => None,
+    };
     let first_err = out
         .chunks(CHUNK)
         .into_par_iter()
@@ -613,61 +653,64 @@ where
                 w: SolveWork::new(d, n),
                 first: None,
             };
+            if let (Some(rf), Some((follows, matching))) = (run_kernel, one_matching) {
+                cx.matching_runs(rf, &bc, follows, matching, end);
+                return cx.first;
+            }
             // matching instances in groups of LANES through the matching kernel (each group as soon
             // as it is full); general ones that share a pattern through the lockstep solver; the
             // rest one by one
             let mut general: Vec<(usize, [usize; MAX_OPERANDS])> = Vec::new();
-            // the matching kernel's group being filled: its instances and their (i, o)
+            // the matching kernel's group being filled: its instances and their batch indices
+            // (only the indices: copying the offsets `for_range` has just written stalled the
+            // loop, about a sixth of an n = 2 diagonal batch; the rare instance stored on its own
+            // gets them back from `bc.offsets`)
             let mut insts = Vec::with_capacity(matching::LANES);
-            let mut who = [(0usize, [0usize; MAX_OPERANDS]); matching::LANES];
+            let mut who = [0usize; matching::LANES];
             let mut block = matching::Block::EMPTY;
-            let mut flush = |insts: &mut Vec<matching::Instance>,
-                             who: &[(usize, [usize; MAX_OPERANDS])],
-                             cx: &mut Chunk<D>| {
-                if let (Some(gf), false) = (group, insts.is_empty()) {
-                    let cnt = insts.len();
-                    gf(insts, opts.tol, opts.max_iter, &mut block);
-                    // the common case, a full group of consecutive instances of one matching that
-                    // all settled, is stored lane-wise; anything else instance by instance
-                    let first = who[0].0;
-                    let whole = cnt == matching::LANES
-                        && block.ok.iter().all(|&o| o)
-                        && who.iter().enumerate().all(|(q, w)| w.0 == first + q)
-                        && insts.iter().all(|t| {
-                            // one pattern item: the same slice (no comparison of contents)
-                            std::ptr::eq(t.matching, insts[0].matching)
-                                || t.matching == insts[0].matching
-                        });
-                    if whole {
-                        cx.cols
-                            .store_block(first - cx.start, &block, insts[0].matching);
-                    } else {
-                        for (q, (i, o)) in who.iter().enumerate().take(cnt) {
-                            cx.emit(*i, o, Some(&block.lane(q)));
+            let mut flush =
+                |insts: &mut Vec<matching::Instance>, who: &[usize], cx: &mut Chunk<D>| {
+                    if let (Some(gf), false) = (group, insts.is_empty()) {
+                        let cnt = insts.len();
+                        gf(insts, opts.tol, opts.max_iter, &mut block);
+                        // the common case, a full group of consecutive instances of one matching that
+                        // all settled, is stored lane-wise; anything else instance by instance
+                        let first = who[0];
+                        let whole = cnt == matching::LANES
+                            && block.ok.iter().all(|&o| o)
+                            && who.iter().enumerate().all(|(q, &i)| i == first + q)
+                            && insts.iter().all(|t| {
+                                // one pattern item: the same slice (no comparison of contents)
+                                std::ptr::eq(t.matching, insts[0].matching)
+                                    || t.matching == insts[0].matching
+                            });
+                        if whole {
+                            cx.cols
+                                .store_block(first - cx.start, &block, insts[0].matching);
+                        } else {
+                            for (q, &i) in who.iter().enumerate().take(cnt) {
+                                cx.emit(i, &bc.offsets(i), Some(&block.lane(q)));
+                            }
                         }
+                        insts.clear();
                     }
-                    insts.clear();
-                }
-            };
-            bc.for_range(start, end, |i, o| {
-                let o = *o;
-                match &patterns[o[3]] {
-                    Ok(p) if group.is_some() && p.is_matching_only() => {
-                        who[insts.len()] = (i, o);
-                        insts.push(matching::Instance {
-                            mm: args.mm.item(o[0]),
-                            jtwj: args.jtwj.item(o[1]),
-                            rotor: args.rotor.item(o[2]),
-                            w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
-                            matching: &p.matching,
-                        });
-                        if insts.len() == matching::LANES {
-                            flush(&mut insts, &who, &mut cx);
-                        }
+                };
+            bc.for_range(start, end, |i, o| match &patterns[o[3]] {
+                Ok(p) if group.is_some() && p.is_matching_only() => {
+                    who[insts.len()] = i;
+                    insts.push(matching::Instance {
+                        mm: args.mm.item(o[0]),
+                        jtwj: args.jtwj.item(o[1]),
+                        rotor: args.rotor.item(o[2]),
+                        w_phi: args.w_phi.as_ref().map(|op| op.item(o[4])),
+                        matching: &p.matching,
+                    });
+                    if insts.len() == matching::LANES {
+                        flush(&mut insts, &who, &mut cx);
                     }
-                    Ok(p) if lockstep::serves(p) => general.push((i, o)),
-                    _ => cx.emit(i, &o, None),
                 }
+                Ok(p) if lockstep::serves(p) => general.push((i, *o)),
+                _ => cx.emit(i, o, None),
             });
             flush(&mut insts, &who, &mut cx);
             if !general.is_empty() {

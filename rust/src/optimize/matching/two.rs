@@ -31,9 +31,12 @@ const SYM2: f64 = SYM_RTOL * SYM_RTOL * (1.0 - 1e-6);
 const DET_FLOOR: f64 = 100.0 * SPD_FLOOR;
 
 #[inline(always)]
-pub(super) fn group(insts: &[Instance], tol: f64, out: &mut Block) {
-    let cnt = insts.len();
-    let inst = |q: usize| &insts[q.min(cnt - 1)];
+pub(super) fn group<'a>(
+    inst: impl Fn(usize) -> Instance<'a>,
+    cnt: usize,
+    tol: f64,
+    out: &mut Block,
+) {
     // exp G and the products of the outputs inside [LO, HI]
     let mut in_range: Mask = [true; LANES];
 
