@@ -583,6 +583,36 @@ def test_raise_names_the_lowest_bad_index_across_lane_groups():
         gearcap.optimize(Mm, J, rot, P)
 
 
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_one_matching_for_the_batch_reads_the_right_items(n):
+    # one matching pattern for the whole batch goes through the run kernel, which reads each
+    # instance from the operands itself (stacked ones at its index, one-item ones at 0). The same
+    # instances with the pattern stacked per instance take the per-instance dispatch: every field
+    # must agree exactly, for bad instances and a fallback to the general path too.
+    m = 37
+    Mm, J, rot = _batch(n, m, 120 + n)
+    w = np.random.default_rng(n).uniform(0.5, 2.0, size=(m, n))
+    perm = np.eye(n)[np.roll(np.arange(n), 1)]
+    Mm[8, 0, 0] = -1.0  # not positive definite
+    rot[12, 1] = 0.0  # not positive
+    Mm[13] *= 1e250  # valid, beyond the lane kernel's plain range: the general path
+    for P in (np.eye(n), perm):
+        for jtwj, w_phi in ((J, None), (J[5], w), (J, w[3])):
+            res = gearcap.optimize(Mm, jtwj, rot, P, w_phi, errors="nan")
+            ref = gearcap.optimize(Mm, jtwj, rot, np.broadcast_to(P, (m, n, n)), w_phi, errors="nan")
+            for f in FIELDS:
+                np.testing.assert_array_equal(np.asarray(getattr(res, f)), np.asarray(getattr(ref, f)), err_msg=f)
+            assert res.status[8] == 3 and res.status[12] == 3 and np.isnan(res.ac[8])
+            assert res.status[13] == 0 and res.converged[13] and np.all(np.isfinite(res.A[13]))
+            ok = np.ones(m, bool)
+            ok[[8, 12]] = False
+            assert np.all(res.converged[ok]) and np.all(res.status[ok] == 0)
+            # the matrices hold the pattern's entries only
+            assert np.all((res.A[ok] != 0) == P.astype(bool))
+    with pytest.raises(GearcapError, match=r"\[8\]"):
+        gearcap.optimize(Mm, J, rot, np.eye(n))
+
+
 @pytest.mark.parametrize("n,kind", [(3, "upper_zeros"), (4, "sparse"), (6, "cyclic"), (6, "full"), (8, "upper_zeros")])
 def test_same_pattern_groups_equal_one_by_one(n, kind):
     # 21 instances of one general pattern are solved in lockstep, eight at a time (a partial last

@@ -385,8 +385,6 @@ where
         }
     }
 
-    /// Instance i (operand items o) into its output slot: from the matching kernel's result when
-    /// it has one, else by the scalar general path.
     /// The chunk's instances (up to `end`), all of one matching, a `matching::Run` of LANES at a
     /// time through the run kernel `rf`; a group is stored whole when all its lanes settled.
     fn matching_runs(
@@ -416,6 +414,8 @@ where
         }
     }
 
+    /// Instance i (operand items o) into its output slot: from the matching kernel's result when
+    /// it has one, else by the scalar general path.
     fn emit(&mut self, i: usize, o: &[usize; MAX_OPERANDS], fast: Option<&matching::LaneOut>) {
         let k = i - self.start;
         if let Some(r) = fast.filter(|r| r.ok) {
