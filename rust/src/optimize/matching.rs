@@ -256,9 +256,10 @@ impl<'a> Run<'a> {
             .fold(LANES, usize::min)
     }
 
-    /// Instance q of the run, q < `available()`.
+    /// Instance q of the run. Private: q < `available()` is the caller's to keep (the run
+    /// kernels assert it for their count, and read only below it).
     #[inline(always)]
-    pub fn instance(&self, q: usize) -> Instance<'a> {
+    fn instance(&self, q: usize) -> Instance<'a> {
         debug_assert!(q < self.available());
         let i = self.first + q;
         let item = |op: &'a Operand<'a>, follows: bool| {
