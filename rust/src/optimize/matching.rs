@@ -1441,6 +1441,25 @@ mod tests {
         }
     }
 
+    fn run_plain_for(n: usize) -> RunFn {
+        match n {
+            2 => run_plain::<2>,
+            3 => run_plain::<3>,
+            5 => run_plain::<5>,
+            _ => unreachable!("the test's sizes"),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn run_avx2_for(n: usize) -> RunFn {
+        match n {
+            2 => run_avx2::<2>,
+            3 => run_avx2::<3>,
+            5 => run_avx2::<5>,
+            _ => unreachable!("the test's sizes"),
+        }
+    }
+
     #[test]
     fn a_run_gives_the_bits_of_its_instances() {
         // a run reads its instances from the operands: stacked ones at first + q, one-item ones
@@ -1474,17 +1493,27 @@ mod tests {
                         assert_eq!(t.rotor, &cases[first + q].rot[..]);
                         assert_eq!(t.jtwj, &one.j[..]);
                     }
-                    let (mut by_slice, mut by_run) = (Block::EMPTY, Block::EMPTY);
+                    let mut by_slice = Block::EMPTY;
                     group_fn(n).unwrap()(&insts, 1e-12, 100, &mut by_slice);
-                    run_fn(n).unwrap()(&run, cnt, 1e-12, 100, &mut by_run);
-                    for q in 0..cnt {
-                        let (a, b) = (by_slice.lane(q), by_run.lane(q));
-                        assert!(a.ok, "n {n}, lane {q}");
-                        assert_eq!(a.ok, b.ok);
-                        assert_eq!(a.entries.map(f64::to_bits), b.entries.map(f64::to_bits));
-                        assert_eq!(a.m_r_diag.map(f64::to_bits), b.m_r_diag.map(f64::to_bits));
-                        assert_eq!(a.scalars.map(f64::to_bits), b.scalars.map(f64::to_bits));
-                        assert_eq!(a.iterations, b.iterations);
+                    // the run kernel this CPU gets, and the plain build's (and AVX2's where the
+                    // CPU has it, as it would on a machine without AVX-512)
+                    let mut kernels: Vec<RunFn> = vec![run_fn(n).unwrap(), run_plain_for(n)];
+                    #[cfg(target_arch = "x86_64")]
+                    if std::is_x86_feature_detected!("avx2") {
+                        kernels.push(run_avx2_for(n));
+                    }
+                    for rf in kernels {
+                        let mut by_run = Block::EMPTY;
+                        rf(&run, cnt, 1e-12, 100, &mut by_run);
+                        for q in 0..cnt {
+                            let (a, b) = (by_slice.lane(q), by_run.lane(q));
+                            assert!(a.ok, "n {n}, lane {q}");
+                            assert_eq!(a.ok, b.ok);
+                            assert_eq!(a.entries.map(f64::to_bits), b.entries.map(f64::to_bits));
+                            assert_eq!(a.m_r_diag.map(f64::to_bits), b.m_r_diag.map(f64::to_bits));
+                            assert_eq!(a.scalars.map(f64::to_bits), b.scalars.map(f64::to_bits));
+                            assert_eq!(a.iterations, b.iterations);
+                        }
                     }
                 }
             }
