@@ -227,33 +227,42 @@ impl<'a> Run<'a> {
         first: usize,
         matching: &'a [usize],
     ) -> Option<Run<'a>> {
-        let ops = [Some(mm), Some(jtwj), Some(rotor), None, w_phi];
-        let has_items = ops
-            .iter()
-            .zip(follows)
-            .all(|(op, f)| op.is_none_or(|op| op.count() > if f { first } else { 0 }));
-        has_items.then_some(Run {
+        let run = Run {
             ops: [mm, jtwj, rotor],
             w_phi,
             follows,
             first,
             matching,
-        })
+        };
+        let mut has_items = true;
+        for (op, follows) in run.operands().into_iter().flatten() {
+            has_items &= op.count() > if follows { first } else { 0 };
+        }
+        has_items.then_some(run)
+    }
+
+    /// The run's operands (mm, jtwj, rotor, w_phi; the pattern has none here), each with whether
+    /// it follows the batch.
+    fn operands(&self) -> [Option<(&'a Operand<'a>, bool)>; 4] {
+        let [mm, jtwj, rotor] = self.ops;
+        let f = self.follows;
+        [
+            Some((mm, f[0])),
+            Some((jtwj, f[1])),
+            Some((rotor, f[2])),
+            self.w_phi.map(|w| (w, f[4])),
+        ]
     }
 
     /// How many instances from `first` on the operands hold (at most `LANES`).
     pub fn available(&self) -> usize {
-        let ops = [
-            Some(self.ops[0]),
-            Some(self.ops[1]),
-            Some(self.ops[2]),
-            None,
-            self.w_phi,
-        ];
-        ops.iter()
-            .zip(self.follows)
-            .filter_map(|(op, f)| op.filter(|_| f).map(|op| op.count() - self.first))
-            .fold(LANES, usize::min)
+        let mut n = LANES;
+        for (op, follows) in self.operands().into_iter().flatten() {
+            if follows {
+                n = n.min(op.count() - self.first);
+            }
+        }
+        n
     }
 
     /// Instance q of the run. Private: q < `available()` is the caller's to keep (the run
@@ -357,53 +366,48 @@ fn solve<S: Source + ?Sized, const N: usize>(src: &S, tol: f64, max_iter: u32, o
     group::<N>(|q| src.get(q.min(cnt - 1)), cnt, tol, max_iter, out)
 }
 
-// Safe wrappers, handed out by `pick` only after the CPU check. The body is the same generic code;
-// only the instruction set differs (no FMA: results are bit for bit those of the plain build).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn solve_avx512<S: Source + ?Sized, const N: usize>(s: &S, t: f64, m: u32, o: &mut Block) {
-    solve::<S, N>(s, t, m, o)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn solve_avx2<S: Source + ?Sized, const N: usize>(s: &S, t: f64, m: u32, o: &mut Block) {
-    solve::<S, N>(s, t, m, o)
-}
-
-#[cfg(target_arch = "x86_64")]
-fn slice_avx512<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
-    // SAFETY: returned by `pick` only when the CPU has AVX-512F
-    unsafe { solve_avx512::<_, N>(insts, tol, max_iter, out) }
-}
-
-#[cfg(target_arch = "x86_64")]
-fn run_avx512<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
+/// The first `cnt` instances of `run`; the bound that `Run::instance` relies on is checked here,
+/// once per group.
+fn counted<'r, 'a>(run: &'r Run<'a>, cnt: usize) -> Counted<'r, 'a> {
     assert!((1..=run.available()).contains(&cnt));
-    // SAFETY: as `slice_avx512`
-    unsafe { solve_avx512::<_, N>(&Counted(run, cnt), tol, max_iter, out) }
+    Counted(run, cnt)
+}
+
+// Safe entry points, handed out by `pick` only after the CPU check: for a slice and for a run,
+// per instruction set. The body is the same generic code; only the instruction set differs (no
+// FMA: results are bit for bit those of the plain build).
+#[cfg(target_arch = "x86_64")]
+macro_rules! isa_entry_points {
+    ($feature:literal, $solve:ident, $slice:ident, $run:ident) => {
+        #[target_feature(enable = $feature)]
+        unsafe fn $solve<S: Source + ?Sized, const N: usize>(s: &S, t: f64, m: u32, o: &mut Block) {
+            solve::<S, N>(s, t, m, o)
+        }
+
+        fn $slice<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
+            // SAFETY: returned by `pick` only when the CPU has the feature
+            unsafe { $solve::<_, N>(insts, tol, max_iter, out) }
+        }
+
+        fn $run<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
+            let src = counted(run, cnt);
+            // SAFETY: as for the slice
+            unsafe { $solve::<_, N>(&src, tol, max_iter, out) }
+        }
+    };
 }
 
 #[cfg(target_arch = "x86_64")]
-fn slice_avx2<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
-    // SAFETY: returned by `pick` only when the CPU has AVX2
-    unsafe { solve_avx2::<_, N>(insts, tol, max_iter, out) }
-}
-
+isa_entry_points!("avx512f", solve_avx512, slice_avx512, run_avx512);
 #[cfg(target_arch = "x86_64")]
-fn run_avx2<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
-    assert!((1..=run.available()).contains(&cnt));
-    // SAFETY: as `slice_avx2`
-    unsafe { solve_avx2::<_, N>(&Counted(run, cnt), tol, max_iter, out) }
-}
+isa_entry_points!("avx2", solve_avx2, slice_avx2, run_avx2);
 
 fn slice_plain<const N: usize>(insts: &[Instance], tol: f64, max_iter: u32, out: &mut Block) {
     solve::<_, N>(insts, tol, max_iter, out)
 }
 
 fn run_plain<const N: usize>(run: &Run, cnt: usize, tol: f64, max_iter: u32, out: &mut Block) {
-    assert!((1..=run.available()).contains(&cnt));
-    solve::<_, N>(&Counted(run, cnt), tol, max_iter, out)
+    solve::<_, N>(&counted(run, cnt), tol, max_iter, out)
 }
 
 #[inline(always)]

@@ -406,11 +406,21 @@ where
             if cnt == matching::LANES && block.ok.iter().all(|&o| o) {
                 self.cols.store_block(first - self.start, &block, matching);
             } else {
-                for q in 0..cnt {
-                    let i = first + q;
-                    self.emit(i, &bc.offsets(i), Some(&block.lane(q)));
-                }
+                self.emit_lanes(bc, &block, first..first + cnt);
             }
+        }
+    }
+
+    /// Lane q of `block` as instance `who[q]`, one by one (a group that is not stored whole;
+    /// the lanes that did not settle go to the general path).
+    fn emit_lanes(
+        &mut self,
+        bc: &Broadcast,
+        block: &matching::Block,
+        who: impl IntoIterator<Item = usize>,
+    ) {
+        for (q, i) in who.into_iter().enumerate() {
+            self.emit(i, &bc.offsets(i), Some(&block.lane(q)));
         }
     }
 
@@ -688,9 +698,7 @@ where
                             cx.cols
                                 .store_block(first - cx.start, &block, insts[0].matching);
                         } else {
-                            for (q, &i) in who.iter().enumerate().take(cnt) {
-                                cx.emit(i, &bc.offsets(i), Some(&block.lane(q)));
-                            }
+                            cx.emit_lanes(&bc, &block, who[..cnt].iter().copied());
                         }
                         insts.clear();
                     }
