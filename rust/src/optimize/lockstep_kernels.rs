@@ -224,21 +224,6 @@ fn cholesky(n: usize, m: &[V], l: &mut [V], ok: &mut [bool; LANES]) {
     }
 }
 
-/// Swaps rows a and b (columns from..n) in the lanes where `sel` is set.
-#[inline(always)]
-fn swap_rows_where(n: usize, m: &mut [V], a: usize, b: usize, from: usize, sel: &[bool; LANES]) {
-    for j in from..n {
-        let (u, v) = (m[a * n + j], m[b * n + j]);
-        let (mut nu, mut nb) = (u, v);
-        for q in 0..LANES {
-            nu[q] = if sel[q] { v[q] } else { u[q] };
-            nb[q] = if sel[q] { u[q] } else { v[q] };
-        }
-        m[a * n + j] = nu;
-        m[b * n + j] = nb;
-    }
-}
-
 /// The per-lane pivot row of column k (largest |entry| from row k down, first on ties), and
 /// its magnitude, as the scalar loops choose it.
 #[inline(always)]
@@ -261,19 +246,41 @@ fn pivot(n: usize, a: &[V], k: usize) -> (V, [usize; LANES]) {
     (best, piv)
 }
 
-/// Applies the per-lane row exchange (k <-> piv) to `m` from column `from`.
+/// Applies the per-lane row exchange k <-> piv to `m` from column `from`. Each lane takes its
+/// pivot from one row at most, so row k's new value is gathered by selects over the rows some
+/// lane pivots from, in one pass per column, with the old row k in registers. Before, each such
+/// row was swapped with row k in turn (row k stored and loaded back each time, and the row's lane
+/// mask built anew): 14 % of an n = 6 cyclic band's samples, and this form is 6-9 % faster there
+/// (the same at n = 3, where a branch-free form over every row was not faster either). Only data
+/// moves, so the values are those of the row-by-row exchange.
 #[inline(always)]
 fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) {
-    for i in k + 1..n {
-        let mut sel = [false; LANES];
-        let mut any = false;
-        for q in 0..LANES {
-            sel[q] = piv[q] == i;
-            any |= sel[q];
+    // the rows below k that some lane pivots from (pivots are >= k)
+    let mut rows = 0u32;
+    for &p in piv {
+        rows |= 1 << p;
+    }
+    rows &= !(1 << k);
+    if rows == 0 {
+        return;
+    }
+    for j in from..n {
+        let old = m[k * n + j];
+        let mut acc = old;
+        for i in k + 1..n {
+            if rows & (1 << i) == 0 {
+                continue;
+            }
+            let v = m[i * n + j];
+            let mut nv = v;
+            for q in 0..LANES {
+                let sel = piv[q] == i;
+                acc[q] = if sel { v[q] } else { acc[q] };
+                nv[q] = if sel { old[q] } else { v[q] };
+            }
+            m[i * n + j] = nv;
         }
-        if any {
-            swap_rows_where(n, m, i, k, from, &sel);
-        }
+        m[k * n + j] = acc;
     }
 }
 
@@ -721,5 +728,50 @@ pub fn factor(b: &mut Bufs) {
     }
     for q in 0..LANES {
         b.res[q] = if ok[q] { OK } else { NONE };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each lane's rows k and piv swapped, one lane at a time: what `exchange` must equal.
+    fn by_lane(n: usize, m: &[V], k: usize, piv: &[usize; LANES], from: usize) -> Vec<V> {
+        let mut out = m.to_vec();
+        for q in 0..LANES {
+            for j in from..n {
+                let (a, b) = (out[k * n + j][q], out[piv[q] * n + j][q]);
+                out[k * n + j][q] = b;
+                out[piv[q] * n + j][q] = a;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn exchange_swaps_each_lanes_pivot_row_with_row_k() {
+        let mut seed = 7u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize
+        };
+        for n in 1..=MAX_N {
+            for k in 0..n {
+                for from in [0, k] {
+                    for _ in 0..20 {
+                        let m: Vec<V> = (0..n * n)
+                            .map(|e| std::array::from_fn(|q| (e * LANES + q) as f64))
+                            .collect();
+                        // pivots from row k down, some lanes keeping row k
+                        let piv: [usize; LANES] = std::array::from_fn(|_| k + next() % (n - k));
+                        let mut got = m.clone();
+                        exchange(n, &mut got, k, &piv, from);
+                        assert_eq!(got, by_lane(n, &m, k, &piv, from), "n {n} k {k} {piv:?}");
+                    }
+                }
+            }
+        }
     }
 }
