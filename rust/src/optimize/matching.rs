@@ -1445,23 +1445,16 @@ mod tests {
         }
     }
 
-    fn run_plain_for(n: usize) -> RunFn {
-        match n {
-            2 => run_plain::<2>,
-            3 => run_plain::<3>,
-            5 => run_plain::<5>,
-            _ => unreachable!("the test's sizes"),
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    fn run_avx2_for(n: usize) -> RunFn {
-        match n {
-            2 => run_avx2::<2>,
-            3 => run_avx2::<3>,
-            5 => run_avx2::<5>,
-            _ => unreachable!("the test's sizes"),
-        }
+    /// One build's run kernel (`run_plain`, `run_avx2`) at the test's sizes.
+    macro_rules! run_kernel_for {
+        ($build:ident, $n:expr) => {
+            match $n {
+                2 => $build::<2> as RunFn,
+                3 => $build::<3>,
+                5 => $build::<5>,
+                _ => unreachable!("the test's sizes"),
+            }
+        };
     }
 
     #[test]
@@ -1501,10 +1494,11 @@ mod tests {
                     group_fn(n).unwrap()(&insts, 1e-12, 100, &mut by_slice);
                     // the run kernel this CPU gets, and the plain build's (and AVX2's where the
                     // CPU has it, as it would on a machine without AVX-512)
-                    let mut kernels: Vec<RunFn> = vec![run_fn(n).unwrap(), run_plain_for(n)];
+                    let mut kernels: Vec<RunFn> =
+                        vec![run_fn(n).unwrap(), run_kernel_for!(run_plain, n)];
                     #[cfg(target_arch = "x86_64")]
                     if std::is_x86_feature_detected!("avx2") {
-                        kernels.push(run_avx2_for(n));
+                        kernels.push(run_kernel_for!(run_avx2, n));
                     }
                     for rf in kernels {
                         let mut by_run = Block::EMPTY;

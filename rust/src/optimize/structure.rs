@@ -402,6 +402,7 @@ impl std::hash::Hasher for MaskPairHasher {
 /// Searches row order p and column order q with (p[a], q[b]) free for a <= b. Peels the top row:
 /// it must be full on the remaining columns (any full row will do: restricted to those columns
 /// all full rows are alike); then one column leaves with it. Failed (rows, cols) states are memoised.
+/// Rows are u32 masks, so n <= 31 (the caller builds them only then).
 fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
     fn go(
         rows: &[u32],
@@ -435,9 +436,7 @@ fn find_triangle(rows: &[u32], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
         failed.insert((rmask, cmask));
         false
     }
-    if n > 31 {
-        return None;
-    }
+    debug_assert!(n <= 31 && rows.len() == n);
     // a full triangle has n (n + 1) / 2 entries and a full row: without both there is none (the
     // common case in a family sweep, settled without a search)
     let all = (1u32 << n) - 1;
