@@ -322,6 +322,57 @@ def test_upper_plus_one_entry_is_a_family():
     assert res.converged and res.attains_bound and not res.unique
 
 
+def _band_patterns_3():
+    """The six 3 x 3 patterns with two entries in each row and column (the complements of the
+    permutation matrices): each is the cyclic band after reordering rows and columns."""
+    import itertools
+
+    return [~np.eye(3, dtype=bool)[list(p)] for p in itertools.permutations(range(3))]
+
+
+@pytest.mark.parametrize("k", range(6))
+def test_cyclic_band_3_attains_the_bound_exactly_when_flipped_mm_is_definite(k):
+    """n = 3 cyclic band (any of its six forms): Y Y^T = C has a solution on the band iff M_m with
+    one off-diagonal entry negated is positive definite (negating an entry of Y maps the band's
+    Y Y^T onto those matrices; docs/solver.md). Where it has one, the closed form is the optimum:
+    no Newton step, ratio 1 and M_r = M_m; elsewhere the optimum is strictly below the bound.
+    Units as in SI robots (rotor inertias ~1e-5, link inertias from 1e-3 to 10)."""
+    P = _band_patterns_3()[k]
+    rng = np.random.default_rng(300 + k)
+    count = 3000
+    G = rng.normal(size=(count, 3, 3))
+    Mm = G @ G.transpose(0, 2, 1) + 0.02 * np.eye(3)
+    d = np.exp(rng.uniform(np.log(3e-2), np.log(3.0), size=(count, 3)))
+    Mm = d[:, :, None] * Mm * d[:, None, :]
+    Mm = 0.5 * (Mm + Mm.transpose(0, 2, 1))
+    rot = np.exp(rng.uniform(np.log(1e-6), np.log(1e-4), size=(count, 3)))
+    J = np.broadcast_to(np.eye(3), (count, 3, 3))
+    flipped = Mm.copy()
+    flipped[:, 1, 2] *= -1
+    flipped[:, 2, 1] *= -1
+    rel_det = np.linalg.det(flipped) / np.prod(np.diagonal(Mm, axis1=1, axis2=2), axis=1)
+    # just outside the cone the optimum is within rounding of the bound (its gap is second order in
+    # the distance), so attains_bound (1e-9) can be True there
+    clear = np.abs(rel_det) > 1e-3
+    res = gearcap.optimize(Mm, J, rot, P)
+    assert np.all(res.converged)
+    attains = np.asarray(res.attains_bound)
+    inside = rel_det > 0
+    assert 0.2 < inside.mean() < 0.9  # both cases are exercised
+    np.testing.assert_array_equal(attains[clear], inside[clear])
+    it = np.asarray(res.iterations)
+    # the closed form is the optimum itself: no Newton step (rounding may ask for one)
+    assert np.mean(it[inside & clear] == 0) > 0.99
+    A = np.asarray(res.A)
+    Mr = (A * rot[:, None, :]) @ A.transpose(0, 2, 1)
+    s = np.sqrt(np.diagonal(Mm, axis1=1, axis2=2))
+    rel = (Mr - Mm) / s[:, :, None] / s[:, None, :]
+    assert np.max(np.abs(rel[inside & clear])) < 1e-9
+    assert np.all(A[:, ~P] == 0)
+    assert np.all(np.asarray(res.ratio)[~inside & clear] < 1 - 1e-9)
+    assert np.all(np.asarray(res.unique)[inside & clear])
+
+
 # ---- the paper's closed forms and Table 1 ---------------------------------------------------------
 
 

@@ -384,7 +384,7 @@ fn assign<D: Size, H: Host<D>>(
             fmax: single::f_max(&lane.data.mech),
             ..State::IDLE
         };
-        if next_run(q, lane, b) {
+        if next_run(q, lane, b, cx.info) {
             return;
         }
         finish_instance(lane, cx, host);
@@ -392,14 +392,20 @@ fn assign<D: Size, H: Host<D>>(
 }
 
 /// Starts the lane's next run, unless none is left or the best run reached the bound.
-fn next_run<D: Size>(q: usize, lane: &mut Lane<D>, b: &mut Bufs) -> bool
+fn next_run<D: Size>(q: usize, lane: &mut Lane<D>, b: &mut Bufs, info: &PatternInfo) -> bool
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let st = &mut lane.st;
-    if st.next_run >= st.runs || single::at_bound(&st.best, st.fmax) {
+    if single::at_bound(&st.best, st.fmax) {
         return false;
+    }
+    if st.next_run >= st.runs {
+        st.runs = single::more_runs(&lane.data.mech, info, &mut lane.w);
+        if st.next_run >= st.runs {
+            return false;
+        }
     }
     let nv = b.nv;
     let x0 = lane.w.run_start(st.next_run, nv);
@@ -446,7 +452,7 @@ fn end_run<D: Size, H: Host<D>>(
         }
     }
     single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
-    if next_run(q, lane, b) {
+    if next_run(q, lane, b, cx.info) {
         return;
     }
     finish_instance(lane, cx, host);

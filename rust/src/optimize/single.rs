@@ -4,6 +4,8 @@
 //! - the pattern contains a full triangle after reordering: the reverse-Cholesky factor of the
 //!   reordered C (eq. 54 generalised to n) attains Y Y^T = C, the bound, exactly;
 //! - one free entry per row and column: the concave diagonal problem (`diagonal`), global;
+//! - a 3 x 3 cyclic band after reordering, where Y Y^T = C has a solution on it: that solution,
+//!   in closed form (`cycle3`); only if its run should miss the bound do the starts below follow;
 //! - otherwise: along each of a few perfect matchings m, the reverse-Cholesky factor of C in an
 //!   ordering whose triangle has m on its diagonal, restricted to the pattern; Newton runs from
 //!   each and the best is kept.
@@ -12,6 +14,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
+use super::cycle3;
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
 use super::newton::{maximize, neg_definite, Beat, NewtonWork, Outcome, Smooth, Stop};
@@ -79,6 +82,9 @@ where
     start_f: Vec<f64>,
     /// the run order of the starts (indices into `starts`)
     order: Vec<usize>,
+    /// The plan's only start so far is the closed-form one; the aligned starts wait for
+    /// `more_runs` (they are needed only if its run does not reach the bound).
+    deferred: bool,
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
@@ -109,6 +115,7 @@ where
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
+            deferred: false,
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
@@ -289,6 +296,7 @@ where
     w.starts.clear();
     w.start_f.clear();
     w.order.clear();
+    w.deferred = false;
 
     if info.is_matching_only() {
         let out = diagonal_optimum(mech, tol, max_iter, w);
@@ -315,8 +323,43 @@ where
             return Plan::Runs(1);
         }
     }
-    // one start along each of a few perfect matchings (see `PatternInfo::aligned`), run best
-    // initial value first (so that later runs can be pruned against it)
+    if let Some((p, q)) = &info.cycle3 {
+        if cycle_factor(mech, p, q, w) {
+            gather(&w.y, free, &mut w.cand[..nv]);
+            w.starts.extend_from_slice(&w.cand[..nv]);
+            w.start_f.push(f64::NAN);
+            w.order.push(0);
+            w.deferred = true;
+            return Plan::Runs(1);
+        }
+    }
+    push_aligned(mech, info, w);
+    Plan::Runs(w.order.len())
+}
+
+/// The number of runs in the plan once the runs so far have not reached the bound: the aligned
+/// starts are added behind the closed-form start if they were deferred.
+pub fn more_runs<D: Size>(mech: &ScaledMech<D>, info: &PatternInfo, w: &mut SolveWork<D>) -> usize
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    if std::mem::take(&mut w.deferred) {
+        push_aligned(mech, info, w);
+    }
+    w.order.len()
+}
+
+/// One start along each of a few perfect matchings (see `PatternInfo::aligned`) appended to the
+/// plan, run best initial value first (so that later runs can be pruned against it).
+fn push_aligned<D: Size>(mech: &ScaledMech<D>, info: &PatternInfo, w: &mut SolveWork<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let free = &info.free[..];
+    let nv = free.len();
+    let base = w.start_f.len();
     let only = info.aligned.len() == 1;
     for (p, q) in &info.aligned {
         if triangle_factor(mech, p, q, w) {
@@ -331,15 +374,45 @@ where
             }
         }
     }
-    w.order.extend(0..w.start_f.len());
+    let first = w.order.len();
+    w.order.extend(base..w.start_f.len());
     let sf = &w.start_f;
-    w.order.sort_by(|&a, &b| {
+    w.order[first..].sort_by(|&a, &b| {
         sf[b]
             .partial_cmp(&sf[a])
             .unwrap_or(std::cmp::Ordering::Equal)
             .then(a.cmp(&b))
     });
-    Plan::Runs(w.order.len())
+}
+
+/// Y on the 3 x 3 cyclic band (rows p, columns q: `PatternInfo::cycle3`) with Y Y^T = C, when
+/// there is one (`cycle3::exact_factor` in the band's own order).
+fn cycle_factor<D: Size>(
+    mech: &ScaledMech<D>,
+    p: &[usize; 3],
+    q: &[usize; 3],
+    w: &mut SolveWork<D>,
+) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let mut c = [[0.0; 3]; 3];
+    for a in 0..3 {
+        for b in 0..3 {
+            c[a][b] = mech.c[(p[a], p[b])];
+        }
+    }
+    let Some(yc) = cycle3::exact_factor(&c) else {
+        return false;
+    };
+    w.y.fill(0.0);
+    for a in 0..3 {
+        for b in 0..3 {
+            w.y[(p[a], q[b])] = yc[a][b];
+        }
+    }
+    true
 }
 
 /// F at the bound (Y Y^T = C): no start can do better.
@@ -408,9 +481,16 @@ where
     let fmax = f_max(mech);
     let mut best: Option<Outcome> = None;
     let mut unique = false;
-    for k in 0..runs {
+    let mut runs = runs;
+    for k in 0.. {
         if at_bound(&best, fmax) {
             break;
+        }
+        if k >= runs {
+            runs = more_runs(mech, info, w);
+            if k >= runs {
+                break;
+            }
         }
         let src = w.order[k] * nv;
         w.cand[..nv].copy_from_slice(&w.starts[src..src + nv]); // = run_start(k), borrowed apart
@@ -510,6 +590,66 @@ pub fn record<D: Size>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::broadcast::Operand;
+    use nalgebra::Const;
+
+    fn band_mech(m: [f64; 9]) -> ScaledMech<Const<3>> {
+        let op = Operand::new("Mm", &m, vec![1], 9).unwrap();
+        let mut mech = ScaledMech::new(Const::<3>, 3);
+        super::super::scaled_mech_into(Const::<3>, &op, 0, &mut mech).unwrap();
+        mech
+    }
+
+    #[test]
+    fn the_cyclic_band_starts_at_its_closed_form_and_keeps_the_aligned_starts_behind_it() {
+        // rows 0 -> (1, 2), 1 -> (0, 2), 2 -> (0, 1): a cyclic band after reordering
+        let pat = [0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0];
+        let info = super::super::structure::analyse("pattern", &pat, 3).unwrap();
+        assert!(info.cycle3.is_some() && info.aligned.len() == 2);
+        let nv = info.free.len();
+        // weakly coupled joints: inside the cone (the bound is attained); the last one outside
+        let inside = band_mech([2.0, 0.3, 0.2, 0.3, 1.0, 0.1, 0.2, 0.1, 3.0]);
+        let outside = band_mech([1.0, 0.6, 0.6, 0.6, 1.0, 0.6, 0.6, 0.6, 1.0]);
+        let mut w = SolveWork::new(Const::<3>, 3);
+        assert!(matches!(
+            plan(&inside, &info, 1e-12, 100, &mut w),
+            Plan::Runs(1)
+        ));
+        // the closed form: Y Y^T = C on the pattern
+        let exact = w.run_start(0, nv).to_vec();
+        fill_y(&info.free, &exact, &mut w.y);
+        let yyt = w.y * w.y.transpose();
+        assert!((yyt - inside.c).abs().max() < 1e-12);
+        // should its run miss the bound, the aligned starts follow it, the first start kept
+        assert_eq!(more_runs(&inside, &info, &mut w), 3);
+        assert_eq!(w.run_start(0, nv), &exact[..]);
+        assert_eq!(more_runs(&inside, &info, &mut w), 3);
+        // the same aligned starts as a plan without the closed form has
+        let Plan::Runs(r) = plan(&outside, &info, 1e-12, 100, &mut w) else {
+            panic!("a general pattern has runs")
+        };
+        assert_eq!(r, 2);
+        assert_eq!(more_runs(&outside, &info, &mut w), 2);
+        let mut w2 = SolveWork::new(Const::<3>, 3);
+        plan(&inside, &info, 1e-12, 100, &mut w2);
+        more_runs(&inside, &info, &mut w2);
+        w.deferred = false;
+        w.starts.clear();
+        w.start_f.clear();
+        w.order.clear();
+        push_aligned(&inside, &info, &mut w);
+        for k in 0..2 {
+            assert_eq!(w2.run_start(k + 1, nv), w.run_start(k, nv));
+        }
+        // and the whole solve reaches the bound from the closed form without a Newton step
+        let s = solve(&inside, &info, 1e-12, 100, &mut w);
+        assert_eq!(s.stop, Stop::Converged);
+        assert_eq!(s.iterations, 0);
+        assert!(s.f >= f_max(&inside) - 1e-12);
+        let s = solve(&outside, &info, 1e-12, 100, &mut w);
+        assert_eq!(s.stop, Stop::Converged);
+        assert!(s.f < f_max(&outside) - 1e-6);
+    }
 
     fn run(f: f64, stop: Stop) -> Outcome {
         Outcome {

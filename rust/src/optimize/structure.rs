@@ -27,6 +27,10 @@ pub struct PatternInfo {
     pub aligned: Vec<(Vec<usize>, Vec<usize>)>,
     /// Row order p and column order q such that (p[a], q[b]) is free for all a <= b.
     pub triangle: Option<(Vec<usize>, Vec<usize>)>,
+    /// n = 3 with two free entries in every row and column: row p[a] is free in columns q[a] and
+    /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose exact optimum (where the bound can be
+    /// attained) is known in closed form.
+    pub cycle3: Option<([usize; 3], [usize; 3])>,
 }
 
 impl PatternInfo {
@@ -95,6 +99,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
             (p, q)
         })
         .collect();
+    let cycle3 = cyclic_band_order(&adj);
     Ok(PatternInfo {
         n,
         free,
@@ -102,7 +107,42 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         matchings,
         aligned,
         triangle,
+        cycle3,
     })
+}
+
+/// The orders (p, q) of `PatternInfo::cycle3`, when the pattern is a 3 x 3 cyclic band after
+/// reordering: two free entries in each row and column (six in all) form one cycle row - column -
+/// row - ..., since a 2-regular bipartite graph on 3 + 3 vertices has no shorter one.
+fn cyclic_band_order(adj: &[Vec<usize>]) -> Option<([usize; 3], [usize; 3])> {
+    if adj.len() != 3 || adj.iter().any(|r| r.len() != 2) {
+        return None;
+    }
+    let mut col_count = [0; 3];
+    for &j in adj.iter().flatten() {
+        col_count[j] += 1;
+    }
+    if col_count != [2, 2, 2] {
+        return None;
+    }
+    // walk the cycle: row p[a] enters by column q[a] and leaves by q[a + 1]
+    let (mut p, mut q) = ([0; 3], [0; 3]);
+    q[0] = adj[0][0];
+    for a in 0..3 {
+        let row = p[a];
+        let out = if adj[row][0] == q[a] {
+            adj[row][1]
+        } else {
+            adj[row][0]
+        };
+        if a < 2 {
+            q[a + 1] = out;
+            p[a + 1] = (0..3).find(|&r| r != row && adj[r].contains(&out))?;
+        } else if out != q[0] {
+            return None;
+        }
+    }
+    Some((p, q))
 }
 
 /// A row order p for the start along perfect matching m (see `PatternInfo::aligned`): the free
@@ -667,6 +707,35 @@ mod tests {
             }
         }
         assert!(found > 500, "too few triangles: {found}");
+    }
+
+    #[test]
+    fn three_by_three_cyclic_bands_are_recognised_in_any_order() {
+        // every 3 x 3 pattern with two entries in each row and column is the complement of a
+        // permutation matrix: all six are cyclic bands, and nothing else is
+        for perm in permutations(3) {
+            let e: Vec<f64> = (0..9)
+                .map(|k| if perm[k / 3] == k % 3 { 0.0 } else { 1.0 })
+                .collect();
+            let info = analyse("pattern", &e, 3).unwrap();
+            let (p, q) = info.cycle3.expect("a cyclic band");
+            let mut band: Vec<(usize, usize)> = (0..3)
+                .flat_map(|a| [(p[a], q[a]), (p[a], q[(a + 1) % 3])])
+                .collect();
+            band.sort();
+            assert_eq!(band, info.free);
+        }
+        for rows in [
+            ["110", "110", "101"],
+            ["111", "110", "100"],
+            ["111", "011", "101"],
+            ["110", "011", "001"],
+        ] {
+            let info = analyse("pattern", &pat(&rows), 3).unwrap();
+            assert!(info.cycle3.is_none(), "{rows:?}");
+        }
+        let band4 = pat(&["1100", "0110", "0011", "1001"]);
+        assert!(analyse("pattern", &band4, 4).unwrap().cycle3.is_none());
     }
 
     #[test]
