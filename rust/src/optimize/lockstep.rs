@@ -402,7 +402,12 @@ where
         return false;
     }
     if st.next_run >= st.runs {
-        st.runs = single::more_runs(&lane.data.mech, info, &mut lane.w);
+        st.runs = single::more_runs(
+            &lane.data.mech,
+            info,
+            single::converged(&st.best),
+            &mut lane.w,
+        );
         if st.next_run >= st.runs {
             return false;
         }

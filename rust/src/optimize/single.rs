@@ -82,9 +82,10 @@ where
     start_f: Vec<f64>,
     /// the run order of the starts (indices into `starts`)
     order: Vec<usize>,
-    /// The plan's only start so far is the closed-form one; the aligned starts wait for
-    /// `more_runs` (they are needed only if its run does not reach the bound).
-    deferred: bool,
+    /// Starts of the plan that wait for `more_runs` (see `Held`).
+    held: Held,
+    /// the run order of the starts `Held::Later` keeps back
+    later: Vec<usize>,
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
@@ -115,7 +116,8 @@ where
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
-            deferred: false,
+            held: Held::Nothing,
+            later: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
@@ -296,7 +298,7 @@ where
     w.starts.clear();
     w.start_f.clear();
     w.order.clear();
-    w.deferred = false;
+    w.held = Held::Nothing;
 
     if info.is_matching_only() {
         let out = diagonal_optimum(mech, tol, max_iter, w);
@@ -329,25 +331,59 @@ where
             w.starts.extend_from_slice(&w.cand[..nv]);
             w.start_f.push(f64::NAN);
             w.order.push(0);
-            w.deferred = true;
+            w.held = Held::Aligned;
             return Plan::Runs(1);
         }
     }
     push_aligned(mech, info, w);
+    if info.cycle3.is_some() && w.order.len() > 1 {
+        // outside the cone: the best-valued start alone, unless its run does not converge
+        w.later.clear();
+        w.later.extend_from_slice(&w.order[1..]);
+        w.order.truncate(1);
+        w.held = Held::Later;
+    }
     Plan::Runs(w.order.len())
 }
 
-/// The number of runs in the plan once the runs so far have not reached the bound: the aligned
-/// starts are added behind the closed-form start if they were deferred.
-pub fn more_runs<D: Size>(mech: &ScaledMech<D>, info: &PatternInfo, w: &mut SolveWork<D>) -> usize
+/// Starts that `plan` holds back for `more_runs`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Held {
+    Nothing,
+    /// The 3 x 3 cyclic band inside the cone: the closed form is the plan's only start, and the
+    /// aligned starts are computed only if its run does not reach the bound (rounding).
+    Aligned,
+    /// The 3 x 3 cyclic band outside the cone: the aligned starts after the best-valued one (in
+    /// `later`) run only if that one's run does not converge. Measured on 3 x 10^5 instances
+    /// outside the cone, five distributions of M_m: when the first run converged, no later run
+    /// ever changed the result (docs/solver.md, "Starting points", item 1).
+    Later,
+}
+
+/// The number of runs in the plan once the runs so far have not reached the bound (`converged`:
+/// whether the best of them converged): the starts `plan` held back join it if they are due.
+pub fn more_runs<D: Size>(
+    mech: &ScaledMech<D>,
+    info: &PatternInfo,
+    converged: bool,
+    w: &mut SolveWork<D>,
+) -> usize
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    if std::mem::take(&mut w.deferred) {
-        push_aligned(mech, info, w);
+    match std::mem::replace(&mut w.held, Held::Nothing) {
+        Held::Nothing => {}
+        Held::Aligned => push_aligned(mech, info, w),
+        Held::Later if converged => {}
+        Held::Later => w.order.extend_from_slice(&w.later),
     }
     w.order.len()
+}
+
+/// Whether the best run so far converged (it may still be below the bound).
+pub fn converged(best: &Option<Outcome>) -> bool {
+    matches!(best, Some(b) if b.stop == Stop::Converged)
 }
 
 /// One start along each of a few perfect matchings (see `PatternInfo::aligned`) appended to the
@@ -487,7 +523,7 @@ where
             break;
         }
         if k >= runs {
-            runs = more_runs(mech, info, w);
+            runs = more_runs(mech, info, converged(&best), w);
             if k >= runs {
                 break;
             }
@@ -621,19 +657,25 @@ mod tests {
         let yyt = w.y * w.y.transpose();
         assert!((yyt - inside.c).abs().max() < 1e-12);
         // should its run miss the bound, the aligned starts follow it, the first start kept
-        assert_eq!(more_runs(&inside, &info, &mut w), 3);
+        assert_eq!(more_runs(&inside, &info, true, &mut w), 3);
         assert_eq!(w.run_start(0, nv), &exact[..]);
-        assert_eq!(more_runs(&inside, &info, &mut w), 3);
-        // the same aligned starts as a plan without the closed form has
+        assert_eq!(more_runs(&inside, &info, true, &mut w), 3);
+        // outside the cone: the best-valued aligned start, the other one only if its run does
+        // not converge
         let Plan::Runs(r) = plan(&outside, &info, 1e-12, 100, &mut w) else {
             panic!("a general pattern has runs")
         };
-        assert_eq!(r, 2);
-        assert_eq!(more_runs(&outside, &info, &mut w), 2);
+        assert_eq!(r, 1);
+        assert_eq!(more_runs(&outside, &info, true, &mut w), 1);
+        plan(&outside, &info, 1e-12, 100, &mut w);
+        assert_eq!(more_runs(&outside, &info, false, &mut w), 2);
+        assert_eq!(more_runs(&outside, &info, false, &mut w), 2);
+        assert!(w.start_f[w.order[0]] >= w.start_f[w.order[1]]);
+        // behind the closed form, the aligned starts of a plan without it
         let mut w2 = SolveWork::new(Const::<3>, 3);
         plan(&inside, &info, 1e-12, 100, &mut w2);
-        more_runs(&inside, &info, &mut w2);
-        w.deferred = false;
+        more_runs(&inside, &info, true, &mut w2);
+        w.held = Held::Nothing;
         w.starts.clear();
         w.start_f.clear();
         w.order.clear();
