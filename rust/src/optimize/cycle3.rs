@@ -36,6 +36,13 @@
 //! non-negative iff det C~ = 1 - p - q - r - 2 C01 C02 C12 >= 0; that the roots then lie in the
 //! interval was checked numerically (and is tested). So the matrices Y Y^T of the band are the
 //! convex cone {G > 0, G~ >= 0}, and the bound is attained iff C lies inside it.
+//!
+//! Outside the cone no Y reaches C. At a critical point of F with Y Y^T != C, the Jacobian of
+//! Y -> Y Y^T on the band is singular (were it not, F's gradient in G = Y Y^T would vanish, and that
+//! happens only at G = C). Its determinant vanishes iff y00 y11 y22 = y01 y12 y20 (in angles per row,
+//! it is the difference of the squares of the two transversal products, whose sum is det Y != 0).
+//! So every maximum outside the cone lies on that fold, where the two solutions meet; the Newton run
+//! starts there, at the factor of the cone's point nearest to C (`nearest_fold_factor`).
 
 /// The coefficients (a2, a1, a0) of the quadratic in u = y01^2 (module comment), and of its mirror
 /// image in v = y00^2 = d0 - u (swap C01 with C02 and d1 with d2).
@@ -135,6 +142,83 @@ pub fn exact_factor(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
         }
     }
     best.map(|b| b.0)
+}
+
+/// The smallest eigenvalue of a symmetric 3 x 3 matrix and a unit eigenvector (trigonometric
+/// solution of the characteristic cubic; the vector as the longest cross product of two rows of
+/// t - lambda I). `None` for a multiple of the identity, where any vector would do but none is
+/// needed here.
+fn smallest_eigenpair(t: &[[f64; 3]; 3]) -> Option<(f64, [f64; 3])> {
+    let off = t[0][1] * t[0][1] + t[0][2] * t[0][2] + t[1][2] * t[1][2];
+    let q = (t[0][0] + t[1][1] + t[2][2]) / 3.0;
+    let sq = |x: f64| x * x;
+    let p = ((sq(t[0][0] - q) + sq(t[1][1] - q) + sq(t[2][2] - q) + 2.0 * off) / 6.0).sqrt();
+    if !(p > 0.0) {
+        return None;
+    }
+    let b = |i: usize, j: usize| (t[i][j] - if i == j { q } else { 0.0 }) / p;
+    let det_b = b(0, 0) * (b(1, 1) * b(2, 2) - b(1, 2) * b(2, 1))
+        - b(0, 1) * (b(1, 0) * b(2, 2) - b(1, 2) * b(2, 0))
+        + b(0, 2) * (b(1, 0) * b(2, 1) - b(1, 1) * b(2, 0));
+    let phi = (det_b / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    let lambda = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let row = |i: usize| -> [f64; 3] {
+        std::array::from_fn(|j| t[i][j] - if i == j { lambda } else { 0.0 })
+    };
+    let (r0, r1, r2) = (row(0), row(1), row(2));
+    let cross = |a: &[f64; 3], b: &[f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let mut v = [0.0; 3];
+    let mut len2 = 0.0;
+    for x in [cross(&r0, &r1), cross(&r0, &r2), cross(&r1, &r2)] {
+        let l = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
+        if l > len2 {
+            (v, len2) = (x, l);
+        }
+    }
+    if !(len2 > 0.0) {
+        return None;
+    }
+    let len = len2.sqrt();
+    Some((lambda, [v[0] / len, v[1] / len, v[2] / len]))
+}
+
+/// C with C12 and C21 negated (C~ of the module comment; the map is its own inverse).
+fn flip(c: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut t = *c;
+    t[1][2] = -t[1][2];
+    t[2][1] = -t[2][1];
+    t
+}
+
+/// Where C lies outside the cone: the point G of the cone nearest to C in the Frobenius norm and
+/// its factor Y in the band (Y Y^T = G), the start of the Newton run. The flip is an isometry
+/// that maps the cone onto the positive semidefinite matrices, so G is C~ with its negative
+/// eigenvalue removed, flipped back. G lies on the cone's boundary, where the quadratic has a
+/// double root, and Y on the fold a c f = b d e, where every maximum outside the cone lies
+/// (module comment). `None` when C~ has no negative eigenvalue (C is in the cone) or G has no
+/// such factor in floating point.
+pub fn nearest_fold_factor(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let t = flip(c);
+    let (lambda, v) = smallest_eigenpair(&t)?;
+    if !(lambda < 0.0) {
+        return None;
+    }
+    let mut g = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            g[i][j] = t[i][j] - lambda * v[i] * v[j];
+        }
+    }
+    let g = flip(&g);
+    // the double root of each quadratic: its vertex (the discriminant is zero up to rounding)
+    let [(a2, a1, _), (b2, b1, _)] = coefficients(&g);
+    factor_at(&g, -a1 / (2.0 * a2), -b1 / (2.0 * b2))
 }
 
 #[cfg(test)]
@@ -282,6 +366,50 @@ mod tests {
             }
         }
         assert!(yes > 10_000 && no > 10_000, "{yes} {no}");
+    }
+
+    fn distance(c: &[[f64; 3]; 3], y: &[[f64; 3]; 3]) -> f64 {
+        let mut s = 0.0;
+        for a in 0..3 {
+            for b in 0..3 {
+                let yy: f64 = (0..3).map(|k| y[a][k] * y[b][k]).sum();
+                s += (yy - c[a][b]) * (yy - c[a][b]);
+            }
+        }
+        s.sqrt()
+    }
+
+    #[test]
+    fn outside_the_cone_the_start_is_the_nearest_point_of_the_band_on_the_fold() {
+        let mut rng = Rng(0x5151_7777_abcd_0001);
+        let mut checked = 0;
+        for _ in 0..4_000 {
+            let c = random_c(&mut rng);
+            if det_flipped(&c) > -1e-6 {
+                assert!(det_flipped(&c) <= 0.0 || nearest_fold_factor(&c).is_none());
+                continue;
+            }
+            let y = nearest_fold_factor(&c).expect("outside the cone, a nearest point");
+            assert_eq!((y[0][2], y[1][0], y[2][1]), (0.0, 0.0, 0.0));
+            // on the fold: the two transversal products agree
+            let (t1, t2) = (y[0][0] * y[1][1] * y[2][2], y[0][1] * y[1][2] * y[2][0]);
+            assert!(
+                (t1 - t2).abs() <= 1e-6 * t1.abs().max(t2.abs()),
+                "{t1} {t2}"
+            );
+            // the nearest: no small move of Y within the band brings Y Y^T closer to C (the cone is
+            // convex, so a local minimum of the distance over it is the global one)
+            let d0 = distance(&c, &y);
+            for _ in 0..50 {
+                let mut z = y;
+                for (a, b) in [(0, 0), (0, 1), (1, 1), (1, 2), (2, 0), (2, 2)] {
+                    z[a][b] += 1e-4 * rng.normal();
+                }
+                assert!(distance(&c, &z) >= d0 - 1e-9, "{} < {d0}", distance(&c, &z));
+            }
+            checked += 1;
+        }
+        assert!(checked > 1_000, "{checked}");
     }
 
     #[test]

@@ -573,7 +573,8 @@ fn on_factor<D: Size, H: Host<D>>(
     } else {
         st.tiny = 0;
     }
-    if st.best.is_some() && st.mu == 0.0 {
+    // only a converged best prunes (`single::run_from_candidate`)
+    if single::converged(&st.best) && st.mu == 0.0 {
         let bx = &lane.w.best[..nv];
         let beat = newton::Beat {
             x: bx,

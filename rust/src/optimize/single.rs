@@ -82,10 +82,8 @@ where
     start_f: Vec<f64>,
     /// the run order of the starts (indices into `starts`)
     order: Vec<usize>,
-    /// Starts of the plan that wait for `more_runs` (see `Held`).
+    /// Whether the aligned starts wait for `more_runs`, and on what.
     held: Held,
-    /// the run order of the starts `Held::Later` keeps back
-    later: Vec<usize>,
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
@@ -117,7 +115,6 @@ where
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             held: Held::Nothing,
-            later: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
@@ -326,42 +323,36 @@ where
         }
     }
     if let Some((p, q)) = &info.cycle3 {
-        if cycle_factor(mech, p, q, w) {
+        if let Some(held) = cycle_factor(mech, p, q, w) {
             gather(&w.y, free, &mut w.cand[..nv]);
             w.starts.extend_from_slice(&w.cand[..nv]);
             w.start_f.push(f64::NAN);
             w.order.push(0);
-            w.held = Held::Aligned;
+            w.held = held;
             return Plan::Runs(1);
         }
     }
     push_aligned(mech, info, w);
-    if info.cycle3.is_some() && w.order.len() > 1 {
-        // outside the cone: the best-valued start alone, unless its run does not converge
-        w.later.clear();
-        w.later.extend_from_slice(&w.order[1..]);
-        w.order.truncate(1);
-        w.held = Held::Later;
-    }
     Plan::Runs(w.order.len())
 }
 
-/// Starts that `plan` holds back for `more_runs`.
+/// The aligned starts that `plan` holds back for `more_runs`: the 3 x 3 cyclic band's first run
+/// starts from a closed form (`cycle3`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Held {
     Nothing,
-    /// The 3 x 3 cyclic band inside the cone: the closed form is the plan's only start, and the
-    /// aligned starts are computed only if its run does not reach the bound (rounding).
-    Aligned,
-    /// The 3 x 3 cyclic band outside the cone: the aligned starts after the best-valued one (in
-    /// `later`) run only if that one's run does not converge. Measured on 3 x 10^5 instances
-    /// outside the cone, five distributions of M_m: when the first run converged, no later run
-    /// ever changed the result (docs/solver.md, "Starting points", item 1).
-    Later,
+    /// Inside the cone, from the exact optimum: they join only if its run misses the bound.
+    BelowBound,
+    /// Outside the cone, from the nearest point of the fold: they join only if its run does not
+    /// converge. Measured on 8.2 x 10^5 instances of five distributions of M_m (3 x 10^5 of them
+    /// outside the cone): where that run converged, running the aligned starts as well never
+    /// changed the result by more than the rounding of ill-conditioned C (docs/solver.md,
+    /// "Starting points", item 1).
+    NotConverged,
 }
 
 /// The number of runs in the plan once the runs so far have not reached the bound (`converged`:
-/// whether the best of them converged): the starts `plan` held back join it if they are due.
+/// whether the best of them converged): the aligned starts join if `plan` held them back for this.
 pub fn more_runs<D: Size>(
     mech: &ScaledMech<D>,
     info: &PatternInfo,
@@ -373,10 +364,9 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     match std::mem::replace(&mut w.held, Held::Nothing) {
-        Held::Nothing => {}
-        Held::Aligned => push_aligned(mech, info, w),
-        Held::Later if converged => {}
-        Held::Later => w.order.extend_from_slice(&w.later),
+        Held::BelowBound => push_aligned(mech, info, w),
+        Held::NotConverged if !converged => push_aligned(mech, info, w),
+        _ => {}
     }
     w.order.len()
 }
@@ -421,14 +411,17 @@ where
     });
 }
 
-/// Y on the 3 x 3 cyclic band (rows p, columns q: `PatternInfo::cycle3`) with Y Y^T = C, when
-/// there is one (`cycle3::exact_factor` in the band's own order).
+/// The first start on the 3 x 3 cyclic band (rows p, columns q: `PatternInfo::cycle3`) into
+/// `w.y`, computed in the band's own order: Y Y^T = C where C lies in the cone
+/// (`cycle3::exact_factor`), else the factor of the cone's point nearest to C
+/// (`cycle3::nearest_fold_factor`); with what it leaves to the aligned starts. `None`: neither
+/// (C within rounding of the cone's boundary).
 fn cycle_factor<D: Size>(
     mech: &ScaledMech<D>,
     p: &[usize; 3],
     q: &[usize; 3],
     w: &mut SolveWork<D>,
-) -> bool
+) -> Option<Held>
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -439,8 +432,9 @@ where
             c[a][b] = mech.c[(p[a], p[b])];
         }
     }
-    let Some(yc) = cycle3::exact_factor(&c) else {
-        return false;
+    let (yc, held) = match cycle3::exact_factor(&c) {
+        Some(y) => (y, Held::BelowBound),
+        None => (cycle3::nearest_fold_factor(&c)?, Held::NotConverged),
     };
     w.y.fill(0.0);
     for a in 0..3 {
@@ -448,7 +442,7 @@ where
             w.y[(p[a], q[b])] = yc[a][b];
         }
     }
-    true
+    Some(held)
 }
 
 /// F at the bound (Y Y^T = C): no start can do better.
@@ -568,11 +562,17 @@ fn run_from_candidate<D: Size>(
         free,
         w: &mut w.yw,
     };
-    let beat = best.as_ref().map(|_| Beat {
-        x: &w.best[..nv],
-        free,
-        n: mech.s.len(),
-    });
+    // Only a run that converged prunes later ones: a run heading for the point where another
+    // stopped at max_iter or in a stalled search may converge there (seen on the 3 x 3 cyclic band
+    // with cond C > 1e6: the aligned starts then rescue the run from the fold's nearest point).
+    let beat = best
+        .as_ref()
+        .filter(|b| b.stop == Stop::Converged)
+        .map(|_| Beat {
+            x: &w.best[..nv],
+            free,
+            n: mech.s.len(),
+        });
     let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0, beat);
     w.cand = x;
     record(out, nv, w, best, unique);
@@ -637,7 +637,7 @@ mod tests {
     }
 
     #[test]
-    fn the_cyclic_band_starts_at_its_closed_form_and_keeps_the_aligned_starts_behind_it() {
+    fn the_cyclic_band_starts_from_its_closed_forms_and_keeps_the_aligned_starts_behind() {
         // rows 0 -> (1, 2), 1 -> (0, 2), 2 -> (0, 1): a cyclic band after reordering
         let pat = [0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0];
         let info = super::super::structure::analyse("pattern", &pat, 3).unwrap();
@@ -660,17 +660,26 @@ mod tests {
         assert_eq!(more_runs(&inside, &info, true, &mut w), 3);
         assert_eq!(w.run_start(0, nv), &exact[..]);
         assert_eq!(more_runs(&inside, &info, true, &mut w), 3);
-        // outside the cone: the best-valued aligned start, the other one only if its run does
-        // not converge
+        // outside the cone: the factor of the nearest point of the cone, on the fold (the two
+        // transversal products equal); the aligned starts only if its run does not converge
         let Plan::Runs(r) = plan(&outside, &info, 1e-12, 100, &mut w) else {
             panic!("a general pattern has runs")
         };
         assert_eq!(r, 1);
+        fill_y(&info.free, &w.run_start(0, nv).to_vec(), &mut w.y);
+        let y = w.y;
+        let prods = [
+            y[(0, 1)] * y[(1, 2)] * y[(2, 0)],
+            y[(0, 2)] * y[(1, 0)] * y[(2, 1)],
+        ];
+        assert!(
+            (prods[0] - prods[1]).abs() < 1e-9 * prods[0].abs(),
+            "{prods:?}"
+        );
         assert_eq!(more_runs(&outside, &info, true, &mut w), 1);
         plan(&outside, &info, 1e-12, 100, &mut w);
-        assert_eq!(more_runs(&outside, &info, false, &mut w), 2);
-        assert_eq!(more_runs(&outside, &info, false, &mut w), 2);
-        assert!(w.start_f[w.order[0]] >= w.start_f[w.order[1]]);
+        assert_eq!(more_runs(&outside, &info, false, &mut w), 3);
+        assert_eq!(more_runs(&outside, &info, false, &mut w), 3);
         // behind the closed form, the aligned starts of a plan without it
         let mut w2 = SolveWork::new(Const::<3>, 3);
         plan(&inside, &info, 1e-12, 100, &mut w2);
