@@ -666,7 +666,8 @@ mod tests {
             panic!("a general pattern has runs")
         };
         assert_eq!(r, 1);
-        fill_y(&info.free, &w.run_start(0, nv).to_vec(), &mut w.y);
+        let start = w.run_start(0, nv).to_vec(); // apart from w.y, which it fills
+        fill_y(&info.free, &start, &mut w.y);
         let y = w.y;
         let prods = [
             y[(0, 1)] * y[(1, 2)] * y[(2, 0)],
