@@ -196,29 +196,89 @@ fn flip(c: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
     t
 }
 
-/// Where C lies outside the cone: the point G of the cone nearest to C in the Frobenius norm and
-/// its factor Y in the band (Y Y^T = G), the start of the Newton run. The flip is an isometry
-/// that maps the cone onto the positive semidefinite matrices, so G is C~ with its negative
-/// eigenvalue removed, flipped back. G lies on the cone's boundary, where the quadratic has a
-/// double root, and Y on the fold a c f = b d e, where every maximum outside the cone lies
-/// (module comment). `None` when C~ has no negative eigenvalue (C is in the cone) or G has no
-/// such factor in floating point.
+/// Where C lies outside the cone: the start of the Newton run, Y on the fold (module comment) with
+/// Y Y^T = G, a point of the cone's boundary near the optimum. F near its unconstrained maximum
+/// G = C is, to second order, F(C) - 1/8 |C^-1/2 (G - C) C^-1/2|^2 (the Frobenius norm), so the
+/// optimum is near the point of the cone nearest to C in that metric: `metric_nearest`. Where that
+/// fails, the point nearest in the Frobenius norm itself (`frobenius_nearest`). `None` when C lies
+/// in the cone, or neither point has a factor in floating point.
 pub fn nearest_fold_factor(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    [metric_nearest(c), frobenius_nearest(c)]
+        .into_iter()
+        .flatten()
+        .find_map(|g| {
+            // G lies on the cone's boundary, where each quadratic has a double root: its vertex
+            let [(a2, a1, _), (b2, b1, _)] = coefficients(&g);
+            factor_at(&g, -a1 / (2.0 * a2), -b1 / (2.0 * b2))
+        })
+}
+
+/// The point of the cone nearest to C in the Frobenius norm: the flip is an isometry that maps
+/// the cone onto the positive semidefinite matrices, so it is C~ with its negative eigenvalue
+/// removed, flipped back.
+fn frobenius_nearest(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
     let t = flip(c);
     let (lambda, v) = smallest_eigenpair(&t)?;
     if !(lambda < 0.0) {
         return None;
     }
-    let mut g = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            g[i][j] = t[i][j] - lambda * v[i] * v[j];
+    Some(flip(&std::array::from_fn(|i| {
+        std::array::from_fn(|j| t[i][j] - lambda * v[i] * v[j])
+    })))
+}
+
+/// The boundary point G = C + mu C N C, N = flip(adj C~) the gradient of det G~ at C: the
+/// minimiser of |C^-1/2 (G - C) C^-1/2| under the boundary condition det G~ = 0 linearised at
+/// C, moved along its direction until det G~ = 0 holds (Newton on that cubic in mu, from 0, where
+/// it is negative and increasing).
+fn metric_nearest(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let t = flip(c);
+    if !(det3(&t) < 0.0) {
+        return None;
+    }
+    let d = mul3(&mul3(c, &flip(&adj3(&t))), c);
+    let fd = flip(&d);
+    let mut mu = 0.0f64;
+    let mut done = false;
+    for _ in 0..12 {
+        let x: [[f64; 3]; 3] =
+            std::array::from_fn(|i| std::array::from_fn(|j| t[i][j] + mu * fd[i][j]));
+        let a = adj3(&x);
+        let slope: f64 = (0..3)
+            .map(|i| (0..3).map(|j| a[i][j] * fd[j][i]).sum::<f64>())
+            .sum();
+        if !(slope > 0.0) {
+            return None;
+        }
+        let step = det3(&x) / slope;
+        mu -= step;
+        if step.abs() <= 1e-14 * mu.abs() {
+            done = true;
+            break;
         }
     }
-    let g = flip(&g);
-    // the double root of each quadratic: its vertex (the discriminant is zero up to rounding)
-    let [(a2, a1, _), (b2, b1, _)] = coefficients(&g);
-    factor_at(&g, -a1 / (2.0 * a2), -b1 / (2.0 * b2))
+    (done && mu > 0.0)
+        .then(|| std::array::from_fn(|i| std::array::from_fn(|j| c[i][j] + mu * d[i][j])))
+}
+
+fn det3(m: &[[f64; 3]; 3]) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
+/// The adjugate (transposed cofactors; for the symmetric matrices here, the cofactors).
+fn adj3(m: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| {
+        std::array::from_fn(|j| {
+            let (r0, r1, c0, c1) = ((j + 1) % 3, (j + 2) % 3, (i + 1) % 3, (i + 2) % 3);
+            m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0]
+        })
+    })
+}
+
+fn mul3(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
 }
 
 #[cfg(test)]
@@ -380,16 +440,16 @@ mod tests {
     }
 
     #[test]
-    fn outside_the_cone_the_start_is_the_nearest_point_of_the_band_on_the_fold() {
+    fn outside_the_cone_the_start_lies_on_the_fold_and_the_cones_boundary() {
         let mut rng = Rng(0x5151_7777_abcd_0001);
-        let mut checked = 0;
+        let (mut checked, mut metric) = (0, 0);
         for _ in 0..4_000 {
             let c = random_c(&mut rng);
             if det_flipped(&c) > -1e-6 {
                 assert!(det_flipped(&c) <= 0.0 || nearest_fold_factor(&c).is_none());
                 continue;
             }
-            let y = nearest_fold_factor(&c).expect("outside the cone, a nearest point");
+            let y = nearest_fold_factor(&c).expect("outside the cone, a start");
             assert_eq!((y[0][2], y[1][0], y[2][1]), (0.0, 0.0, 0.0));
             // on the fold: the two transversal products agree
             let (t1, t2) = (y[0][0] * y[1][1] * y[2][2], y[0][1] * y[1][2] * y[2][0]);
@@ -397,8 +457,36 @@ mod tests {
                 (t1 - t2).abs() <= 1e-6 * t1.abs().max(t2.abs()),
                 "{t1} {t2}"
             );
-            // the nearest: no small move of Y within the band brings Y Y^T closer to C (the cone is
-            // convex, so a local minimum of the distance over it is the global one)
+            // Y Y^T on the cone's boundary
+            let g: [[f64; 3]; 3] = std::array::from_fn(|a| {
+                std::array::from_fn(|b| (0..3).map(|k| y[a][k] * y[b][k]).sum())
+            });
+            assert!(det_flipped(&g).abs() <= 1e-9 * g[0][0] * g[1][1] * g[2][2]);
+            metric += (metric_nearest(&c).is_some()) as usize;
+            checked += 1;
+        }
+        assert!(
+            checked > 1_000 && metric as f64 > 0.95 * checked as f64,
+            "{checked} {metric}"
+        );
+    }
+
+    #[test]
+    fn the_frobenius_fallback_is_the_nearest_point_of_the_band() {
+        let mut rng = Rng(0x5151_7777_abcd_0002);
+        let mut checked = 0;
+        for _ in 0..4_000 {
+            let c = random_c(&mut rng);
+            if det_flipped(&c) > -1e-6 {
+                continue;
+            }
+            let g = frobenius_nearest(&c).unwrap();
+            let [(a2, a1, _), (b2, b1, _)] = coefficients(&g);
+            let Some(y) = factor_at(&g, -a1 / (2.0 * a2), -b1 / (2.0 * b2)) else {
+                continue;
+            };
+            // no small move of Y within the band brings Y Y^T closer to C (the cone is convex, so
+            // a local minimum of the distance over it is the global one)
             let d0 = distance(&c, &y);
             for _ in 0..50 {
                 let mut z = y;
