@@ -4,8 +4,10 @@
 //! - the pattern contains a full triangle after reordering: the reverse-Cholesky factor of the
 //!   reordered C (eq. 54 generalised to n) attains Y Y^T = C, the bound, exactly;
 //! - one free entry per row and column: the concave diagonal problem (`diagonal`), global;
-//! - a 3 x 3 cyclic band after reordering, where Y Y^T = C has a solution on it: that solution,
-//!   in closed form (`cycle3`); only if its run should miss the bound do the starts below follow;
+//! - a 3 x 3 cyclic band after reordering (`cycle3`): where Y Y^T = C has a solution on it, that
+//!   solution; elsewhere the factor of the nearest point of the band's Y Y^T, on the fold where
+//!   the maxima lie. The starts below follow only if its run misses the bound (inside) or does
+//!   not converge (outside);
 //! - otherwise: along each of a few perfect matchings m, the reverse-Cholesky factor of C in an
 //!   ordering whose triangle has m on its diagonal, restricted to the pattern; Newton runs from
 //!   each and the best is kept.

@@ -28,8 +28,8 @@ pub struct PatternInfo {
     /// Row order p and column order q such that (p[a], q[b]) is free for all a <= b.
     pub triangle: Option<(Vec<usize>, Vec<usize>)>,
     /// n = 3 with two free entries in every row and column: row p[a] is free in columns q[a] and
-    /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose exact optimum (where the bound can be
-    /// attained) is known in closed form.
+    /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose first start is a closed form (the exact
+    /// optimum where the bound can be attained, a point on the fold where it cannot).
     pub cycle3: Option<([usize; 3], [usize; 3])>,
 }
 
