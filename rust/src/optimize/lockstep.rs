@@ -398,19 +398,16 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let st = &mut lane.st;
-    if single::at_bound(&st.best, st.fmax) {
+    if !single::run_due(
+        st.next_run,
+        &mut st.runs,
+        &st.best,
+        st.fmax,
+        &lane.data.mech,
+        info,
+        &mut lane.w,
+    ) {
         return false;
-    }
-    if st.next_run >= st.runs {
-        st.runs = single::more_runs(
-            &lane.data.mech,
-            info,
-            single::converged(&st.best),
-            &mut lane.w,
-        );
-        if st.next_run >= st.runs {
-            return false;
-        }
     }
     let nv = b.nv;
     let x0 = lane.w.run_start(st.next_run, nv);

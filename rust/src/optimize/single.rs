@@ -353,9 +353,34 @@ enum Held {
     NotConverged,
 }
 
+/// Whether run k of the plan is due (both paths ask this before each run): the best run so far
+/// has not reached the bound, and run k exists once the starts `plan` held back have joined where
+/// they are due (`runs` is updated).
+pub fn run_due<D: Size>(
+    k: usize,
+    runs: &mut usize,
+    best: &Option<Outcome>,
+    fmax: f64,
+    mech: &ScaledMech<D>,
+    info: &PatternInfo,
+    w: &mut SolveWork<D>,
+) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    if at_bound(best, fmax) {
+        return false;
+    }
+    if k >= *runs {
+        *runs = more_runs(mech, info, converged(best), w);
+    }
+    k < *runs
+}
+
 /// The number of runs in the plan once the runs so far have not reached the bound (`converged`:
 /// whether the best of them converged): the aligned starts join if `plan` held them back for this.
-pub fn more_runs<D: Size>(
+fn more_runs<D: Size>(
     mech: &ScaledMech<D>,
     info: &PatternInfo,
     converged: bool,
@@ -504,7 +529,7 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let runs = match plan(mech, info, tol, max_iter, w) {
+    let mut runs = match plan(mech, info, tol, max_iter, w) {
         Plan::Solved(s) => return s,
         Plan::Runs(r) => r,
     };
@@ -513,16 +538,9 @@ where
     let fmax = f_max(mech);
     let mut best: Option<Outcome> = None;
     let mut unique = false;
-    let mut runs = runs;
     for k in 0.. {
-        if at_bound(&best, fmax) {
+        if !run_due(k, &mut runs, &best, fmax, mech, info, w) {
             break;
-        }
-        if k >= runs {
-            runs = more_runs(mech, info, converged(&best), w);
-            if k >= runs {
-                break;
-            }
         }
         let src = w.order[k] * nv;
         w.cand[..nv].copy_from_slice(&w.starts[src..src + nv]); // = run_start(k), borrowed apart
@@ -567,14 +585,11 @@ fn run_from_candidate<D: Size>(
     // Only a run that converged prunes later ones: a run heading for the point where another
     // stopped at max_iter or in a stalled search may converge there (seen on the 3 x 3 cyclic band
     // with cond C > 1e6: the aligned starts then rescue the run from the fold's nearest point).
-    let beat = best
-        .as_ref()
-        .filter(|b| b.stop == Stop::Converged)
-        .map(|_| Beat {
-            x: &w.best[..nv],
-            free,
-            n: mech.s.len(),
-        });
+    let beat = converged(best).then(|| Beat {
+        x: &w.best[..nv],
+        free,
+        n: mech.s.len(),
+    });
     let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0, beat);
     w.cand = x;
     record(out, nv, w, best, unique);
