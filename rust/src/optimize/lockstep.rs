@@ -571,13 +571,8 @@ fn on_factor<D: Size, H: Host<D>>(
         st.tiny = 0;
     }
     // only a converged best prunes (`single::run_from_candidate`)
-    if single::converged(&st.best) && st.mu == 0.0 {
-        let bx = &lane.w.best[..nv];
-        let beat = newton::Beat {
-            x: bx,
-            free: &cx.info.free,
-            n: cx.info.n,
-        };
+    if st.mu == 0.0 && lane.w.prunes(&st.best, &cx.info.free) {
+        let beat = lane.w.beat(&cx.info.free);
         if newton::near_best(|k| b.x[k][q] + b.dir[k][q], beat) {
             let out = outcome(st, Stop::Pruned);
             return end_run(q, lane, b, cx, host, out);

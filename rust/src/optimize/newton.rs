@@ -60,48 +60,89 @@ impl NewtonWork {
     }
 }
 
-/// How close (relative, per entry) a run's Newton step must land to another start's optimum for
-/// the run to be pruned (see `Stop::Pruned`).
+/// How close a run's Newton step must land to another start's optimum for the run to be pruned
+/// (see `Stop::Pruned`), in the optimum's own geometry (see `near_best`).
 pub const PRUNE_RTOL: f64 = 1e-3;
 
 /// The optimum of an earlier start, against which a run may be pruned (see `Stop::Pruned`):
-/// its free entries `x` of an n x n Y, entry k at `free[k]`.
+/// the inverse of its Y (n x n, column-major), and the free entries of the runs' Y.
 #[derive(Clone, Copy)]
 pub struct Beat<'a> {
-    pub x: &'a [f64],
+    pub zinv: &'a [f64],
+    /// the diagonal of G_b
+    pub gdiag: &'a [f64],
     pub free: &'a [(usize, usize)],
     pub n: usize,
 }
 
-/// Whether the point z (free entry k at `z(k)`) has Y Y^T within PRUNE_RTOL (relative, per
-/// entry) of the earlier optimum's. F depends on Y only through Y Y^T (log|det Y| is half of
-/// log det Y Y^T), so a run heading there would only repeat that optimum's value. Why not compare
-/// Y itself: besides sign-flipped columns, the earlier optimum's Y Y^T often has a second Y on the
-/// pattern (seen: on the cyclic band every second run converged to one, never pruned).
+/// Whether the point z (free entry k at `z(k)`) has its Y Y^T within PRUNE_RTOL of the earlier
+/// optimum's G_b = Y_b Y_b^T, relative to G_b itself: with W = Y_b^{-1} Y,
+/// |W W^T - I|_F = |G_b^{-1/2} (Y Y^T - G_b) G_b^{-1/2}|_F (the same for every Y_b of G_b).
+///
+/// Why Y Y^T: F depends on Y only through it (log|det Y| is half of log det Y Y^T), so a run
+/// heading there would only repeat that optimum's value; and besides sign-flipped columns, the
+/// optimum's Y Y^T often has a second Y on the pattern (seen: on the cyclic band every second run
+/// converged to one, never pruned). Why relative to G_b: F's curvature in G is on that scale (its
+/// Hessian's leading term is -tr(G^-1 H G^-1 H) / 2). An absolute test (|Y Y^T - G_b| per entry
+/// within 1e-3 (1 + |G_b|)) pruned runs that were heading for a better maximum on nearly singular
+/// M_m: with a rank-2 M_m plus a ridge of 1e-4..1e-1 (eigenvalues of C near 3e-5), 8 of 4 x 10^4
+/// n = 6 cyclic-band instances ended up to 0.107 below the unpruned log A.C.
 pub fn near_best(z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
-    let Beat { x: bx, free, n } = beat;
-    // stack space for n <= 8, the heap above
-    let mut small = [0.0f64; 128];
-    let mut big = Vec::new();
-    let (pz, pb) = if n <= 8 {
-        small[..2 * n * n].split_at_mut(n * n)
-    } else {
-        big.resize(2 * n * n, 0.0);
-        big.split_at_mut(n * n)
-    };
-    // (Y Y^T)_ik, i <= k, from pairs of free entries in one column (row-major: i <= k for a <= c)
-    for (a, &(i, j)) in free.iter().enumerate() {
-        let (za, ba) = (z(a), bx[a]);
-        for (c, &(k, l)) in free.iter().enumerate().skip(a) {
-            if l == j {
-                pz[i * n + k] += za * z(c);
-                pb[i * n + k] += ba * bx[c];
-            }
+    let Beat {
+        zinv,
+        gdiag,
+        free,
+        n,
+    } = beat;
+    let lim = PRUNE_RTOL * PRUNE_RTOL;
+    // First a necessary condition that costs one pass over the free entries: within the
+    // tolerance, Y Y^T - G_b = G_b^{1/2} E G_b^{1/2} with |E|_2 <= |E|_F <= PRUNE_RTOL, so
+    // |(Y Y^T - G_b)_ii| <= |E|_2 |G_b^{1/2} e_i|^2 <= PRUNE_RTOL (G_b)_ii. Far from G_b (every
+    // check of a run but the last one before it is pruned) this alone fails.
+    let mut dg = [0.0f64; 8];
+    if n <= 8 {
+        for (a, &(i, _)) in free.iter().enumerate() {
+            let za = z(a);
+            dg[i] += za * za;
+        }
+        if (0..n).any(|i| !((dg[i] - gdiag[i]).abs() <= PRUNE_RTOL * gdiag[i])) {
+            return false;
         }
     }
-    pz.iter()
-        .zip(pb.iter())
-        .all(|(u, v)| (u - v).abs() <= PRUNE_RTOL * (1.0 + v.abs()))
+    // W (row-major) on the stack for n <= 8, the heap above
+    let mut small = [0.0f64; 64];
+    let mut big = Vec::new();
+    let wm = if n <= 8 {
+        &mut small[..n * n]
+    } else {
+        big.resize(n * n, 0.0);
+        &mut big[..]
+    };
+    // column j of W = Y_b^{-1} (column j of Y), from the free entries (i, j)
+    for (a, &(i, j)) in free.iter().enumerate() {
+        let za = z(a);
+        for r in 0..n {
+            wm[r * n + j] += zinv[r + i * n] * za;
+        }
+    }
+    // |W W^T - I|_F^2, the diagonal first
+    let row = |r: usize| &wm[r * n..r * n + n];
+    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    let mut sq = 0.0;
+    for r in 0..n {
+        let e = dot(row(r), row(r)) - 1.0;
+        sq += e * e;
+    }
+    if !(sq <= lim) {
+        return false;
+    }
+    for r in 0..n {
+        for s in r + 1..n {
+            let e = dot(row(r), row(s));
+            sq += 2.0 * e * e;
+        }
+    }
+    sq <= lim
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -562,5 +603,117 @@ mod tests {
         assert!(stalled(0.5, 1e-20, 1e-14));
         assert!(!stalled(0.5, 1.0, 1e-14));
         assert!(stalled(2f64.powi(-40), 1e-2, 1e-14));
+    }
+
+    /// |G_b^{-1/2} (G - G_b) G_b^{-1/2}|_F by an eigendecomposition of G_b: what `near_best`
+    /// compares with PRUNE_RTOL, computed another way.
+    fn relative_distance(yb: &nalgebra::DMatrix<f64>, y: &nalgebra::DMatrix<f64>) -> f64 {
+        let gb = yb * yb.transpose();
+        let e = gb.clone().symmetric_eigen();
+        let isq = &e.eigenvectors
+            * nalgebra::DMatrix::from_diagonal(&e.eigenvalues.map(|v| 1.0 / v.sqrt()))
+            * e.eigenvectors.transpose();
+        (&isq * (y * y.transpose() - gb) * &isq).norm()
+    }
+
+    #[test]
+    fn pruning_compares_y_yt_relative_to_the_earlier_optimum() {
+        use nalgebra::DMatrix;
+        let mut seed = 11u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64) / ((1u64 << 53) as f64) - 0.5
+        };
+        // a cyclic band (n = 5), an upper triangle without its corner (n = 7): the stack and the
+        // diagonal pre-test (n <= 8); a cyclic band of n = 9: the heap, no pre-test
+        for (n, band) in [(5usize, true), (7, false), (9, true)] {
+            let free: Vec<(usize, usize)> = (0..n)
+                .flat_map(|i| (0..n).map(move |j| (i, j)))
+                .filter(|&(i, j)| {
+                    if band {
+                        j == i || j == (i + 1) % n
+                    } else {
+                        j >= i && !(i == 0 && j == n - 1)
+                    }
+                })
+                .collect();
+            let mut near = [0, 0];
+            for trial in 0..400 {
+                // an optimum Y_b with very different scales (eigenvalues of G_b down to ~1e-6)
+                let xb: Vec<f64> = free
+                    .iter()
+                    .map(|&(i, j)| {
+                        let v = rnd();
+                        if i == j {
+                            (1.0 + v.abs()) * 10f64.powi(-((i % 4) as i32))
+                        } else {
+                            0.3 * v
+                        }
+                    })
+                    .collect();
+                let mut yb = DMatrix::zeros(n, n);
+                for (k, &(i, j)) in free.iter().enumerate() {
+                    yb[(i, j)] = xb[k];
+                }
+                // a point near it: relative perturbations over six orders of magnitude, and a
+                // sign-flipped column (the same Y Y^T: it must count as near)
+                let eps = 10f64.powf(-8.0 + 6.0 * (trial as f64 / 400.0));
+                let flip = trial % n;
+                let x: Vec<f64> = free
+                    .iter()
+                    .zip(&xb)
+                    .map(|(&(_, j), &v)| {
+                        let v = v * (1.0 + eps * rnd());
+                        if j == flip {
+                            -v
+                        } else {
+                            v
+                        }
+                    })
+                    .collect();
+                let mut y = DMatrix::zeros(n, n);
+                for (k, &(i, j)) in free.iter().enumerate() {
+                    y[(i, j)] = x[k];
+                }
+                let zinv = yb.clone().try_inverse().unwrap();
+                let gdiag: Vec<f64> = (0..n).map(|i| yb.row(i).norm_squared()).collect();
+                let beat = Beat {
+                    zinv: zinv.as_slice(),
+                    gdiag: &gdiag,
+                    free: &free,
+                    n,
+                };
+                let d = relative_distance(&yb, &y);
+                let got = near_best(|k| x[k], beat);
+                // away from the threshold itself (rounding), the two computations agree
+                if (d / PRUNE_RTOL - 1.0).abs() > 1e-6 {
+                    assert_eq!(got, d <= PRUNE_RTOL, "n {n} trial {trial}: distance {d}");
+                }
+                near[got as usize] += 1;
+            }
+            // both outcomes occur (the perturbations straddle the threshold)
+            assert!(near[0] > 50 && near[1] > 50, "n {n}: {near:?}");
+        }
+    }
+
+    #[test]
+    fn pruning_sees_a_change_in_a_small_direction_of_y_yt() {
+        // G_b = diag(1, 1e-4): a change of 5e-5 in its small entry is half of that entry. The
+        // former test (per entry, within 1e-3 (1 + |G_b|)) called it near.
+        let free = [(0usize, 0usize), (1, 1)];
+        let zinv = [1.0, 0.0, 0.0, 100.0]; // Y_b = diag(1, 0.01)
+        let gdiag = [1.0, 1e-4];
+        let beat = Beat {
+            zinv: &zinv,
+            gdiag: &gdiag,
+            free: &free,
+            n: 2,
+        };
+        let x = [1.0, (1e-4f64 + 5e-5).sqrt()];
+        assert!(!near_best(|k| x[k], beat));
+        let x = [1.0, (1e-4f64 * (1.0 + 1e-4)).sqrt()];
+        assert!(near_best(|k| x[k], beat));
     }
 }

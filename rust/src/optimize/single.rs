@@ -75,6 +75,12 @@ where
     pub best: Vec<f64>,
     /// the Hessian at `best` (row-major nv x nv), for the uniqueness test once the solve ends
     best_h: Vec<f64>,
+    /// Y^{-1} at `best`, against which later runs are pruned (`newton::near_best`), computed when
+    /// a run first asks for it; `zinv_state`: 0 not yet for this best, 1 computed, 2 Y singular
+    zinv: Mat<D>,
+    zinv_state: u8,
+    /// the diagonal of Y Y^T at `best` (`newton::Beat`)
+    gdiag: Vec<f64>,
     pub cand: Vec<f64>,
     /// diag(C^-1), the diagonal solver's start, and the diagonal optimum
     cinv_diag: Vec<f64>,
@@ -110,6 +116,9 @@ where
             nw: NewtonWork::new(nv + 1),
             best: vec![0.0; nv],
             best_h: vec![0.0; nv * nv],
+            zinv: crate::linalg::zeros(d),
+            zinv_state: 0,
+            gdiag: vec![0.0; n],
             cand: vec![0.0; nv],
             cinv_diag: vec![0.0; n],
             xdiag: vec![0.0; n],
@@ -141,6 +150,39 @@ where
     pub fn run_start(&self, k: usize, nv: usize) -> &[f64] {
         let s = self.order[k] * nv;
         &self.starts[s..s + nv]
+    }
+
+    /// What later runs are pruned against, once `prunes` said yes.
+    pub fn beat<'a>(&'a self, free: &'a [(usize, usize)]) -> Beat<'a> {
+        Beat {
+            zinv: self.zinv.as_slice(),
+            gdiag: &self.gdiag,
+            free,
+            n: self.gdiag.len(),
+        }
+    }
+
+    /// Whether later runs are pruned against the best run so far (`best`, its point in
+    /// `self.best`): only a converged one prunes (see `run_from_candidate`). Computes the
+    /// inverse of its Y into `self.zinv` once per best (`newton::Beat`).
+    pub fn prunes(&mut self, best: &Option<Outcome>, free: &[(usize, usize)]) -> bool {
+        if !converged(best) {
+            return false;
+        }
+        if self.zinv_state == 0 {
+            fill_y(free, &self.best[..free.len()], &mut self.tmp2);
+            let y = &self.tmp2;
+            for (i, d) in self.gdiag.iter_mut().enumerate() {
+                *d = (0..y.ncols()).map(|j| y[(i, j)] * y[(i, j)]).sum();
+            }
+            let ok = crate::linalg::gj_inverse(&self.tmp2, &mut self.tmp, &mut self.zinv);
+            self.zinv_state = if ok.is_some() && self.zinv.iter().all(|v| v.is_finite()) {
+                1
+            } else {
+                2
+            };
+        }
+        self.zinv_state == 1
     }
 }
 
@@ -576,6 +618,7 @@ fn run_from_candidate<D: Size>(
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let nv = free.len();
+    let prunes = w.prunes(best, free);
     let mut x = std::mem::take(&mut w.cand);
     let mut obj = Single {
         c: &mech.c,
@@ -585,8 +628,9 @@ fn run_from_candidate<D: Size>(
     // Only a run that converged prunes later ones: a run heading for the point where another
     // stopped at max_iter or in a stalled search may converge there (seen on the 3 x 3 cyclic band
     // with cond C > 1e6: the aligned starts then rescue the run from the fold's nearest point).
-    let beat = converged(best).then(|| Beat {
-        x: &w.best[..nv],
+    let beat = prunes.then(|| Beat {
+        zinv: w.zinv.as_slice(),
+        gdiag: &w.gdiag,
         free,
         n: mech.s.len(),
     });
@@ -636,6 +680,7 @@ pub fn record<D: Size>(
         *unique = out.stop != Stop::Infeasible;
         w.best_h[..nv * nv].copy_from_slice(&w.nw.h[..nv * nv]);
         w.best[..nv].copy_from_slice(&w.cand[..nv]);
+        w.zinv_state = 0;
         *best = Some(out);
     }
 }
