@@ -93,15 +93,12 @@ mod tests {
 
     #[test]
     fn within_one_ulp_of_libm_over_the_normal_range() {
-        let mut seed = 12345u64;
+        let mut lcg = crate::test_rng::Lcg(12345);
         let mut worst = 0;
         for round in 0..40_000 {
             let mut v = [0.0; 8];
             for x in v.iter_mut() {
-                seed = seed
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                let u = (seed >> 11) as f64 / (1u64 << 53) as f64;
+                let u = lcg.unit();
                 *x = if round % 4 == 0 {
                     // near 1, where the result is small and relative accuracy is hardest
                     1.0 + (u - 0.5) * 1e-3

@@ -20,6 +20,8 @@ pub mod optimize;
 pub mod patterns;
 pub mod pool;
 pub mod shapes;
+#[cfg(test)]
+mod test_rng;
 
 #[cfg(feature = "python")]
 mod python_api;

@@ -644,10 +644,10 @@ mod tests {
     use nalgebra::Const;
 
     fn rng(seed: &mut u64) -> f64 {
-        *seed = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((*seed >> 11) as f64) / ((1u64 << 53) as f64)
+        let mut lcg = crate::test_rng::Lcg(*seed);
+        let u = lcg.unit();
+        *seed = lcg.0;
+        u
     }
 
     /// Random SPD M_m (row-major) of joints with very different sizes.

@@ -750,13 +750,8 @@ mod tests {
 
     #[test]
     fn exchange_swaps_each_lanes_pivot_row_with_row_k() {
-        let mut seed = 7u64;
-        let mut next = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 33) as usize
-        };
+        let mut lcg = crate::test_rng::Lcg(7);
+        let mut next = || (lcg.next_u64() >> 33) as usize;
         for n in 1..=MAX_N {
             for k in 0..n {
                 for from in [0, k] {

@@ -1272,11 +1272,10 @@ mod tests {
     struct Rng(u64);
     impl Rng {
         fn unit(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+            let mut lcg = crate::test_rng::Lcg(self.0);
+            let u = lcg.unit();
+            self.0 = lcg.0;
+            u
         }
         fn spd(&mut self, n: usize, scale: f64) -> Vec<f64> {
             let g: Vec<f64> = (0..n * n).map(|_| self.unit() - 0.5).collect();

@@ -619,13 +619,8 @@ mod tests {
     #[test]
     fn pruning_compares_y_yt_relative_to_the_earlier_optimum() {
         use nalgebra::DMatrix;
-        let mut seed = 11u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64) / ((1u64 << 53) as f64) - 0.5
-        };
+        let mut lcg = crate::test_rng::Lcg(11);
+        let mut rnd = || lcg.unit() - 0.5;
         // a cyclic band (n = 5), an upper triangle without its corner (n = 7): the stack and the
         // diagonal pre-test (n <= 8); a cyclic band of n = 9: the heap, no pre-test
         for (n, band) in [(5usize, true), (7, false), (9, true)] {

@@ -76,9 +76,10 @@ where
     /// the Hessian at `best` (row-major nv x nv), for the uniqueness test once the solve ends
     best_h: Vec<f64>,
     /// Y^{-1} at `best`, against which later runs are pruned (`newton::near_best`), computed when
-    /// a run first asks for it; `zinv_state`: 0 not yet for this best, 1 computed, 2 Y singular
+    /// a run first asks for it; `zinv_ok`: `None` until then for this best, else whether Y was
+    /// invertible
     zinv: Mat<D>,
-    zinv_state: u8,
+    zinv_ok: Option<bool>,
     /// the diagonal of Y Y^T at `best` (`newton::Beat`)
     gdiag: Vec<f64>,
     pub cand: Vec<f64>,
@@ -117,7 +118,7 @@ where
             best: vec![0.0; nv],
             best_h: vec![0.0; nv * nv],
             zinv: crate::linalg::zeros(d),
-            zinv_state: 0,
+            zinv_ok: None,
             gdiag: vec![0.0; n],
             cand: vec![0.0; nv],
             cinv_diag: vec![0.0; n],
@@ -169,20 +170,16 @@ where
         if !converged(best) {
             return false;
         }
-        if self.zinv_state == 0 {
+        if self.zinv_ok.is_none() {
             fill_y(free, &self.best[..free.len()], &mut self.tmp2);
             let y = &self.tmp2;
             for (i, d) in self.gdiag.iter_mut().enumerate() {
                 *d = (0..y.ncols()).map(|j| y[(i, j)] * y[(i, j)]).sum();
             }
             let ok = crate::linalg::gj_inverse(&self.tmp2, &mut self.tmp, &mut self.zinv);
-            self.zinv_state = if ok.is_some() && self.zinv.iter().all(|v| v.is_finite()) {
-                1
-            } else {
-                2
-            };
+            self.zinv_ok = Some(ok.is_some() && self.zinv.iter().all(|v| v.is_finite()));
         }
-        self.zinv_state == 1
+        self.zinv_ok == Some(true)
     }
 }
 
@@ -680,7 +677,7 @@ pub fn record<D: Size>(
         *unique = out.stop != Stop::Infeasible;
         w.best_h[..nv * nv].copy_from_slice(&w.nw.h[..nv * nv]);
         w.best[..nv].copy_from_slice(&w.cand[..nv]);
-        w.zinv_state = 0;
+        w.zinv_ok = None;
         *best = Some(out);
     }
 }

@@ -537,11 +537,10 @@ mod tests {
 
     impl RandomPatterns {
         fn rnd(&mut self) -> f64 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (self.0 >> 33) as f64 / (1u64 << 31) as f64
+            let mut lcg = crate::test_rng::Lcg(self.0);
+            let u = (lcg.next_u64() >> 33) as f64 / (1u64 << 31) as f64;
+            self.0 = lcg.0;
+            u
         }
 
         fn next(&mut self, trial: usize, lo: f64, span: f64) -> (usize, Vec<f64>, Vec<Vec<usize>>) {
