@@ -2,7 +2,8 @@
 
     python benches/bench_optimize.py [--quick] [--count 100000] [--scipy-cases 200] [--repeat 3]
 
-For each case (one pattern per run: diagonal n = 2, 3, 6; upper-with-zeros and cyclic band n = 3, 6) it builds
+For each case (one pattern per run: diagonal n = 2, 3, 6; upper-with-zeros and cyclic band n = 3, 6; and,
+without a target, the bidiagonal pattern at n = 3, whose solve takes the Newton path) it builds
 `count` random instances (random SPD M_m and J^T W J, random rotor inertias), times gearcap.optimize on the whole
 batch (best of `repeat`), and measures in the same run
 
@@ -32,8 +33,11 @@ import gearcap
 TARGET = {("diagonal", 2): 5e7, ("diagonal", 3): 1e7, ("diagonal", 6): 1e6,
           ("upper_zeros", 3): 2e6, ("upper_zeros", 6): 1e5, ("cyclic", 3): 2e6, ("cyclic", 6): 1e5}
 TARGET_SCIPY = 1000.0
+# ("bidiagonal", 3) has no target: at n = 3 the other two general patterns have closed-form optima
+# (upper with zeros is a split pattern, the cyclic band has `cycle3`), and this row shows the
+# Newton path from the aligned starts at the same size.
 CASES = [("diagonal", 2), ("diagonal", 3), ("diagonal", 6), ("upper_zeros", 3), ("upper_zeros", 6),
-         ("cyclic", 3), ("cyclic", 6)]
+         ("cyclic", 3), ("cyclic", 6), ("bidiagonal", 3)]
 TOL = 1e-12
 
 
@@ -44,6 +48,8 @@ def pattern(kind: str, n: int) -> np.ndarray:
         P = np.eye(n, dtype=bool)
         P[np.arange(n), (np.arange(n) + 1) % n] = True
         return P
+    if kind == "bidiagonal":  # the diagonal and the entries right of it, not cyclic
+        return np.eye(n, dtype=bool) | np.eye(n, k=1, dtype=bool)
     if kind == "upper_zeros":  # upper triangle without (0, n-1) and (n-2, n-1)
         P = np.triu(np.ones((n, n), dtype=bool))
         P[0, n - 1] = False
@@ -194,12 +200,13 @@ def main(argv=None) -> int:
         diff = log_ac(Mm[idx], J[idx], rot[idx], A_sp) - lac_gc[idx]
         d_sp = float(np.max(np.abs(diff)))
         sp_better = float(np.max(diff))
-        ok_t = gc_rate >= TARGET[(kind, n)]
-        ok_s = gc_rate / sp_rate >= TARGET_SCIPY
+        target = TARGET.get((kind, n))
+        ok_t = target is None or gc_rate >= target
+        ok_s = target is None or gc_rate / sp_rate >= TARGET_SCIPY
         agree = conv.all() and sp_better <= 1e-9 and (d_np is None or d_np <= 1e-9)
         all_ok &= ok_t and ok_s and agree
-        print(f"{kind:<12}{n:>2} | {gc_rate:9.3g} {TARGET[(kind, n)]:9.3g} {'yes' if ok_t else 'NO':>3} | "
-              f"{fmt(np_rate)} {fmt(gc_np)} | {sp_rate:9.3g} {gc_rate / sp_rate:9.3g} {'yes' if ok_s else 'NO':>3} | "
+        print(f"{kind:<12}{n:>2} | {gc_rate:9.3g} {fmt(target)} {'-' if target is None else 'yes' if ok_t else 'NO':>3} | "
+              f"{fmt(np_rate)} {fmt(gc_np)} | {sp_rate:9.3g} {gc_rate / sp_rate:9.3g} {'-' if target is None else 'yes' if ok_s else 'NO':>3} | "
               f"{'-' if d_np is None else f'{d_np:11.2e}':>11} {d_sp:11.2e} {sp_better:9.1e}"
               + ("" if agree else f"   DISAGREE (converged {conv.mean():.4f})"))
         sys.stdout.flush()

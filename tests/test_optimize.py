@@ -347,6 +347,48 @@ def test_diagonal_optimality_conditions(n):
         assert not res.attains_bound and res.unique
 
 
+def _split_pattern(rng, n, extra):
+    """A full triangle on n - 1 rows and columns (plus random extra entries) beside one entry
+    alone in its row and column, rows and columns shuffled."""
+    P = np.zeros((n, n), bool)
+    P[: n - 1, : n - 1] = np.triu(np.ones((n - 1, n - 1), bool)) | (rng.random((n - 1, n - 1)) < extra)
+    P[n - 1, n - 1] = True
+    return P[rng.permutation(n)][:, rng.permutation(n)]
+
+
+SPLIT = [(n, extra, seed) for n in (3, 4, 6) for extra in (0.0, 0.4) for seed in (0, 1)]
+
+
+@pytest.mark.parametrize("n,extra,seed", SPLIT, ids=[f"n{n}-x{e}-{s}" for n, e, s in SPLIT])
+def test_split_patterns_reach_the_block_optimum(n, extra, seed):
+    """A 1 x 1 block beside a block containing a triangle: Y Y^T ranges over all SPD matrices of
+    that block structure, so the optimum G = Y Y^T satisfies (G_b)^-1 / 2 = ((C + G)^-1)_bb on each
+    block (stationarity in G), and it is the global one: scipy's multi-start finds nothing better."""
+    rng = np.random.default_rng(4242 + 10 * n + seed)
+    P = _split_pattern(rng, n, extra)
+    Mm, J, rot = instance(n, 50 + seed)
+    res = gearcap.optimize(Mm, J, rot, P)
+    assert res.converged and res.status == 0
+    A = np.asarray(res.A)
+    assert np.all(A[~P] == 0)
+    C, s = R.correlation(Mm)
+    Y = R.Y_from_A(A, s, rot)
+    G = Y @ Y.T
+    Minv = np.linalg.inv(C + G)
+    i = next(r for r in range(n) if P[r].sum() == 1 and P[:, P[r].argmax()].sum() == 1)  # the 1 x 1 block
+    rest = [r for r in range(n) if r != i]
+    np.testing.assert_allclose(G[i, rest], 0, atol=1e-12)
+    np.testing.assert_allclose(2 * G[np.ix_(rest, rest)] @ Minv[np.ix_(rest, rest)], np.eye(n - 1), atol=1e-9)
+    assert 2 * G[i, i] * Minv[i, i] == pytest.approx(1, abs=1e-9)
+    A_ref, f_ref, vals = R.multistart(Mm, rot, P, starts=9, seed=seed)
+    la = R.log_ac_A(Mm, J, rot, A)
+    assert R.log_ac_A(Mm, J, rot, A_ref) <= la + 1e-11
+    assert abs(R.log_ac_A(Mm, J, rot, A_ref) - la) < 1e-9
+    # unique up to column signs exactly when the big block is a bare triangle
+    assert bool(res.unique) == (P.sum() == n * (n - 1) // 2 + 1)
+    assert not res.attains_bound
+
+
 def test_upper_plus_one_entry_is_a_family():
     n = 4
     P = R.named("upper", n)

@@ -8,6 +8,9 @@
 //!   solution; elsewhere the factor of the nearest point of the band's Y Y^T, on the fold where
 //!   the maxima lie. The starts below follow only if its run misses the bound (inside) or does
 //!   not converge (outside);
+//! - one free entry alone in its row and column beside a full triangle (`PatternInfo::split`):
+//!   the optimum in closed form (`split_factor`); the starts below follow only if its run does
+//!   not converge;
 //! - otherwise: along each of a few perfect matchings m, the reverse-Cholesky factor of C in an
 //!   ordering whose triangle has m on its diagonal, restricted to the pattern; Newton runs from
 //!   each and the best is kept.
@@ -241,12 +244,23 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let n = p.len();
-    // K_ab = C[p_{n-1-a}, p_{n-1-b}];  L = chol(K);  Y[p_a, q_b] = L[n-1-a, n-1-b]
     for a in 0..n {
         for b in 0..n {
             w.tmp[(a, b)] = mech.c[(p[n - 1 - a], p[n - 1 - b])];
         }
     }
+    reverse_factor_into_y(p, q, w)
+}
+
+/// Y with Y Y^T = G inside the triangle (p[a], q[b]), a <= b, where `w.tmp` holds G in the
+/// reversed order p: K_ab = G[p_{n-1-a}, p_{n-1-b}]. With L = chol(K), Y[p_a, q_b] =
+/// L[n-1-a, n-1-b]. `false`: K is not numerically SPD.
+fn reverse_factor_into_y<D: Size>(p: &[usize], q: &[usize], w: &mut SolveWork<D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = p.len();
     if cholesky_into(&w.tmp, &mut w.tmp2, 0.0).is_none() {
         return false;
     }
@@ -257,6 +271,57 @@ where
         }
     }
     true
+}
+
+/// The optimum of a split pattern (`PatternInfo::split`: the entry (j, q[n-1]), j = p[n-1],
+/// alone in its row and column, a full triangle in the orders (p, q) on the rest R) into `w.y`.
+///
+/// Y Y^T ranges over every SPD G = blockdiag(G_R, g), and F = 1/2 log det G - log det(C + G)
+/// is stationary where each block equals its Schur complement in C + G:
+/// G_R = C_RR - c c^T / (C_jj + g) and g = C_jj - c^T (C_RR + G_R)^-1 c, with c = C_Rj.
+/// Substituting the first into the second (Sherman-Morrison) leaves
+/// t^2 - 2 C_jj t + C_jj c^T C_RR^-1 c = 0 for t = C_jj + g, whose one root with g > 0 is
+/// g = sqrt(C_jj s), s = C_jj - c^T C_RR^-1 c (the n = 2 diagonal optimum, eq. 50, in
+/// general). F tends to -inf at the boundary of the SPD cone and at infinity, so this only
+/// stationary point is the global maximum. `false`: not numerically SPD (the aligned starts
+/// take over).
+fn split_factor<D: Size>(
+    mech: &ScaledMech<D>,
+    p: &[usize],
+    q: &[usize],
+    w: &mut SolveWork<D>,
+) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = p.len();
+    let j = p[n - 1];
+    // s: the last pivot of the Cholesky factor of C in the order p, squared
+    for a in 0..n {
+        for b in 0..n {
+            w.tmp[(a, b)] = mech.c[(p[a], p[b])];
+        }
+    }
+    if cholesky_into(&w.tmp, &mut w.tmp2, 0.0).is_none() {
+        return false;
+    }
+    let cjj = mech.c[(j, j)];
+    let g = (cjj * w.tmp2[(n - 1, n - 1)].powi(2)).sqrt();
+    let t = cjj + g;
+    // G in the reversed order p: g first, then G_R
+    for a in 0..n {
+        for b in 0..n {
+            w.tmp[(a, b)] = if a == 0 || b == 0 {
+                0.0
+            } else {
+                let (r, k) = (p[n - 1 - a], p[n - 1 - b]);
+                mech.c[(r, k)] - mech.c[(r, j)] * mech.c[(k, j)] / t
+            };
+        }
+    }
+    w.tmp[(0, 0)] = g;
+    reverse_factor_into_y(p, q, w)
 }
 
 /// The diagonal optimum of the mechanism into `w.xdiag`, solved once per `w.mech_key`: by the
@@ -363,32 +428,49 @@ where
             return Plan::Runs(1);
         }
     }
+    if let Some((p, q)) = &info.split {
+        // the exact optimum; the aligned starts join only if its run does not converge
+        if split_factor(mech, p, q, w) {
+            return only_start(free, Held::NotConverged, w);
+        }
+    }
     if let Some((p, q)) = &info.cycle3 {
         if let Some(held) = cycle_factor(mech, p, q, w) {
-            gather(&w.y, free, &mut w.cand[..nv]);
-            w.starts.extend_from_slice(&w.cand[..nv]);
-            w.start_f.push(f64::NAN);
-            w.order.push(0);
-            w.held = held;
-            return Plan::Runs(1);
+            return only_start(free, held, w);
         }
     }
     push_aligned(mech, info, w);
     Plan::Runs(w.order.len())
 }
 
-/// The aligned starts that `plan` holds back for `more_runs`: the 3 x 3 cyclic band's first run
-/// starts from a closed form (`cycle3`).
+/// A plan of one run, from the closed form in `w.y`, with the aligned starts held as `held` says.
+fn only_start<D: Size>(free: &[(usize, usize)], held: Held, w: &mut SolveWork<D>) -> Plan
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = free.len();
+    gather(&w.y, free, &mut w.cand[..nv]);
+    w.starts.extend_from_slice(&w.cand[..nv]);
+    w.start_f.push(f64::NAN);
+    w.order.push(0);
+    w.held = held;
+    Plan::Runs(1)
+}
+
+/// The aligned starts that `plan` holds back for `more_runs` when the first run starts from a
+/// closed form: the 3 x 3 cyclic band's (`cycle3`) or a split pattern's (`split_factor`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Held {
     Nothing,
-    /// Inside the cone, from the exact optimum: they join only if its run misses the bound.
+    /// Inside the band's cone, from the exact optimum: they join only if its run misses the bound.
     BelowBound,
-    /// Outside the cone, from the nearest point of the fold: they join only if its run does not
-    /// converge. Measured on 8.2 x 10^5 instances of five distributions of M_m (3 x 10^5 of them
-    /// outside the cone): where that run converged, running the aligned starts as well never
-    /// changed the result by more than the rounding of ill-conditioned C (docs/solver.md,
-    /// "Starting points", item 1).
+    /// They join only if the first run does not converge:
+    /// - outside the band's cone, from the nearest point of the fold. Measured on 8.2 x 10^5
+    ///   instances of five distributions of M_m (3 x 10^5 of them outside the cone): where that
+    ///   run converged, running the aligned starts as well never changed the result by more than
+    ///   the rounding of ill-conditioned C (docs/solver.md, "Starting points", item 1);
+    /// - a split pattern, from its global optimum (proved at `split_factor`).
     NotConverged,
 }
 
@@ -760,6 +842,93 @@ mod tests {
         let s = solve(&outside, &info, 1e-12, 100, &mut w);
         assert_eq!(s.stop, Stop::Converged);
         assert!(s.f < f_max(&outside) - 1e-6);
+    }
+
+    #[test]
+    fn a_split_pattern_starts_at_its_optimum_and_needs_no_other_start() {
+        use crate::test_rng::Lcg;
+        use nalgebra::{DMatrix, Dyn};
+        let mut rng = Lcg(0x5eed_0003);
+        for trial in 0..60 {
+            let n = 3 + trial % 5;
+            // the pattern: a triangle (with extra entries on odd trials) in the first n - 1 rows
+            // and columns, (n - 1, n - 1) alone; rows and columns shuffled
+            let mut pr: Vec<usize> = (0..n).collect();
+            let mut pc: Vec<usize> = (0..n).collect();
+            for k in (1..n).rev() {
+                pr.swap(k, (rng.next_u64() >> 33) as usize % (k + 1));
+                pc.swap(k, (rng.next_u64() >> 33) as usize % (k + 1));
+            }
+            let mut pat = vec![0.0; n * n];
+            for a in 0..n - 1 {
+                for b in 0..n - 1 {
+                    if b >= a || (trial % 2 == 1 && rng.unit() < 0.3) {
+                        pat[pr[a] * n + pc[b]] = 1.0;
+                    }
+                }
+            }
+            pat[pr[n - 1] * n + pc[n - 1]] = 1.0;
+            let info = super::super::structure::analyse("pattern", &pat, n).unwrap();
+            assert!(info.split.is_some());
+            // M_m: a random Gram matrix with joints of scales e^(+-4), nearly singular at times
+            let g = DMatrix::from_fn(n, n, |_, _| rng.unit() - 0.5);
+            let ridge = 10f64.powf(-6.0 * rng.unit());
+            let sc: Vec<f64> = (0..n).map(|_| (8.0 * rng.unit() - 4.0).exp()).collect();
+            let m = DMatrix::from_fn(n, n, |i, k| {
+                let gg: f64 = (0..n).map(|l| g[(i, l)] * g[(k, l)]).sum();
+                sc[i] * sc[k] * (gg + if i == k { ridge } else { 0.0 })
+            });
+            let flat: Vec<f64> = m.transpose().iter().copied().collect(); // row-major
+            let op = Operand::new("Mm", &flat, vec![1], n * n).unwrap();
+            let mut mech = ScaledMech::new(Dyn(n), n);
+            super::super::scaled_mech_into(Dyn(n), &op, 0, &mut mech).unwrap();
+            let mut w = SolveWork::new(Dyn(n), n);
+            let nv = info.free.len();
+            assert!(matches!(
+                plan(&mech, &info, 1e-12, 100, &mut w),
+                Plan::Runs(1)
+            ));
+            // the start's G = Y Y^T is block diagonal and each block is half the inverse of its
+            // block of (C + G)^-1 (stationarity in G), checked by an independent inverse
+            let start = w.run_start(0, nv).to_vec();
+            fill_y(&info.free, &start, &mut w.y);
+            let y = DMatrix::from_fn(n, n, |i, k| w.y[(i, k)]);
+            let gm = &y * y.transpose();
+            let c = DMatrix::from_fn(n, n, |i, k| mech.c[(i, k)]);
+            let minv = (&c + &gm).try_inverse().unwrap();
+            let j = pr[n - 1];
+            let rest: Vec<usize> = (0..n).filter(|&r| r != j).collect();
+            for &r in &rest {
+                assert!(gm[(r, j)].abs() < 1e-12, "{trial}");
+            }
+            let gr = DMatrix::from_fn(n - 1, n - 1, |a, b| gm[(rest[a], rest[b])]);
+            let mr = DMatrix::from_fn(n - 1, n - 1, |a, b| minv[(rest[a], rest[b])]);
+            let cond = c.clone().symmetric_eigenvalues().max() / c.symmetric_eigenvalues().min();
+            let tol = 1e-13 * cond;
+            let eye = DMatrix::<f64>::identity(n - 1, n - 1);
+            assert!(
+                (2.0 * &gr * &mr - eye).abs().max() < tol,
+                "{trial} {cond:e}"
+            );
+            assert!(
+                (2.0 * gm[(j, j)] * minv[(j, j)] - 1.0).abs() < tol,
+                "{trial}"
+            );
+            // the solve ends there, no aligned start joins, and Newton from the aligned starts
+            // alone (the plan without the closed form) finds nothing better
+            let s = solve(&mech, &info, 1e-12, 100, &mut w);
+            assert_eq!(s.stop, Stop::Converged, "{trial}");
+            assert!(s.iterations <= 1, "{trial}: {}", s.iterations);
+            assert_eq!(w.order.len(), 1);
+            assert_eq!(s.unique, trial % 2 == 0 || nv == n * (n - 1) / 2 + 1);
+            let mut plain = info.clone();
+            plain.split = None;
+            let s2 = solve(&mech, &plain, 1e-12, 200, &mut w);
+            assert!(s2.f <= s.f + 1e-12 * (1.0 + s.f.abs()) * cond, "{trial}");
+            if s2.stop == Stop::Converged {
+                assert!(s2.f >= s.f - 1e-9 * (1.0 + s.f.abs()), "{trial}");
+            }
+        }
     }
 
     fn run(f: f64, stop: Stop) -> Outcome {

@@ -31,6 +31,12 @@ pub struct PatternInfo {
     /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose first start is a closed form (the exact
     /// optimum where the bound can be attained, a point on the fold where it cannot).
     pub cycle3: Option<([usize; 3], [usize; 3])>,
+    /// Row order p and column order q (length n) such that (p[n-1], q[n-1]) is the only free
+    /// entry of its row and of its column, and (p[a], q[b]) is free for all a <= b < n - 1: a
+    /// 1 x 1 block beside a block that contains a full triangle. Y Y^T then ranges over all
+    /// SPD matrices with that two-block structure, and the optimum is a closed form
+    /// (`single::split_factor`).
+    pub split: Option<(Vec<usize>, Vec<usize>)>,
 }
 
 impl PatternInfo {
@@ -100,6 +106,11 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         })
         .collect();
     let cycle3 = cyclic_band_order(&adj);
+    let split = if n <= 31 && triangle.is_none() && free.len() > n {
+        find_split(&adj, n)
+    } else {
+        None
+    };
     Ok(PatternInfo {
         n,
         free,
@@ -108,7 +119,36 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         aligned,
         triangle,
         cycle3,
+        split,
     })
+}
+
+/// The orders of `PatternInfo::split`: an entry alone in its row and its column, and a full
+/// triangle in the rest. At most one entry qualifies once the pattern has more than n free
+/// entries (a second isolated entry would be a row of the rest's triangle with one free entry
+/// and a column with one, both impossible in a triangle of size >= 2), so the first is taken.
+/// n <= 31 (`find_triangle`'s masks).
+fn find_split(adj: &[Vec<usize>], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
+    let mut col_count = vec![0usize; n];
+    for &j in adj.iter().flatten() {
+        col_count[j] += 1;
+    }
+    let i = (0..n).find(|&i| adj[i].len() == 1 && col_count[adj[i][0]] == 1)?;
+    let j = adj[i][0];
+    // the rest, renumbered: rows r != i, columns c != j (column j is free in row i alone)
+    let rows: Vec<usize> = (0..n).filter(|&r| r != i).collect();
+    let cols: Vec<usize> = (0..n).filter(|&c| c != j).collect();
+    let renumber = |c: usize| if c > j { c - 1 } else { c };
+    let masks: Vec<u32> = rows
+        .iter()
+        .map(|&r| adj[r].iter().fold(0u32, |m, &c| m | (1 << renumber(c))))
+        .collect();
+    let (p, q) = find_triangle(&masks, n - 1)?;
+    let mut p: Vec<usize> = p.into_iter().map(|a| rows[a]).collect();
+    let mut q: Vec<usize> = q.into_iter().map(|b| cols[b]).collect();
+    p.push(i);
+    q.push(j);
+    Some((p, q))
 }
 
 /// The orders (p, q) of `PatternInfo::cycle3`, when the pattern is a 3 x 3 cyclic band after
@@ -706,6 +746,55 @@ mod tests {
             }
         }
         assert!(found > 500, "too few triangles: {found}");
+    }
+
+    /// Brute force: a full triangle in the orders (p, q) of `rows` x `cols`, over all orders.
+    fn has_triangle_brute(free: &[(usize, usize)], rows: &[usize], cols: &[usize]) -> bool {
+        let m = rows.len();
+        permutations(m).iter().any(|pr| {
+            permutations(m).iter().any(|pc| {
+                (0..m).all(|a| (a..m).all(|b| free.contains(&(rows[pr[a]], cols[pc[b]]))))
+            })
+        })
+    }
+
+    #[test]
+    fn split_patterns_agree_with_a_search_over_all_3_and_4_patterns() {
+        for n in [3usize, 4] {
+            let mut found = 0;
+            for bits in 0u32..1 << (n * n) {
+                let e: Vec<f64> = (0..n * n).map(|k| f64::from((bits >> k) & 1)).collect();
+                let Ok(info) = analyse("pattern", &e, n) else {
+                    continue;
+                };
+                // by definition: an entry alone in its row and column, a triangle in the rest,
+                // and more than n free entries (else the matching solver owns the pattern)
+                let free = &info.free;
+                let expect = free.len() > n
+                    && free.iter().any(|&(i, j)| {
+                        let alone = free.iter().filter(|e| e.0 == i || e.1 == j).count() == 1;
+                        let rows: Vec<usize> = (0..n).filter(|&r| r != i).collect();
+                        let cols: Vec<usize> = (0..n).filter(|&c| c != j).collect();
+                        alone && has_triangle_brute(free, &rows, &cols)
+                    });
+                assert_eq!(info.split.is_some(), expect, "{bits:b}");
+                if let Some((p, q)) = &info.split {
+                    found += 1;
+                    let (i, j) = (p[n - 1], q[n - 1]);
+                    assert_eq!(free.iter().filter(|e| e.0 == i || e.1 == j).count(), 1);
+                    for a in 0..n - 1 {
+                        for b in a..n - 1 {
+                            assert!(info.is(p[a], q[b]), "{bits:b} {p:?} {q:?}");
+                        }
+                    }
+                    assert!(info.triangle.is_none() && info.cycle3.is_none());
+                }
+            }
+            assert!(found > 0);
+        }
+        // the benchmark's upper triangle without (0, 2) and (1, 2)
+        let info = analyse("pattern", &pat(&["110", "010", "001"]), 3).unwrap();
+        assert_eq!(info.split, Some((vec![0, 1, 2], vec![0, 1, 2])));
     }
 
     #[test]
