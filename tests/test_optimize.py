@@ -347,25 +347,28 @@ def test_diagonal_optimality_conditions(n):
         assert not res.attains_bound and res.unique
 
 
-def _split_pattern(rng, n, extra):
-    """A full triangle on n - 1 rows and columns (plus random extra entries) beside one entry
-    alone in its row and column, rows and columns shuffled."""
+def _two_block_pattern(rng, n, k2, extra):
+    """Two blocks of sizes n - k2 and k2, each a full triangle (plus random extra entries), rows and
+    columns shuffled. k2 = 1: an entry alone in its row and column."""
     P = np.zeros((n, n), bool)
-    P[: n - 1, : n - 1] = np.triu(np.ones((n - 1, n - 1), bool)) | (rng.random((n - 1, n - 1)) < extra)
-    P[n - 1, n - 1] = True
-    return P[rng.permutation(n)][:, rng.permutation(n)]
+    for lo, hi in ((0, n - k2), (n - k2, n)):
+        m = hi - lo
+        P[lo:hi, lo:hi] = np.triu(np.ones((m, m), bool)) | (rng.random((m, m)) < extra)
+    r = rng.permutation(n)  # row i of the result is row r[i] of P
+    return P[r][:, rng.permutation(n)], np.flatnonzero(r < n - k2), np.flatnonzero(r >= n - k2)
 
 
-SPLIT = [(n, extra, seed) for n in (3, 4, 6) for extra in (0.0, 0.4) for seed in (0, 1)]
+SPLIT = [(n, k2, extra, seed) for n, k2 in ((3, 1), (4, 1), (4, 2), (5, 2), (6, 1), (6, 3))
+         for extra in (0.0, 0.4) for seed in (0, 1)]
 
 
-@pytest.mark.parametrize("n,extra,seed", SPLIT, ids=[f"n{n}-x{e}-{s}" for n, e, s in SPLIT])
-def test_split_patterns_reach_the_block_optimum(n, extra, seed):
-    """A 1 x 1 block beside a block containing a triangle: Y Y^T ranges over all SPD matrices of
-    that block structure, so the optimum G = Y Y^T satisfies (G_b)^-1 / 2 = ((C + G)^-1)_bb on each
-    block (stationarity in G), and it is the global one: scipy's multi-start finds nothing better."""
-    rng = np.random.default_rng(4242 + 10 * n + seed)
-    P = _split_pattern(rng, n, extra)
+@pytest.mark.parametrize("n,k2,extra,seed", SPLIT, ids=[f"n{n}-{k}-x{e}-{s}" for n, k, e, s in SPLIT])
+def test_two_block_patterns_reach_the_block_optimum(n, k2, extra, seed):
+    """Two blocks, each containing a triangle: Y Y^T ranges over all SPD matrices of that block
+    structure, so the optimum G = Y Y^T satisfies (G_b)^-1 / 2 = ((C + G)^-1)_bb on each block
+    (stationarity in G), and it is the global one: scipy's multi-start finds nothing better."""
+    rng = np.random.default_rng(4242 + 100 * n + 10 * k2 + seed)
+    P, rows1, rows2 = _two_block_pattern(rng, n, k2, extra)
     Mm, J, rot = instance(n, 50 + seed)
     res = gearcap.optimize(Mm, J, rot, P)
     assert res.converged and res.status == 0
@@ -375,17 +378,16 @@ def test_split_patterns_reach_the_block_optimum(n, extra, seed):
     Y = R.Y_from_A(A, s, rot)
     G = Y @ Y.T
     Minv = np.linalg.inv(C + G)
-    i = next(r for r in range(n) if P[r].sum() == 1 and P[:, P[r].argmax()].sum() == 1)  # the 1 x 1 block
-    rest = [r for r in range(n) if r != i]
-    np.testing.assert_allclose(G[i, rest], 0, atol=1e-12)
-    np.testing.assert_allclose(2 * G[np.ix_(rest, rest)] @ Minv[np.ix_(rest, rest)], np.eye(n - 1), atol=1e-9)
-    assert 2 * G[i, i] * Minv[i, i] == pytest.approx(1, abs=1e-9)
+    np.testing.assert_allclose(G[np.ix_(rows1, rows2)], 0, atol=1e-12)
+    for rows in (rows1, rows2):
+        np.testing.assert_allclose(2 * G[np.ix_(rows, rows)] @ Minv[np.ix_(rows, rows)], np.eye(len(rows)), atol=1e-9)
     A_ref, f_ref, vals = R.multistart(Mm, rot, P, starts=9, seed=seed)
     la = R.log_ac_A(Mm, J, rot, A)
     assert R.log_ac_A(Mm, J, rot, A_ref) <= la + 1e-11
     assert abs(R.log_ac_A(Mm, J, rot, A_ref) - la) < 1e-9
-    # unique up to column signs exactly when the big block is a bare triangle
-    assert bool(res.unique) == (P.sum() == n * (n - 1) // 2 + 1)
+    # unique up to column signs exactly when both blocks are bare triangles
+    k1 = n - k2
+    assert bool(res.unique) == (P.sum() == k1 * (k1 + 1) // 2 + k2 * (k2 + 1) // 2)
     assert not res.attains_bound
 
 

@@ -309,6 +309,80 @@ where
     }
 }
 
+/// The symmetric positive definite square root of the symmetric `a` (destroyed: it ends as the
+/// diagonal of its eigenvalues) into `out`, by cyclic Jacobi rotations (`v`: the eigenvectors).
+/// Jacobi because it is accurate to rounding for every eigenvalue and needs no allocation; it
+/// runs once per solve of a two-block pattern (`single::split_factor`). `None`: an eigenvalue is
+/// not positive, or the rotations did not settle in 60 sweeps.
+pub fn sym_sqrt_into<D: Size>(a: &mut Mat<D>, v: &mut Mat<D>, out: &mut Mat<D>) -> Option<()>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = a.nrows();
+    v.fill(0.0);
+    for i in 0..n {
+        v[(i, i)] = 1.0;
+    }
+    let mut settled = false;
+    for _ in 0..60 {
+        let mut off = 0.0;
+        let mut diag = 0.0;
+        for i in 0..n {
+            diag += a[(i, i)] * a[(i, i)];
+            for j in i + 1..n {
+                off += a[(i, j)] * a[(i, j)];
+            }
+        }
+        if !(off.is_finite() && diag.is_finite()) {
+            return None;
+        }
+        if off <= 1e-32 * diag {
+            settled = true;
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = a[(p, q)];
+                if apq == 0.0 {
+                    continue;
+                }
+                // the rotation J (J_pp = J_qq = c, J_pq = -J_qp = s) with (J^T a J)_pq = 0
+                let theta = (a[(q, q)] - a[(p, p)]) / (2.0 * apq);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for r in 0..n {
+                    let (x, y) = (a[(r, p)], a[(r, q)]);
+                    a[(r, p)] = c * x - s * y;
+                    a[(r, q)] = s * x + c * y;
+                }
+                for r in 0..n {
+                    let (x, y) = (a[(p, r)], a[(q, r)]);
+                    a[(p, r)] = c * x - s * y;
+                    a[(q, r)] = s * x + c * y;
+                }
+                for r in 0..n {
+                    let (x, y) = (v[(r, p)], v[(r, q)]);
+                    v[(r, p)] = c * x - s * y;
+                    v[(r, q)] = s * x + c * y;
+                }
+            }
+        }
+    }
+    if !settled || (0..n).any(|i| !(a[(i, i)] > 0.0)) {
+        return None;
+    }
+    // out = V diag(sqrt(lambda)) V^T
+    for i in 0..n {
+        for j in 0..n {
+            out[(i, j)] = (0..n)
+                .map(|k| v[(i, k)] * a[(k, k)].sqrt() * v[(j, k)])
+                .sum();
+        }
+    }
+    Some(())
+}
+
 /// Inverse of an SPD matrix from its lower Cholesky factor: out = (L L^T)^{-1}. `tmp` is scratch.
 pub fn spd_inverse_from_chol<D: Size>(l: &Mat<D>, out: &mut Mat<D>, tmp: &mut Mat<D>)
 where
@@ -395,6 +469,29 @@ where
 mod tests {
     use super::*;
     use nalgebra::{DMatrix, Matrix3};
+
+    #[test]
+    fn jacobi_square_root_squares_back_and_has_positive_eigenvalues() {
+        let mut rng = crate::test_rng::Lcg(21);
+        for n in 1..=7 {
+            for _ in 0..20 {
+                let g = DMatrix::from_fn(n, n, |_, _| rng.unit() - 0.5);
+                // eigenvalues spread over 1e-6..1: conditioned as the two-block solve's I - K K^T
+                let a = &g * g.transpose() + DMatrix::identity(n, n) * 1e-6;
+                let mut work = a.clone();
+                let (mut v, mut out) = (DMatrix::zeros(n, n), DMatrix::zeros(n, n));
+                sym_sqrt_into(&mut work, &mut v, &mut out).unwrap();
+                let back = &out * &out;
+                assert!((back - &a).abs().max() < 1e-13 * a.abs().max(), "n {n}");
+                assert!((&out - out.transpose()).abs().max() < 1e-14);
+                assert!(out.clone().symmetric_eigenvalues().min() > 0.0);
+            }
+        }
+        // not positive definite: refused
+        let mut a = DMatrix::from_row_slice(2, 2, &[1.0, 2.0, 2.0, 1.0]);
+        let (mut v, mut out) = (DMatrix::zeros(2, 2), DMatrix::zeros(2, 2));
+        assert!(sym_sqrt_into(&mut a, &mut v, &mut out).is_none());
+    }
 
     #[test]
     fn lu_det_matches_nalgebra() {

@@ -8,9 +8,9 @@
 //!   solution; elsewhere the factor of the nearest point of the band's Y Y^T, on the fold where
 //!   the maxima lie. The starts below follow only if its run misses the bound (inside) or does
 //!   not converge (outside);
-//! - one free entry alone in its row and column beside a full triangle (`PatternInfo::split`):
-//!   the optimum in closed form (`split_factor`); the starts below follow only if its run does
-//!   not converge;
+//! - two blocks (no free entry joins them), each with a full triangle (`PatternInfo::split`;
+//!   one block 1 x 1: an entry alone in its row and column): the optimum in closed form
+//!   (`split_factor`); the starts below follow only if its run does not converge;
 //! - otherwise: along each of a few perfect matchings m, the reverse-Cholesky factor of C in an
 //!   ordering whose triangle has m on its diagonal, restricted to the pattern; Newton runs from
 //!   each and the best is kept.
@@ -99,6 +99,9 @@ where
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
+    /// scratch of the two-block closed form (`block_optimum`)
+    blk: Mat<D>,
+    blk2: Mat<D>,
     /// Identifies the mechanism of the next solve (usize::MAX: unknown). The diagonal optimum
     /// depends on the mechanism only, so consecutive solves of one mechanism against many
     /// patterns (a topology sweep) compute it once.
@@ -133,6 +136,8 @@ where
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
+            blk: crate::linalg::zeros(d),
+            blk2: crate::linalg::zeros(d),
             mech_key: usize::MAX,
             diag_key: usize::MAX,
             diag_out: DiagOutcome {
@@ -273,22 +278,25 @@ where
     true
 }
 
-/// The optimum of a split pattern (`PatternInfo::split`: the entry (j, q[n-1]), j = p[n-1],
-/// alone in its row and column, a full triangle in the orders (p, q) on the rest R) into `w.y`.
+/// The optimum of a two-block pattern (`PatternInfo::split`: rows p[..k] with columns q[..k],
+/// and rows p[k..] with columns q[k..], each block with a full triangle in those orders) into
+/// `w.y`. Y Y^T ranges over every SPD G = blockdiag(G_1, G_2), and F = 1/2 log det G -
+/// log det(C + G) is stationary where each block equals its Schur complement in C + G:
+/// G_1 = C_11 - C_12 (C_22 + G_2)^-1 C_21 and G_2 = C_22 - C_21 (C_11 + G_1)^-1 C_12.
 ///
-/// Y Y^T ranges over every SPD G = blockdiag(G_R, g), and F = 1/2 log det G - log det(C + G)
-/// is stationary where each block equals its Schur complement in C + G:
-/// G_R = C_RR - c c^T / (C_jj + g) and g = C_jj - c^T (C_RR + G_R)^-1 c, with c = C_Rj.
-/// Substituting the first into the second (Sherman-Morrison) leaves
-/// t^2 - 2 C_jj t + C_jj c^T C_RR^-1 c = 0 for t = C_jj + g, whose one root with g > 0 is
-/// g = sqrt(C_jj s), s = C_jj - c^T C_RR^-1 c (the n = 2 diagonal optimum, eq. 50, in
-/// general). F tends to -inf at the boundary of the SPD cone and at infinity, so this only
-/// stationary point is the global maximum. `false`: not numerically SPD (the aligned starts
-/// take over).
+/// Whitened (C_bb = L_b L_b^T, K = L_1^-1 C_12 L_2^-T, A = I + L_1^-1 G_1 L_1^-T), these give
+/// A^2 - 2 A + K K^T = 0 (with K's singular values in the basis of its SVD; docs/solver.md), so
+/// (A - I)^2 = I - K K^T: G_1 = L_1 (I - K K^T)^1/2 L_1^T, the one SPD solution, and G_2 =
+/// L_2 (I - K^T K)^1/2 L_2^T likewise. That is the matrix geometric mean of C_bb and its Schur
+/// complement in C; with a 1 x 1 block, g = sqrt(C_jj s_jj), eq. (50)'s form, taken here without
+/// the square root of a matrix. F tends to -inf at the boundary of the SPD cone and at infinity,
+/// so this only stationary point is the global maximum. `false`: not numerically SPD (the
+/// aligned starts take over).
 fn split_factor<D: Size>(
     mech: &ScaledMech<D>,
     p: &[usize],
     q: &[usize],
+    k: usize,
     w: &mut SolveWork<D>,
 ) -> bool
 where
@@ -296,8 +304,24 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let n = p.len();
+    let ok = if n - k == 1 {
+        scalar_block_optimum(mech, p, w)
+    } else {
+        block_optimum(mech, p, k, w)
+    };
+    ok && reverse_factor_into_y(p, q, w)
+}
+
+/// `split_factor` with the second block 1 x 1 (row j = p[n-1]): G in the reversed order p into
+/// `w.tmp`. g = sqrt(C_jj s), s = C_jj - c^T C_RR^-1 c (c = C_Rj) the last pivot of the
+/// Cholesky factor of C in the order p, squared; G_R = C_RR - c c^T / (C_jj + g).
+fn scalar_block_optimum<D: Size>(mech: &ScaledMech<D>, p: &[usize], w: &mut SolveWork<D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = p.len();
     let j = p[n - 1];
-    // s: the last pivot of the Cholesky factor of C in the order p, squared
     for a in 0..n {
         for b in 0..n {
             w.tmp[(a, b)] = mech.c[(p[a], p[b])];
@@ -321,7 +345,75 @@ where
         }
     }
     w.tmp[(0, 0)] = g;
-    reverse_factor_into_y(p, q, w)
+    true
+}
+
+/// `split_factor` with blocks of sizes k and n - k >= 2: G in the reversed order p into `w.tmp`.
+fn block_optimum<D: Size>(mech: &ScaledMech<D>, p: &[usize], k: usize, w: &mut SolveWork<D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = p.len();
+    let same = |a: usize, b: usize| (a < k) == (b < k);
+    // blockdiag(C_11, C_22) in the order p, whose Cholesky factor is Lb = blockdiag(L_1, L_2)
+    for a in 0..n {
+        for b in 0..n {
+            w.tmp[(a, b)] = if same(a, b) {
+                mech.c[(p[a], p[b])]
+            } else {
+                0.0
+            };
+        }
+    }
+    if cholesky_into(&w.tmp, &mut w.blk, 0.0).is_none() {
+        return false;
+    }
+    // Lb^-1 C Lb^-T = [[I, K], [K^T, I]]
+    for a in 0..n {
+        for b in 0..n {
+            w.tmp[(a, b)] = mech.c[(p[a], p[b])];
+        }
+    }
+    crate::linalg::forward_solve_in_place(&w.blk, &mut w.tmp);
+    w.tmp.transpose_mut();
+    crate::linalg::forward_solve_in_place(&w.blk, &mut w.tmp);
+    // blockdiag(I - K K^T, I - K^T K), and its square root into tmp
+    for a in 0..n {
+        for b in 0..n {
+            w.blk2[(a, b)] = if !same(a, b) {
+                0.0
+            } else {
+                let other = if a < k { k..n } else { 0..k };
+                let kk: f64 = other.map(|c| w.tmp[(a, c)] * w.tmp[(b, c)]).sum();
+                if a == b {
+                    1.0 - kk
+                } else {
+                    -kk
+                }
+            };
+        }
+    }
+    if crate::linalg::sym_sqrt_into(&mut w.blk2, &mut w.tmp2, &mut w.tmp).is_none() {
+        return false;
+    }
+    // G = Lb (.)^1/2 Lb^T: Lb times the root into blk2, then times Lb^T, reversed, into tmp
+    for a in 0..n {
+        for b in 0..n {
+            w.blk2[(a, b)] = (0..=a).map(|c| w.blk[(a, c)] * w.tmp[(c, b)]).sum();
+        }
+    }
+    for a in 0..n {
+        for b in 0..n {
+            let g = if same(a, b) {
+                (0..=b).map(|c| w.blk2[(a, c)] * w.blk[(b, c)]).sum()
+            } else {
+                0.0
+            };
+            w.tmp[(n - 1 - a, n - 1 - b)] = g;
+        }
+    }
+    true
 }
 
 /// The diagonal optimum of the mechanism into `w.xdiag`, solved once per `w.mech_key`: by the
@@ -428,9 +520,9 @@ where
             return Plan::Runs(1);
         }
     }
-    if let Some((p, q)) = &info.split {
+    if let Some((p, q, k)) = &info.split {
         // the exact optimum; the aligned starts join only if its run does not converge
-        if split_factor(mech, p, q, w) {
+        if split_factor(mech, p, q, *k, w) {
             return only_start(free, Held::NotConverged, w);
         }
     }
@@ -459,7 +551,7 @@ where
 }
 
 /// The aligned starts that `plan` holds back for `more_runs` when the first run starts from a
-/// closed form: the 3 x 3 cyclic band's (`cycle3`) or a split pattern's (`split_factor`).
+/// closed form: the 3 x 3 cyclic band's (`cycle3`) or a two-block pattern's (`split_factor`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Held {
     Nothing,
@@ -470,7 +562,7 @@ enum Held {
     ///   instances of five distributions of M_m (3 x 10^5 of them outside the cone): where that
     ///   run converged, running the aligned starts as well never changed the result by more than
     ///   the rounding of ill-conditioned C (docs/solver.md, "Starting points", item 1);
-    /// - a split pattern, from its global optimum (proved at `split_factor`).
+    /// - a two-block pattern, from its global optimum (proved at `split_factor`).
     NotConverged,
 }
 
@@ -845,14 +937,16 @@ mod tests {
     }
 
     #[test]
-    fn a_split_pattern_starts_at_its_optimum_and_needs_no_other_start() {
+    fn a_two_block_pattern_starts_at_its_optimum_and_needs_no_other_start() {
         use crate::test_rng::Lcg;
         use nalgebra::{DMatrix, Dyn};
         let mut rng = Lcg(0x5eed_0003);
-        for trial in 0..60 {
+        for trial in 0..120 {
             let n = 3 + trial % 5;
-            // the pattern: a triangle (with extra entries on odd trials) in the first n - 1 rows
-            // and columns, (n - 1, n - 1) alone; rows and columns shuffled
+            let k2 = 1 + (trial / 5) % (n / 2); // 1 x 1 up to n / 2 x n / 2
+            let k1 = n - k2;
+            // blocks [0, k1) and [k1, n): a triangle each (with extra entries on odd trials);
+            // rows and columns shuffled
             let mut pr: Vec<usize> = (0..n).collect();
             let mut pc: Vec<usize> = (0..n).collect();
             for k in (1..n).rev() {
@@ -860,16 +954,19 @@ mod tests {
                 pc.swap(k, (rng.next_u64() >> 33) as usize % (k + 1));
             }
             let mut pat = vec![0.0; n * n];
-            for a in 0..n - 1 {
-                for b in 0..n - 1 {
-                    if b >= a || (trial % 2 == 1 && rng.unit() < 0.3) {
-                        pat[pr[a] * n + pc[b]] = 1.0;
+            let mut bare = 0;
+            for (lo, hi) in [(0, k1), (k1, n)] {
+                bare += (hi - lo) * (hi - lo + 1) / 2;
+                for a in lo..hi {
+                    for b in lo..hi {
+                        if b >= a || (trial % 2 == 1 && rng.unit() < 0.3) {
+                            pat[pr[a] * n + pc[b]] = 1.0;
+                        }
                     }
                 }
             }
-            pat[pr[n - 1] * n + pc[n - 1]] = 1.0;
             let info = super::super::structure::analyse("pattern", &pat, n).unwrap();
-            assert!(info.split.is_some());
+            assert!(info.split.is_some(), "{trial}");
             // M_m: a random Gram matrix with joints of scales e^(+-4), nearly singular at times
             let g = DMatrix::from_fn(n, n, |_, _| rng.unit() - 0.5);
             let ridge = 10f64.powf(-6.0 * rng.unit());
@@ -896,31 +993,29 @@ mod tests {
             let gm = &y * y.transpose();
             let c = DMatrix::from_fn(n, n, |i, k| mech.c[(i, k)]);
             let minv = (&c + &gm).try_inverse().unwrap();
-            let j = pr[n - 1];
-            let rest: Vec<usize> = (0..n).filter(|&r| r != j).collect();
-            for &r in &rest {
-                assert!(gm[(r, j)].abs() < 1e-12, "{trial}");
-            }
-            let gr = DMatrix::from_fn(n - 1, n - 1, |a, b| gm[(rest[a], rest[b])]);
-            let mr = DMatrix::from_fn(n - 1, n - 1, |a, b| minv[(rest[a], rest[b])]);
             let cond = c.clone().symmetric_eigenvalues().max() / c.symmetric_eigenvalues().min();
             let tol = 1e-13 * cond;
-            let eye = DMatrix::<f64>::identity(n - 1, n - 1);
-            assert!(
-                (2.0 * &gr * &mr - eye).abs().max() < tol,
-                "{trial} {cond:e}"
-            );
-            assert!(
-                (2.0 * gm[(j, j)] * minv[(j, j)] - 1.0).abs() < tol,
-                "{trial}"
-            );
+            let blocks = [&pr[..k1], &pr[k1..]];
+            for (b, rows) in blocks.iter().enumerate() {
+                for &r in *rows {
+                    for &o in blocks[1 - b] {
+                        assert!(gm[(r, o)].abs() < 1e-12, "{trial}");
+                    }
+                }
+                let m = rows.len();
+                let gb = DMatrix::from_fn(m, m, |a, b| gm[(rows[a], rows[b])]);
+                let mb = DMatrix::from_fn(m, m, |a, b| minv[(rows[a], rows[b])]);
+                let eye = DMatrix::<f64>::identity(m, m);
+                let res = (2.0 * &gb * &mb - eye).abs().max();
+                assert!(res < tol, "{trial} block {b}: {res:e}, cond {cond:e}");
+            }
             // the solve ends there, no aligned start joins, and Newton from the aligned starts
             // alone (the plan without the closed form) finds nothing better
             let s = solve(&mech, &info, 1e-12, 100, &mut w);
             assert_eq!(s.stop, Stop::Converged, "{trial}");
             assert!(s.iterations <= 1, "{trial}: {}", s.iterations);
             assert_eq!(w.order.len(), 1);
-            assert_eq!(s.unique, trial % 2 == 0 || nv == n * (n - 1) / 2 + 1);
+            assert_eq!(s.unique, nv == bare, "{trial}");
             let mut plain = info.clone();
             plain.split = None;
             let s2 = solve(&mech, &plain, 1e-12, 200, &mut w);

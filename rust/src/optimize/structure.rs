@@ -1,7 +1,8 @@
 //! Structural facts about a gearing pattern (the set of entries of A that may be non-zero):
 //! its free-entry list, a perfect matching (without one, every A with the pattern is singular),
 //! and whether it contains a full triangle after reordering rows and columns (then the pattern
-//! attains the bound of eq. 42 for every M_m, and the optimum is known in closed form).
+//! attains the bound of eq. 42 for every M_m, and the optimum is known in closed form), is a 3 x 3
+//! cyclic band, or splits into two blocks with a triangle each (closed forms too).
 
 use std::collections::HashSet;
 
@@ -31,12 +32,12 @@ pub struct PatternInfo {
     /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose first start is a closed form (the exact
     /// optimum where the bound can be attained, a point on the fold where it cannot).
     pub cycle3: Option<([usize; 3], [usize; 3])>,
-    /// Row order p and column order q (length n) such that (p[n-1], q[n-1]) is the only free
-    /// entry of its row and of its column, and (p[a], q[b]) is free for all a <= b < n - 1: a
-    /// 1 x 1 block beside a block that contains a full triangle. Y Y^T then ranges over all
-    /// SPD matrices with that two-block structure, and the optimum is a closed form
-    /// (`single::split_factor`).
-    pub split: Option<(Vec<usize>, Vec<usize>)>,
+    /// Two blocks: row order p, column order q (length n) and k (1 <= n - k <= k) such that no
+    /// free entry joins rows p[..k] with columns q[k..] or rows p[k..] with columns q[..k], and
+    /// (p[a], q[b]) is free for a <= b < k and for k <= a <= b. Y Y^T then ranges over all SPD
+    /// matrices with that two-block structure, and the optimum is a closed form
+    /// (`single::split_factor`). n - k = 1: an entry alone in its row and its column.
+    pub split: Option<(Vec<usize>, Vec<usize>, usize)>,
 }
 
 impl PatternInfo {
@@ -123,32 +124,77 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
     })
 }
 
-/// The orders of `PatternInfo::split`: an entry alone in its row and its column, and a full
-/// triangle in the rest. At most one entry qualifies once the pattern has more than n free
-/// entries (a second isolated entry would be a row of the rest's triangle with one free entry
-/// and a column with one, both impossible in a triangle of size >= 2), so the first is taken.
-/// n <= 31 (`find_triangle`'s masks).
-fn find_split(adj: &[Vec<usize>], n: usize) -> Option<(Vec<usize>, Vec<usize>)> {
-    let mut col_count = vec![0usize; n];
-    for &j in adj.iter().flatten() {
-        col_count[j] += 1;
+/// The orders of `PatternInfo::split`: the pattern's bipartite graph (rows and columns, joined by
+/// the free entries) has exactly two connected components, each with a full triangle (each is
+/// square, as the pattern has a perfect matching). The larger block comes first. n <= 31
+/// (`find_triangle`'s masks).
+fn find_split(adj: &[Vec<usize>], n: usize) -> Option<(Vec<usize>, Vec<usize>, usize)> {
+    // components by flood fill from row 0: the rows and columns it reaches are one block
+    let (mut rows_in, mut cols_in) = (vec![false; n], vec![false; n]);
+    let mut stack = vec![0usize];
+    rows_in[0] = true;
+    while let Some(r) = stack.pop() {
+        for &c in &adj[r] {
+            if !cols_in[c] {
+                cols_in[c] = true;
+                for (r2, a) in adj.iter().enumerate() {
+                    if !rows_in[r2] && a.contains(&c) {
+                        rows_in[r2] = true;
+                        stack.push(r2);
+                    }
+                }
+            }
+        }
     }
-    let i = (0..n).find(|&i| adj[i].len() == 1 && col_count[adj[i][0]] == 1)?;
-    let j = adj[i][0];
-    // the rest, renumbered: rows r != i, columns c != j (column j is free in row i alone)
-    let rows: Vec<usize> = (0..n).filter(|&r| r != i).collect();
-    let cols: Vec<usize> = (0..n).filter(|&c| c != j).collect();
-    let renumber = |c: usize| if c > j { c - 1 } else { c };
-    let masks: Vec<u32> = rows
-        .iter()
-        .map(|&r| adj[r].iter().fold(0u32, |m, &c| m | (1 << renumber(c))))
-        .collect();
-    let (p, q) = find_triangle(&masks, n - 1)?;
-    let mut p: Vec<usize> = p.into_iter().map(|a| rows[a]).collect();
-    let mut q: Vec<usize> = q.into_iter().map(|b| cols[b]).collect();
-    p.push(i);
-    q.push(j);
-    Some((p, q))
+    let mut blocks = Vec::with_capacity(2);
+    for side in [true, false] {
+        let rows: Vec<usize> = (0..n).filter(|&r| rows_in[r] == side).collect();
+        let cols: Vec<usize> = (0..n).filter(|&c| cols_in[c] == side).collect();
+        if rows.is_empty() || rows.len() != cols.len() {
+            return None;
+        }
+        blocks.push((rows, cols));
+    }
+    // the second block must be one component too
+    let (rows2, cols2) = &blocks[1];
+    let mut reach_r = vec![false; n];
+    let mut reach_c = vec![false; n];
+    let mut stack = vec![rows2[0]];
+    reach_r[rows2[0]] = true;
+    while let Some(r) = stack.pop() {
+        for &c in &adj[r] {
+            if !reach_c[c] {
+                reach_c[c] = true;
+                for &r2 in rows2 {
+                    if !reach_r[r2] && adj[r2].contains(&c) {
+                        reach_r[r2] = true;
+                        stack.push(r2);
+                    }
+                }
+            }
+        }
+    }
+    if rows2.iter().any(|&r| !reach_r[r]) || cols2.iter().any(|&c| !reach_c[c]) {
+        return None;
+    }
+    blocks.sort_by_key(|b| std::cmp::Reverse(b.0.len()));
+    let k = blocks[0].0.len();
+    let (mut p, mut q) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for (rows, cols) in &blocks {
+        // the block renumbered: its columns by their place in `cols`
+        let masks: Vec<u32> = rows
+            .iter()
+            .map(|&r| {
+                adj[r].iter().fold(0u32, |m, c| {
+                    m | (1 << cols.binary_search(c).expect("a column of the block"))
+                })
+            })
+            .collect();
+        let (bp, bq) = find_triangle(&masks, rows.len())?;
+        p.extend(bp.into_iter().map(|a| rows[a]));
+        q.extend(bq.into_iter().map(|b| cols[b]));
+    }
+    Some((p, q, k))
 }
 
 /// The orders (p, q) of `PatternInfo::cycle3`, when the pattern is a 3 x 3 cyclic band after
@@ -758,43 +804,86 @@ mod tests {
         })
     }
 
+    /// The connected components of the pattern's bipartite graph, by repeated merging (rows r,
+    /// columns n + c): each as (rows, columns).
+    fn components(free: &[(usize, usize)], n: usize) -> Vec<(Vec<usize>, Vec<usize>)> {
+        let mut label: Vec<usize> = (0..2 * n).collect();
+        loop {
+            let mut changed = false;
+            for &(i, j) in free {
+                let m = label[i].min(label[n + j]);
+                if label[i] != m || label[n + j] != m {
+                    label[i] = m;
+                    label[n + j] = m;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        let mut roots: Vec<usize> = label.clone();
+        roots.sort();
+        roots.dedup();
+        roots
+            .iter()
+            .map(|&l| {
+                let rows = (0..n).filter(|&r| label[r] == l).collect();
+                let cols = (0..n).filter(|&c| label[n + c] == l).collect();
+                (rows, cols)
+            })
+            .collect()
+    }
+
     #[test]
-    fn split_patterns_agree_with_a_search_over_all_3_and_4_patterns() {
+    fn two_block_patterns_agree_with_a_search_over_all_3_and_4_patterns() {
         for n in [3usize, 4] {
-            let mut found = 0;
+            let (mut found, mut two_by_two) = (0, 0);
             for bits in 0u32..1 << (n * n) {
                 let e: Vec<f64> = (0..n * n).map(|k| f64::from((bits >> k) & 1)).collect();
                 let Ok(info) = analyse("pattern", &e, n) else {
                     continue;
                 };
-                // by definition: an entry alone in its row and column, a triangle in the rest,
-                // and more than n free entries (else the matching solver owns the pattern)
+                // by definition: two components, each with a triangle, more than n free entries
+                // (else the matching solver owns the pattern)
                 let free = &info.free;
+                let comps = components(free, n);
                 let expect = free.len() > n
-                    && free.iter().any(|&(i, j)| {
-                        let alone = free.iter().filter(|e| e.0 == i || e.1 == j).count() == 1;
-                        let rows: Vec<usize> = (0..n).filter(|&r| r != i).collect();
-                        let cols: Vec<usize> = (0..n).filter(|&c| c != j).collect();
-                        alone && has_triangle_brute(free, &rows, &cols)
-                    });
+                    && comps.len() == 2
+                    && comps.iter().all(|(r, c)| has_triangle_brute(free, r, c));
                 assert_eq!(info.split.is_some(), expect, "{bits:b}");
-                if let Some((p, q)) = &info.split {
+                if let Some((p, q, k)) = &info.split {
                     found += 1;
-                    let (i, j) = (p[n - 1], q[n - 1]);
-                    assert_eq!(free.iter().filter(|e| e.0 == i || e.1 == j).count(), 1);
-                    for a in 0..n - 1 {
-                        for b in a..n - 1 {
-                            assert!(info.is(p[a], q[b]), "{bits:b} {p:?} {q:?}");
+                    assert!(*k >= n - k && n - k >= 1);
+                    if n - k == 2 {
+                        two_by_two += 1;
+                    }
+                    for (lo, hi) in [(0, *k), (*k, n)] {
+                        for a in lo..hi {
+                            for b in a..hi {
+                                assert!(info.is(p[a], q[b]), "{bits:b} {p:?} {q:?}");
+                            }
                         }
+                    }
+                    for &(i, j) in free {
+                        let (a, b) = (
+                            p.iter().position(|&r| r == i).unwrap(),
+                            q.iter().position(|&c| c == j).unwrap(),
+                        );
+                        assert_eq!(
+                            a < *k,
+                            b < *k,
+                            "{bits:b}: entry ({i}, {j}) joins the blocks"
+                        );
                     }
                     assert!(info.triangle.is_none() && info.cycle3.is_none());
                 }
             }
-            assert!(found > 0);
+            assert!(found > 0 && (n == 3 || two_by_two > 0));
         }
         // the benchmark's upper triangle without (0, 2) and (1, 2)
         let info = analyse("pattern", &pat(&["110", "010", "001"]), 3).unwrap();
-        assert_eq!(info.split, Some((vec![0, 1, 2], vec![0, 1, 2])));
+        assert_eq!(info.split, Some((vec![0, 1, 2], vec![0, 1, 2], 2)));
     }
 
     #[test]
