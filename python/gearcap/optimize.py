@@ -112,7 +112,8 @@ def optimize(Mm, JtWJ, rotor_inertia, pattern, w_phi=None, *, tol=1e-12, max_ite
 
     Maximises F(A) = log|det A| - log det(M_m + A diag(I) A^T) over the free entries of A by a
     globalised Newton method in well-scaled variables, from the closed-form inertia match where the
-    pattern admits M_r = M_m. ``pattern`` is a name ("diagonal", "upper", "lower", "full",
+    pattern admits M_r = M_m, and from the closed-form optimum of patterns that split into two
+    blocks with a full triangle each (docs/solver.md). ``pattern`` is a name ("diagonal", "upper", "lower", "full",
     "cyclic") or a 0/1 / boolean array (..., n, n); all batch dimensions broadcast.
 
     ``errors="raise"``: the first invalid element (bad mechanism, structurally singular pattern)
