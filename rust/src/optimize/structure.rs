@@ -129,23 +129,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
 /// square, as the pattern has a perfect matching). The larger block comes first. n <= 31
 /// (`find_triangle`'s masks).
 fn find_split(adj: &[Vec<usize>], n: usize) -> Option<(Vec<usize>, Vec<usize>, usize)> {
-    // components by flood fill from row 0: the rows and columns it reaches are one block
-    let (mut rows_in, mut cols_in) = (vec![false; n], vec![false; n]);
-    let mut stack = vec![0usize];
-    rows_in[0] = true;
-    while let Some(r) = stack.pop() {
-        for &c in &adj[r] {
-            if !cols_in[c] {
-                cols_in[c] = true;
-                for (r2, a) in adj.iter().enumerate() {
-                    if !rows_in[r2] && a.contains(&c) {
-                        rows_in[r2] = true;
-                        stack.push(r2);
-                    }
-                }
-            }
-        }
-    }
+    let (rows_in, cols_in) = component(adj, 0);
     let mut blocks = Vec::with_capacity(2);
     for side in [true, false] {
         let rows: Vec<usize> = (0..n).filter(|&r| rows_in[r] == side).collect();
@@ -155,26 +139,10 @@ fn find_split(adj: &[Vec<usize>], n: usize) -> Option<(Vec<usize>, Vec<usize>, u
         }
         blocks.push((rows, cols));
     }
-    // the second block must be one component too
+    // the rest must be one component too
     let (rows2, cols2) = &blocks[1];
-    let mut reach_r = vec![false; n];
-    let mut reach_c = vec![false; n];
-    let mut stack = vec![rows2[0]];
-    reach_r[rows2[0]] = true;
-    while let Some(r) = stack.pop() {
-        for &c in &adj[r] {
-            if !reach_c[c] {
-                reach_c[c] = true;
-                for &r2 in rows2 {
-                    if !reach_r[r2] && adj[r2].contains(&c) {
-                        reach_r[r2] = true;
-                        stack.push(r2);
-                    }
-                }
-            }
-        }
-    }
-    if rows2.iter().any(|&r| !reach_r[r]) || cols2.iter().any(|&c| !reach_c[c]) {
+    let (r2, c2) = component(adj, rows2[0]);
+    if rows2.iter().any(|&r| !r2[r]) || cols2.iter().any(|&c| !c2[c]) {
         return None;
     }
     blocks.sort_by_key(|b| std::cmp::Reverse(b.0.len()));
@@ -195,6 +163,28 @@ fn find_split(adj: &[Vec<usize>], n: usize) -> Option<(Vec<usize>, Vec<usize>, u
         q.extend(bq.into_iter().map(|b| cols[b]));
     }
     Some((p, q, k))
+}
+
+/// The rows and columns of the pattern's bipartite graph connected to row `start`, as masks.
+fn component(adj: &[Vec<usize>], start: usize) -> (Vec<bool>, Vec<bool>) {
+    let n = adj.len();
+    let (mut rows_in, mut cols_in) = (vec![false; n], vec![false; n]);
+    let mut stack = vec![start];
+    rows_in[start] = true;
+    while let Some(r) = stack.pop() {
+        for &c in &adj[r] {
+            if !cols_in[c] {
+                cols_in[c] = true;
+                for (r2, a) in adj.iter().enumerate() {
+                    if !rows_in[r2] && a.contains(&c) {
+                        rows_in[r2] = true;
+                        stack.push(r2);
+                    }
+                }
+            }
+        }
+    }
+    (rows_in, cols_in)
 }
 
 /// The orders (p, q) of `PatternInfo::cycle3`, when the pattern is a 3 x 3 cyclic band after
