@@ -312,6 +312,19 @@ where
     ok && reverse_factor_into_y(p, q, w)
 }
 
+/// C with rows and columns taken in the order p.
+fn c_in_order<D: Size>(c: &Mat<D>, p: &[usize], out: &mut Mat<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    for (a, &r) in p.iter().enumerate() {
+        for (b, &k) in p.iter().enumerate() {
+            out[(a, b)] = c[(r, k)];
+        }
+    }
+}
+
 /// `split_factor` with the second block 1 x 1 (row j = p[n-1]): G in the reversed order p into
 /// `w.tmp`. g = sqrt(C_jj s), s = C_jj - c^T C_RR^-1 c (c = C_Rj) the last pivot of the
 /// Cholesky factor of C in the order p, squared; G_R = C_RR - c c^T / (C_jj + g).
@@ -322,11 +335,7 @@ where
 {
     let n = p.len();
     let j = p[n - 1];
-    for a in 0..n {
-        for b in 0..n {
-            w.tmp[(a, b)] = mech.c[(p[a], p[b])];
-        }
-    }
+    c_in_order(&mech.c, p, &mut w.tmp);
     if cholesky_into(&w.tmp, &mut w.tmp2, 0.0).is_none() {
         return false;
     }
@@ -370,11 +379,7 @@ where
         return false;
     }
     // Lb^-1 C Lb^-T = [[I, K], [K^T, I]]
-    for a in 0..n {
-        for b in 0..n {
-            w.tmp[(a, b)] = mech.c[(p[a], p[b])];
-        }
-    }
+    c_in_order(&mech.c, p, &mut w.tmp);
     crate::linalg::forward_solve_in_place(&w.blk, &mut w.tmp);
     w.tmp.transpose_mut();
     crate::linalg::forward_solve_in_place(&w.blk, &mut w.tmp);
