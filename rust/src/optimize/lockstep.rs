@@ -926,13 +926,13 @@ mod tests {
         for (mm, pat, attains) in cases {
             // the case first, then random mechanisms: a full group of lanes
             let mut all = mm.to_vec();
-            all.extend(mechanisms(6, 7, &mut seed));
+            all.extend(mechanisms(6, LANES - 1, &mut seed));
             let info = analyse("pattern", &pat, 6).unwrap();
-            let (scalar, _) = compare::<6>(&all, 8, &info, &pat);
+            let (scalar, _) = compare::<6>(&all, LANES, &info, &pat);
             let s = scalar[0];
             assert_eq!(s.stop, Stop::Converged, "{s:?}");
             assert!(s.iterations < 100, "{s:?}");
-            let op = Operand::new("Mm", &all, vec![8], 36).unwrap();
+            let op = Operand::new("Mm", &all, vec![LANES], 36).unwrap();
             let mut mech = ScaledMech::new(Const::<6>, 6);
             scaled_mech_into(Const::<6>, &op, 0, &mut mech).unwrap();
             let fmax = single::f_max(&mech);
@@ -951,6 +951,6 @@ mod tests {
         check::<4>(30, 3);
         check::<5>(20, 4);
         check::<6>(20, 5);
-        check::<8>(8, 6);
+        check::<8>(LANES + 4, 6);
     }
 }

@@ -12,8 +12,14 @@
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
-/// Instances per group.
-pub const LANES: usize = 8;
+/// Instances per group. Sixteen, not eight: a value is then two AVX-512 vectors (four AVX2 ones),
+/// and the kernels are chains of dependent divisions, square roots and pivot selects, so two
+/// independent chains per instruction hide more of their latency. Measured on one core (session
+/// 15, alternating builds, best of 14): cyclic band n = 6 9 460 -> 8 377 ns per instance; n = 3,
+/// upper with zeros n = 6 and bidiagonal n = 3 unchanged within the noise; 32 lanes were no faster
+/// than 8 at n = 6. The matching kernel (`matching::LANES`) stays at eight: sixteen made its n = 3
+/// and n = 6 solves slower (153 -> 176 and 636 -> 722 ns).
+pub const LANES: usize = 16;
 /// Largest n on this path.
 pub const MAX_N: usize = 8;
 
