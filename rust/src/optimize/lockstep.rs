@@ -326,7 +326,20 @@ fn run<D: Size, H: Host<D>>(
                 }
             }
         }
-        if lanes.iter().any(|l| l.st.need == Need::Factor) {
+        // A lane whose factorisation failed (damping) or whose trial point failed Armijo's test
+        // asks again. Left to the next round, it would sit out that round's derivative call (its
+        // most expensive kernel) and factorisation; so the kernel runs again at once while at
+        // least `REFACTOR_MIN` / `REVALUE_MIN` lanes ask. Only the schedule changes: a lane that
+        // did not ask recomputes what it already holds, so every lane's bits are the same.
+        let waiting =
+            |lanes: &[Lane<D>], need: Need| lanes.iter().filter(|l| l.st.need == need).count();
+        let mut calls = 0;
+        loop {
+            let k = waiting(lanes, Need::Factor);
+            if k == 0 || (calls > 0 && k < REFACTOR_MIN) {
+                break;
+            }
+            calls += 1;
             for (q, lane) in lanes.iter().enumerate() {
                 b.mu[q] = lane.st.mu;
             }
@@ -337,7 +350,13 @@ fn run<D: Size, H: Host<D>>(
                 }
             }
         }
-        if lanes.iter().any(|l| l.st.need == Need::Value) {
+        let mut calls = 0;
+        loop {
+            let k = waiting(lanes, Need::Value);
+            if k == 0 || (calls > 0 && k < REVALUE_MIN) {
+                break;
+            }
+            calls += 1;
             for (q, lane) in lanes.iter().enumerate() {
                 b.step[q] = lane.st.t;
             }
@@ -350,6 +369,14 @@ fn run<D: Size, H: Host<D>>(
         }
     }
 }
+
+/// Lanes that must ask again for a factorisation / a line-search value before the kernel runs
+/// again within the round (see `run`). Counted on the benchmark's cyclic band at n = 6 (10^5
+/// instances, 16 lanes), kernel calls per instance: derivatives 0.876 -> 0.773, factorisations
+/// 0.877 -> 0.776, values 0.876 -> 1.401; one core, best of 8 alternating runs, 8 792 -> 8 623 ns
+/// per instance. Serving every lane at once (both 1) made more calls in all than it saved.
+const REFACTOR_MIN: usize = 4;
+const REVALUE_MIN: usize = 2;
 
 /// Gives the lane the next instance of the group (or leaves it idle).
 fn assign<D: Size, H: Host<D>>(
