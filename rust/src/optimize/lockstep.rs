@@ -1,5 +1,6 @@
-//! General patterns (not one entry per row and column), `LANES` instances of one pattern at a
-//! time: the solver's Newton runs in lockstep, one instance per SIMD lane.
+//! General patterns (not one entry per row and column), `LANES` (16) instances of one pattern at a
+//! time, or `NARROW` (8) in a group of fewer than `WIDE_MIN`: the solver's Newton runs in lockstep,
+//! one instance per SIMD lane.
 //!
 //! Why: the general solve is a chain of small dependent factorisations (n x n for the objective,
 //! nv x nv for the Newton step), latency-bound in scalar code. Instances that share a pattern
@@ -21,7 +22,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{Scaled, Size};
 
-use super::lockstep_kernels::{self as kern, Bufs, FALLBACK, LANES, NONE, OK};
+use super::lockstep_kernels::{self as kern, Bufs, FALLBACK, LANES, NARROW, NONE, OK, WIDE_MIN};
 use super::newton::{self, Outcome, Stop};
 use super::single::{self, Plan, ScaledMech, SolveWork, Solved};
 use super::structure::PatternInfo;
@@ -150,7 +151,9 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    bufs: Bufs,
+    /// scratch for groups of fewer than `WIDE_MIN` instances, and for larger ones
+    narrow: Bufs<NARROW>,
+    wide: Bufs<LANES>,
     lanes: Vec<Lane<D>>,
 }
 
@@ -162,13 +165,14 @@ where
     /// Tests: a narrow plain range, so that lanes fall back to the scalar path.
     #[cfg(test)]
     fn narrow_plain_range(&mut self, lo: f64, hi: f64) {
-        self.bufs.lo = lo;
-        self.bufs.hi = hi;
+        (self.narrow.lo, self.narrow.hi) = (lo, hi);
+        (self.wide.lo, self.wide.hi) = (lo, hi);
     }
 
     pub fn new(d: D, n: usize) -> Self {
         GroupWork {
-            bufs: Bufs::new(),
+            narrow: Bufs::new(),
+            wide: Bufs::new(),
             lanes: (0..LANES)
                 .map(|_| Lane {
                     w: SolveWork::new(d, n),
@@ -286,12 +290,48 @@ fn run<D: Size, H: Host<D>>(
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     assert!(serves(info), "lockstep: pattern not served");
-    let free = &info.free[..];
     // n as a compile-time constant for `Const<N>` (the kernels' loops unroll)
+    assert_eq!(if D::FIXED > 0 { D::FIXED } else { info.n }, info.n);
+    // the lane count as a constant: every kernel loop over lanes unrolls
+    if count >= WIDE_MIN {
+        run_lanes(
+            info,
+            count,
+            tol,
+            max_iter,
+            &mut gw.wide,
+            &mut gw.lanes[..LANES],
+            host,
+        )
+    } else {
+        run_lanes(
+            info,
+            count,
+            tol,
+            max_iter,
+            &mut gw.narrow,
+            &mut gw.lanes[..NARROW],
+            host,
+        )
+    }
+}
+
+#[inline(always)]
+fn run_lanes<D: Size, H: Host<D>, const L: usize>(
+    info: &PatternInfo,
+    count: usize,
+    tol: f64,
+    max_iter: u32,
+    b: &mut Bufs<L>,
+    lanes: &mut [Lane<D>],
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let free = &info.free[..];
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
-    assert_eq!(n, info.n);
-    gw.bufs.resize(n, free.len());
-    let GroupWork { bufs: b, lanes } = gw;
+    b.resize(n, free.len());
     let mut cx = Ctx {
         info,
         count,
@@ -379,10 +419,10 @@ const REFACTOR_MIN: usize = 4;
 const REVALUE_MIN: usize = 2;
 
 /// Gives the lane the next instance of the group (or leaves it idle).
-fn assign<D: Size, H: Host<D>>(
+fn assign<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
-    b: &mut Bufs,
+    b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
@@ -419,7 +459,12 @@ fn assign<D: Size, H: Host<D>>(
 }
 
 /// Starts the lane's next run, unless none is left or the best run reached the bound.
-fn next_run<D: Size>(q: usize, lane: &mut Lane<D>, b: &mut Bufs, info: &PatternInfo) -> bool
+fn next_run<D: Size, const L: usize>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs<L>,
+    info: &PatternInfo,
+) -> bool
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -459,10 +504,10 @@ where
 }
 
 /// A run ended (`single::run_from_candidate` after `maximize`): keep it if better, go on.
-fn end_run<D: Size, H: Host<D>>(
+fn end_run<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
-    b: &mut Bufs,
+    b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
     out: Outcome,
@@ -488,10 +533,10 @@ fn end_run<D: Size, H: Host<D>>(
     assign(q, lane, b, cx, host);
 }
 
-fn drop_to_scalar<D: Size, H: Host<D>>(
+fn drop_to_scalar<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
-    b: &mut Bufs,
+    b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
@@ -512,10 +557,10 @@ fn outcome(st: &State, stop: Stop) -> Outcome {
 }
 
 /// After the derivatives at the lane's point: the top of `maximize`'s loop.
-fn on_derivs<D: Size, H: Host<D>>(
+fn on_derivs<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
-    b: &mut Bufs,
+    b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
@@ -560,10 +605,10 @@ fn on_derivs<D: Size, H: Host<D>>(
 }
 
 /// After factoring -H + mu I: damping, the Newton step's tests, the line search's start.
-fn on_factor<D: Size, H: Host<D>>(
+fn on_factor<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
-    b: &mut Bufs,
+    b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
 ) where
@@ -617,10 +662,10 @@ fn on_factor<D: Size, H: Host<D>>(
 }
 
 /// After the objective at the trial point: Armijo's test, or the next halving.
-fn on_value<D: Size, H: Host<D>>(
+fn on_value<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
-    b: &mut Bufs,
+    b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
 ) where

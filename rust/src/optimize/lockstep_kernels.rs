@@ -12,19 +12,27 @@
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
-/// Instances per group. Sixteen, not eight: a value is then two AVX-512 vectors (four AVX2 ones),
-/// and the kernels are chains of dependent divisions, square roots and pivot selects, so two
+/// Lanes for a group of at least `WIDE_MIN` instances. Sixteen, not eight: a value is then two
+/// AVX-512 vectors (four AVX2 ones), and the kernels are chains of dependent divisions, square roots and pivot selects, so two
 /// independent chains per instruction hide more of their latency. Measured on one core (session
 /// 15, alternating builds, best of 14): cyclic band n = 6 9 460 -> 8 377 ns per instance; n = 3,
 /// upper with zeros n = 6 and bidiagonal n = 3 unchanged within the noise; 32 lanes were no faster
 /// than 8 at n = 6. The matching kernel (`matching::LANES`) stays at eight: sixteen made its n = 3
 /// and n = 6 solves slower (153 -> 176 and 636 -> 722 ns).
 pub const LANES: usize = 16;
+/// Lanes for a smaller group: with sixteen, a group of ten instances (a sweep with ten postures
+/// per pattern) leaves six lanes idle in every kernel call, and `bench_enumerate`'s n = 4 general
+/// family took 2.19-2.35 s instead of 1.94-2.06 s. Every kernel is generic in the lane count `L`.
+pub const NARROW: usize = 8;
+/// The fewest instances of a group for which it runs in `LANES` lanes, not `NARROW` (random sparse
+/// n = 5 patterns, one core, best of 3: 31 instances per pattern in 8 lanes 24 030 ns per
+/// instance, 32 in 16 lanes 23 144).
+pub const WIDE_MIN: usize = 32;
 /// Largest n on this path.
 pub const MAX_N: usize = 8;
 
-pub type V = [f64; LANES];
-pub const ZERO: V = [0.0; LANES];
+/// One value per lane.
+pub type V<const L: usize> = [f64; L];
 
 /// Per-lane outcome of an evaluation.
 pub const OK: u8 = 0;
@@ -34,46 +42,46 @@ pub const NONE: u8 = 1;
 pub const FALLBACK: u8 = 2;
 
 /// Lane-major scratch of one thread, sized for n and nv.
-pub struct Bufs {
+pub struct Bufs<const L: usize> {
     pub n: usize,
     pub nv: usize,
-    pub c: Vec<V>,
-    y: Vec<V>,
-    m: Vec<V>,
-    l: Vec<V>,
-    t: Vec<V>,
-    ti: Vec<V>,
-    z: Vec<V>,
-    p: Vec<V>,
-    r: Vec<V>,
-    s: Vec<V>,
+    pub c: Vec<V<L>>,
+    y: Vec<V<L>>,
+    m: Vec<V<L>>,
+    l: Vec<V<L>>,
+    t: Vec<V<L>>,
+    ti: Vec<V<L>>,
+    z: Vec<V<L>>,
+    p: Vec<V<L>>,
+    r: Vec<V<L>>,
+    s: Vec<V<L>>,
     /// current point, trial point, gradient, Newton direction
-    pub x: Vec<V>,
-    pub xt: Vec<V>,
-    pub g: Vec<V>,
-    pub dir: Vec<V>,
+    pub x: Vec<V<L>>,
+    pub xt: Vec<V<L>>,
+    pub g: Vec<V<L>>,
+    pub dir: Vec<V<L>>,
     /// Hessian (row-major nv x nv) and the factor of -H + mu I
-    pub h: Vec<V>,
-    chol: Vec<V>,
+    pub h: Vec<V<L>>,
+    chol: Vec<V<L>>,
     /// reciprocals of the factor's pivots, and a row of L D (the factorisation's scratch)
-    dinv: Vec<V>,
-    wk: Vec<V>,
+    dinv: Vec<V<L>>,
+    wk: Vec<V<L>>,
     /// results of `derivs`: F, the gradient scale, max |g|, max |H| (floored as `maximize` does)
-    pub f: V,
-    pub scale: V,
-    pub gn: V,
-    pub hmax: V,
+    pub f: V<L>,
+    pub scale: V<L>,
+    pub gn: V<L>,
+    pub hmax: V<L>,
     /// input of `factor` (damping) and of `value` (step length); result of `value`
-    pub mu: V,
-    pub step: V,
-    pub ft: V,
-    pub res: [u8; LANES],
+    pub mu: V<L>,
+    pub step: V<L>,
+    pub ft: V<L>,
+    pub res: [u8; L],
     /// the plain range, [RENORM_LO, RENORM_HI] (narrowed by tests to exercise the fallback)
     pub lo: f64,
     pub hi: f64,
 }
 
-impl Bufs {
+impl<const L: usize> Bufs<L> {
     pub fn new() -> Self {
         Bufs {
             n: 0,
@@ -96,14 +104,14 @@ impl Bufs {
             chol: Vec::new(),
             dinv: Vec::new(),
             wk: Vec::new(),
-            f: ZERO,
-            scale: ZERO,
-            gn: ZERO,
-            hmax: ZERO,
-            mu: ZERO,
-            step: ZERO,
-            ft: ZERO,
-            res: [OK; LANES],
+            f: [0.0f64; L],
+            scale: [0.0f64; L],
+            gn: [0.0f64; L],
+            hmax: [0.0f64; L],
+            mu: [0.0f64; L],
+            step: [0.0f64; L],
+            ft: [0.0f64; L],
+            res: [OK; L],
             lo: RENORM_LO,
             hi: RENORM_HI,
         }
@@ -128,10 +136,10 @@ impl Bufs {
             &mut self.s,
         ] {
             b.clear();
-            b.resize(n * n, ZERO);
+            b.resize(n * n, [0.0f64; L]);
         }
         for i in 0..n {
-            self.c[i * n + i] = [1.0; LANES];
+            self.c[i * n + i] = [1.0; L];
         }
         for b in [
             &mut self.x,
@@ -142,16 +150,16 @@ impl Bufs {
             &mut self.wk,
         ] {
             b.clear();
-            b.resize(nv, [1.0; LANES]);
+            b.resize(nv, [1.0; L]);
         }
         for b in [&mut self.h, &mut self.chol] {
             b.clear();
-            b.resize(nv * nv, ZERO);
+            b.resize(nv * nv, [0.0f64; L]);
         }
     }
 }
 
-impl Default for Bufs {
+impl<const L: usize> Default for Bufs<L> {
     fn default() -> Self {
         Self::new()
     }
@@ -160,17 +168,22 @@ impl Default for Bufs {
 /// `Scaled::mul` on a plain mantissa: the product, and whether it stayed plain.
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
-fn plain_mul(acc: &mut V, plain: &mut [bool; LANES], x: &V, (lo, hi): (f64, f64)) {
-    for q in 0..LANES {
+fn plain_mul<const L: usize>(
+    acc: &mut V<L>,
+    plain: &mut [bool; L],
+    x: &V<L>,
+    (lo, hi): (f64, f64),
+) {
+    for q in 0..L {
         let p = acc[q] * x[q];
         plain[q] &= (p >= lo) & (p <= hi);
         acc[q] = p;
     }
 }
 
-/// Y from the free entries (the others stay zero from `Bufs::resize`).
+/// Y from the free entries (the others stay zero from `Bufs<L>::resize`).
 #[inline(always)]
-fn fill_y(n: usize, free: &[(usize, usize)], x: &[V], y: &mut [V]) {
+fn fill_y<const L: usize>(n: usize, free: &[(usize, usize)], x: &[V<L>], y: &mut [V<L>]) {
     for (k, &(i, j)) in free.iter().enumerate() {
         y[i * n + j] = x[k];
     }
@@ -178,14 +191,14 @@ fn fill_y(n: usize, free: &[(usize, usize)], x: &[V], y: &mut [V]) {
 
 /// m := C + Y Y^T (`objective::c_plus_yyt`).
 #[inline(always)]
-fn c_plus_yyt(n: usize, c: &[V], y: &[V], m: &mut [V]) {
+fn c_plus_yyt<const L: usize>(n: usize, c: &[V<L>], y: &[V<L>], m: &mut [V<L>]) {
     let (c, y, m) = (&c[..n * n], &y[..n * n], &mut m[..n * n]);
     for i in 0..n {
         for j in 0..=i {
             let mut s = c[i * n + j];
             for k in 0..n {
                 let (a, b) = (&y[i * n + k], &y[j * n + k]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] += a[q] * b[q];
                 }
             }
@@ -197,19 +210,19 @@ fn c_plus_yyt(n: usize, c: &[V], y: &[V], m: &mut [V]) {
 
 /// `linalg::cholesky_into` with rel_floor 0; lanes with a failed pivot are cleared in `ok`.
 #[inline(always)]
-fn cholesky(n: usize, m: &[V], l: &mut [V], ok: &mut [bool; LANES]) {
+fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok: &mut [bool; L]) {
     let (m, l) = (&m[..n * n], &mut l[..n * n]); // the upper triangle of l stays zero
     for j in 0..n {
         let mut d = m[j * n + j];
         for k in 0..j {
             let v = l[j * n + k];
-            for q in 0..LANES {
+            for q in 0..L {
                 d[q] -= v[q] * v[q];
             }
         }
         let mjj = m[j * n + j];
-        let mut ljj = ZERO;
-        for q in 0..LANES {
+        let mut ljj = [0.0f64; L];
+        for q in 0..L {
             ok[q] &= (d[q] > 0.0 * mjj[q]) & d[q].is_finite();
             ljj[q] = d[q].sqrt();
         }
@@ -218,11 +231,11 @@ fn cholesky(n: usize, m: &[V], l: &mut [V], ok: &mut [bool; LANES]) {
             let mut s = m[i * n + j];
             for k in 0..j {
                 let (a, b) = (l[i * n + k], l[j * n + k]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] -= a[q] * b[q];
                 }
             }
-            for q in 0..LANES {
+            for q in 0..L {
                 s[q] /= ljj[q];
             }
             l[i * n + j] = s;
@@ -233,16 +246,16 @@ fn cholesky(n: usize, m: &[V], l: &mut [V], ok: &mut [bool; LANES]) {
 /// The per-lane pivot row of column k (largest |entry| from row k down, first on ties), and
 /// its magnitude, as the scalar loops choose it.
 #[inline(always)]
-fn pivot(n: usize, a: &[V], k: usize) -> (V, [usize; LANES]) {
-    let mut best = ZERO;
+fn pivot<const L: usize>(n: usize, a: &[V<L>], k: usize) -> (V<L>, [usize; L]) {
+    let mut best = [0.0f64; L];
     let d = a[k * n + k];
-    for q in 0..LANES {
+    for q in 0..L {
         best[q] = d[q].abs();
     }
-    let mut piv = [k; LANES];
+    let mut piv = [k; L];
     for i in k + 1..n {
         let v = a[i * n + k];
-        for q in 0..LANES {
+        for q in 0..L {
             let av = v[q].abs();
             let gt = av > best[q];
             best[q] = if gt { av } else { best[q] };
@@ -260,7 +273,7 @@ fn pivot(n: usize, a: &[V], k: usize) -> (V, [usize; LANES]) {
 /// (the same at n = 3, where a branch-free form over every row was not faster either). Only data
 /// moves, so the values are those of the row-by-row exchange.
 #[inline(always)]
-fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) {
+fn exchange<const L: usize>(n: usize, m: &mut [V<L>], k: usize, piv: &[usize; L], from: usize) {
     // the rows below k that some lane pivots from (pivots are >= k)
     let mut rows = 0u32;
     for &p in piv {
@@ -279,7 +292,7 @@ fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) 
             }
             let v = m[i * n + j];
             let mut nv = v;
-            for q in 0..LANES {
+            for q in 0..L {
                 let sel = piv[q] == i;
                 acc[q] = if sel { v[q] } else { acc[q] };
                 nv[q] = if sel { old[q] } else { v[q] };
@@ -293,11 +306,11 @@ fn exchange(n: usize, m: &mut [V], k: usize, piv: &[usize; LANES], from: usize) 
 /// Row i -= f row k over columns from..n, in the lanes where f != 0 (the scalar code skips the
 /// update for a zero multiplier, which matters for signed zeros and non-finite entries).
 #[inline(always)]
-fn eliminate(n: usize, m: &mut [V], i: usize, k: usize, f: &V, from: usize) {
+fn eliminate<const L: usize>(n: usize, m: &mut [V<L>], i: usize, k: usize, f: &V<L>, from: usize) {
     for j in from..n {
         let (a, b) = (m[i * n + j], m[k * n + j]);
         let mut r = a;
-        for q in 0..LANES {
+        for q in 0..L {
             let u = a[q] - f[q] * b[q];
             r[q] = if f[q] != 0.0 { u } else { a[q] };
         }
@@ -309,43 +322,43 @@ fn eliminate(n: usize, m: &mut [V], i: usize, k: usize, f: &V, from: usize) {
 /// are cleared in `ok`, lanes whose determinant left the plain range in `plain`. Columns of the
 /// work matrix left of the pivot are never read again, so they are not updated.
 #[inline(always)]
-fn gj_inverse(
+fn gj_inverse<const L: usize>(
     n: usize,
-    y: &[V],
-    t: &mut [V],
-    z: &mut [V],
-    ok: &mut [bool; LANES],
-    plain: &mut [bool; LANES],
+    y: &[V<L>],
+    t: &mut [V<L>],
+    z: &mut [V<L>],
+    ok: &mut [bool; L],
+    plain: &mut [bool; L],
     range: (f64, f64),
-) -> V {
+) -> V<L> {
     let (y, t, z) = (&y[..n * n], &mut t[..n * n], &mut z[..n * n]);
-    let mut det = [1.0; LANES];
+    let mut det = [1.0; L];
     t.copy_from_slice(y);
     for i in 0..n {
         for j in 0..n {
-            z[i * n + j] = if i == j { [1.0; LANES] } else { ZERO };
+            z[i * n + j] = if i == j { [1.0; L] } else { [0.0f64; L] };
         }
     }
     for k in 0..n {
         let (best, piv) = pivot(n, t, k);
-        for q in 0..LANES {
+        for q in 0..L {
             ok[q] &= (best[q] != 0.0) & best[q].is_finite();
         }
         exchange(n, t, k, &piv, k);
         exchange(n, z, k, &piv, 0);
         plain_mul(&mut det, plain, &best, range);
         let tk = t[k * n + k];
-        let mut ip = ZERO;
-        for q in 0..LANES {
+        let mut ip = [0.0f64; L];
+        for q in 0..L {
             ip[q] = 1.0 / tk[q];
         }
         for j in k + 1..n {
-            for q in 0..LANES {
+            for q in 0..L {
                 t[k * n + j][q] *= ip[q];
             }
         }
         for j in 0..n {
-            for q in 0..LANES {
+            for q in 0..L {
                 z[k * n + j][q] *= ip[q];
             }
         }
@@ -363,20 +376,20 @@ fn gj_inverse(
 
 /// `linalg::spd_inverse_from_chol`: p := (L L^T)^{-1}, t scratch.
 #[inline(always)]
-fn spd_inverse(n: usize, l: &[V], p: &mut [V], t: &mut [V]) {
+fn spd_inverse<const L: usize>(n: usize, l: &[V<L>], p: &mut [V<L>], t: &mut [V<L>]) {
     // t = L^{-1}: its upper triangle is never written and stays zero
     let (l, p, t) = (&l[..n * n], &mut p[..n * n], &mut t[..n * n]);
     for c in 0..n {
         for i in c..n {
-            let mut s = if i == c { [1.0; LANES] } else { ZERO };
+            let mut s = if i == c { [1.0; L] } else { [0.0f64; L] };
             for k in c..i {
                 let (a, b) = (l[i * n + k], t[k * n + c]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] -= a[q] * b[q];
                 }
             }
             let d = l[i * n + i];
-            for q in 0..LANES {
+            for q in 0..L {
                 s[q] /= d[q];
             }
             t[i * n + c] = s;
@@ -384,10 +397,10 @@ fn spd_inverse(n: usize, l: &[V], p: &mut [V], t: &mut [V]) {
     }
     for i in 0..n {
         for j in 0..=i {
-            let mut s = ZERO;
+            let mut s = [0.0f64; L];
             for k in i..n {
                 let (a, b) = (t[k * n + i], t[k * n + j]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] += a[q] * b[q];
                 }
             }
@@ -400,23 +413,23 @@ fn spd_inverse(n: usize, l: &[V], p: &mut [V], t: &mut [V]) {
 /// max |v| over the entries, per lane, as `newton::max_abs` (four running maxima: the same
 /// value as one fold from 0, without one chain of dependent comparisons).
 #[inline(always)]
-fn max_abs(v: &[V]) -> V {
-    let mut m = [ZERO; 4];
+fn max_abs<const L: usize>(v: &[V<L>]) -> V<L> {
+    let mut m = [[0.0f64; L]; 4];
     let mut quads = v.chunks_exact(4);
     for c in &mut quads {
         for k in 0..4 {
-            for q in 0..LANES {
+            for q in 0..L {
                 m[k][q] = m[k][q].max(c[k][q].abs());
             }
         }
     }
     for (k, e) in quads.remainder().iter().enumerate() {
-        for q in 0..LANES {
+        for q in 0..L {
             m[k][q] = m[k][q].max(e[q].abs());
         }
     }
-    let mut r = ZERO;
-    for q in 0..LANES {
+    let mut r = [0.0f64; L];
+    for q in 0..L {
         r[q] = m[0][q].max(m[1][q]).max(m[2][q].max(m[3][q]));
     }
     r
@@ -427,17 +440,17 @@ fn max_abs(v: &[V]) -> V {
 /// `Smooth::derivs` of the single-instance objective at `b.x`, every lane: F, gradient, Hessian,
 /// gradient scale, max |g| and floored max |H| into `b`; per-lane outcome in `b.res`.
 #[inline(always)]
-pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
+pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]) {
     let nv = b.nv;
     let range = (b.lo, b.hi);
     debug_assert!(n == b.n && free.iter().all(|&(i, j)| i < n && j < n));
     fill_y(n, free, &b.x, &mut b.y);
     c_plus_yyt(n, &b.c, &b.y, &mut b.m);
-    let mut ok = [true; LANES];
-    let mut plain = [true; LANES];
+    let mut ok = [true; L];
+    let mut plain = [true; L];
     cholesky(n, &b.m, &mut b.l, &mut ok);
     // chol_logdet: 2 ln(prod l_ii)
-    let mut pl = [1.0; LANES];
+    let mut pl = [1.0; L];
     for i in 0..n {
         let d = b.l[i * n + i];
         plain_mul(&mut pl, &mut plain, &d, range);
@@ -454,10 +467,10 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     // R = P Y
     for i in 0..n {
         for j in 0..n {
-            let mut s = ZERO;
+            let mut s = [0.0f64; L];
             for k in 0..n {
                 let (a, c) = (p[i * n + k], y[k * n + j]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] += a[q] * c[q];
                 }
             }
@@ -466,15 +479,15 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     }
     // `Scaled::ln_fd` of plain products (exponent 0); lanes that are not plain fall back anyway
     let (lpl, ldy) = (ln_lanes(&pl), ln_lanes(&dy));
-    for q in 0..LANES {
+    for q in 0..L {
         let ldm = 2.0 * (lpl[q] + 0.0);
         b.f[q] = (ldy[q] + 0.0) - ldm;
     }
-    let mut scale = ZERO;
+    let mut scale = [0.0f64; L];
     for (a, &(i, j)) in free.iter().enumerate() {
         let (z, r) = (z[j * n + i], r[i * n + j]);
-        let mut g = ZERO;
-        for q in 0..LANES {
+        let mut g = [0.0f64; L];
+        for q in 0..L {
             let (t1, t2) = (z[q], 2.0 * r[q]);
             g[q] = t1 - t2;
             scale[q] = scale[q].max(t1.abs()).max(t2.abs());
@@ -485,10 +498,10 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     // S = Y^T R (symmetric)
     for i in 0..n {
         for j in 0..=i {
-            let mut s = ZERO;
+            let mut s = [0.0f64; L];
             for k in 0..n {
                 let (a, c) = (y[k * n + i], r[k * n + j]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] += a[q] * c[q];
                 }
             }
@@ -500,7 +513,7 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     // asserted here once), and a, bb < nv = h's side
     assert!(free.iter().all(|&(i, j)| i < n && j < n) && b.h.len() >= nv * nv && free.len() == nv);
     let (sm, r) = (&*sm, &*r);
-    let at = |m: &[V], i: usize| unsafe { *m.get_unchecked(i) };
+    let at = |m: &[V<L>], i: usize| unsafe { *m.get_unchecked(i) };
     for (a, &(i, j)) in free.iter().enumerate() {
         for (bb, &(k, l)) in free.iter().enumerate().take(a + 1) {
             let delta = if j == l { 1.0 } else { 0.0 };
@@ -512,8 +525,8 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
                 at(r, i * n + l),
                 at(r, k * n + j),
             );
-            let mut v = ZERO;
-            for q in 0..LANES {
+            let mut v = [0.0f64; L];
+            for q in 0..L {
                 v[q] = -zjk[q] * zli[q] - 2.0 * (pik[q] * (delta - slj[q]) - ril[q] * rkj[q]);
             }
             // SAFETY: a, bb < nv and h.len() >= nv * nv (asserted above)
@@ -525,10 +538,10 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     }
     b.gn = max_abs(&b.g[..nv]);
     let hm = max_abs(&b.h[..nv * nv]);
-    for q in 0..LANES {
+    for q in 0..L {
         b.hmax[q] = hm[q].max(1e-300);
     }
-    for q in 0..LANES {
+    for q in 0..L {
         b.res[q] = if !ok[q] {
             NONE
         } else if !plain[q] {
@@ -543,14 +556,14 @@ pub fn derivs(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
 /// lane, into `b.ft` and `b.res`.
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free
-pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
+pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]) {
     let nv = b.nv;
     let range = (b.lo, b.hi);
     debug_assert!(n == b.n);
     for k in 0..nv {
         let (x, p) = (b.x[k], b.dir[k]);
-        let mut v = ZERO;
-        for q in 0..LANES {
+        let mut v = [0.0f64; L];
+        for q in 0..L {
             v[q] = x[q] + b.step[q] * p[q];
         }
         b.xt[k] = v;
@@ -559,36 +572,36 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     c_plus_yyt(n, &b.c, &b.y, &mut b.m);
     // ldl_det(m, 0)
     let m = &mut b.m[..n * n];
-    let mut ok = [true; LANES];
-    let mut plain = [true; LANES];
-    let mut dm = [1.0; LANES];
+    let mut ok = [true; L];
+    let mut plain = [true; L];
+    let mut dm = [1.0; L];
     for j in 0..n {
         let orig = m[j * n + j];
         let mut d = orig;
         for k in 0..j {
             let (l, mkk) = (m[j * n + k], m[k * n + k]);
-            for q in 0..LANES {
+            for q in 0..L {
                 d[q] -= l[q] * l[q] * mkk[q];
             }
         }
-        for q in 0..LANES {
+        for q in 0..L {
             ok[q] &= (d[q] > 0.0 * orig[q]) & d[q].is_finite();
         }
         m[j * n + j] = d;
         plain_mul(&mut dm, &mut plain, &d, range);
-        let mut inv = ZERO;
-        for q in 0..LANES {
+        let mut inv = [0.0f64; L];
+        for q in 0..L {
             inv[q] = 1.0 / d[q];
         }
         for i in j + 1..n {
             let mut s = m[i * n + j];
             for k in 0..j {
                 let (a, c, e) = (m[i * n + k], m[j * n + k], m[k * n + k]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] -= a[q] * c[q] * e[q];
                 }
             }
-            for q in 0..LANES {
+            for q in 0..L {
                 s[q] *= inv[q];
             }
             m[i * n + j] = s;
@@ -597,11 +610,11 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
     // lu_abs_det(Y)
     let t = &mut b.t[..n * n];
     t.copy_from_slice(&b.y[..n * n]);
-    let mut dy = [1.0; LANES];
-    let mut nonzero = [true; LANES];
+    let mut dy = [1.0; L];
+    let mut nonzero = [true; L];
     for k in 0..n {
         let (best, piv) = pivot(n, t, k);
-        for q in 0..LANES {
+        for q in 0..L {
             nonzero[q] &= best[q] != 0.0;
         }
         exchange(n, t, k, &piv, k);
@@ -609,20 +622,20 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
         plain_mul(&mut dy, &mut plain, &best, range);
         for i in k + 1..n {
             let a = t[i * n + k];
-            let mut l = ZERO;
-            for q in 0..LANES {
+            let mut l = [0.0f64; L];
+            for q in 0..L {
                 l[q] = a[q] / pv[q];
             }
             eliminate(n, t, i, k, &l, k + 1);
         }
     }
     // Scaled::div then ln
-    let mut r = ZERO;
-    for q in 0..LANES {
+    let mut r = [0.0f64; L];
+    for q in 0..L {
         r[q] = dy[q] * (1.0 / dm[q]);
     }
     let lr = ln_lanes(&r);
-    for q in 0..LANES {
+    for q in 0..L {
         let r = r[q];
         b.ft[q] = lr[q] + 0.0;
         b.res[q] = if !ok[q] || !nonzero[q] {
@@ -638,7 +651,7 @@ pub fn value(b: &mut Bufs, n: usize, free: &[(usize, usize)]) {
 /// Factors -H + mu I (`newton::ldl_in_place`, rel 1e-13) and solves for the Newton direction
 /// `dir` (`newton::ldl_solve`), every lane; `res` is OK where the factorisation succeeded.
 #[inline(always)]
-pub fn factor(b: &mut Bufs) {
+pub fn factor<const L: usize>(b: &mut Bufs<L>) {
     let nv = b.nv;
     // the factor is built from -H entry by entry as it is first read (`ldl_in_place` gets a copy
     // of -H first; negation is exact, so the values are the same)
@@ -648,41 +661,41 @@ pub fn factor(b: &mut Bufs) {
         &mut b.dinv[..nv],
         &mut b.wk[..nv],
     );
-    let neg = |v: V| {
+    let neg = |v: V<L>| {
         let mut r = v;
-        for q in 0..LANES {
+        for q in 0..L {
             r[q] = -v[q];
         }
         r
     };
     let mu = b.mu;
-    let mut dmax = ZERO;
+    let mut dmax = [0.0f64; L];
     for i in 0..nv {
         let d = neg(h[i * nv + i]);
-        for q in 0..LANES {
+        for q in 0..L {
             dmax[q] = dmax[q].max(d[q]);
         }
     }
-    let mut floor = ZERO;
-    for q in 0..LANES {
+    let mut floor = [0.0f64; L];
+    for q in 0..L {
         floor[q] = 1e-13 * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
     }
-    let mut ok = [true; LANES];
+    let mut ok = [true; L];
     // L D L^T: the pivots on the diagonal, their reciprocals to `dinv` (as `ldl_in_place`)
     for j in 0..nv {
         let mut d = neg(h[j * nv + j]);
-        for q in 0..LANES {
+        for q in 0..L {
             d[q] += mu[q];
         }
         for k in 0..j {
             let (l, dk) = (a[j * nv + k], a[k * nv + k]);
-            for q in 0..LANES {
+            for q in 0..L {
                 wk[k][q] = l[q] * dk[q];
                 d[q] -= l[q] * wk[k][q];
             }
         }
-        let mut inv = ZERO;
-        for q in 0..LANES {
+        let mut inv = [0.0f64; L];
+        for q in 0..L {
             ok[q] &= (d[q] > floor[q]) & d[q].is_finite();
             inv[q] = 1.0 / d[q];
         }
@@ -692,11 +705,11 @@ pub fn factor(b: &mut Bufs) {
             let mut s = neg(h[i * nv + j]);
             for k in 0..j {
                 let (u, w) = (a[i * nv + k], wk[k]);
-                for q in 0..LANES {
+                for q in 0..L {
                     s[q] -= u[q] * w[q];
                 }
             }
-            for q in 0..LANES {
+            for q in 0..L {
                 s[q] *= inv[q];
             }
             a[i * nv + j] = s;
@@ -706,20 +719,20 @@ pub fn factor(b: &mut Bufs) {
     let p = &mut b.dir[..nv];
     p.copy_from_slice(&b.g[..nv]);
     for i in 0..nv {
-        let mut dot = ZERO;
+        let mut dot = [0.0f64; L];
         for k in 0..i {
             let (l, v) = (a[i * nv + k], p[k]);
-            for q in 0..LANES {
+            for q in 0..L {
                 dot[q] += l[q] * v[q];
             }
         }
-        for q in 0..LANES {
+        for q in 0..L {
             p[i][q] -= dot[q];
         }
     }
     for i in 0..nv {
         let d = dinv[i];
-        for q in 0..LANES {
+        for q in 0..L {
             p[i][q] *= d[q];
         }
     }
@@ -727,12 +740,12 @@ pub fn factor(b: &mut Bufs) {
         let xi = p[i];
         for k in 0..i {
             let l = a[i * nv + k];
-            for q in 0..LANES {
+            for q in 0..L {
                 p[k][q] -= l[q] * xi[q];
             }
         }
     }
-    for q in 0..LANES {
+    for q in 0..L {
         b.res[q] = if ok[q] { OK } else { NONE };
     }
 }
@@ -742,9 +755,15 @@ mod tests {
     use super::*;
 
     /// Each lane's rows k and piv swapped, one lane at a time: what `exchange` must equal.
-    fn by_lane(n: usize, m: &[V], k: usize, piv: &[usize; LANES], from: usize) -> Vec<V> {
+    fn by_lane<const L: usize>(
+        n: usize,
+        m: &[V<L>],
+        k: usize,
+        piv: &[usize; L],
+        from: usize,
+    ) -> Vec<V<L>> {
         let mut out = m.to_vec();
-        for q in 0..LANES {
+        for q in 0..L {
             for j in from..n {
                 let (a, b) = (out[k * n + j][q], out[piv[q] * n + j][q]);
                 out[k * n + j][q] = b;
@@ -756,17 +775,22 @@ mod tests {
 
     #[test]
     fn exchange_swaps_each_lanes_pivot_row_with_row_k() {
+        exchange_check::<NARROW>();
+        exchange_check::<LANES>();
+    }
+
+    fn exchange_check<const L: usize>() {
         let mut lcg = crate::test_rng::Lcg(7);
         let mut next = || (lcg.next_u64() >> 33) as usize;
         for n in 1..=MAX_N {
             for k in 0..n {
                 for from in [0, k] {
                     for _ in 0..20 {
-                        let m: Vec<V> = (0..n * n)
-                            .map(|e| std::array::from_fn(|q| (e * LANES + q) as f64))
+                        let m: Vec<V<L>> = (0..n * n)
+                            .map(|e| std::array::from_fn(|q| (e * L + q) as f64))
                             .collect();
                         // pivots from row k down, some lanes keeping row k
-                        let piv: [usize; LANES] = std::array::from_fn(|_| k + next() % (n - k));
+                        let piv: [usize; L] = std::array::from_fn(|_| k + next() % (n - k));
                         let mut got = m.clone();
                         exchange(n, &mut got, k, &piv, from);
                         assert_eq!(got, by_lane(n, &m, k, &piv, from), "n {n} k {k} {piv:?}");
