@@ -411,7 +411,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
 }
 
 /// Lanes that must ask again for a factorisation / a line-search value before the kernel runs
-/// again within the round (see `run`). Counted on the benchmark's cyclic band at n = 6 (10^5
+/// again within the round (see `run_lanes`). Counted on the benchmark's cyclic band at n = 6 (10^5
 /// instances, 16 lanes), kernel calls per instance: derivatives 0.876 -> 0.773, factorisations
 /// 0.877 -> 0.776, values 0.876 -> 1.401; one core, best of 8 alternating runs, 8 792 -> 8 623 ns
 /// per instance. Serving every lane at once (both 1) made more calls in all than it saved.
