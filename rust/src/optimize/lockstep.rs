@@ -519,13 +519,20 @@ fn end_run<D: Size, H: Host<D>, const L: usize>(
     for k in 0..nv {
         lane.w.cand[k] = b.x[k][q];
     }
-    if single::improves(&out, &lane.st.best) && out.stop != Stop::Infeasible {
+    let better = single::improves(&out, &lane.st.best) && out.stop != Stop::Infeasible;
+    if better {
         // `record` tests this run's Hessian for definiteness
         for (d, s) in lane.w.nw.h[..nv * nv].iter_mut().zip(&b.h[..nv * nv]) {
             *d = s[q];
         }
     }
     single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
+    if better && out.stop == Stop::Converged {
+        // the lane's point has not moved since its last derivatives (trial points live in `xt`),
+        // so their Y^{-1} is that of the new best: later runs are pruned against it
+        lane.w
+            .set_best_inverse(&cx.info.free, |i, j| b.inverse_entry(q, i, j));
+    }
     if next_run(q, lane, b, cx.info) {
         return;
     }

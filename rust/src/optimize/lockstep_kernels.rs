@@ -159,6 +159,13 @@ impl<const L: usize> Bufs<L> {
     }
 }
 
+impl<const L: usize> Bufs<L> {
+    /// (Y^{-1})_ij in lane q, as the last `derivs` left it (`linalg::gj_inverse`'s bits).
+    pub fn inverse_entry(&self, q: usize, i: usize, j: usize) -> f64 {
+        self.z[i * self.n + j][q]
+    }
+}
+
 impl<const L: usize> Default for Bufs<L> {
     fn default() -> Self {
         Self::new()
@@ -753,6 +760,70 @@ pub fn factor<const L: usize>(b: &mut Bufs<L>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The lanes' inverse is `linalg::gj_inverse` bit for bit (what `Bufs::inverse_entry` hands to
+    /// the pruning test in place of the scalar inverse), pivoting included: entries of both signs
+    /// and very different sizes, exact zeros (skipped eliminations), a singular lane.
+    #[test]
+    fn lane_inverse_is_the_scalar_inverse_bitwise() {
+        inverse_check::<NARROW>();
+        inverse_check::<LANES>();
+    }
+
+    fn inverse_check<const L: usize>() {
+        let mut lcg = crate::test_rng::Lcg(31);
+        for n in 1..=MAX_N {
+            for _ in 0..30 {
+                let y: Vec<V<L>> = (0..n * n)
+                    .map(|_| {
+                        std::array::from_fn(|_| {
+                            let u = lcg.unit();
+                            if u < 0.2 {
+                                0.0
+                            } else {
+                                (lcg.unit() - 0.5) * (8.0 * lcg.unit() - 4.0).exp()
+                            }
+                        })
+                    })
+                    .collect();
+                let mut y = y;
+                if n > 1 {
+                    // lane 0: row 1 a multiple of row 0 (singular)
+                    for j in 0..n {
+                        y[n + j][0] = 3.0 * y[j][0];
+                    }
+                }
+                let (mut t, mut z) = (vec![[0.0; L]; n * n], vec![[0.0; L]; n * n]);
+                let (mut ok, mut plain) = ([true; L], [true; L]);
+                gj_inverse(
+                    n,
+                    &y,
+                    &mut t,
+                    &mut z,
+                    &mut ok,
+                    &mut plain,
+                    (0.0, f64::INFINITY),
+                );
+                for q in 0..L {
+                    let a = nalgebra::DMatrix::from_fn(n, n, |i, j| y[i * n + j][q]);
+                    let (mut w, mut inv) = (a.clone(), a.clone());
+                    let got = crate::linalg::gj_inverse(&a, &mut w, &mut inv);
+                    assert_eq!(got.is_some(), ok[q], "n {n} lane {q}");
+                    if ok[q] {
+                        for i in 0..n {
+                            for j in 0..n {
+                                assert_eq!(
+                                    z[i * n + j][q].to_bits(),
+                                    inv[(i, j)].to_bits(),
+                                    "n {n} lane {q} ({i}, {j})"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 
     /// Each lane's rows k and piv swapped, one lane at a time: what `exchange` must equal.
     fn by_lane<const L: usize>(

@@ -179,15 +179,39 @@ where
             return false;
         }
         if self.zinv_ok.is_none() {
-            fill_y(free, &self.best[..free.len()], &mut self.tmp2);
-            let y = &self.tmp2;
-            for (i, d) in self.gdiag.iter_mut().enumerate() {
-                *d = (0..y.ncols()).map(|j| y[(i, j)] * y[(i, j)]).sum();
-            }
+            self.best_y_and_gdiag(free);
             let ok = crate::linalg::gj_inverse(&self.tmp2, &mut self.tmp, &mut self.zinv);
             self.zinv_ok = Some(ok.is_some() && self.zinv.iter().all(|v| v.is_finite()));
         }
         self.zinv_ok == Some(true)
+    }
+
+    /// What `prunes` would compute for a converged best, from a Y^{-1} computed elsewhere:
+    /// `zinv(i, j)` = (Y^{-1})_ij of the Y at `self.best`, as `linalg::gj_inverse` gives it (the
+    /// lockstep solver's derivatives leave exactly that in their lane: same operations, same bits).
+    /// Saves the scalar inverse, 2.8 % of a cyclic band solve at n = 6.
+    pub fn set_best_inverse(
+        &mut self,
+        free: &[(usize, usize)],
+        zinv: impl Fn(usize, usize) -> f64,
+    ) {
+        self.best_y_and_gdiag(free);
+        let n = self.gdiag.len();
+        for i in 0..n {
+            for j in 0..n {
+                self.zinv[(i, j)] = zinv(i, j);
+            }
+        }
+        self.zinv_ok = Some(self.zinv.iter().all(|v| v.is_finite()));
+    }
+
+    /// Y at `self.best` into `self.tmp2`, and the diagonal of its Y Y^T into `self.gdiag`.
+    fn best_y_and_gdiag(&mut self, free: &[(usize, usize)]) {
+        fill_y(free, &self.best[..free.len()], &mut self.tmp2);
+        let y = &self.tmp2;
+        for (i, d) in self.gdiag.iter_mut().enumerate() {
+            *d = (0..y.ncols()).map(|j| y[(i, j)] * y[(i, j)]).sum();
+        }
     }
 }
 
