@@ -527,13 +527,14 @@ fn end_run<D: Size, H: Host<D>, const L: usize>(
         }
     }
     single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
-    if better && out.stop == Stop::Converged {
-        // the lane's point has not moved since its last derivatives (trial points live in `xt`),
-        // so their Y^{-1} is that of the new best: later runs are pruned against it
-        lane.w
-            .set_best_inverse(&cx.info.free, |i, j| b.inverse_entry(q, i, j));
-    }
     if next_run(q, lane, b, cx.info) {
+        if better && out.stop == Stop::Converged {
+            // a later run will be pruned against this new best. The ended run's point had not
+            // moved since its last derivatives (trial points live in `xt`), and starting the next
+            // run wrote only `x`, so the lane's Y^{-1} is still the one at the best
+            lane.w
+                .set_best_inverse(&cx.info.free, |i, j| b.inverse_entry(q, i, j));
+        }
         return;
     }
     finish_instance(lane, cx, host);
