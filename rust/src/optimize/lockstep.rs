@@ -331,7 +331,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
 {
     let free = &info.free[..];
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
-    b.resize(n, free.len());
+    b.resize(n, free);
     let mut cx = Ctx {
         info,
         count,
@@ -522,9 +522,7 @@ fn end_run<D: Size, H: Host<D>, const L: usize>(
     let better = single::improves(&out, &lane.st.best) && out.stop != Stop::Infeasible;
     if better {
         // `record` tests this run's Hessian for definiteness
-        for (d, s) in lane.w.nw.h[..nv * nv].iter_mut().zip(&b.h[..nv * nv]) {
-            *d = s[q];
-        }
+        b.hessian_of_lane(q, &mut lane.w.nw.h[..nv * nv]);
     }
     single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
     if next_run(q, lane, b, cx.info) {

@@ -76,6 +76,14 @@ pub struct Bufs<const L: usize> {
     pub step: V<L>,
     pub ft: V<L>,
     pub res: [u8; L],
+    /// The pattern's non-zero terms of the products with Y, as index lists (ascending, so the
+    /// terms are added in the dense loops' order): for each entry (i, j <= i) of Y Y^T, in that
+    /// order, the k with (i, k) and (j, k) both free (`yyt_k[yyt_off[e]..yyt_off[e + 1]]`); for
+    /// each column j, the rows k with (k, j) free (`col_k`, `col_off`).
+    yyt_k: Vec<usize>,
+    yyt_off: Vec<usize>,
+    col_k: Vec<usize>,
+    col_off: Vec<usize>,
     /// the plain range, [RENORM_LO, RENORM_HI] (narrowed by tests to exercise the fallback)
     pub lo: f64,
     pub hi: f64,
@@ -112,15 +120,39 @@ impl<const L: usize> Bufs<L> {
             step: [0.0f64; L],
             ft: [0.0f64; L],
             res: [OK; L],
+            yyt_k: Vec::new(),
+            yyt_off: Vec::new(),
+            col_k: Vec::new(),
+            col_off: Vec::new(),
             lo: RENORM_LO,
             hi: RENORM_HI,
         }
     }
 
-    /// Sizes every buffer for n and nv (contents: finite values, so idle lanes stay harmless).
-    /// Entries that the kernels never write (Y outside the pattern, the upper triangles of the
-    /// triangular factors) are zeroed here, once per group, instead of once per evaluation.
-    pub fn resize(&mut self, n: usize, nv: usize) {
+    /// Sizes every buffer for n and the pattern's free entries (contents: finite values, so idle
+    /// lanes stay harmless). Entries that the kernels never write (Y outside the pattern, the
+    /// upper triangles of the triangular factors) are zeroed here, once per group, instead of
+    /// once per evaluation; the index lists of the products with Y are built here too.
+    pub fn resize(&mut self, n: usize, free: &[(usize, usize)]) {
+        let nv = free.len();
+        let is_free = |i: usize, j: usize| free.contains(&(i, j));
+        self.yyt_k.clear();
+        self.yyt_off.clear();
+        self.yyt_off.push(0);
+        for i in 0..n {
+            for j in 0..=i {
+                self.yyt_k
+                    .extend((0..n).filter(|&k| is_free(i, k) && is_free(j, k)));
+                self.yyt_off.push(self.yyt_k.len());
+            }
+        }
+        self.col_k.clear();
+        self.col_off.clear();
+        self.col_off.push(0);
+        for j in 0..n {
+            self.col_k.extend((0..n).filter(|&k| is_free(k, j)));
+            self.col_off.push(self.col_k.len());
+        }
         self.n = n;
         self.nv = nv;
         for b in [
@@ -160,6 +192,19 @@ impl<const L: usize> Bufs<L> {
 }
 
 impl<const L: usize> Bufs<L> {
+    /// Lane q's Hessian (row-major nv x nv) into `out`, both triangles: `derivs` stores only the
+    /// lower one.
+    pub fn hessian_of_lane(&self, q: usize, out: &mut [f64]) {
+        let nv = self.nv;
+        for a in 0..nv {
+            for bb in 0..=a {
+                let v = self.h[a * nv + bb][q];
+                out[a * nv + bb] = v;
+                out[bb * nv + a] = v;
+            }
+        }
+    }
+
     /// (Y^{-1})_ij in lane q, as the last `derivs` left it (`linalg::gj_inverse`'s bits).
     pub fn inverse_entry(&self, q: usize, i: usize, j: usize) -> f64 {
         self.z[i * self.n + j][q]
@@ -196,21 +241,35 @@ fn fill_y<const L: usize>(n: usize, free: &[(usize, usize)], x: &[V<L>], y: &mut
     }
 }
 
-/// m := C + Y Y^T (`objective::c_plus_yyt`).
+/// m := C + Y Y^T (`objective::c_plus_yyt`), over the pattern's non-zero terms only (`yyt_k`).
+/// The same bits as the dense loop: the terms it skips are products with a structural zero of Y,
+/// +-0, and adding +-0 changes no sum that is not -0; a sum here starts at C_ij, which is never
+/// -0 (`scaled_mech_into` adds +0 to every entry), and a sum of terms is -0 only if all are.
 #[inline(always)]
-fn c_plus_yyt<const L: usize>(n: usize, c: &[V<L>], y: &[V<L>], m: &mut [V<L>]) {
+fn c_plus_yyt<const L: usize>(
+    n: usize,
+    c: &[V<L>],
+    y: &[V<L>],
+    m: &mut [V<L>],
+    (ks, off): (&[usize], &[usize]),
+) {
     let (c, y, m) = (&c[..n * n], &y[..n * n], &mut m[..n * n]);
+    assert!(off.len() > n * (n + 1) / 2 && off[n * (n + 1) / 2] <= ks.len() && ks.iter().all(|&k| k < n));
+    let mut e = 0;
     for i in 0..n {
         for j in 0..=i {
             let mut s = c[i * n + j];
-            for k in 0..n {
-                let (a, b) = (&y[i * n + k], &y[j * n + k]);
+            // SAFETY: e + 1 < off.len(), off[e + 1] <= ks.len() and every k < n (asserted above)
+            let (lo, hi) = unsafe { (*off.get_unchecked(e), *off.get_unchecked(e + 1)) };
+            for &k in unsafe { ks.get_unchecked(lo..hi) } {
+                let (a, b) = unsafe { (y.get_unchecked(i * n + k), y.get_unchecked(j * n + k)) };
                 for q in 0..L {
                     s[q] += a[q] * b[q];
                 }
             }
             m[i * n + j] = s;
             m[j * n + i] = s;
+            e += 1;
         }
     }
 }
@@ -452,7 +511,7 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
     let range = (b.lo, b.hi);
     debug_assert!(n == b.n && free.iter().all(|&(i, j)| i < n && j < n));
     fill_y(n, free, &b.x, &mut b.y);
-    c_plus_yyt(n, &b.c, &b.y, &mut b.m);
+    c_plus_yyt(n, &b.c, &b.y, &mut b.m, (&b.yyt_k, &b.yyt_off));
     let mut ok = [true; L];
     let mut plain = [true; L];
     cholesky(n, &b.m, &mut b.l, &mut ok);
@@ -471,12 +530,17 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
         &b.z[..n * n],
         &mut b.s[..n * n],
     );
-    // R = P Y
+    // R = P Y, and below S = Y^T R, over the rows k where column j (i) of Y is free: the same
+    // bits as the dense sums (see `c_plus_yyt`; these start at +0)
+    let (ks, off) = (&b.col_k[..], &b.col_off[..]);
+    assert!(off.len() > n && off[n] <= ks.len() && ks.iter().all(|&k| k < n));
+    // SAFETY: j < n < off.len(), off[j + 1] <= off[n] <= ks.len() and every k < n (asserted)
+    let column = |j: usize| unsafe { ks.get_unchecked(*off.get_unchecked(j)..*off.get_unchecked(j + 1)) };
     for i in 0..n {
         for j in 0..n {
             let mut s = [0.0f64; L];
-            for k in 0..n {
-                let (a, c) = (p[i * n + k], y[k * n + j]);
+            for &k in column(j) {
+                let (a, c) = unsafe { (p.get_unchecked(i * n + k), y.get_unchecked(k * n + j)) };
                 for q in 0..L {
                     s[q] += a[q] * c[q];
                 }
@@ -506,8 +570,8 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
     for i in 0..n {
         for j in 0..=i {
             let mut s = [0.0f64; L];
-            for k in 0..n {
-                let (a, c) = (y[k * n + i], r[k * n + j]);
+            for &k in column(i) {
+                let (a, c) = unsafe { (y.get_unchecked(k * n + i), r.get_unchecked(k * n + j)) };
                 for q in 0..L {
                     s[q] += a[q] * c[q];
                 }
@@ -516,11 +580,17 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
             sm[j * n + i] = s;
         }
     }
-    // the Hessian: every index comes from the pattern (< n, checked by the caller's `serves` and
-    // asserted here once), and a, bb < nv = h's side
+    // the Hessian's lower triangle (the only part `factor` reads; `lower_to_full` mirrors it for
+    // the scalar code), with max |H| taken on the way in four running maxima: the entries above
+    // the diagonal are the same values, so the maximum is the one over the whole matrix that
+    // `newton::max_abs` gives, without a second pass over 144 entries (max_abs over the stored
+    // matrix had been 7 % of the kernel at n = 6). Every index comes from the pattern (< n,
+    // checked by the caller's `serves` and asserted here once), and a, bb < nv = h's side.
     assert!(free.iter().all(|&(i, j)| i < n && j < n) && b.h.len() >= nv * nv && free.len() == nv);
     let (sm, r) = (&*sm, &*r);
     let at = |m: &[V<L>], i: usize| unsafe { *m.get_unchecked(i) };
+    let mut hm = [[0.0f64; L]; 4];
+    let mut e = 0;
     for (a, &(i, j)) in free.iter().enumerate() {
         for (bb, &(k, l)) in free.iter().enumerate().take(a + 1) {
             let delta = if j == l { 1.0 } else { 0.0 };
@@ -533,20 +603,23 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
                 at(r, k * n + j),
             );
             let mut v = [0.0f64; L];
+            let acc = &mut hm[e & 3];
             for q in 0..L {
                 v[q] = -zjk[q] * zli[q] - 2.0 * (pik[q] * (delta - slj[q]) - ril[q] * rkj[q]);
+                acc[q] = acc[q].max(v[q].abs());
             }
+            e += 1;
             // SAFETY: a, bb < nv and h.len() >= nv * nv (asserted above)
             unsafe {
                 *b.h.get_unchecked_mut(a * nv + bb) = v;
-                *b.h.get_unchecked_mut(bb * nv + a) = v;
             }
         }
     }
     b.gn = max_abs(&b.g[..nv]);
-    let hm = max_abs(&b.h[..nv * nv]);
     for q in 0..L {
-        b.hmax[q] = hm[q].max(1e-300);
+        b.hmax[q] = (hm[0][q].max(hm[1][q]))
+            .max(hm[2][q].max(hm[3][q]))
+            .max(1e-300);
     }
     for q in 0..L {
         b.res[q] = if !ok[q] {
@@ -576,7 +649,7 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
         b.xt[k] = v;
     }
     fill_y(n, free, &b.xt, &mut b.y);
-    c_plus_yyt(n, &b.c, &b.y, &mut b.m);
+    c_plus_yyt(n, &b.c, &b.y, &mut b.m, (&b.yyt_k, &b.yyt_off));
     // ldl_det(m, 0)
     let m = &mut b.m[..n * n];
     let mut ok = [true; L];

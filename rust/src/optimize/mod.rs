@@ -129,7 +129,9 @@ where
     out.prod_s = prod_s;
     for i in 0..n {
         for j in 0..n {
-            out.c[(i, j)] = spd.m[(i, j)] / (out.s[i] * out.s[j]);
+            // + 0.0: no entry of C is -0 (the lockstep kernels skip the structural zeros of Y
+            // in their sums, which is exact only then)
+            out.c[(i, j)] = spd.m[(i, j)] / (out.s[i] * out.s[j]) + 0.0;
         }
     }
     let singular = || {
