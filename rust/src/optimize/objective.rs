@@ -120,6 +120,28 @@ where
     Some(dy.div(dm).ln_fd())
 }
 
+/// F at `vars` where |det Y| is known (`abs_det`, non-zero), from det(C + Y Y^T) alone; `None`
+/// where C + Y Y^T is not numerically SPD.
+pub fn value_with_abs_det<D: Size>(
+    c: &Mat<D>,
+    free: &[(usize, usize)],
+    vars: &[f64],
+    abs_det: crate::linalg::Scaled,
+    w: &mut YWork<D>,
+) -> Option<f64>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fill_y(free, vars, &mut w.y);
+    c_plus_yyt(c, &w.y, &mut w.m);
+    let dm = ldl_det(&mut w.m, 0.0)?;
+    if abs_det.m == 0.0 {
+        return None;
+    }
+    Some(abs_det.div(dm).ln_fd())
+}
+
 /// F, its gradient `g` and Hessian `h` (row-major, free x free) at `vars`; also returns the size of
 /// the two gradient terms, the scale against which convergence is judged.
 #[inline]

@@ -665,7 +665,13 @@ where
                 w.starts.extend_from_slice(&w.cand[..nv]);
                 w.start_f.push(f64::NAN);
             } else {
-                push_start(mech, free, w);
+                // Y is triangular in the orders (p, q), with the factor's diagonal on the matching
+                debug_assert!((0..p.len()).all(|a| free.contains(&(p[a], q[a]))));
+                let mut dy = Scaled::ONE;
+                for a in 0..p.len() {
+                    dy.mul(w.tmp2[(a, a)]);
+                }
+                push_start(mech, free, dy, w);
             }
         }
     }
@@ -791,14 +797,21 @@ where
     conclude(best, unique, free, w)
 }
 
-/// Records the candidate in `w.cand` as a start if Y is nonsingular there, with its value.
-fn push_start<D: Size>(mech: &ScaledMech<D>, free: &[(usize, usize)], w: &mut SolveWork<D>)
-where
+/// Records the candidate in `w.cand` as a start, with its value; `abs_det` is |det Y| there, known
+/// from the start's triangular form (its diagonal's product), so no LU factorisation of Y is
+/// needed (`objective::value` had been 4 % of a cyclic band solve at n = 6, most of it the LU).
+fn push_start<D: Size>(
+    mech: &ScaledMech<D>,
+    free: &[(usize, usize)],
+    abs_det: Scaled,
+    w: &mut SolveWork<D>,
+) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let nv = free.len();
-    if let Some(f) = objective::value(&mech.c, free, &w.cand[..nv], &mut w.yw) {
+    if let Some(f) = objective::value_with_abs_det(&mech.c, free, &w.cand[..nv], abs_det, &mut w.yw)
+    {
         w.starts.extend_from_slice(&w.cand[..nv]);
         w.start_f.push(f);
     }
