@@ -80,6 +80,8 @@ enum Need {
     Derivs,
     Factor,
     Value,
+    /// The uniqueness test of the run that just ended (`pending`), riding on a factorisation call.
+    Unique,
 }
 
 /// A lane's position in `single::solve` and `newton::maximize` (scalars only; vectors live in
@@ -94,6 +96,8 @@ struct State {
     fmax: f64,
     best: Option<Outcome>,
     unique: bool,
+    /// the outcome of the run whose uniqueness test is due (`Need::Unique`)
+    pending: Option<Outcome>,
     // the run
     first: bool,
     f: f64,
@@ -119,6 +123,7 @@ impl State {
         fmax: 0.0,
         best: None,
         unique: false,
+        pending: None,
         first: true,
         f: 0.0,
         scale: 0.0,
@@ -350,6 +355,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
                 Need::Derivs => any[0] = true,
                 Need::Factor => any[1] = true,
                 Need::Value => any[2] = true,
+                Need::Unique => any[1] = true,
                 Need::Nothing => {}
             }
         }
@@ -375,18 +381,29 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
             |lanes: &[Lane<D>], need: Need| lanes.iter().filter(|l| l.st.need == need).count();
         let mut calls = 0;
         loop {
-            let k = waiting(lanes, Need::Factor);
+            let k = waiting(lanes, Need::Factor) + waiting(lanes, Need::Unique);
             if k == 0 || (calls > 0 && k < REFACTOR_MIN) {
                 break;
             }
             calls += 1;
             for (q, lane) in lanes.iter().enumerate() {
-                b.mu[q] = lane.st.mu;
+                if lane.st.need == Need::Unique {
+                    // `newton::neg_definite`: -H itself, its floor, and the inverse iteration's
+                    // start in place of the gradient (the run has ended: its gradient is spent)
+                    (b.mu[q], b.rel[q]) = (0.0, UNIQUE_REL);
+                    for k in 0..b.nv {
+                        b.g[k][q] = newton::inverse_iteration_start(k);
+                    }
+                } else {
+                    (b.mu[q], b.rel[q]) = (lane.st.mu, newton::FACTOR_REL);
+                }
             }
             kern::factor(b);
             for (q, lane) in lanes.iter_mut().enumerate() {
-                if lane.st.need == Need::Factor {
-                    on_factor(q, lane, b, &mut cx, host);
+                match lane.st.need {
+                    Need::Factor => on_factor(q, lane, b, &mut cx, host),
+                    Need::Unique => on_unique(q, lane, b, &mut cx, host),
+                    _ => {}
                 }
             }
         }
@@ -417,6 +434,9 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
 /// per instance. Serving every lane at once (both 1) made more calls in all than it saved.
 const REFACTOR_MIN: usize = 4;
 const REVALUE_MIN: usize = 2;
+
+/// The relative eigenvalue floor of the uniqueness test (`single::conclude`).
+const UNIQUE_REL: f64 = 1e-10;
 
 /// Gives the lane the next instance of the group (or leaves it idle).
 fn assign<D: Size, H: Host<D>, const L: usize>(
@@ -499,11 +519,16 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let solved = single::conclude(lane.st.best, lane.st.unique, &cx.info.free, &mut lane.w);
+    // the uniqueness test was taken at the end of the best run (`on_unique`)
+    let solved = single::conclude_tested(lane.st.best, lane.st.unique, &cx.info.free, &mut lane.w);
     host.done(lane.st.idx, &lane.data, &solved, &mut lane.w);
 }
 
-/// A run ended (`single::run_from_candidate` after `maximize`): keep it if better, go on.
+/// A run ended (`single::run_from_candidate` after `maximize`): keep it if better, go on. A run
+/// that improves on the best takes the uniqueness test first (`Need::Unique`), on the Hessian at
+/// its point, which the lane still holds: `single::conclude` takes it on that same Hessian of the
+/// best run, and a test per improving run costs a lane of one factorisation call, not the scalar
+/// factorisation and two solves (5 % of a cyclic band solve at n = 6).
 fn end_run<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
@@ -519,17 +544,67 @@ fn end_run<D: Size, H: Host<D>, const L: usize>(
     for k in 0..nv {
         lane.w.cand[k] = b.x[k][q];
     }
-    let better = single::improves(&out, &lane.st.best) && out.stop != Stop::Infeasible;
-    if better {
-        // `record` tests this run's Hessian for definiteness
-        b.hessian_of_lane(q, &mut lane.w.nw.h[..nv * nv]);
+    if single::improves(&out, &lane.st.best) && out.stop != Stop::Infeasible {
+        lane.st.pending = Some(out);
+        lane.st.need = Need::Unique;
+        return;
     }
+    go_on(q, lane, b, cx, host, out, None);
+}
+
+/// After the uniqueness test: its verdict from the kernel's factor and first solve, the second
+/// solve here on the lane's factor (`newton::neg_definite`, the same operations).
+fn on_unique<D: Size, H: Host<D>, const L: usize>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs<L>,
+    cx: &mut Ctx<'_>,
+    host: &mut H,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = b.nv;
+    let definite = b.res[q] == OK && {
+        let (l, rest) = lane.w.nw.chol.split_at_mut(nv * nv);
+        let (dinv, rest) = rest.split_at_mut(nv);
+        let v = &mut rest[..nv];
+        b.factor_of_lane(q, l, dinv, v);
+        let n1 = newton::squared_norm(v);
+        newton::ldl_solve(l, dinv, nv, v);
+        let n2 = newton::squared_norm(v);
+        newton::passes_inverse_iteration(n1, n2, UNIQUE_REL * b.neg_diag_max(q))
+    };
+    let out = lane.st.pending.take().expect("a pending run");
+    go_on(q, lane, b, cx, host, out, Some(definite));
+}
+
+/// The rest of `end_run`: the run is recorded (with its uniqueness verdict if it improved), and
+/// the lane starts the next run or the next instance.
+fn go_on<D: Size, H: Host<D>, const L: usize>(
+    q: usize,
+    lane: &mut Lane<D>,
+    b: &mut Bufs<L>,
+    cx: &mut Ctx<'_>,
+    host: &mut H,
+    out: Outcome,
+    definite: Option<bool>,
+) where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let nv = b.nv;
+    let better = definite.is_some();
     single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
+    if let Some(d) = definite {
+        lane.st.unique &= d;
+    }
     if next_run(q, lane, b, cx.info) {
         if better && out.stop == Stop::Converged {
             // a later run will be pruned against this new best. The ended run's point had not
-            // moved since its last derivatives (trial points live in `xt`), and starting the next
-            // run wrote only `x`, so the lane's Y^{-1} is still the one at the best
+            // moved since its last derivatives (trial points live in `xt`; the uniqueness test
+            // wrote only the factor, `dir` and `g`), and starting the next run wrote only `x`, so
+            // the lane's Y^{-1} is still the one at the best
             lane.w
                 .set_best_inverse(&cx.info.free, |i, j| b.inverse_entry(q, i, j));
         }

@@ -71,8 +71,11 @@ pub struct Bufs<const L: usize> {
     pub scale: V<L>,
     pub gn: V<L>,
     pub hmax: V<L>,
-    /// input of `factor` (damping) and of `value` (step length); result of `value`
+    /// inputs of `factor` (damping, and the pivot floor relative to the largest diagonal entry:
+    /// `maximize`'s 1e-13, or `neg_definite`'s 1e-10 for a lane that takes the uniqueness test)
+    /// and of `value` (step length); result of `value`
     pub mu: V<L>,
+    pub rel: V<L>,
     pub step: V<L>,
     pub ft: V<L>,
     pub res: [u8; L],
@@ -117,6 +120,7 @@ impl<const L: usize> Bufs<L> {
             gn: [0.0f64; L],
             hmax: [0.0f64; L],
             mu: [0.0f64; L],
+            rel: [0.0f64; L],
             step: [0.0f64; L],
             ft: [0.0f64; L],
             res: [OK; L],
@@ -192,17 +196,23 @@ impl<const L: usize> Bufs<L> {
 }
 
 impl<const L: usize> Bufs<L> {
-    /// Lane q's Hessian (row-major nv x nv) into `out`, both triangles: `derivs` stores only the
-    /// lower one.
-    pub fn hessian_of_lane(&self, q: usize, out: &mut [f64]) {
+    /// Lane q's last factor from `factor` into `l` (row-major nv x nv, strictly lower part: what
+    /// `newton::ldl_solve` reads) and `dinv`, and its direction into `dir`.
+    pub fn factor_of_lane(&self, q: usize, l: &mut [f64], dinv: &mut [f64], dir: &mut [f64]) {
         let nv = self.nv;
-        for a in 0..nv {
-            for bb in 0..=a {
-                let v = self.h[a * nv + bb][q];
-                out[a * nv + bb] = v;
-                out[bb * nv + a] = v;
+        for i in 0..nv {
+            for k in 0..i {
+                l[i * nv + k] = self.chol[i * nv + k][q];
             }
+            dinv[i] = self.dinv[i][q];
+            dir[i] = self.dir[i][q];
         }
+    }
+
+    /// max(0, -H_ii) of lane q's Hessian, as `newton::neg_definite` folds it.
+    pub fn neg_diag_max(&self, q: usize) -> f64 {
+        let nv = self.nv;
+        (0..nv).map(|i| -self.h[i * nv + i][q]).fold(0.0f64, f64::max)
     }
 
     /// (Y^{-1})_ij in lane q, as the last `derivs` left it (`linalg::gj_inverse`'s bits).
@@ -728,8 +738,8 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
     }
 }
 
-/// Factors -H + mu I (`newton::ldl_in_place`, rel 1e-13) and solves for the Newton direction
-/// `dir` (`newton::ldl_solve`), every lane; `res` is OK where the factorisation succeeded.
+/// Factors -H + mu I (`newton::ldl_in_place`, relative floor `rel`) and solves L D L^T dir = g
+/// (`newton::ldl_solve`), every lane; `res` is OK where the factorisation succeeded.
 #[inline(always)]
 pub fn factor<const L: usize>(b: &mut Bufs<L>) {
     let nv = b.nv;
@@ -758,7 +768,7 @@ pub fn factor<const L: usize>(b: &mut Bufs<L>) {
     }
     let mut floor = [0.0f64; L];
     for q in 0..L {
-        floor[q] = 1e-13 * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
+        floor[q] = b.rel[q] * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
     }
     let mut ok = [true; L];
     // L D L^T: the pivots on the diagonal, their reciprocals to `dinv` (as `ldl_in_place`)

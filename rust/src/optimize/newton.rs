@@ -209,6 +209,10 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
+/// The pivot floor of the Newton step's factorisation, relative to the largest diagonal entry of
+/// -H + mu I.
+pub const FACTOR_REL: f64 = 1e-13;
+
 /// Is -H (row-major n x n) positive definite with its smallest eigenvalue above `rel` times its
 /// largest diagonal entry? False at a singular Hessian, i.e. on a family of optima.
 ///
@@ -216,7 +220,9 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 /// but can be far above it. On a sparse n = 6 pattern whose optima form a family, the pivots all
 /// passed 1e-10 at one member while the smallest eigenvalue was 6e-12 of the largest, and the
 /// solve reported the optimum unique. After the factorisation, two steps of inverse iteration
-/// estimate the smallest eigenvalue from above.
+/// estimate the smallest eigenvalue from above. The solves are `ldl_solve`'s, the same operations
+/// as the lockstep solver's factorisation kernel, which takes the test for its lanes (the first
+/// solve in the kernel, the second in scalar code on the lane's factor): the same bits.
 ///
 /// The factorisation is `ldl_in_place` (see there; once per solve, 5-10 % of an n = 3
 /// general-pattern solve with a Cholesky factor).
@@ -235,52 +241,37 @@ pub fn neg_definite(h: &[f64], n: usize, rel: f64, scratch: &mut [f64]) -> bool 
     if !ldl_in_place(a, n, 0.0, rel, dinv, wk) {
         return false;
     }
-    // a fixed start with no special direction (golden-ratio sequence)
     for (i, vi) in v.iter_mut().enumerate() {
-        *vi = 0.5 + (i as f64 * 0.618_033_988_749_894_9).fract();
+        *vi = inverse_iteration_start(i);
     }
-    // w1 = A^{-1} v, w2 = A^{-1} w1; for u = w1 / |w1|, |A^{-1} u| <= 1 / lambda_min, so
-    // |w1| / |w2| bounds lambda_min from above, tight once w1 has turned towards the smallest
-    // eigenvector: a direction below the floor is amplified over the others by their ratio
-    // (>= 1e10 at the floor) at each solve. Compared squared: no square root, no division.
-    let n1 = solve_ldl_in_place(a, dinv, v);
-    let n2 = solve_ldl_in_place(a, dinv, v);
-    let efloor = rel * dmax;
+    ldl_solve(a, dinv, n, v);
+    let n1 = squared_norm(v);
+    ldl_solve(a, dinv, n, v);
+    let n2 = squared_norm(v);
+    passes_inverse_iteration(n1, n2, rel * dmax)
+}
+
+/// The start of `neg_definite`'s inverse iteration: a fixed vector with no special direction
+/// (golden-ratio sequence).
+#[inline]
+pub fn inverse_iteration_start(i: usize) -> f64 {
+    0.5 + (i as f64 * 0.618_033_988_749_894_9).fract()
+}
+
+/// |v|^2, summed in index order (the lockstep solver sums a lane's in the same order).
+#[inline]
+pub fn squared_norm(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |s, x| s + x * x)
+}
+
+/// `neg_definite`'s decision from n1 = |w1|^2 and n2 = |w2|^2, w1 = A^{-1} v and w2 = A^{-1} w1
+/// (A = -H): for u = w1 / |w1|, |A^{-1} u| <= 1 / lambda_min, so |w1| / |w2| bounds lambda_min
+/// from above, tight once w1 has turned towards the smallest eigenvector (a direction below the
+/// floor is amplified over the others by their ratio, >= 1e10 at the floor, at each solve).
+/// Compared squared: no square root, no division.
+#[inline]
+pub fn passes_inverse_iteration(n1: f64, n2: f64, efloor: f64) -> bool {
     n1 > efloor * efloor * n2 && n1.is_finite()
-}
-
-/// v <- (L D L^T)^{-1} v (unit L strictly below the diagonal of the row-major `l`, `dinv` the
-/// reciprocals of D); returns |v|^2 of the result. Both substitutions go column by column: the
-/// updates of one column are independent, so they pipeline (a dot product per row would be one
-/// chain of dependent additions).
-fn solve_ldl_in_place(l: &[f64], dinv: &[f64], v: &mut [f64]) -> f64 {
-    // the body with n a constant up to 21 (loops unrolled, no bounds checks): the same operations
-    // in the same order, so the same bits
-    with_const_n!(v.len(), |n| solve_ldl_n(l, dinv, v, n))
-}
-
-#[inline(always)]
-fn solve_ldl_n(l: &[f64], dinv: &[f64], v: &mut [f64], n: usize) -> f64 {
-    let (l, dinv, v) = (&l[..n * n], &dinv[..n], &mut v[..n]);
-    for k in 0..n {
-        let vk = v[k];
-        for i in k + 1..n {
-            v[i] -= l[i * n + k] * vk;
-        }
-    }
-    for k in 0..n {
-        v[k] *= dinv[k];
-    }
-    let mut sq = 0.0;
-    for k in (0..n).rev() {
-        let vk = v[k];
-        sq += vk * vk;
-        let row = &l[k * n..k * n + k];
-        for (vi, lki) in v[..k].iter_mut().zip(row) {
-            *vi -= lki * vk;
-        }
-    }
-    sq
 }
 
 /// Maximises `obj` from `x` (updated in place). Besides the gradient test, `dec_tol` > 0 also
@@ -336,7 +327,7 @@ pub fn maximize(
             for (dst, src) in neg_h.iter_mut().zip(h.iter()) {
                 *dst = -*src;
             }
-            if ldl_in_place(neg_h, n, mu, 1e-13, &mut w.dinv[..n], &mut w.wk[..n]) {
+            if ldl_in_place(neg_h, n, mu, FACTOR_REL, &mut w.dinv[..n], &mut w.wk[..n]) {
                 ok = true;
                 break;
             }

@@ -746,6 +746,24 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    let nv = free.len();
+    // unique: the best run was feasible (`record`) and its Hessian is negative definite
+    let unique = unique && neg_definite(&w.best_h[..nv * nv], nv, 1e-10, &mut w.nw.chol);
+    conclude_tested(best, unique, free, w)
+}
+
+/// `conclude` where the uniqueness test has been taken already (the lockstep solver's lanes take
+/// it in their factorisation kernel): `unique` is final.
+pub fn conclude_tested<D: Size>(
+    best: Option<Outcome>,
+    unique: bool,
+    free: &[(usize, usize)],
+    w: &mut SolveWork<D>,
+) -> Solved
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
     let out = best.unwrap_or(Outcome {
         f: f64::NEG_INFINITY,
         iterations: 0,
@@ -754,8 +772,6 @@ where
     });
     let nv = free.len();
     fill_y(free, &w.best[..nv], &mut w.y);
-    // unique: the best run was feasible (`record`) and its Hessian is negative definite
-    let unique = unique && neg_definite(&w.best_h[..nv * nv], nv, 1e-10, &mut w.nw.chol);
     Solved {
         f: out.f,
         iterations: out.iterations,
