@@ -212,7 +212,9 @@ impl<const L: usize> Bufs<L> {
     /// max(0, -H_ii) of lane q's Hessian, as `newton::neg_definite` folds it.
     pub fn neg_diag_max(&self, q: usize) -> f64 {
         let nv = self.nv;
-        (0..nv).map(|i| -self.h[i * nv + i][q]).fold(0.0f64, f64::max)
+        (0..nv)
+            .map(|i| -self.h[i * nv + i][q])
+            .fold(0.0f64, f64::max)
     }
 
     /// (Y^{-1})_ij in lane q, as the last `derivs` left it (`linalg::gj_inverse`'s bits).
@@ -264,7 +266,11 @@ fn c_plus_yyt<const L: usize>(
     (ks, off): (&[usize], &[usize]),
 ) {
     let (c, y, m) = (&c[..n * n], &y[..n * n], &mut m[..n * n]);
-    assert!(off.len() > n * (n + 1) / 2 && off[n * (n + 1) / 2] <= ks.len() && ks.iter().all(|&k| k < n));
+    assert!(
+        off.len() > n * (n + 1) / 2
+            && off[n * (n + 1) / 2] <= ks.len()
+            && ks.iter().all(|&k| k < n)
+    );
     let mut e = 0;
     for i in 0..n {
         for j in 0..=i {
@@ -545,7 +551,8 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
     let (ks, off) = (&b.col_k[..], &b.col_off[..]);
     assert!(off.len() > n && off[n] <= ks.len() && ks.iter().all(|&k| k < n));
     // SAFETY: j < n < off.len(), off[j + 1] <= off[n] <= ks.len() and every k < n (asserted)
-    let column = |j: usize| unsafe { ks.get_unchecked(*off.get_unchecked(j)..*off.get_unchecked(j + 1)) };
+    let column =
+        |j: usize| unsafe { ks.get_unchecked(*off.get_unchecked(j)..*off.get_unchecked(j + 1)) };
     for i in 0..n {
         for j in 0..n {
             let mut s = [0.0f64; L];
