@@ -270,6 +270,75 @@ where
     Some(())
 }
 
+/// `cholesky_into` with `rel_floor` 0 that divides by each pivot once: l_ij = s (1 / l_jj), the
+/// reciprocals into `linv` (what `spd_inverse_from_chol_recip` multiplies by). For the optimizer's
+/// derivatives, where the lanes' divisions had been the limit: 36 of them per 6 x 6 factor and
+/// inverse, against 6 (the lockstep kernel does the same operations; `linalg`'s other callers keep
+/// the divisions).
+pub fn cholesky_recip_into<D: Size>(m: &Mat<D>, l: &mut Mat<D>, linv: &mut [f64]) -> Option<()>
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = m.nrows();
+    l.fill(0.0);
+    for j in 0..n {
+        let mut d = m[(j, j)];
+        for k in 0..j {
+            d -= l[(j, k)] * l[(j, k)];
+        }
+        if !(d > 0.0 * m[(j, j)]) || !d.is_finite() {
+            return None;
+        }
+        let ljj = d.sqrt();
+        let inv = 1.0 / ljj;
+        l[(j, j)] = ljj;
+        linv[j] = inv;
+        for i in j + 1..n {
+            let mut s = m[(i, j)];
+            for k in 0..j {
+                s -= l[(i, k)] * l[(j, k)];
+            }
+            l[(i, j)] = s * inv;
+        }
+    }
+    Some(())
+}
+
+/// `spd_inverse_from_chol` from `cholesky_recip_into`'s factor and reciprocals: multiplies where
+/// that divides.
+pub fn spd_inverse_from_chol_recip<D: Size>(
+    l: &Mat<D>,
+    linv: &[f64],
+    out: &mut Mat<D>,
+    tmp: &mut Mat<D>,
+) where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = l.nrows();
+    // tmp = L^{-1}
+    tmp.fill(0.0);
+    for c in 0..n {
+        for i in c..n {
+            let mut s = if i == c { 1.0 } else { 0.0 };
+            for k in c..i {
+                s -= l[(i, k)] * tmp[(k, c)];
+            }
+            tmp[(i, c)] = s * linv[i];
+        }
+    }
+    // out = L^{-T} L^{-1}
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = 0.0;
+            for k in i..n {
+                s += tmp[(k, i)] * tmp[(k, j)];
+            }
+            out[(i, j)] = s;
+            out[(j, i)] = s;
+        }
+    }
+}
+
 /// log det of an SPD matrix from its Cholesky factor.
 pub fn chol_logdet<D: Size>(l: &Mat<D>) -> f64
 where
