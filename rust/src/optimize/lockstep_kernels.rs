@@ -49,8 +49,6 @@ pub struct Bufs<const L: usize> {
     y: Vec<V<L>>,
     m: Vec<V<L>>,
     l: Vec<V<L>>,
-    /// reciprocals of l's pivots
-    linv: Vec<V<L>>,
     t: Vec<V<L>>,
     ti: Vec<V<L>>,
     z: Vec<V<L>>,
@@ -103,7 +101,6 @@ impl<const L: usize> Bufs<L> {
             y: Vec::new(),
             m: Vec::new(),
             l: Vec::new(),
-            linv: Vec::new(),
             t: Vec::new(),
             ti: Vec::new(),
             z: Vec::new(),
@@ -180,8 +177,6 @@ impl<const L: usize> Bufs<L> {
         for i in 0..n {
             self.c[i * n + i] = [1.0; L];
         }
-        self.linv.clear();
-        self.linv.resize(n, [1.0; L]);
         for b in [
             &mut self.x,
             &mut self.xt,
@@ -295,16 +290,9 @@ fn c_plus_yyt<const L: usize>(
     }
 }
 
-/// `linalg::cholesky_recip_into` (the pivots' reciprocals into `linv`); lanes with a failed pivot
-/// are cleared in `ok`.
+/// `linalg::cholesky_into` with rel_floor 0; lanes with a failed pivot are cleared in `ok`.
 #[inline(always)]
-fn cholesky<const L: usize>(
-    n: usize,
-    m: &[V<L>],
-    l: &mut [V<L>],
-    linv: &mut [V<L>],
-    ok: &mut [bool; L],
-) {
+fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok: &mut [bool; L]) {
     let (m, l) = (&m[..n * n], &mut l[..n * n]); // the upper triangle of l stays zero
     for j in 0..n {
         let mut d = m[j * n + j];
@@ -315,14 +303,12 @@ fn cholesky<const L: usize>(
             }
         }
         let mjj = m[j * n + j];
-        let (mut ljj, mut inv) = ([0.0f64; L], [0.0f64; L]);
+        let mut ljj = [0.0f64; L];
         for q in 0..L {
             ok[q] &= (d[q] > 0.0 * mjj[q]) & d[q].is_finite();
             ljj[q] = d[q].sqrt();
-            inv[q] = 1.0 / ljj[q];
         }
         l[j * n + j] = ljj;
-        linv[j] = inv;
         for i in j + 1..n {
             let mut s = m[i * n + j];
             for k in 0..j {
@@ -332,7 +318,7 @@ fn cholesky<const L: usize>(
                 }
             }
             for q in 0..L {
-                s[q] *= inv[q];
+                s[q] /= ljj[q];
             }
             l[i * n + j] = s;
         }
@@ -470,15 +456,9 @@ fn gj_inverse<const L: usize>(
     det
 }
 
-/// `linalg::spd_inverse_from_chol_recip`: p := (L L^T)^{-1}, t scratch.
+/// `linalg::spd_inverse_from_chol`: p := (L L^T)^{-1}, t scratch.
 #[inline(always)]
-fn spd_inverse<const L: usize>(
-    n: usize,
-    l: &[V<L>],
-    linv: &[V<L>],
-    p: &mut [V<L>],
-    t: &mut [V<L>],
-) {
+fn spd_inverse<const L: usize>(n: usize, l: &[V<L>], p: &mut [V<L>], t: &mut [V<L>]) {
     // t = L^{-1}: its upper triangle is never written and stays zero
     let (l, p, t) = (&l[..n * n], &mut p[..n * n], &mut t[..n * n]);
     for c in 0..n {
@@ -490,9 +470,9 @@ fn spd_inverse<const L: usize>(
                     s[q] -= a[q] * b[q];
                 }
             }
-            let d = linv[i];
+            let d = l[i * n + i];
             for q in 0..L {
-                s[q] *= d[q];
+                s[q] /= d[q];
             }
             t[i * n + c] = s;
         }
@@ -550,7 +530,7 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
     c_plus_yyt(n, &b.c, &b.y, &mut b.m, (&b.yyt_k, &b.yyt_off));
     let mut ok = [true; L];
     let mut plain = [true; L];
-    cholesky(n, &b.m, &mut b.l, &mut b.linv, &mut ok);
+    cholesky(n, &b.m, &mut b.l, &mut ok);
     // chol_logdet: 2 ln(prod l_ii)
     let mut pl = [1.0; L];
     for i in 0..n {
@@ -558,7 +538,7 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
         plain_mul(&mut pl, &mut plain, &d, range);
     }
     let dy = gj_inverse(n, &b.y, &mut b.t, &mut b.z, &mut ok, &mut plain, range);
-    spd_inverse(n, &b.l, &b.linv, &mut b.p, &mut b.ti);
+    spd_inverse(n, &b.l, &mut b.p, &mut b.ti);
     let (p, y, r, z, sm) = (
         &b.p[..n * n],
         &b.y[..n * n],

@@ -14,8 +14,7 @@
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{
-    cholesky_recip_into, gj_inverse, ldl_det, lu_abs_det, spd_inverse_from_chol_recip, zeros, Mat,
-    Size,
+    cholesky_into, gj_inverse, ldl_det, lu_abs_det, spd_inverse_from_chol, zeros, Mat, Size,
 };
 
 /// Scratch matrices for one thread, reused for every instance of a chunk.
@@ -32,8 +31,6 @@ where
     pub r: Mat<D>,
     pub s: Mat<D>,
     pub t: Mat<D>,
-    /// reciprocals of the Cholesky pivots of C + Y Y^T (`cholesky_recip_into`)
-    pub linv: Vec<f64>,
 }
 
 impl<D: Size> YWork<D>
@@ -51,7 +48,6 @@ where
             r: zeros(d),
             s: zeros(d),
             t: zeros(d),
-            linv: vec![0.0; d.value()],
         }
     }
 }
@@ -68,11 +64,7 @@ where
     }
 }
 
-/// m := C + Y Y^T (full symmetric). Terms with y_ik = 0 are skipped: with finite entries they are
-/// +-0, and adding +-0 changes no sum that is not -0; a sum starts at C_ij, never -0
-/// (`scaled_mech_into`), so the result is the dense loop's bit for bit (as in the lockstep
-/// kernels). On a sparse pattern most terms are zero: this runs for every start's value and every
-/// result's ratio.
+/// m := C + Y Y^T (full symmetric).
 #[inline(always)]
 fn c_plus_yyt<D: Size>(c: &Mat<D>, y: &Mat<D>, m: &mut Mat<D>)
 where
@@ -84,10 +76,7 @@ where
         for j in 0..=i {
             let mut s = c[(i, j)];
             for k in 0..n {
-                let yik = y[(i, k)];
-                if yik != 0.0 {
-                    s += yik * y[(j, k)];
-                }
+                s += y[(i, k)] * y[(j, k)];
             }
             m[(i, j)] = s;
             m[(j, i)] = s;
@@ -171,11 +160,11 @@ where
     let n = c.nrows();
     fill_y(free, vars, &mut w.y);
     c_plus_yyt(c, &w.y, &mut w.m);
-    cholesky_recip_into(&w.m, &mut w.l, &mut w.linv)?;
+    cholesky_into(&w.m, &mut w.l, 0.0)?;
     // log det M by `fdlog`, as the lockstep lanes take it
     let ldm = 2.0 * crate::linalg::chol_pivot_product(&w.l).ln_fd();
     let dy = gj_inverse(&w.y, &mut w.t, &mut w.z)?;
-    spd_inverse_from_chol_recip(&w.l, &w.linv, &mut w.p, &mut w.t);
+    spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
     // R = P Y
     for i in 0..n {
         for j in 0..n {

@@ -381,7 +381,7 @@ where
     for (k, spd) in spds.iter().enumerate() {
         for i in 0..n {
             for j in 0..n {
-                pw.c[k][(i, j)] = spd.m[(i, j)] / (pw.s[i] * pw.s[j]) + 0.0; // never -0 (see `scaled_mech_into`)
+                pw.c[k][(i, j)] = spd.m[(i, j)] / (pw.s[i] * pw.s[j]);
             }
         }
         cbar += &pw.c[k] * weights[k];
