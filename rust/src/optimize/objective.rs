@@ -84,6 +84,18 @@ where
     }
 }
 
+/// det(C + Y Y^T) for the Y already in `w.y` (L D L^T, in `w.m`); `None` where it is not
+/// numerically SPD.
+#[inline(always)]
+fn det_m<D: Size>(c: &Mat<D>, w: &mut YWork<D>) -> Option<crate::linalg::Scaled>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    c_plus_yyt(c, &w.y, &mut w.m);
+    ldl_det(&mut w.m, 0.0)
+}
+
 /// |det Y| / det(C + Y Y^T) for the Y already in `w.y` (exp(F), kept in scaled form so that the
 /// caller's outputs need no logarithm); zero for singular Y.
 pub fn ratio_at_y<D: Size>(c: &Mat<D>, w: &mut YWork<D>) -> Option<crate::linalg::Scaled>
@@ -91,8 +103,7 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    c_plus_yyt(c, &w.y, &mut w.m);
-    let dm = ldl_det(&mut w.m, 0.0)?;
+    let dm = det_m(c, w)?;
     w.t.copy_from(&w.y);
     Some(lu_abs_det(&mut w.t).div(dm))
 }
@@ -110,8 +121,7 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     fill_y(free, vars, &mut w.y);
-    c_plus_yyt(c, &w.y, &mut w.m);
-    let dm = ldl_det(&mut w.m, 0.0)?;
+    let dm = det_m(c, w)?;
     w.t.copy_from(&w.y);
     let dy = lu_abs_det(&mut w.t);
     if dy.m == 0.0 {
@@ -134,8 +144,7 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     fill_y(free, vars, &mut w.y);
-    c_plus_yyt(c, &w.y, &mut w.m);
-    let dm = ldl_det(&mut w.m, 0.0)?;
+    let dm = det_m(c, w)?;
     if abs_det.m == 0.0 {
         return None;
     }
