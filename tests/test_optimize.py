@@ -311,6 +311,45 @@ def test_pruning_keeps_the_better_maximum_on_a_nearly_singular_mechanism(case):
     assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
 
 
+def _rank2_plus_ridge(n, count, seed):
+    """Nearly singular M_m: rank 2 plus a ridge of 1e-6..1e-4, joints scaled by e^(+-5) (a light arm
+    whose inertia is dominated by a point mass: eigenvalues of the correlation matrix down to 1e-7)."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(count, n, 2))
+    Mm = G @ G.transpose(0, 2, 1) + 10 ** rng.uniform(-6, -4, size=(count, 1, 1)) * np.eye(n)
+    d = np.exp(rng.uniform(-5, 5, size=(count, n)))
+    Mm = d[:, :, None] * Mm * d[:, None, :]
+    return 0.5 * (Mm + Mm.transpose(0, 2, 1)), np.exp(rng.uniform(-12, 0, size=(count, n)))
+
+
+# Fraction of 300 instances converged within the default max_iter = 100, measured: before the
+# adaptive damping 0.67-0.71, 0.68-0.72, 0.75-0.82, 0.47-0.50 (three seeds each); with it 0.86-0.88,
+# 0.99-1.0, 0.98-1.0, 0.84-0.86. The rest still ends at max_iter (docs/solver.md).
+_NEARLY_SINGULAR = [(4, "cyclic", 0.8), (6, "cyclic", 0.95), (4, "upper_zeros", 0.95), (6, "upper_zeros", 0.8)]
+
+
+@pytest.mark.parametrize("n,kind,least", _NEARLY_SINGULAR, ids=[f"n{n}-{k}" for n, k, _ in _NEARLY_SINGULAR])
+def test_nearly_singular_mechanisms_converge_within_max_iter(n, kind, least):
+    """A run that crosses a wide region where H is indefinite used to take damped steps with a fixed
+    shift of 1e-3 |H| (|H| ~ 1e5 here): a gradient crawl of 150-220 iterations that often ended at
+    max_iter. The damping now adapts (newton::adapt_damping). The optimality of what converged is
+    checked with the tests' own gradient and A.C. (opt_reference)."""
+    Mm, rot = _rank2_plus_ridge(n, 300, seed=40 + n)
+    P = pattern_of(kind, n)
+    res = gearcap.optimize(Mm, np.broadcast_to(np.eye(n), Mm.shape), rot, P, errors="nan")
+    conv = np.asarray(res.converged)
+    assert conv.mean() >= least, conv.mean()
+    for k in np.flatnonzero(conv)[:60]:
+        C, s = R.correlation(Mm[k])
+        Y = R.Y_from_A(np.asarray(res.A)[k], s, rot[k])
+        f, G = R.f_and_grad(Y, C)
+        ref_lac = R.log_ac_A(Mm[k], np.eye(n), rot[k], np.asarray(res.A)[k])
+        assert np.isfinite(f) and abs(float(res.log_ac[k]) - ref_lac) <= 1e-9 * max(1.0, abs(ref_lac))
+        # first-order optimality on the pattern, relative to the gradient's two terms
+        scale = np.max(np.abs(np.linalg.inv(Y))) + np.max(np.abs(2.0 * np.linalg.solve(C + Y @ Y.T, Y)))
+        assert np.max(np.abs(G[P.astype(bool)])) <= 1e-6 * scale, (k, np.max(np.abs(G[P.astype(bool)])), scale)
+
+
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
 # about 1 300 sampled instances; docs/solver.md). The aligned start of the better maximum's matching
 # starts in its basin, but a long damped Newton step carries the run over to the other one. Strict:

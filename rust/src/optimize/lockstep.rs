@@ -107,6 +107,8 @@ struct State {
     it: u32,
     tiny: u32,
     mu: f64,
+    /// the damping scale (`newton::adapt_damping`)
+    lam: f64,
     failures: u32,
     dd: f64,
     noise: f64,
@@ -132,6 +134,7 @@ impl State {
         it: 0,
         tiny: 0,
         mu: 0.0,
+        lam: newton::DAMP_START,
         failures: 0,
         dd: 0.0,
         noise: 0.0,
@@ -510,6 +513,7 @@ where
     st.first = true;
     st.it = 0;
     st.tiny = 0;
+    st.lam = newton::DAMP_START;
     st.need = Need::Derivs;
     true
 }
@@ -704,11 +708,7 @@ fn on_factor<D: Size, H: Host<D>, const L: usize>(
             let out = outcome(st, Stop::LineSearch);
             return end_run(q, lane, b, cx, host, out);
         }
-        st.mu = if st.mu == 0.0 {
-            (1e-10 * st.hmax).max(1e-3 * st.gn.min(1.0) * st.hmax)
-        } else {
-            st.mu * 10.0
-        };
+        st.mu = newton::next_shift(st.mu, st.lam, st.hmax, st.gn);
         return; // factor again
     }
     let dd: f64 = (0..nv).map(|k| b.g[k][q] * b.dir[k][q]).sum();
@@ -767,6 +767,7 @@ fn on_value<D: Size, H: Host<D>, const L: usize>(
         _ => false,
     };
     if good {
+        st.lam = newton::adapt_damping(st.lam, st.mu, st.t);
         for k in 0..b.nv {
             b.x[k][q] = b.xt[k][q];
         }

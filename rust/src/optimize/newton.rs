@@ -299,6 +299,7 @@ pub fn maximize(
     };
     let mut it = 0u32;
     let mut tiny_steps = 0;
+    let mut lam = DAMP_START;
     loop {
         let gn = max_abs(g);
         if gn <= tol * scale.max(1.0) {
@@ -331,11 +332,7 @@ pub fn maximize(
                 ok = true;
                 break;
             }
-            mu = if mu == 0.0 {
-                (1e-10 * hmax).max(1e-3 * gn.min(1.0) * hmax)
-            } else {
-                mu * 10.0
-            };
+            mu = next_shift(mu, lam, hmax, gn);
         }
         if !ok {
             return Outcome {
@@ -431,6 +428,7 @@ pub fn maximize(
                 stop,
             };
         }
+        lam = adapt_damping(lam, mu, t);
         x.copy_from_slice(xt);
         match obj.derivs(x, g, h) {
             Some((fv, sc)) => {
@@ -446,6 +444,43 @@ pub fn maximize(
                 }
             }
         }
+    }
+}
+
+/// The damping's scale at the start of a run: the first shift tried when -H is not safely
+/// positive definite is `lam` min(|g|, 1) |H| (at least 1e-10 |H|), then ten times more until the
+/// factorisation succeeds.
+pub const DAMP_START: f64 = 1e-3;
+/// The smallest damping scale `adapt_damping` goes down to (the shift's floor is 1e-10 |H| anyway).
+const DAMP_MIN: f64 = 1e-10;
+
+/// The shift of -H + mu I to try after the factorisation failed with `mu`.
+#[inline(always)]
+pub fn next_shift(mu: f64, lam: f64, hmax: f64, gn: f64) -> f64 {
+    if mu == 0.0 {
+        (1e-10 * hmax).max(lam * gn.min(1.0) * hmax)
+    } else {
+        mu * 10.0
+    }
+}
+
+/// The damping scale after a step with shift `mu` was accepted at step length `t`, as
+/// Levenberg-Marquardt adapts its parameter: a damped step taken whole says the model is good
+/// further out, so the next search for a shift starts ten times lower; a damped step that had to
+/// be shortened raises it again, up to `DAMP_START`. An undamped step says nothing about the shift.
+///
+/// Why: with the scale fixed at 1e-3, a run that crosses a wide region where H is indefinite took
+/// gradient steps of length |g| / mu with mu ~ 1e-3 |H|, and on a nearly singular M_m (|H| ~ 1e5)
+/// that is a crawl: rank-2 mechanisms plus a ridge of 1e-6..1e-4 on the n = 4..6 cyclic band ran
+/// 150-220 iterations, every step accepted whole, and 12-20 % of them ended at `max_iter` = 100.
+#[inline(always)]
+pub fn adapt_damping(lam: f64, mu: f64, t: f64) -> f64 {
+    if mu == 0.0 {
+        lam
+    } else if t == 1.0 {
+        (lam * 0.1).max(DAMP_MIN)
+    } else {
+        (lam * 10.0).min(DAMP_START)
     }
 }
 
@@ -534,6 +569,52 @@ mod tests {
             h[0] = -12.0 * d * d;
             Some((self.value(x)?, 1.0))
         }
+    }
+
+    /// -K x^2 / 2 + exp(-y^2): stiff in x (|H| = K), and for |y| > 1/sqrt(2) convex in y, so
+    /// every step from y = 3 is damped, with a shift above the positive curvature.
+    struct StiffBump {
+        k: f64,
+    }
+
+    impl Smooth for StiffBump {
+        fn nv(&self) -> usize {
+            2
+        }
+        fn value(&mut self, x: &[f64]) -> Option<f64> {
+            Some(-0.5 * self.k * x[0] * x[0] + (-x[1] * x[1]).exp())
+        }
+        fn derivs(&mut self, x: &[f64], g: &mut [f64], h: &mut [f64]) -> Option<(f64, f64)> {
+            let e = (-x[1] * x[1]).exp();
+            g[0] = -self.k * x[0];
+            g[1] = -2.0 * x[1] * e;
+            h.copy_from_slice(&[-self.k, 0.0, 0.0, (4.0 * x[1] * x[1] - 2.0) * e]);
+            Some((self.value(x)?, 1.0))
+        }
+    }
+
+    #[test]
+    fn the_damping_adapts_across_an_indefinite_region() {
+        // With the shift's scale fixed at DAMP_START (adapt_damping returning lam unchanged) this
+        // run ends at max_iter = 100 (seen: 1e-3 * |g| * K is ten to a hundred times the needed
+        // shift, so steps are |g| / mu, a crawl); adapted, it converges.
+        let mut obj = StiffBump { k: 1e5 };
+        let mut w = NewtonWork::new(2);
+        let mut x = [1e-3, 3.0];
+        let out = maximize(&mut obj, &mut x, 1e-12, 100, &mut w, 0.0, None);
+        assert_eq!(out.stop, Stop::Converged, "{out:?}");
+        assert!(x[0].abs() < 1e-9 && x[1].abs() < 1e-6, "{x:?}");
+        assert!(out.iterations < 60, "{out:?}");
+        // the rule itself: whole damped steps lower the scale to its floor, a shortened one
+        // raises it (capped), an undamped one leaves it
+        let mut lam = DAMP_START;
+        for _ in 0..20 {
+            lam = adapt_damping(lam, 1.0, 1.0);
+        }
+        assert_eq!(lam, DAMP_MIN);
+        assert_eq!(adapt_damping(lam, 1.0, 0.5), DAMP_MIN * 10.0);
+        assert_eq!(adapt_damping(DAMP_START, 1.0, 0.25), DAMP_START);
+        assert_eq!(adapt_damping(1e-6, 0.0, 0.5), 1e-6);
     }
 
     #[test]
