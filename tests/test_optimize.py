@@ -350,6 +350,31 @@ def test_nearly_singular_mechanisms_converge_within_max_iter(n, kind, least):
         assert np.max(np.abs(G[P.astype(bool)])) <= 1e-6 * scale, (k, np.max(np.abs(G[P.astype(bool)])), scale)
 
 
+def test_nearly_singular_mechanisms_converge_on_the_diagonal_pattern():
+    """On the same kind of mechanism the diagonal solver used to accept steps of no measurable
+    length on the noise test and repeat that iteration until max_iter: 28 of these 3 000 (at any
+    max_iter). It now ends such a search and judges the model's predicted gain, as the general
+    solver does. The pattern is strictly concave in log x, so scipy's BFGS in log x from (and
+    around) gearcap's point must find no better value."""
+    from scipy import optimize as so
+
+    n = 6
+    Mm, rot = _rank2_plus_ridge(n, 3000, seed=46)
+    res = gearcap.optimize(Mm, np.broadcast_to(np.eye(n), Mm.shape), rot, "diagonal", errors="nan")
+    assert np.asarray(res.converged).all()
+    x = rot * np.einsum("kii->ki", np.asarray(res.A)) ** 2
+    kkt = np.array([np.max(np.abs(x[k] * np.diag(np.linalg.inv(Mm[k] + np.diag(x[k]))) - 0.5)) for k in range(len(Mm))])
+    for k in np.argsort(kkt)[-12:]:
+        def neg_f(u, k=k):
+            M = Mm[k] + np.diag(np.exp(u))
+            L = np.linalg.cholesky(M)
+            return -(0.5 * u.sum() - 2.0 * np.log(np.diag(L)).sum()), -(0.5 - np.exp(u) * np.diag(np.linalg.inv(M)))
+
+        u0 = np.log(x[k])
+        best = min(so.minimize(neg_f, u0 + d, jac=True, method="BFGS", options={"gtol": 1e-12}).fun for d in (0.0, 0.3, -0.3))
+        assert -best <= -neg_f(u0)[0] + 1e-9, (k, kkt[k])
+
+
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
 # about 1 300 sampled instances; docs/solver.md). The aligned start of the better maximum's matching
 # starts in its basin, but a long damped Newton step carries the run over to the other one. Strict:

@@ -15,7 +15,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
-use super::newton::Stop;
+use super::newton::{stalled, Stop};
 use super::objective::YWork;
 
 #[derive(Clone, Copy, Debug)]
@@ -208,6 +208,12 @@ where
         let noise = 1e-14 * (1.0 + f.abs());
         let mut accepted = false;
         for _ in 0..50 {
+            // a step whose asked-for gain is below the rounding of f would be accepted on the
+            // noise test without moving x measurably, and the iteration would repeat itself until
+            // max_iter (as in `newton::maximize`): end the search, and let the floor below judge
+            if stalled(t, dd, noise) {
+                break;
+            }
             for i in 0..n {
                 let u = 2.0 * (t * p[i]) * (0.5 / x[i]);
                 xt[i] = x[i] * (1.0 + u * (1.0 + 0.5 * u));
@@ -229,7 +235,10 @@ where
         if !accepted {
             // restore the factor at x for the caller and judge the stall
             f = g_value(c, x, w).unwrap_or(f);
-            let stop = if rel <= 1e-8 {
+            // the model's predicted remaining gain dd / 2 below 1e-10 relative: A.C. within 1e-10
+            // of the optimum, which an ill-conditioned M_m's rounding of f hides from Armijo
+            let floor = dd <= 1e-10 * (1.0 + f.abs());
+            let stop = if floor || rel <= 1e-8 {
                 Stop::Converged
             } else {
                 Stop::LineSearch
