@@ -599,7 +599,14 @@ fn go_on<D: Size, H: Host<D>, const L: usize>(
 {
     let nv = b.nv;
     let better = definite.is_some();
-    single::record(out, nv, &mut lane.w, &mut lane.st.best, &mut lane.st.unique);
+    single::record(
+        out,
+        nv,
+        &mut lane.w,
+        &mut lane.st.best,
+        &mut lane.st.unique,
+        false,
+    );
     if let Some(d) = definite {
         lane.st.unique &= d;
     }

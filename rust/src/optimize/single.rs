@@ -865,7 +865,7 @@ fn run_from_candidate<D: Size>(
     });
     let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0, beat);
     w.cand = x;
-    record(out, nv, w, best, unique);
+    record(out, nv, w, best, unique, true);
 }
 
 /// Values of F this close count as equal when a converged run competes with one that is not.
@@ -892,13 +892,16 @@ pub fn improves(out: &Outcome, best: &Option<Outcome>) -> bool {
     }
 }
 
-/// Keeps the run that ended at `w.cand` (Hessian there in `w.nw.h`) if it beats `best`.
+/// Keeps the run that ended at `w.cand` if it beats `best`, with its Hessian (in `w.nw.h`) for
+/// `conclude`'s uniqueness test when `keep_h` (the lockstep solver takes that test in its lanes
+/// as the run ends, and its `w.nw.h` holds nothing of the run).
 pub fn record<D: Size>(
     out: Outcome,
     nv: usize,
     w: &mut SolveWork<D>,
     best: &mut Option<Outcome>,
     unique: &mut bool,
+    keep_h: bool,
 ) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -907,7 +910,9 @@ pub fn record<D: Size>(
         // the uniqueness test itself (a factorisation and inverse iteration) waits for
         // `conclude`: runs that improve on each other would each pay for it
         *unique = out.stop != Stop::Infeasible;
-        w.best_h[..nv * nv].copy_from_slice(&w.nw.h[..nv * nv]);
+        if keep_h {
+            w.best_h[..nv * nv].copy_from_slice(&w.nw.h[..nv * nv]);
+        }
         w.best[..nv].copy_from_slice(&w.cand[..nv]);
         w.zinv_ok = None;
         *best = Some(out);
