@@ -75,10 +75,23 @@ where
     let mut m = zeros(d);
     load_row_major(&mut m, op.item(k));
     let n = m.nrows();
+    // the diagonal's square roots once (the loop below leaves the diagonal as it is): n square
+    // roots instead of n (n - 1), the same values; on the stack up to n = 16
+    let mut sd_small = [0.0f64; 16];
+    let mut sd_big = Vec::new();
+    let sd: &mut [f64] = if n <= 16 {
+        &mut sd_small[..n]
+    } else {
+        sd_big.resize(n, 0.0);
+        &mut sd_big
+    };
+    for (i, v) in sd.iter_mut().enumerate() {
+        *v = m[(i, i)].abs().sqrt();
+    }
     for i in 0..n {
         for j in 0..i {
             // product of square roots: the product itself underflows for tiny (but valid) inertias
-            let scale = m[(i, i)].abs().sqrt() * m[(j, j)].abs().sqrt();
+            let scale = sd[i] * sd[j];
             let (a, b) = (m[(i, j)], m[(j, i)]);
             if (a - b).abs() > SYM_RTOL * scale.max(f64::MIN_POSITIVE) {
                 return Err(Error::new(
