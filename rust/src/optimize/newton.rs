@@ -471,8 +471,9 @@ pub fn next_shift(mu: f64, lam: f64, hmax: f64, gn: f64) -> f64 {
 ///
 /// Why: with the scale fixed at 1e-3, a run that crosses a wide region where H is indefinite took
 /// gradient steps of length |g| / mu with mu ~ 1e-3 |H|, and on a nearly singular M_m (|H| ~ 1e5)
-/// that is a crawl: rank-2 mechanisms plus a ridge of 1e-6..1e-4 on the n = 4..6 cyclic band ran
-/// 150-220 iterations, every step accepted whole, and 12-20 % of them ended at `max_iter` = 100.
+/// that is a crawl: on mechanisms of rank 2 plus a ridge below 1e-4, runs on the n = 4 cyclic band
+/// took a median of 188 iterations, every step accepted whole. With a ridge of 1e-6..1e-1, 12 % of
+/// the n = 4..6 cyclic-band and 7-20 % of the upper-with-zeros instances ended at `max_iter` = 100.
 #[inline(always)]
 pub fn adapt_damping(lam: f64, mu: f64, t: f64) -> f64 {
     if mu == 0.0 {
@@ -596,8 +597,9 @@ mod tests {
     #[test]
     fn the_damping_adapts_across_an_indefinite_region() {
         // With the shift's scale fixed at DAMP_START (adapt_damping returning lam unchanged) this
-        // run ends at max_iter = 100 (seen: 1e-3 * |g| * K is ten to a hundred times the needed
-        // shift, so steps are |g| / mu, a crawl); adapted, it converges.
+        // run ends at max_iter = 100 (seen): once x is at 0, 1e-3 |g| K = 0.07 at y = 3, about 17
+        // times the curvature 4e-3 the shift must exceed, so the steps are a crawl. Adapted, it
+        // converges.
         let mut obj = StiffBump { k: 1e5 };
         let mut w = NewtonWork::new(2);
         let mut x = [1e-3, 3.0];
