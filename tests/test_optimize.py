@@ -375,6 +375,30 @@ def test_nearly_singular_mechanisms_converge_on_the_diagonal_pattern():
         assert -best <= -neg_f(u0)[0] + 1e-9, (k, kkt[k])
 
 
+# Known limitation (session 17): the n = 4 cyclic band on a mechanism of rank 2 plus a ridge (cond C
+# ~ 960, not extreme) has two maxima 0.658 apart in log A.C.; both aligned starts end at the lower
+# one, which scipy's 12 random starts find in 7 of 12. On 60 such mechanisms (ridge 1e-3..1e-1)
+# scipy's multi-start was better on 9 (8 with session 16's solver); on the n = 6 band on 5 of 59
+# (ridge 1e-6..1e-1), on n = 6 upper with zeros on none. Strict: fails loudly once gearcap finds it.
+_TWO_MAXIMA_BAND_4 = (
+    [[13.695026544779752, 0.56319995442409, -2.908565367179346, 0.003974771521120375],
+     [0.56319995442409, 0.046262172982995654, -0.03770598497316152, -0.0011706570100543613],
+     [-2.908565367179346, -0.03770598497316152, 0.9156724154007119, -0.005618859885656666],
+     [0.003974771521120375, -0.0011706570100543613, -0.005618859885656666, 8.190123782850671e-05]],
+    [0.00044056133338256034, 0.6476746039940426, 0.01727091196815082, 0.00011283329675246893],
+)
+
+
+@pytest.mark.xfail(strict=True, reason="known: both aligned starts of the band miss the better maximum")
+def test_known_missed_maximum_cyclic_band_4_nearly_rank_2():
+    Mm, rot = (np.array(v) for v in _TWO_MAXIMA_BAND_4)
+    P = R.cyclic_band(4)
+    res = gearcap.optimize(Mm, np.eye(4), rot, P)
+    A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=0)
+    ref = R.log_ac_A(Mm, np.eye(4), rot, A)
+    assert float(res.log_ac) >= ref - 1e-9
+
+
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
 # about 1 300 sampled instances; docs/solver.md). The aligned start of the better maximum's matching
 # starts in its basin, but a long damped Newton step carries the run over to the other one. Strict:
