@@ -375,11 +375,11 @@ def test_nearly_singular_mechanisms_converge_on_the_diagonal_pattern():
         assert -best <= -neg_f(u0)[0] + 1e-9, (k, kkt[k])
 
 
-# Known limitation (session 17): the n = 4 cyclic band on a mechanism of rank 2 plus a ridge (cond C
-# ~ 960, not extreme) has two maxima 0.658 apart in log A.C.; both aligned starts end at the lower
-# one, which scipy's 12 random starts find in 7 of 12. On 60 such mechanisms (ridge 1e-3..1e-1)
-# scipy's multi-start was better on 9 (8 with session 16's solver); on the n = 6 band on 5 of 59
-# (ridge 1e-6..1e-1), on n = 6 upper with zeros on none. Strict: fails loudly once gearcap finds it.
+# The n = 4 cyclic band on a mechanism of rank 2 plus a ridge (cond C ~ 960, det C 1.7e-4) has two
+# maxima 0.658 apart in log A.C. With the adaptive damping (session 17) both aligned starts ended at
+# the lower one, as 7 of scipy's 12 random starts do (session 16's fixed damping happened to reach
+# the better one). A nearly singular mechanism (det C < 0.2^n) now also starts from every rotation
+# of each aligned order (single::rotations_due), and one of those reaches the better maximum.
 _TWO_MAXIMA_BAND_4 = (
     [[13.695026544779752, 0.56319995442409, -2.908565367179346, 0.003974771521120375],
      [0.56319995442409, 0.046262172982995654, -0.03770598497316152, -0.0011706570100543613],
@@ -389,14 +389,32 @@ _TWO_MAXIMA_BAND_4 = (
 )
 
 
-@pytest.mark.xfail(strict=True, reason="known: both aligned starts of the band miss the better maximum")
-def test_known_missed_maximum_cyclic_band_4_nearly_rank_2():
+def test_the_better_of_two_maxima_on_a_nearly_rank_2_mechanism():
     Mm, rot = (np.array(v) for v in _TWO_MAXIMA_BAND_4)
     P = R.cyclic_band(4)
     res = gearcap.optimize(Mm, np.eye(4), rot, P)
     A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=0)
     ref = R.log_ac_A(Mm, np.eye(4), rot, A)
-    assert float(res.log_ac) >= ref - 1e-9
+    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
+
+
+@pytest.mark.parametrize("n", [4, 5])
+def test_nearly_rank_2_mechanisms_on_the_band_reach_the_best_maximum(n):
+    """scipy's multi-start beat session 16's solver here on 2 of these 16 at n = 4 (by up to 0.19
+    in log A.C.) and on 2 of 16 at n = 5 (0.28); without the rotated starts, on 15 of 56 such
+    mechanisms at n = 4 with a ridge of 1e-6..1e-1 (docs/solver.md, "Known to miss")."""
+    rng = np.random.default_rng(904 + n)
+    G = rng.normal(size=(16, n, 2))
+    Mm = G @ G.transpose(0, 2, 1) + 10 ** rng.uniform(-4, -2, size=(16, 1, 1)) * np.eye(n)
+    d = np.exp(rng.uniform(-5, 5, size=(16, n)))
+    Mm = 0.5 * ((d[:, :, None] * Mm * d[:, None, :]) + (d[:, :, None] * Mm * d[:, None, :]).transpose(0, 2, 1))
+    rot = np.exp(rng.uniform(-12, 0, size=(16, n)))
+    P = R.cyclic_band(n)
+    res = gearcap.optimize(Mm, np.broadcast_to(np.eye(n), Mm.shape), rot, P, errors="nan")
+    for k in range(16):
+        A, _, _ = R.multistart(Mm[k], rot[k], P, starts=12, seed=k)
+        ref = R.log_ac_A(Mm[k], np.eye(n), rot[k], A)
+        assert float(res.log_ac[k]) >= ref - 1e-9 * max(1.0, abs(ref)), (k, float(res.log_ac[k]), ref)
 
 
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in

@@ -655,8 +655,25 @@ where
     let free = &info.free[..];
     let nv = free.len();
     let base = w.start_f.len();
-    let only = info.aligned.len() == 1;
-    for (p, q) in &info.aligned {
+    let turns = if rotations_due(mech) { mech.s.len() } else { 1 };
+    let only = info.aligned.len() == 1 && turns == 1;
+    let (mut pr, mut qr) = (Vec::new(), Vec::new());
+    for ((p0, q0), r) in info
+        .aligned
+        .iter()
+        .flat_map(|pq| (0..turns).map(move |r| (pq, r)))
+    {
+        // rotation r of the order: rows p0[r..] then p0[..r], columns alike (the matching's
+        // pairs (p[a], q[a]) stay on the diagonal)
+        let (p, q): (&[usize], &[usize]) = if r == 0 {
+            (p0, q0)
+        } else {
+            pr.clear();
+            pr.extend(p0[r..].iter().chain(&p0[..r]));
+            qr.clear();
+            qr.extend(q0[r..].iter().chain(&q0[..r]));
+            (&pr, &qr)
+        };
         if triangle_factor(mech, p, q, w) {
             gather(&w.y, free, &mut w.cand[..nv]);
             if only {
@@ -685,6 +702,28 @@ where
             .then(a.cmp(&b))
     });
 }
+
+/// Whether the aligned starts also run from every rotation of their orders: on a nearly singular
+/// mechanism, det C below `ROTATE_GM`^n (the geometric mean of C's eigenvalues below it; C has a
+/// unit diagonal, so det C <= 1).
+///
+/// Why: on M_m of rank 2 plus a small ridge the cyclic band has several maxima, and the one start
+/// per matching often missed the best. Against scipy's 12 random starts, 60 mechanisms per row,
+/// ridge 1e-6..1e-1: the n = 4 band missed on 15 of 56 converged, now 3 of 58; n = 6, 5 of 59, now
+/// none; ridge 1e-3..1e-1 at n = 4, 9 of 60, now 3 (by 1e-3 to 0.66 in log A.C. before). The
+/// benchmark's mechanisms stay above the threshold (the geometric mean at least 0.28 at n = 4 and
+/// 0.38 at n = 6 in 10^5 each): their starts, and results, are unchanged.
+fn rotations_due<D: Size>(mech: &ScaledMech<D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let n = mech.s.len();
+    n > 2 && mech.det_c.ln() < n as f64 * ROTATE_GM.ln()
+}
+
+/// See `rotations_due`.
+const ROTATE_GM: f64 = 0.2;
 
 /// The first start on the 3 x 3 cyclic band (rows p, columns q: `PatternInfo::cycle3`) into
 /// `w.y`, computed in the band's own order: Y Y^T = C where C lies in the cone
@@ -930,6 +969,49 @@ mod tests {
         let mut mech = ScaledMech::new(Const::<3>, 3);
         super::super::scaled_mech_into(Const::<3>, &op, 0, &mut mech).unwrap();
         mech
+    }
+
+    #[test]
+    fn a_nearly_singular_mechanism_also_starts_from_the_rotated_orders() {
+        // the n = 4 cyclic band: two matchings, one aligned order each
+        let mut pat = [0.0; 16];
+        for i in 0..4 {
+            pat[i * 4 + i] = 1.0;
+            pat[i * 4 + (i + 1) % 4] = 1.0;
+        }
+        let info = super::super::structure::analyse("pattern", &pat, 4).unwrap();
+        assert_eq!(info.aligned.len(), 2);
+        let mech = |m: &[f64; 16]| {
+            let op = Operand::new("Mm", m, vec![1], 16).unwrap();
+            let mut mech = ScaledMech::new(Const::<4>, 4);
+            super::super::scaled_mech_into(Const::<4>, &op, 0, &mut mech).unwrap();
+            mech
+        };
+        // u u^T + v v^T + ridge: det C ~ 1e-5, below 0.2^4; and a well-conditioned one
+        let (u, v) = ([1.0, 0.8, -0.5, 0.3], [0.2, -0.6, 0.9, 0.7]);
+        let mut near = [0.0; 16];
+        let mut well = [0.0; 16];
+        for i in 0..4 {
+            for j in 0..4 {
+                let r = if i == j { 1e-3 } else { 0.0 };
+                near[i * 4 + j] = u[i] * u[j] + v[i] * v[j] + r;
+                well[i * 4 + j] = if i == j { 2.0 } else { 0.3 };
+            }
+        }
+        let (near, well) = (mech(&near), mech(&well));
+        assert!(rotations_due(&near) && !rotations_due(&well));
+        let mut w = SolveWork::new(Const::<4>, 4);
+        let Plan::Runs(r) = plan(&well, &info, 1e-12, 100, &mut w) else {
+            panic!("a general pattern has runs")
+        };
+        assert_eq!(r, 2);
+        let Plan::Runs(r) = plan(&near, &info, 1e-12, 100, &mut w) else {
+            panic!("a general pattern has runs")
+        };
+        // up to 2 x 4 (a rotation whose factor is not numerically SPD is left out), best first
+        assert!(r > 2 && r <= 8, "{r}");
+        let f: Vec<f64> = (0..r).map(|k| w.start_f[w.order[k]]).collect();
+        assert!(f.windows(2).all(|p| p[0] >= p[1]), "{f:?}");
     }
 
     #[test]
