@@ -324,8 +324,9 @@ def _rank2_plus_ridge(n, count, seed):
 
 # Fraction of 300 instances converged within the default max_iter = 100, measured: before the
 # adaptive damping 0.67-0.71, 0.68-0.72, 0.75-0.82, 0.47-0.50 (three seeds each); with it 0.86-0.88,
-# 0.99-1.0, 0.98-1.0, 0.84-0.86. The rest still ends at max_iter (docs/solver.md).
-_NEARLY_SINGULAR = [(4, "cyclic", 0.8), (6, "cyclic", 0.95), (4, "upper_zeros", 0.95), (6, "upper_zeros", 0.8)]
+# 0.99-1.0, 0.98-1.0, 0.84-0.86; with the rotated starts as well (single::rotations_due) 0.94-0.95,
+# 1.0, 1.0, 0.96-0.97. The rest still ends at max_iter (docs/solver.md).
+_NEARLY_SINGULAR = [(4, "cyclic", 0.9), (6, "cyclic", 0.98), (4, "upper_zeros", 0.98), (6, "upper_zeros", 0.93)]
 
 
 @pytest.mark.parametrize("n,kind,least", _NEARLY_SINGULAR, ids=[f"n{n}-{k}" for n, k, _ in _NEARLY_SINGULAR])
