@@ -311,12 +311,13 @@ def test_pruning_keeps_the_better_maximum_on_a_nearly_singular_mechanism(case):
     assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
 
 
-def _rank2_plus_ridge(n, count, seed):
-    """Nearly singular M_m: rank 2 plus a ridge of 1e-6..1e-4, joints scaled by e^(+-5) (a light arm
-    whose inertia is dominated by a point mass: eigenvalues of the correlation matrix down to 1e-7)."""
+def _rank2_plus_ridge(n, count, seed, ridge=(-6, -4)):
+    """Nearly singular M_m: rank 2 plus a ridge of 10^ridge (1e-6..1e-4 by default), joints scaled by
+    e^(+-5) (a light arm whose inertia is dominated by a point mass: eigenvalues of the correlation
+    matrix down to 1e-7)."""
     rng = np.random.default_rng(seed)
     G = rng.normal(size=(count, n, 2))
-    Mm = G @ G.transpose(0, 2, 1) + 10 ** rng.uniform(-6, -4, size=(count, 1, 1)) * np.eye(n)
+    Mm = G @ G.transpose(0, 2, 1) + 10 ** rng.uniform(*ridge, size=(count, 1, 1)) * np.eye(n)
     d = np.exp(rng.uniform(-5, 5, size=(count, n)))
     Mm = d[:, :, None] * Mm * d[:, None, :]
     return 0.5 * (Mm + Mm.transpose(0, 2, 1)), np.exp(rng.uniform(-12, 0, size=(count, n)))
@@ -404,12 +405,7 @@ def test_nearly_rank_2_mechanisms_on_the_band_reach_the_best_maximum(n):
     """scipy's multi-start beat session 16's solver here on 2 of these 16 at n = 4 (by up to 0.19
     in log A.C.) and on 2 of 16 at n = 5 (0.28); without the rotated starts, on 15 of 56 such
     mechanisms at n = 4 with a ridge of 1e-6..1e-1 (docs/solver.md, "Known to miss")."""
-    rng = np.random.default_rng(904 + n)
-    G = rng.normal(size=(16, n, 2))
-    Mm = G @ G.transpose(0, 2, 1) + 10 ** rng.uniform(-4, -2, size=(16, 1, 1)) * np.eye(n)
-    d = np.exp(rng.uniform(-5, 5, size=(16, n)))
-    Mm = 0.5 * ((d[:, :, None] * Mm * d[:, None, :]) + (d[:, :, None] * Mm * d[:, None, :]).transpose(0, 2, 1))
-    rot = np.exp(rng.uniform(-12, 0, size=(16, n)))
+    Mm, rot = _rank2_plus_ridge(n, 16, seed=904 + n, ridge=(-4, -2))
     P = R.cyclic_band(n)
     res = gearcap.optimize(Mm, np.broadcast_to(np.eye(n), Mm.shape), rot, P, errors="nan")
     for k in range(16):

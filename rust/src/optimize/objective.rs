@@ -143,11 +143,11 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    fill_y(free, vars, &mut w.y);
-    let dm = det_m(c, w)?;
     if abs_det.m == 0.0 {
         return None;
     }
+    fill_y(free, vars, &mut w.y);
+    let dm = det_m(c, w)?;
     Some(abs_det.div(dm).ln_fd())
 }
 
