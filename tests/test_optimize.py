@@ -380,8 +380,9 @@ def test_nearly_singular_mechanisms_converge_on_the_diagonal_pattern():
 # The n = 4 cyclic band on a mechanism of rank 2 plus a ridge (cond C ~ 960, det C 1.7e-4) has two
 # maxima 0.658 apart in log A.C. With the adaptive damping (session 17) both aligned starts ended at
 # the lower one, as 7 of scipy's 12 random starts do (session 16's fixed damping happened to reach
-# the better one). A nearly singular mechanism (det C < 0.2^n) now also starts from every rotation
-# of each aligned order (single::rotations_due), and one of those reaches the better maximum.
+# the better one). A nearly singular mechanism (det C < 0.3^n; 0.2^n in session 17) now also starts
+# from every rotation of each aligned order (single::rotations_due), and one of those reaches the
+# better maximum.
 _TWO_MAXIMA_BAND_4 = (
     [[13.695026544779752, 0.56319995442409, -2.908565367179346, 0.003974771521120375],
      [0.56319995442409, 0.046262172982995654, -0.03770598497316152, -0.0011706570100543613],
@@ -412,6 +413,25 @@ def test_nearly_rank_2_mechanisms_on_the_band_reach_the_best_maximum(n):
         A, _, _ = R.multistart(Mm[k], rot[k], P, starts=12, seed=k)
         ref = R.log_ac_A(Mm[k], np.eye(n), rot[k], A)
         assert float(res.log_ac[k]) >= ref - 1e-9 * max(1.0, abs(ref)), (k, float(res.log_ac[k]), ref)
+
+
+# Nearly rank-2 mechanisms with det C between 0.2^4 and 0.3^4, where the band's aligned starts ended
+# at a lower maximum (by 0.046, 0.33, 0.085 and 0.043 in log A.C.) until the rotated starts' threshold
+# (single::rotations_due) rose from 0.2 to 0.3: indices into _rank2_plus_ridge(4, 60, seed=904, ...).
+_JUST_ABOVE_0_2 = [((-6, -1), 56), ((-6, -1), 58), ((-3, -1), 1), ((-3, -1), 33)]
+
+
+@pytest.mark.parametrize("ridge,k", _JUST_ABOVE_0_2)
+def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridge, k):
+    Mm, rot = _rank2_plus_ridge(4, 60, seed=904, ridge=ridge)
+    Mm, rot = Mm[k], rot[k]
+    C, _ = R.correlation(Mm)
+    assert 0.2**4 < np.linalg.det(C) < 0.3**4
+    P = R.cyclic_band(4)
+    res = gearcap.optimize(Mm, np.eye(4), rot, P)
+    A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=k)
+    ref = R.log_ac_A(Mm, np.eye(4), rot, A)
+    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
 
 
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in

@@ -710,9 +710,11 @@ where
 /// Why: on M_m of rank 2 plus a small ridge the cyclic band has several maxima, and the one start
 /// per matching often missed the best. Against scipy's 12 random starts, 60 mechanisms per row,
 /// ridge 1e-6..1e-1: the n = 4 band missed on 15 of 56 converged, now 3 of 58; n = 6, 5 of 59, now
-/// none; ridge 1e-3..1e-1 at n = 4, 9 of 60, now 3 (by 1e-3 to 0.66 in log A.C. before). The
-/// benchmark's mechanisms stay above the threshold (the geometric mean at least 0.28 at n = 4 and
-/// 0.38 at n = 6 in 10^5 each): their starts, and results, are unchanged.
+/// none; ridge 1e-3..1e-1 at n = 4, 9 of 60, now 1 (by 1e-3 to 0.66 in log A.C. before), and
+/// 1 of 58 with the larger ridge. The threshold was 0.2 first: 3 misses in each of the n = 4 rows,
+/// four of them with det C between 0.2^n and 0.3^n (`tests/test_optimize.py` pins them). Of 10^5
+/// benchmark mechanisms 56 fall below 0.3^n at n = 3, 2 at n = 4 and none at n = 5 or 6; on 3 x 10^4
+/// others of each benchmark pattern the results moved by at most 3.1e-15 in log A.C.
 fn rotations_due<D: Size>(mech: &ScaledMech<D>) -> bool
 where
     DefaultAllocator: Allocator<D, D>,
@@ -723,7 +725,7 @@ where
 }
 
 /// See `rotations_due`.
-const ROTATE_GM: f64 = 0.2;
+const ROTATE_GM: f64 = 0.3;
 
 /// The first start on the 3 x 3 cyclic band (rows p, columns q: `PatternInfo::cycle3`) into
 /// `w.y`, computed in the band's own order: Y Y^T = C where C lies in the cone
@@ -987,7 +989,7 @@ mod tests {
             super::super::scaled_mech_into(Const::<4>, &op, 0, &mut mech).unwrap();
             mech
         };
-        // u u^T + v v^T + ridge: det C ~ 1e-5, below 0.2^4; and a well-conditioned one
+        // u u^T + v v^T + ridge: det C ~ 1e-5, below 0.3^4; and a well-conditioned one
         let (u, v) = ([1.0, 0.8, -0.5, 0.3], [0.2, -0.6, 0.9, 0.7]);
         let mut near = [0.0; 16];
         let mut well = [0.0; 16];
