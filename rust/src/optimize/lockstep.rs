@@ -401,7 +401,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
                     (b.mu[q], b.rel[q]) = (lane.st.mu, newton::FACTOR_REL);
                 }
             }
-            kern::factor(b);
+            kern::factor(b, waiting(lanes, Need::Unique) > 0);
             for (q, lane) in lanes.iter_mut().enumerate() {
                 match lane.st.need {
                     Need::Factor => on_factor(q, lane, b, &mut cx, host),
@@ -556,8 +556,8 @@ fn end_run<D: Size, H: Host<D>, const L: usize>(
     go_on(q, lane, b, cx, host, out, None);
 }
 
-/// After the uniqueness test: its verdict from the kernel's factor and first solve, the second
-/// solve here on the lane's factor (`newton::neg_definite`, the same operations).
+/// After the uniqueness test: its verdict from the kernel's factor and its two solves
+/// (`newton::neg_definite`, the same operations).
 fn on_unique<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
@@ -568,16 +568,9 @@ fn on_unique<D: Size, H: Host<D>, const L: usize>(
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let nv = b.nv;
     let definite = b.res[q] == OK && {
-        let (l, rest) = lane.w.nw.chol.split_at_mut(nv * nv);
-        let (dinv, rest) = rest.split_at_mut(nv);
-        let v = &mut rest[..nv];
-        b.factor_of_lane(q, l, dinv, v);
-        let n1 = newton::squared_norm(v);
-        newton::ldl_solve(l, dinv, nv, v);
-        let n2 = newton::squared_norm(v);
-        newton::passes_inverse_iteration(n1, n2, UNIQUE_REL * b.neg_diag_max(q))
+        let (n1, n2) = b.inverse_iteration_norms(q);
+        newton::passes_inverse_iteration(n1, n2, UNIQUE_REL * b.dmax[q])
     };
     let out = lane.st.pending.take().expect("a pending run");
     go_on(q, lane, b, cx, host, out, Some(definite));

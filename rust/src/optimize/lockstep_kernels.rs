@@ -60,6 +60,9 @@ pub struct Bufs<const L: usize> {
     pub xt: Vec<V<L>>,
     pub g: Vec<V<L>>,
     pub dir: Vec<V<L>>,
+    /// the uniqueness test's second inverse-iteration solve (`factor` with `second`): L D L^T
+    /// dir2 = dir
+    pub dir2: Vec<V<L>>,
     /// Hessian (row-major nv x nv) and the factor of -H + mu I
     pub h: Vec<V<L>>,
     chol: Vec<V<L>>,
@@ -76,6 +79,8 @@ pub struct Bufs<const L: usize> {
     /// and of `value` (step length); result of `value`
     pub mu: V<L>,
     pub rel: V<L>,
+    /// result of `factor`: max(0, -H_ii), folded in index order as `newton::neg_definite` folds it
+    pub dmax: V<L>,
     pub step: V<L>,
     pub ft: V<L>,
     pub res: [u8; L],
@@ -111,6 +116,7 @@ impl<const L: usize> Bufs<L> {
             xt: Vec::new(),
             g: Vec::new(),
             dir: Vec::new(),
+            dir2: Vec::new(),
             h: Vec::new(),
             chol: Vec::new(),
             dinv: Vec::new(),
@@ -121,6 +127,7 @@ impl<const L: usize> Bufs<L> {
             hmax: [0.0f64; L],
             mu: [0.0f64; L],
             rel: [0.0f64; L],
+            dmax: [0.0f64; L],
             step: [0.0f64; L],
             ft: [0.0f64; L],
             res: [OK; L],
@@ -182,6 +189,7 @@ impl<const L: usize> Bufs<L> {
             &mut self.xt,
             &mut self.g,
             &mut self.dir,
+            &mut self.dir2,
             &mut self.dinv,
             &mut self.wk,
         ] {
@@ -196,25 +204,11 @@ impl<const L: usize> Bufs<L> {
 }
 
 impl<const L: usize> Bufs<L> {
-    /// Lane q's last factor from `factor` into `l` (row-major nv x nv, strictly lower part: what
-    /// `newton::ldl_solve` reads) and `dinv`, and its direction into `dir`.
-    pub fn factor_of_lane(&self, q: usize, l: &mut [f64], dinv: &mut [f64], dir: &mut [f64]) {
-        let nv = self.nv;
-        for i in 0..nv {
-            for k in 0..i {
-                l[i * nv + k] = self.chol[i * nv + k][q];
-            }
-            dinv[i] = self.dinv[i][q];
-            dir[i] = self.dir[i][q];
-        }
-    }
-
-    /// max(0, -H_ii) of lane q's Hessian, as `newton::neg_definite` folds it.
-    pub fn neg_diag_max(&self, q: usize) -> f64 {
-        let nv = self.nv;
-        (0..nv)
-            .map(|i| -self.h[i * nv + i][q])
-            .fold(0.0f64, f64::max)
+    /// |dir|^2 and |dir2|^2 of lane q after `factor` with `second`: the uniqueness test's n1 and
+    /// n2 (`newton::passes_inverse_iteration`), summed in index order as `newton::squared_norm`.
+    pub fn inverse_iteration_norms(&self, q: usize) -> (f64, f64) {
+        let norm = |v: &[V<L>]| v.iter().fold(0.0, |s, x| s + x[q] * x[q]);
+        (norm(&self.dir[..self.nv]), norm(&self.dir2[..self.nv]))
     }
 
     /// (Y^{-1})_ij in lane q, as the last `derivs` left it (`linalg::gj_inverse`'s bits).
@@ -746,9 +740,10 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
 }
 
 /// Factors -H + mu I (`newton::ldl_in_place`, relative floor `rel`) and solves L D L^T dir = g
-/// (`newton::ldl_solve`), every lane; `res` is OK where the factorisation succeeded.
+/// (`newton::ldl_solve`), every lane; `res` is OK where the factorisation succeeded. `second`:
+/// also L D L^T dir2 = dir, the uniqueness test's second solve (`newton::neg_definite`).
 #[inline(always)]
-pub fn factor<const L: usize>(b: &mut Bufs<L>) {
+pub fn factor<const L: usize>(b: &mut Bufs<L>, second: bool) {
     let nv = b.nv;
     // the factor is built from -H entry by entry as it is first read (`ldl_in_place` gets a copy
     // of -H first; negation is exact, so the values are the same)
@@ -777,6 +772,7 @@ pub fn factor<const L: usize>(b: &mut Bufs<L>) {
     for q in 0..L {
         floor[q] = b.rel[q] * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
     }
+    b.dmax = dmax;
     let mut ok = [true; L];
     // L D L^T: the pivots on the diagonal, their reciprocals to `dinv` (as `ldl_in_place`)
     for j in 0..nv {
@@ -812,9 +808,23 @@ pub fn factor<const L: usize>(b: &mut Bufs<L>) {
             a[i * nv + j] = s;
         }
     }
-    // L D L^T p = g (`ldl_solve`): forward with dot products, D^-1, backward by columns
     let p = &mut b.dir[..nv];
     p.copy_from_slice(&b.g[..nv]);
+    ldl_solve(a, dinv, nv, p);
+    if second {
+        let p2 = &mut b.dir2[..nv];
+        p2.copy_from_slice(&b.dir[..nv]);
+        ldl_solve(a, dinv, nv, p2);
+    }
+    for q in 0..L {
+        b.res[q] = if ok[q] { OK } else { NONE };
+    }
+}
+
+/// L D L^T p = p in place (`newton::ldl_solve`'s operations, in its order): forward with dot
+/// products, D^-1, backward by columns.
+#[inline(always)]
+fn ldl_solve<const L: usize>(a: &[V<L>], dinv: &[V<L>], nv: usize, p: &mut [V<L>]) {
     for i in 0..nv {
         let mut dot = [0.0f64; L];
         for k in 0..i {
@@ -841,9 +851,6 @@ pub fn factor<const L: usize>(b: &mut Bufs<L>) {
                 p[k][q] -= l[q] * xi[q];
             }
         }
-    }
-    for q in 0..L {
-        b.res[q] = if ok[q] { OK } else { NONE };
     }
 }
 
