@@ -708,13 +708,13 @@ where
 /// unit diagonal, so det C <= 1).
 ///
 /// Why: on M_m of rank 2 plus a small ridge the cyclic band has several maxima, and the one start
-/// per matching often missed the best. Against scipy's 12 random starts, 60 mechanisms per row,
-/// ridge 1e-6..1e-1: the n = 4 band missed on 15 of 56 converged, now 3 of 58; n = 6, 5 of 59, now
-/// none; ridge 1e-3..1e-1 at n = 4, 9 of 60, now 1 (by 1e-3 to 0.66 in log A.C. before), and
-/// 1 of 58 with the larger ridge. The threshold was 0.2 first: 3 misses in each of the n = 4 rows,
-/// four of them with det C between 0.2^n and 0.3^n (`tests/test_optimize.py` pins them). Of 10^5
-/// benchmark mechanisms 56 fall below 0.3^n at n = 3, 2 at n = 4 and none at n = 5 or 6; on 3 x 10^4
-/// others of each benchmark pattern the results moved by at most 3.1e-15 in log A.C.
+/// per matching often missed the best. Against scipy's 12 random starts, 60 mechanisms per row
+/// (misses by 1e-3 to 0.66 in log A.C. before): n = 4 with a ridge of 1e-6..1e-1, 15 misses of 56
+/// converged, now 1 of 58; with a ridge of 1e-3..1e-1, 9 of 60, now 1; n = 6, 5 of 59, now none.
+/// With the first threshold, 0.2, 3 were left in each n = 4 row, four of them with det C between
+/// 0.2^n and 0.3^n (pinned in `tests/test_optimize.py`). Of 10^5 benchmark mechanisms, 56 fall
+/// below 0.3^n at n = 3, 2 at n = 4 and none at n = 5 or 6; on 3 x 10^4 others per benchmark
+/// pattern the results moved by at most 3.1e-15 in log A.C.
 fn rotations_due<D: Size>(mech: &ScaledMech<D>) -> bool
 where
     DefaultAllocator: Allocator<D, D>,
