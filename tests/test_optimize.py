@@ -300,14 +300,19 @@ _NEAR_SINGULAR_BAND_6 = [
 ]
 
 
+def _multistart_log_ac(Mm, rot, P, seed):
+    """log A.C. of the best of scipy's 12 random starts (opt_reference.multistart), unit J^T W J."""
+    A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=seed)
+    return R.log_ac_A(Mm, np.eye(len(Mm)), rot, A)
+
+
 @pytest.mark.parametrize("case", range(len(_NEAR_SINGULAR_BAND_6)))
 def test_pruning_keeps_the_better_maximum_on_a_nearly_singular_mechanism(case):
     Mm, rot = (np.array(v) for v in _NEAR_SINGULAR_BAND_6[case])
     P = R.cyclic_band(6)
     res = gearcap.optimize(Mm, np.eye(6), rot, P)
     assert res.converged
-    A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=case)
-    ref = R.log_ac_A(Mm, np.eye(6), rot, A)
+    ref = _multistart_log_ac(Mm, rot, P, seed=case)
     assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
 
 
@@ -396,8 +401,7 @@ def test_the_better_of_two_maxima_on_a_nearly_rank_2_mechanism():
     Mm, rot = (np.array(v) for v in _TWO_MAXIMA_BAND_4)
     P = R.cyclic_band(4)
     res = gearcap.optimize(Mm, np.eye(4), rot, P)
-    A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=0)
-    ref = R.log_ac_A(Mm, np.eye(4), rot, A)
+    ref = _multistart_log_ac(Mm, rot, P, seed=0)
     assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
 
 
@@ -410,8 +414,7 @@ def test_nearly_rank_2_mechanisms_on_the_band_reach_the_best_maximum(n):
     P = R.cyclic_band(n)
     res = gearcap.optimize(Mm, np.broadcast_to(np.eye(n), Mm.shape), rot, P, errors="nan")
     for k in range(16):
-        A, _, _ = R.multistart(Mm[k], rot[k], P, starts=12, seed=k)
-        ref = R.log_ac_A(Mm[k], np.eye(n), rot[k], A)
+        ref = _multistart_log_ac(Mm[k], rot[k], P, seed=k)
         assert float(res.log_ac[k]) >= ref - 1e-9 * max(1.0, abs(ref)), (k, float(res.log_ac[k]), ref)
 
 
@@ -429,8 +432,7 @@ def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridg
     assert 0.2**4 < np.linalg.det(C) < 0.3**4
     P = R.cyclic_band(4)
     res = gearcap.optimize(Mm, np.eye(4), rot, P)
-    A, _, _ = R.multistart(Mm, rot, P, starts=12, seed=k)
-    ref = R.log_ac_A(Mm, np.eye(4), rot, A)
+    ref = _multistart_log_ac(Mm, rot, P, seed=k)
     assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
 
 

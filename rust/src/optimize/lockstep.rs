@@ -384,7 +384,8 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
             |lanes: &[Lane<D>], need: Need| lanes.iter().filter(|l| l.st.need == need).count();
         let mut calls = 0;
         loop {
-            let k = waiting(lanes, Need::Factor) + waiting(lanes, Need::Unique);
+            let unique = waiting(lanes, Need::Unique);
+            let k = waiting(lanes, Need::Factor) + unique;
             if k == 0 || (calls > 0 && k < REFACTOR_MIN) {
                 break;
             }
@@ -401,7 +402,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
                     (b.mu[q], b.rel[q]) = (lane.st.mu, newton::FACTOR_REL);
                 }
             }
-            kern::factor(b, waiting(lanes, Need::Unique) > 0);
+            kern::factor(b, unique > 0);
             for (q, lane) in lanes.iter_mut().enumerate() {
                 match lane.st.need {
                     Need::Factor => on_factor(q, lane, b, &mut cx, host),
