@@ -9,7 +9,9 @@ gearcap's own output is never used as an expectation, except where a test is abo
 
 from __future__ import annotations
 
+import json
 import os
+import pathlib
 import subprocess
 import sys
 import textwrap
@@ -433,6 +435,27 @@ def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridg
     P = R.cyclic_band(4)
     res = gearcap.optimize(Mm, np.eye(4), rot, P)
     ref = _multistart_log_ac(Mm, rot, P, seed=k)
+    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
+
+
+# Two maxima close together. A later run is pruned once its Newton step lands within 1e-3 of the
+# best run's optimum (relative in Y Y^T, newton::near_best). Looser rules, tried in session 19,
+# pruned the run that was heading for the better maximum here: a fixed radius of 1e-1 lost 1.2e-5
+# to 1.0e-3 in log A.C. on the first four, and a radius scaled with the optimum's curvature
+# (lam_min(-H) / |Y^{-1}|_F^2 within 1e-3..1e-1) 2.1e-5 to 1.5e-4 on the "curvature-" ones, where
+# the better maximum lies 0.014-0.037 away (checked against builds with those rules).
+_PRUNING_CASES = json.loads((pathlib.Path(__file__).parent / "data" / "pruning_cases.json").read_text())["cases"]
+
+
+@pytest.mark.parametrize("key", sorted(_PRUNING_CASES))
+def test_pruning_keeps_a_nearby_better_maximum(key):
+    case = _PRUNING_CASES[key]
+    Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
+    P = np.array(case["pattern"], dtype=bool)
+    n = len(Mm)
+    res = gearcap.optimize(Mm, np.eye(n), rot, P)
+    assert res.converged
+    ref = _multistart_log_ac(Mm, rot, P, seed=0)
     assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
 
 
