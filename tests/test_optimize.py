@@ -308,14 +308,20 @@ def _multistart_log_ac(Mm, rot, P, seed):
     return R.log_ac_A(Mm, np.eye(len(Mm)), rot, A)
 
 
+def _optimize_matching_multistart(Mm, rot, P, seed):
+    """gearcap.optimize on one instance (unit J^T W J), its log A.C. asserted within 1e-9 (relative
+    above 1) of `_multistart_log_ac`'s; the result, for further checks."""
+    res = gearcap.optimize(Mm, np.eye(len(Mm)), rot, P)
+    ref = _multistart_log_ac(Mm, rot, P, seed=seed)
+    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
+    return res
+
+
 @pytest.mark.parametrize("case", range(len(_NEAR_SINGULAR_BAND_6)))
 def test_pruning_keeps_the_better_maximum_on_a_nearly_singular_mechanism(case):
     Mm, rot = (np.array(v) for v in _NEAR_SINGULAR_BAND_6[case])
-    P = R.cyclic_band(6)
-    res = gearcap.optimize(Mm, np.eye(6), rot, P)
+    res = _optimize_matching_multistart(Mm, rot, R.cyclic_band(6), seed=case)
     assert res.converged
-    ref = _multistart_log_ac(Mm, rot, P, seed=case)
-    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
 
 
 def _rank2_plus_ridge(n, count, seed, ridge=(-6, -4)):
@@ -401,10 +407,7 @@ _TWO_MAXIMA_BAND_4 = (
 
 def test_the_better_of_two_maxima_on_a_nearly_rank_2_mechanism():
     Mm, rot = (np.array(v) for v in _TWO_MAXIMA_BAND_4)
-    P = R.cyclic_band(4)
-    res = gearcap.optimize(Mm, np.eye(4), rot, P)
-    ref = _multistart_log_ac(Mm, rot, P, seed=0)
-    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref))
+    _optimize_matching_multistart(Mm, rot, R.cyclic_band(4), seed=0)
 
 
 @pytest.mark.parametrize("n", [4, 5])
@@ -432,10 +435,7 @@ def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridg
     Mm, rot = Mm[k], rot[k]
     C, _ = R.correlation(Mm)
     assert 0.2**4 < np.linalg.det(C) < 0.3**4
-    P = R.cyclic_band(4)
-    res = gearcap.optimize(Mm, np.eye(4), rot, P)
-    ref = _multistart_log_ac(Mm, rot, P, seed=k)
-    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
+    _optimize_matching_multistart(Mm, rot, R.cyclic_band(4), seed=k)
 
 
 # Two maxima close together. A later run is pruned once its Newton step lands within 1e-3 of the
@@ -452,11 +452,8 @@ def test_pruning_keeps_a_nearby_better_maximum(key):
     case = _PRUNING_CASES[key]
     Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
     P = np.array(case["pattern"], dtype=bool)
-    n = len(Mm)
-    res = gearcap.optimize(Mm, np.eye(n), rot, P)
+    res = _optimize_matching_multistart(Mm, rot, P, seed=0)
     assert res.converged
-    ref = _multistart_log_ac(Mm, rot, P, seed=0)
-    assert abs(float(res.log_ac) - ref) <= 1e-9 * max(1.0, abs(ref)), (float(res.log_ac), ref)
 
 
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
