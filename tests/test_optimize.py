@@ -456,6 +456,31 @@ def test_pruning_keeps_a_nearby_better_maximum(key):
     assert res.converged
 
 
+_BAND_MAXIMA = json.loads((pathlib.Path(__file__).parent / "data" / "band_maxima_cases.json").read_text())
+
+
+@pytest.mark.parametrize("key", sorted(_BAND_MAXIMA["cases"]))
+def test_the_cyclic_band_reaches_the_best_of_its_maxima(key):
+    """The band has a local maximum for each place where its cycle is broken; the aligned starts now
+    run from every rotation of the first matching's order (single::push_aligned). Session 19's
+    solver, one start per matching, ended below scipy's multi-start on each of these by 6e-3 to 0.14."""
+    case = _BAND_MAXIMA["cases"][key]
+    Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
+    res = _optimize_matching_multistart(Mm, rot, np.array(case["pattern"], dtype=bool), seed=0)
+    assert res.converged
+
+
+# Known limitation: two maxima of the n = 5 band 2.5e-4 apart in log A.C. (far apart in Y Y^T, so
+# not a pruning matter); the rotated starts of the first matching all end at the poorer one, as
+# the second matching's start does (1 of the 48 instances that session 19's solver missed;
+# docs/solver.md). Strict: fails loudly once the solver finds the better maximum.
+@pytest.mark.xfail(strict=True, reason="known: every rotated start of the band ends at the poorer maximum")
+def test_known_missed_maximum_band_n5():
+    case = _BAND_MAXIMA["known_miss"]
+    Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
+    _optimize_matching_multistart(Mm, rot, np.array(case["pattern"], dtype=bool), seed=0)
+
+
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in
 # about 1 300 sampled instances; docs/solver.md). The aligned start of the better maximum's matching
 # starts in its basin, but a long damped Newton step carries the run over to the other one. Strict:

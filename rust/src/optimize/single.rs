@@ -655,13 +655,29 @@ where
     let free = &info.free[..];
     let nv = free.len();
     let base = w.start_f.len();
-    let turns = if rotations_due(mech) { mech.s.len() } else { 1 };
-    let only = info.aligned.len() == 1 && turns == 1;
+    // how many rotations of matching k's order start: all of them on a nearly singular mechanism
+    // (`rotations_due`); on a cyclic band all of the first matching's, one of the second's. The
+    // band's local maxima differ in where its cycle is nearly broken, and rotation r of the order
+    // breaks it at another place (the one entry left outside the start's triangle is zero there).
+    // Measured against a 24-start search, 72 000 correlated mechanisms at n = 4..6: session 19's
+    // one start per matching missed the best maximum on about 1 in 1 000 (by up to 0.17 in log
+    // A.C.), this rule on 1; all 2n rotations on none, at twice this rule's cost (docs/solver.md)
+    let n = mech.s.len();
+    let all = rotations_due(mech);
+    let turns = |k: usize| {
+        if all || (info.cyclic_band && k == 0) {
+            n
+        } else {
+            1
+        }
+    };
+    let only = info.aligned.len() == 1 && turns(0) == 1;
     let (mut pr, mut qr) = (Vec::new(), Vec::new());
     for ((p0, q0), r) in info
         .aligned
         .iter()
-        .flat_map(|pq| (0..turns).map(move |r| (pq, r)))
+        .enumerate()
+        .flat_map(|(k, pq)| (0..turns(k)).map(move |r| (pq, r)))
     {
         // rotation r of the order: rows p0[r..] then p0[..r], columns alike (the matching's
         // pairs (p[a], q[a]) stay on the diagonal)
@@ -974,7 +990,7 @@ mod tests {
     }
 
     #[test]
-    fn a_nearly_singular_mechanism_also_starts_from_the_rotated_orders() {
+    fn the_rotated_orders_start_on_a_nearly_singular_mechanism_and_on_a_cyclic_band() {
         // the n = 4 cyclic band: two matchings, one aligned order each
         let mut pat = [0.0; 16];
         for i in 0..4 {
@@ -1006,14 +1022,31 @@ mod tests {
         let Plan::Runs(r) = plan(&well, &info, 1e-12, 100, &mut w) else {
             panic!("a general pattern has runs")
         };
-        assert_eq!(r, 2);
+        // a band: the four rotations of the first matching's order, one start of the second
+        assert!(info.cyclic_band);
+        assert_eq!(r, 5);
+        let starts: Vec<&[f64]> = (0..r).map(|k| w.run_start(k, 8)).collect();
+        for a in 0..r {
+            for b in 0..a {
+                assert_ne!(starts[a], starts[b], "starts {a} and {b}");
+            }
+        }
         let Plan::Runs(r) = plan(&near, &info, 1e-12, 100, &mut w) else {
             panic!("a general pattern has runs")
         };
         // up to 2 x 4 (a rotation whose factor is not numerically SPD is left out), best first
-        assert!(r > 2 && r <= 8, "{r}");
+        assert!(r > 5 && r <= 8, "{r}");
         let f: Vec<f64> = (0..r).map(|k| w.start_f[w.order[k]]).collect();
         assert!(f.windows(2).all(|p| p[0] >= p[1]), "{f:?}");
+        // not a band (one more entry): one start per matching on the well-conditioned mechanism
+        let mut more = pat;
+        more[2] = 1.0;
+        let info = super::super::structure::analyse("pattern", &more, 4).unwrap();
+        assert!(!info.cyclic_band && info.triangle.is_none());
+        let Plan::Runs(r) = plan(&well, &info, 1e-12, 100, &mut w) else {
+            panic!("a general pattern has runs")
+        };
+        assert_eq!(r, info.aligned.len());
     }
 
     #[test]

@@ -32,6 +32,10 @@ pub struct PatternInfo {
     /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose first start is a closed form (the exact
     /// optimum where the bound can be attained, a point on the fold where it cannot).
     pub cycle3: Option<([usize; 3], [usize; 3])>,
+    /// n >= 4 and a cyclic band after reordering (`band_cycle`): two matchings, and F has a local
+    /// maximum for each of them and each place where the cycle is broken, so the aligned starts
+    /// also run from the rotations of their orders (`single::push_aligned`).
+    pub cyclic_band: bool,
     /// Two blocks: row order p, column order q (length n) and k (1 <= n - k <= k) such that no
     /// free entry joins rows p[..k] with columns q[k..] or rows p[k..] with columns q[..k], and
     /// (p[a], q[b]) is free for a <= b < k and for k <= a <= b. Y Y^T then ranges over all SPD
@@ -107,6 +111,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         })
         .collect();
     let cycle3 = cyclic_band_order(&adj);
+    let cyclic_band = n >= 4 && band_cycle(&adj).is_some();
     let split = if n <= 31 && triangle.is_none() && free.len() > n {
         find_split(&adj, n)
     } else {
@@ -120,6 +125,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         aligned,
         triangle,
         cycle3,
+        cyclic_band,
         split,
     })
 }
@@ -188,32 +194,52 @@ fn component(adj: &[Vec<usize>], start: usize) -> (Vec<bool>, Vec<bool>) {
 }
 
 /// The orders (p, q) of `PatternInfo::cycle3`, when the pattern is a 3 x 3 cyclic band after
-/// reordering: two free entries in each row and column (six in all) form one cycle row - column -
-/// row - ..., since a 2-regular bipartite graph on 3 + 3 vertices has no shorter one.
+/// reordering (`band_cycle`; a 2-regular bipartite graph on 3 + 3 vertices is one cycle).
 fn cyclic_band_order(adj: &[Vec<usize>]) -> Option<([usize; 3], [usize; 3])> {
-    if adj.len() != 3 || adj.iter().any(|r| r.len() != 2) {
+    if adj.len() != 3 {
         return None;
     }
-    let mut col_count = [0; 3];
-    for &j in adj.iter().flatten() {
-        col_count[j] += 1;
-    }
-    if col_count != [2, 2, 2] {
+    let (p, q) = band_cycle(adj)?;
+    Some(([p[0], p[1], p[2]], [q[0], q[1], q[2]]))
+}
+
+/// Row order p and column order q when the pattern is a cyclic band after reordering: two free
+/// entries in each row and column that form one cycle row - column - row - ... through all of
+/// them; row p[a] enters by column q[a] and leaves by q[a + 1 mod n].
+fn band_cycle(adj: &[Vec<usize>]) -> Option<(Vec<usize>, Vec<usize>)> {
+    let n = adj.len();
+    if n < 3 || adj.iter().any(|r| r.len() != 2) {
         return None;
     }
-    // walk the cycle: row p[a] enters by column q[a] and leaves by q[a + 1]
-    let (mut p, mut q) = ([0; 3], [0; 3]);
+    let mut col_rows = vec![Vec::with_capacity(2); n];
+    for (i, r) in adj.iter().enumerate() {
+        for &j in r {
+            col_rows[j].push(i);
+        }
+    }
+    if col_rows.iter().any(|c| c.len() != 2) {
+        return None;
+    }
+    let (mut p, mut q) = (vec![0; n], vec![0; n]);
     q[0] = adj[0][0];
-    for a in 0..3 {
+    for a in 0..n {
         let row = p[a];
         let out = if adj[row][0] == q[a] {
             adj[row][1]
         } else {
             adj[row][0]
         };
-        if a < 2 {
-            q[a + 1] = out;
-            p[a + 1] = (0..3).find(|&r| r != row && adj[r].contains(&out))?;
+        let next = if col_rows[out][0] == row {
+            col_rows[out][1]
+        } else {
+            col_rows[out][0]
+        };
+        if a + 1 < n {
+            // back at the first row early: the entries form more than one cycle
+            if next == p[0] {
+                return None;
+            }
+            (q[a + 1], p[a + 1]) = (out, next);
         } else if out != q[0] {
             return None;
         }
@@ -903,6 +929,45 @@ mod tests {
         }
         let band4 = pat(&["1100", "0110", "0011", "1001"]);
         assert!(analyse("pattern", &band4, 4).unwrap().cycle3.is_none());
+    }
+
+    #[test]
+    fn larger_cyclic_bands_are_recognised_in_any_order_and_nothing_else_is() {
+        let mut lcg = crate::test_rng::Lcg(7);
+        let mut shuffled = |n: usize| {
+            let mut v: Vec<usize> = (0..n).collect();
+            for k in (1..n).rev() {
+                v.swap(k, (lcg.next_u64() % (k as u64 + 1)) as usize);
+            }
+            v
+        };
+        for n in 4..=8 {
+            for _ in 0..5 {
+                // the band P[i, i], P[i, i + 1 mod n], rows and columns relabelled
+                let (rows, cols) = (shuffled(n), shuffled(n));
+                let mut e = vec![0.0; n * n];
+                for i in 0..n {
+                    e[rows[i] * n + cols[i]] = 1.0;
+                    e[rows[i] * n + cols[(i + 1) % n]] = 1.0;
+                }
+                let info = analyse("pattern", &e, n).unwrap();
+                assert!(info.cyclic_band && info.cycle3.is_none(), "n = {n}");
+                assert_eq!(info.aligned.len(), 2, "one start per matching");
+            }
+        }
+        for rows in [
+            // two cycles (two 2 x 2 blocks), a row with three entries, a column with three
+            &["1100", "1100", "0011", "0011"][..],
+            &["1110", "0110", "0011", "1001"],
+            &["1100", "0110", "0110", "1001"],
+            &["1000", "0100", "0010", "0001"],
+        ] {
+            let info = analyse("pattern", &pat(rows), 4).unwrap();
+            assert!(!info.cyclic_band, "{rows:?}");
+        }
+        // n = 3 is `cycle3`'s
+        let info = analyse("pattern", &pat(&["110", "011", "101"]), 3).unwrap();
+        assert!(info.cycle3.is_some() && !info.cyclic_band);
     }
 
     #[test]
