@@ -661,7 +661,7 @@ where
     // breaks it at another place (the one entry left outside the start's triangle is zero there).
     // Measured against a 24-start search, 72 000 correlated mechanisms at n = 4..6: session 19's
     // one start per matching missed the best maximum on about 1 in 1 000 (by up to 0.17 in log
-    // A.C.), this rule on 1; all 2n rotations on none, at twice this rule's cost (docs/solver.md)
+    // A.C.), this rule on 1; all 2n rotations on none, at 2-3 times this rule's cost (docs/solver.md)
     let n = mech.s.len();
     let all = rotations_due(mech);
     let turns = |k: usize| {
