@@ -32,9 +32,9 @@ pub struct PatternInfo {
     /// q[a + 1 mod 3], the cyclic band of `cycle3`, whose first start is a closed form (the exact
     /// optimum where the bound can be attained, a point on the fold where it cannot).
     pub cycle3: Option<([usize; 3], [usize; 3])>,
-    /// n >= 4 and a cyclic band after reordering (`band_cycle`): two matchings, and F has a local
-    /// maximum for each of them and each place where the cycle is broken, so the aligned starts
-    /// also run from the rotations of their orders (`single::push_aligned`).
+    /// n >= 4 and a cyclic band after reordering (`band_cycle`): two matchings, and F's local
+    /// maxima differ in where the cycle is nearly broken, so the first matching's aligned order
+    /// also starts from each of its rotations (`single::push_aligned`).
     pub cyclic_band: bool,
     /// Two blocks: row order p, column order q (length n) and k (1 <= n - k <= k) such that no
     /// free entry joins rows p[..k] with columns q[k..] or rows p[k..] with columns q[..k], and
