@@ -444,19 +444,25 @@ def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridg
 # to 1.0e-3 in log A.C. on the first four, and a radius scaled with the optimum's curvature
 # (lam_min(-H) / |Y^{-1}|_F^2 within 1e-3..1e-1) 2.1e-5 to 1.5e-4 on the "curvature-" ones, where
 # the better maximum lies 0.014-0.037 away (checked against builds with those rules).
-_PRUNING_CASES = json.loads((pathlib.Path(__file__).parent / "data" / "pruning_cases.json").read_text())["cases"]
+def _data(name):
+    return json.loads((pathlib.Path(__file__).parent / "data" / name).read_text())
+
+
+def _case_arrays(case):
+    """(Mm, rotor inertias, boolean pattern) of a case from tests/data."""
+    return np.array(case["Mm"]), np.array(case["rotor_inertia"]), np.array(case["pattern"], dtype=bool)
+
+
+_PRUNING_CASES = _data("pruning_cases.json")["cases"]
 
 
 @pytest.mark.parametrize("key", sorted(_PRUNING_CASES))
 def test_pruning_keeps_a_nearby_better_maximum(key):
-    case = _PRUNING_CASES[key]
-    Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
-    P = np.array(case["pattern"], dtype=bool)
-    res = _optimize_matching_multistart(Mm, rot, P, seed=0)
+    res = _optimize_matching_multistart(*_case_arrays(_PRUNING_CASES[key]), seed=0)
     assert res.converged
 
 
-_BAND_MAXIMA = json.loads((pathlib.Path(__file__).parent / "data" / "band_maxima_cases.json").read_text())
+_BAND_MAXIMA = _data("band_maxima_cases.json")
 
 
 @pytest.mark.parametrize("key", sorted(_BAND_MAXIMA["cases"]))
@@ -464,9 +470,7 @@ def test_the_cyclic_band_reaches_the_best_of_its_maxima(key):
     """The band has a local maximum for each place where its cycle is broken; the aligned starts now
     run from every rotation of the first matching's order (single::push_aligned). Session 19's
     solver, one start per matching, ended below scipy's multi-start on each of these by 6e-3 to 0.14."""
-    case = _BAND_MAXIMA["cases"][key]
-    Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
-    res = _optimize_matching_multistart(Mm, rot, np.array(case["pattern"], dtype=bool), seed=0)
+    res = _optimize_matching_multistart(*_case_arrays(_BAND_MAXIMA["cases"][key]), seed=0)
     assert res.converged
 
 
@@ -476,9 +480,7 @@ def test_the_cyclic_band_reaches_the_best_of_its_maxima(key):
 # docs/solver.md). Strict: fails loudly once the solver finds the better maximum.
 @pytest.mark.xfail(strict=True, reason="known: every rotated start of the band ends at the poorer maximum")
 def test_known_missed_maximum_band_n5():
-    case = _BAND_MAXIMA["known_miss"]
-    Mm, rot = np.array(case["Mm"]), np.array(case["rotor_inertia"])
-    _optimize_matching_multistart(Mm, rot, np.array(case["pattern"], dtype=bool), seed=0)
+    _optimize_matching_multistart(*_case_arrays(_BAND_MAXIMA["known_miss"]), seed=0)
 
 
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in

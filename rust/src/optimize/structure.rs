@@ -110,8 +110,13 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
             (p, q)
         })
         .collect();
-    let cycle3 = cyclic_band_order(&adj);
-    let cyclic_band = n >= 4 && band_cycle(&adj).is_some();
+    // a cyclic band: at n = 3 with its orders for `cycle3`'s closed form, above it a flag
+    let band = band_cycle(&adj);
+    let cycle3 = band
+        .as_ref()
+        .filter(|_| n == 3)
+        .map(|(p, q)| ([p[0], p[1], p[2]], [q[0], q[1], q[2]]));
+    let cyclic_band = n >= 4 && band.is_some();
     let split = if n <= 31 && triangle.is_none() && free.len() > n {
         find_split(&adj, n)
     } else {
@@ -193,19 +198,10 @@ fn component(adj: &[Vec<usize>], start: usize) -> (Vec<bool>, Vec<bool>) {
     (rows_in, cols_in)
 }
 
-/// The orders (p, q) of `PatternInfo::cycle3`, when the pattern is a 3 x 3 cyclic band after
-/// reordering (`band_cycle`; a 2-regular bipartite graph on 3 + 3 vertices is one cycle).
-fn cyclic_band_order(adj: &[Vec<usize>]) -> Option<([usize; 3], [usize; 3])> {
-    if adj.len() != 3 {
-        return None;
-    }
-    let (p, q) = band_cycle(adj)?;
-    Some(([p[0], p[1], p[2]], [q[0], q[1], q[2]]))
-}
-
 /// Row order p and column order q when the pattern is a cyclic band after reordering: two free
 /// entries in each row and column that form one cycle row - column - row - ... through all of
-/// them; row p[a] enters by column q[a] and leaves by q[a + 1 mod n].
+/// them; row p[a] enters by column q[a] and leaves by q[a + 1 mod n]. (At n = 3 every 2-regular
+/// bipartite graph on 3 + 3 vertices is one cycle: `PatternInfo::cycle3`.)
 fn band_cycle(adj: &[Vec<usize>]) -> Option<(Vec<usize>, Vec<usize>)> {
     let n = adj.len();
     if n < 3 || adj.iter().any(|r| r.len() != 2) {
