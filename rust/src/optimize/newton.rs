@@ -64,6 +64,20 @@ impl NewtonWork {
 /// (see `Stop::Pruned`), in the optimum's own geometry (see `near_best`).
 pub const PRUNE_RTOL: f64 = 1e-3;
 
+/// The radius on a cyclic band (n >= 4) whose mechanism is not nearly singular (the band's n + 1
+/// aligned starts, `single::push_aligned`; `single::rotations_due` keeps `PRUNE_RTOL`).
+///
+/// Why wider there: most of the band's later runs head for the first run's optimum, and at 1e-3
+/// they are pruned only two or three iterations before they would converge. The band's distinct
+/// maxima lie far apart in this metric: over 63 000 mechanisms (four distributions, n = 4..6,
+/// 28 starts each) the nearest other maximum was 0.96 from the best, 1.0-1.6 in most. Measured:
+/// derivative rounds per benchmark instance at n = 6 32.3 -> 20.0 (0.5: 18.0; 1: 15.9). Against
+/// the 1e-3 radius on 6 x 10^5 mechanisms (six distributions, n = 4..8, four seeds) no result
+/// changed by more than 1e-9; against the 28-start search, the same single miss as at 1e-3 (0.5
+/// the same; 1 lost one more). Nearly singular mechanisms keep 1e-3: with a ridge of 1e-6..1e-1
+/// on rank 2, 0.3 lost one instance by 2.3e-3 (pinned in tests/data/pruning_cases.json).
+pub const BAND_PRUNE_RTOL: f64 = 0.3;
+
 /// The optimum of an earlier start, against which a run may be pruned (see `Stop::Pruned`):
 /// the inverse of its Y (n x n, column-major), and the free entries of the runs' Y.
 #[derive(Clone, Copy)]
@@ -73,9 +87,11 @@ pub struct Beat<'a> {
     pub gdiag: &'a [f64],
     pub free: &'a [(usize, usize)],
     pub n: usize,
+    /// the radius: `PRUNE_RTOL`, or `BAND_PRUNE_RTOL` (chosen per instance by `single::plan`)
+    pub rtol: f64,
 }
 
-/// Whether the point z (free entry k at `z(k)`) has its Y Y^T within PRUNE_RTOL of the earlier
+/// Whether the point z (free entry k at `z(k)`) has its Y Y^T within `beat.rtol` of the earlier
 /// optimum's G_b = Y_b Y_b^T, relative to G_b itself: with W = Y_b^{-1} Y,
 /// |W W^T - I|_F = |G_b^{-1/2} (Y Y^T - G_b) G_b^{-1/2}|_F (the same for every Y_b of G_b).
 ///
@@ -93,11 +109,12 @@ pub fn near_best(z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
         gdiag,
         free,
         n,
+        rtol,
     } = beat;
-    let lim = PRUNE_RTOL * PRUNE_RTOL;
+    let lim = rtol * rtol;
     // First a necessary condition that costs one pass over the free entries: within the
-    // tolerance, Y Y^T - G_b = G_b^{1/2} E G_b^{1/2} with |E|_2 <= |E|_F <= PRUNE_RTOL, so
-    // |(Y Y^T - G_b)_ii| <= |E|_2 |G_b^{1/2} e_i|^2 <= PRUNE_RTOL (G_b)_ii. Far from G_b (every
+    // tolerance, Y Y^T - G_b = G_b^{1/2} E G_b^{1/2} with |E|_2 <= |E|_F <= rtol, so
+    // |(Y Y^T - G_b)_ii| <= |E|_2 |G_b^{1/2} e_i|^2 <= rtol (G_b)_ii. Far from G_b (every
     // check of a run but the last one before it is pruned) this alone fails.
     let mut dg = [0.0f64; 8];
     if n <= 8 {
@@ -105,7 +122,7 @@ pub fn near_best(z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
             let za = z(a);
             dg[i] += za * za;
         }
-        if (0..n).any(|i| !((dg[i] - gdiag[i]).abs() <= PRUNE_RTOL * gdiag[i])) {
+        if (0..n).any(|i| !((dg[i] - gdiag[i]).abs() <= rtol * gdiag[i])) {
             return false;
         }
     }
@@ -680,7 +697,7 @@ mod tests {
     }
 
     /// |G_b^{-1/2} (G - G_b) G_b^{-1/2}|_F by an eigendecomposition of G_b: what `near_best`
-    /// compares with PRUNE_RTOL, computed another way.
+    /// compares with the radius, computed another way.
     fn relative_distance(yb: &nalgebra::DMatrix<f64>, y: &nalgebra::DMatrix<f64>) -> f64 {
         let gb = yb * yb.transpose();
         let e = gb.clone().symmetric_eigen();
@@ -696,8 +713,13 @@ mod tests {
         let mut lcg = crate::test_rng::Lcg(11);
         let mut rnd = || lcg.unit() - 0.5;
         // a cyclic band (n = 5), an upper triangle without its corner (n = 7): the stack and the
-        // diagonal pre-test (n <= 8); a cyclic band of n = 9: the heap, no pre-test
-        for (n, band) in [(5usize, true), (7, false), (9, true)] {
+        // diagonal pre-test (n <= 8); a cyclic band of n = 9: the heap, no pre-test; each at both
+        // radii
+        let cases = [(5usize, true), (7, false), (9, true)];
+        for ((n, band), rtol) in cases
+            .into_iter()
+            .flat_map(|c| [PRUNE_RTOL, BAND_PRUNE_RTOL].map(|r| (c, r)))
+        {
             let free: Vec<(usize, usize)> = (0..n)
                 .flat_map(|i| (0..n).map(move |j| (i, j)))
                 .filter(|&(i, j)| {
@@ -728,7 +750,7 @@ mod tests {
                 }
                 // a point near it: relative perturbations over six orders of magnitude, and a
                 // sign-flipped column (the same Y Y^T: it must count as near)
-                let eps = 10f64.powf(-8.0 + 6.0 * (trial as f64 / 400.0));
+                let eps = rtol * 10f64.powf(-5.0 + 6.0 * (trial as f64 / 400.0));
                 let flip = trial % n;
                 let x: Vec<f64> = free
                     .iter()
@@ -753,17 +775,22 @@ mod tests {
                     gdiag: &gdiag,
                     free: &free,
                     n,
+                    rtol,
                 };
                 let d = relative_distance(&yb, &y);
                 let got = near_best(|k| x[k], beat);
                 // away from the threshold itself (rounding), the two computations agree
-                if (d / PRUNE_RTOL - 1.0).abs() > 1e-6 {
-                    assert_eq!(got, d <= PRUNE_RTOL, "n {n} trial {trial}: distance {d}");
+                if (d / rtol - 1.0).abs() > 1e-6 {
+                    assert_eq!(
+                        got,
+                        d <= rtol,
+                        "n {n} rtol {rtol} trial {trial}: distance {d}"
+                    );
                 }
                 near[got as usize] += 1;
             }
             // both outcomes occur (the perturbations straddle the threshold)
-            assert!(near[0] > 50 && near[1] > 50, "n {n}: {near:?}");
+            assert!(near[0] > 50 && near[1] > 50, "n {n} rtol {rtol}: {near:?}");
         }
     }
 
@@ -779,6 +806,7 @@ mod tests {
             gdiag: &gdiag,
             free: &free,
             n: 2,
+            rtol: PRUNE_RTOL,
         };
         let x = [1.0, (1e-4f64 + 5e-5).sqrt()];
         assert!(!near_best(|k| x[k], beat));

@@ -22,7 +22,9 @@ use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 use super::cycle3;
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
-use super::newton::{maximize, neg_definite, Beat, NewtonWork, Outcome, Smooth, Stop};
+use super::newton::{
+    maximize, neg_definite, Beat, NewtonWork, Outcome, Smooth, Stop, BAND_PRUNE_RTOL, PRUNE_RTOL,
+};
 use super::objective::{self, fill_y, YWork};
 use super::structure::PatternInfo;
 
@@ -85,6 +87,8 @@ where
     zinv_ok: Option<bool>,
     /// the diagonal of Y Y^T at `best` (`newton::Beat`)
     gdiag: Vec<f64>,
+    /// the pruning radius of this instance's runs (`newton::Beat::rtol`), set by `plan`
+    prune_rtol: f64,
     pub cand: Vec<f64>,
     /// diag(C^-1), the diagonal solver's start, and the diagonal optimum
     cinv_diag: Vec<f64>,
@@ -125,6 +129,7 @@ where
             best_h: vec![0.0; nv * nv],
             zinv: crate::linalg::zeros(d),
             zinv_ok: None,
+            prune_rtol: PRUNE_RTOL,
             gdiag: vec![0.0; n],
             cand: vec![0.0; nv],
             cinv_diag: vec![0.0; n],
@@ -168,6 +173,7 @@ where
             gdiag: &self.gdiag,
             free,
             n: self.gdiag.len(),
+            rtol: self.prune_rtol,
         }
     }
 
@@ -523,6 +529,7 @@ where
     w.start_f.clear();
     w.order.clear();
     w.held = Held::Nothing;
+    w.prune_rtol = PRUNE_RTOL;
 
     if info.is_matching_only() {
         let out = diagonal_optimum(mech, tol, max_iter, w);
@@ -664,6 +671,11 @@ where
     // A.C.), this rule on 1; all 2n rotations on none, at 2-3 times this rule's cost (docs/solver.md)
     let n = mech.s.len();
     let all = rotations_due(mech);
+    // the band's later runs are pruned within a wider radius, except on a nearly singular
+    // mechanism (`newton::BAND_PRUNE_RTOL`)
+    if info.cyclic_band && !all {
+        w.prune_rtol = BAND_PRUNE_RTOL;
+    }
     let turns = |k: usize| {
         if all || (info.cyclic_band && k == 0) {
             n
@@ -919,6 +931,7 @@ fn run_from_candidate<D: Size>(
         gdiag: &w.gdiag,
         free,
         n: mech.s.len(),
+        rtol: w.prune_rtol,
     });
     let out = maximize(&mut obj, &mut x[..nv], tol, max_iter, &mut w.nw, 0.0, beat);
     w.cand = x;
@@ -990,7 +1003,7 @@ mod tests {
     }
 
     #[test]
-    fn the_rotated_orders_start_on_a_nearly_singular_mechanism_and_on_a_cyclic_band() {
+    fn the_rotated_orders_and_the_pruning_radius_follow_the_band_and_the_mechanism() {
         // the n = 4 cyclic band: two matchings, one aligned order each
         let mut pat = [0.0; 16];
         for i in 0..4 {
@@ -1022,9 +1035,11 @@ mod tests {
         let Plan::Runs(r) = plan(&well, &info, 1e-12, 100, &mut w) else {
             panic!("a general pattern has runs")
         };
-        // a band: the four rotations of the first matching's order, one start of the second
+        // a band: the four rotations of the first matching's order, one start of the second;
+        // later runs pruned within the band's radius
         assert!(info.cyclic_band);
         assert_eq!(r, 5);
+        assert_eq!(w.beat(&info.free).rtol, BAND_PRUNE_RTOL);
         let starts: Vec<&[f64]> = (0..r).map(|k| w.run_start(k, 8)).collect();
         for a in 0..r {
             for b in 0..a {
@@ -1036,6 +1051,8 @@ mod tests {
         };
         // up to 2 x 4 (a rotation whose factor is not numerically SPD is left out), best first
         assert!(r > 5 && r <= 8, "{r}");
+        // nearly singular: the narrow radius (the wide one lost a better maximum there)
+        assert_eq!(w.beat(&info.free).rtol, PRUNE_RTOL);
         let f: Vec<f64> = (0..r).map(|k| w.start_f[w.order[k]]).collect();
         assert!(f.windows(2).all(|p| p[0] >= p[1]), "{f:?}");
         // not a band (one more entry): one start per matching on the well-conditioned mechanism
@@ -1047,6 +1064,7 @@ mod tests {
             panic!("a general pattern has runs")
         };
         assert_eq!(r, info.aligned.len());
+        assert_eq!(w.beat(&info.free).rtol, PRUNE_RTOL);
     }
 
     #[test]
