@@ -98,6 +98,9 @@ where
     start_f: Vec<f64>,
     /// the run order of the starts (indices into `starts`)
     order: Vec<usize>,
+    /// a rotated aligned order's rows and columns (`push_aligned`), kept to reuse their memory
+    rot_p: Vec<usize>,
+    rot_q: Vec<usize>,
     /// Whether the aligned starts wait for `more_runs`, and on what.
     held: Held,
     pub y: Mat<D>,
@@ -137,6 +140,8 @@ where
             starts: Vec::with_capacity(nv * (super::structure::MAX_MATCHINGS + 2)),
             start_f: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
+            rot_p: Vec::with_capacity(n),
+            rot_q: Vec::with_capacity(n),
             held: Held::Nothing,
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
@@ -684,7 +689,8 @@ where
         }
     };
     let only = info.aligned.len() == 1 && turns(0) == 1;
-    let (mut pr, mut qr) = (Vec::new(), Vec::new());
+    // taken out of `w` while `w` is lent to `triangle_factor`, and put back
+    let (mut pr, mut qr) = (std::mem::take(&mut w.rot_p), std::mem::take(&mut w.rot_q));
     for ((p0, q0), r) in info
         .aligned
         .iter()
@@ -720,6 +726,7 @@ where
             }
         }
     }
+    (w.rot_p, w.rot_q) = (pr, qr);
     let first = w.order.len();
     w.order.extend(base..w.start_f.len());
     let sf = &w.start_f;
