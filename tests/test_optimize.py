@@ -443,7 +443,9 @@ def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridg
 # pruned the run that was heading for the better maximum here: a fixed radius of 1e-1 lost 1.2e-5
 # to 1.0e-3 in log A.C. on the first four, and a radius scaled with the optimum's curvature
 # (lam_min(-H) / |Y^{-1}|_F^2 within 1e-3..1e-1) 2.1e-5 to 1.5e-4 on the "curvature-" ones, where
-# the better maximum lies 0.014-0.037 away (checked against builds with those rules).
+# the better maximum lies 0.014-0.037 away (checked against builds with those rules). The
+# "band-radius-" case: the cyclic band's radius of 0.3 (newton::BAND_PRUNE_RTOL) lost 2.3e-3 there
+# before nearly singular mechanisms were given 1e-3 again (session 21, checked with the exclusion off).
 def _data(name):
     return json.loads((pathlib.Path(__file__).parent / "data" / name).read_text())
 

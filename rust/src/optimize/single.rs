@@ -87,7 +87,8 @@ where
     zinv_ok: Option<bool>,
     /// the diagonal of Y Y^T at `best` (`newton::Beat`)
     gdiag: Vec<f64>,
-    /// the pruning radius of this instance's runs (`newton::Beat::rtol`), set by `plan`
+    /// the pruning radius of this instance's runs (`newton::Beat::rtol`): reset by `plan`,
+    /// widened by `push_aligned` on a cyclic band that is not nearly singular
     prune_rtol: f64,
     pub cand: Vec<f64>,
     /// diag(C^-1), the diagonal solver's start, and the diagonal optimum
