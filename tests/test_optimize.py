@@ -348,12 +348,21 @@ def test_nearly_singular_mechanisms_converge_within_max_iter(n, kind, least):
     """A run that crosses a wide region where H is indefinite used to take damped steps with a fixed
     shift of 1e-3 |H| (|H| ~ 1e5 here): a gradient crawl (a median of 188 iterations on the n = 4
     band) that often ended at max_iter. The damping now adapts (newton::adapt_damping). The optimality of what converged is
-    checked with the tests' own gradient and A.C. (opt_reference)."""
+    checked with the tests' own gradient and A.C. (opt_reference).
+
+    First-order optimality is checked relative to the gradient's two terms; where that is not
+    met, the point must be at the floor set by the rounding of F itself: with cond C ~ 1e6, log det
+    (C + Y Y^T) is only good to ~1e-10, so a line search cannot see the last gains, and the solver
+    stops once the predicted gain is below 1e-10 (1 + |F|) (docs/solver.md). There the tests' own
+    Newton model (a central-difference Hessian of the reference gradient) must be negative definite
+    and predict less than the issue's 1e-9 in log A.C. Seen: 1 to 4 of 300 instances per row end so
+    (gradient up to 4e-6 of its terms), with the pivoted Y^{-1} and with the band's closed form."""
     Mm, rot = _rank2_plus_ridge(n, 300, seed=40 + n)
     P = pattern_of(kind, n)
     res = gearcap.optimize(Mm, np.broadcast_to(np.eye(n), Mm.shape), rot, P, errors="nan")
     conv = np.asarray(res.converged)
     assert conv.mean() >= least, conv.mean()
+    idx = np.flatnonzero(P)
     for k in np.flatnonzero(conv)[:60]:
         C, s = R.correlation(Mm[k])
         Y = R.Y_from_A(np.asarray(res.A)[k], s, rot[k])
@@ -362,7 +371,34 @@ def test_nearly_singular_mechanisms_converge_within_max_iter(n, kind, least):
         assert np.isfinite(f) and abs(float(res.log_ac[k]) - ref_lac) <= 1e-9 * max(1.0, abs(ref_lac))
         # first-order optimality on the pattern, relative to the gradient's two terms
         scale = np.max(np.abs(np.linalg.inv(Y))) + np.max(np.abs(2.0 * np.linalg.solve(C + Y @ Y.T, Y)))
-        assert np.max(np.abs(G[P.astype(bool)])) <= 1e-6 * scale, (k, np.max(np.abs(G[P.astype(bool)])), scale)
+        g = G.reshape(-1)[idx]
+        if np.max(np.abs(g)) <= 1e-6 * scale:
+            continue
+        gain, eig = _reference_newton_gain(Y, C, idx)
+        assert eig < 0.0 and gain <= 1e-9 * max(1.0, abs(f)), (k, np.max(np.abs(g)), scale, gain, eig)
+
+
+def _reference_newton_gain(Y, C, idx):
+    """The gain in F that a Newton step predicts at Y (free entries idx of the flattened Y) on the
+    tests' own model, and the largest eigenvalue of that model's Hessian (central differences of
+    opt_reference's analytic gradient, steps relative to each entry)."""
+    n = Y.shape[0]
+
+    def grad(v):
+        Yv = np.zeros(n * n)
+        Yv[idx] = v
+        return R.f_and_grad(Yv.reshape(n, n), C)[1].reshape(-1)[idx]
+
+    v = Y.reshape(-1)[idx]
+    g = grad(v)
+    H = np.empty((v.size, v.size))
+    for a in range(v.size):
+        h = 1e-7 * max(1e-3, abs(v[a]))
+        e = np.zeros(v.size)
+        e[a] = h
+        H[:, a] = (grad(v + e) - grad(v - e)) / (2.0 * h)
+    H = 0.5 * (H + H.T)
+    return 0.5 * float(g @ np.linalg.solve(-H, g)), float(np.linalg.eigvalsh(H)[-1])
 
 
 def test_nearly_singular_mechanisms_converge_on_the_diagonal_pattern():

@@ -339,7 +339,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
 {
     let free = &info.free[..];
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
-    b.resize(n, free);
+    b.resize(n, free, info.band.as_ref());
     let mut cx = Ctx {
         info,
         count,
@@ -725,7 +725,11 @@ fn on_factor<D: Size, H: Host<D>, const L: usize>(
         st.tiny = 0;
     }
     // only a converged best prunes (`single::run_from_candidate`)
-    if st.mu == 0.0 && lane.w.prunes(&st.best, &cx.info.free) {
+    if st.mu == 0.0
+        && lane
+            .w
+            .prunes(&st.best, &cx.info.free, cx.info.band.as_ref())
+    {
         let beat = lane.w.beat(&cx.info.free);
         if newton::near_best(|k| b.x[k][q] + b.dir[k][q], beat) {
             let out = outcome(st, Stop::Pruned);

@@ -9,6 +9,7 @@
 //! checked instead, and a lane whose product would have been renormalised is reported `FALLBACK`:
 //! its instance is then solved by the scalar path.
 
+use super::band::BandCycle;
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
@@ -92,6 +93,11 @@ pub struct Bufs<const L: usize> {
     yyt_off: Vec<usize>,
     col_k: Vec<usize>,
     col_off: Vec<usize>,
+    /// A cyclic band's cycle (`band::BandCycle`, empty otherwise): the free entries a_k and b_k,
+    /// and the row-major position of each entry of the closed-form inverse, in its order.
+    band_a: Vec<usize>,
+    band_b: Vec<usize>,
+    band_z: Vec<usize>,
     /// the plain range, [RENORM_LO, RENORM_HI] (narrowed by tests to exercise the fallback)
     pub lo: f64,
     pub hi: f64,
@@ -135,6 +141,9 @@ impl<const L: usize> Bufs<L> {
             yyt_off: Vec::new(),
             col_k: Vec::new(),
             col_off: Vec::new(),
+            band_a: Vec::new(),
+            band_b: Vec::new(),
+            band_z: Vec::new(),
             lo: RENORM_LO,
             hi: RENORM_HI,
         }
@@ -143,9 +152,20 @@ impl<const L: usize> Bufs<L> {
     /// Sizes every buffer for n and the pattern's free entries (contents: finite values, so idle
     /// lanes stay harmless). Entries that the kernels never write (Y outside the pattern, the
     /// upper triangles of the triangular factors) are zeroed here, once per group, instead of
-    /// once per evaluation; the index lists of the products with Y are built here too.
-    pub fn resize(&mut self, n: usize, free: &[(usize, usize)]) {
+    /// once per evaluation; the index lists of the products with Y are built here too, and the
+    /// cycle of a cyclic band (`band`).
+    pub fn resize(&mut self, n: usize, free: &[(usize, usize)], band: Option<&BandCycle>) {
         let nv = free.len();
+        self.band_a.clear();
+        self.band_b.clear();
+        self.band_z.clear();
+        if let Some(band) = band {
+            debug_assert_eq!(band.n(), n);
+            self.band_a.extend(&band.a);
+            self.band_b.extend(&band.b);
+            self.band_z
+                .extend(band.zpos.iter().map(|&(r, c)| r * n + c));
+        }
         let is_free = |i: usize, j: usize| free.contains(&(i, j));
         self.yyt_k.clear();
         self.yyt_off.clear();
@@ -450,6 +470,121 @@ fn gj_inverse<const L: usize>(
     det
 }
 
+/// The cycle of a band, as the kernels read it.
+#[derive(Clone, Copy)]
+struct Band<'a> {
+    a: &'a [usize],
+    b: &'a [usize],
+    z: &'a [usize],
+}
+
+impl<const L: usize> Bufs<L> {
+    fn band(&self) -> Band<'_> {
+        Band {
+            a: &self.band_a,
+            b: &self.band_b,
+            z: &self.band_z,
+        }
+    }
+}
+
+/// `band::step` in every lane.
+#[inline(always)]
+#[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
+fn band_step<const L: usize>(
+    acc: &mut V<L>,
+    plain: &mut [bool; L],
+    x: &V<L>,
+    (lo, hi): (f64, f64),
+) {
+    for q in 0..L {
+        let p = acc[q] * x[q];
+        let a = p.abs();
+        plain[q] &= ((a >= lo) & (a <= hi)) | (x[q] == 0.0) | (acc[q] == 0.0);
+        acc[q] = p;
+    }
+}
+
+/// `band::det` at the point `x`, every lane: det Y (signed); lanes where it is zero or not finite
+/// are cleared in `ok` (`BandDet::Singular`), lanes where a product left the plain range in
+/// `plain` (`BandDet::NotPlain`).
+#[inline(always)]
+#[allow(clippy::manual_range_contains)]
+fn band_det<const L: usize>(
+    n: usize,
+    band: Band<'_>,
+    x: &[V<L>],
+    ok: &mut [bool; L],
+    plain: &mut [bool; L],
+    range: (f64, f64),
+) -> V<L> {
+    let (mut pa, mut pb) = ([1.0f64; L], [1.0f64; L]);
+    for k in 0..n {
+        band_step(&mut pa, plain, &x[band.a[k]], range);
+        band_step(&mut pb, plain, &x[band.b[k]], range);
+    }
+    let mut d = [0.0f64; L];
+    for q in 0..L {
+        d[q] = if n % 2 == 1 {
+            pa[q] + pb[q]
+        } else {
+            pa[q] - pb[q]
+        };
+        let a = d[q].abs();
+        ok[q] &= (a != 0.0) & a.is_finite();
+        plain[q] &= (a >= range.0) & (a <= range.1);
+    }
+    d
+}
+
+/// `band::inverse` at the point `x`, every lane: z := Y^{-1} (row-major), returns |det Y|; `ok`
+/// and `plain` as `band_det` and `gj_inverse` clear them.
+#[inline(always)]
+fn band_inverse<const L: usize>(
+    n: usize,
+    band: Band<'_>,
+    x: &[V<L>],
+    z: &mut [V<L>],
+    ok: &mut [bool; L],
+    plain: &mut [bool; L],
+    range: (f64, f64),
+) -> V<L> {
+    let d = band_det(n, band, x, ok, plain, range);
+    let (mut inv, mut da) = ([0.0f64; L], [0.0f64; L]);
+    for q in 0..L {
+        inv[q] = 1.0 / d[q];
+        da[q] = d[q].abs();
+    }
+    assert!(n <= MAX_N && band.z.len() == n * n && band.z.iter().all(|&e| e < z.len()));
+    let mut ap = [[1.0f64; L]; MAX_N];
+    for j in 0..n {
+        // ap[len] = a_{j+1} ... a_{j+len}
+        for len in 1..n {
+            let mut acc = ap[len - 1];
+            band_step(&mut acc, plain, &x[band.a[(j + len) % n]], range);
+            ap[len] = acc;
+        }
+        let mut bp = [1.0f64; L];
+        for k in 0..n {
+            if k > 0 {
+                band_step(&mut bp, plain, &x[band.b[(j + n - k) % n]], range);
+            }
+            let am = &ap[n - 1 - k];
+            let mut v = [0.0f64; L];
+            for q in 0..L {
+                let e = (bp[q] * am[q]) * inv[q];
+                plain[q] &= e.is_finite();
+                v[q] = if k % 2 == 1 { -e } else { e };
+            }
+            // SAFETY: every position is < z.len() (asserted above)
+            unsafe {
+                *z.get_unchecked_mut(*band.z.get_unchecked(j * n + k)) = v;
+            }
+        }
+    }
+    da
+}
+
 /// `linalg::spd_inverse_from_chol`: p := (L L^T)^{-1}, t scratch.
 #[inline(always)]
 fn spd_inverse<const L: usize>(n: usize, l: &[V<L>], p: &mut [V<L>], t: &mut [V<L>]) {
@@ -531,7 +666,16 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
         let d = b.l[i * n + i];
         plain_mul(&mut pl, &mut plain, &d, range);
     }
-    let dy = gj_inverse(n, &b.y, &mut b.t, &mut b.z, &mut ok, &mut plain, range);
+    let dy = if b.band_a.is_empty() {
+        gj_inverse(n, &b.y, &mut b.t, &mut b.z, &mut ok, &mut plain, range)
+    } else {
+        let band = Band {
+            a: &b.band_a,
+            b: &b.band_b,
+            z: &b.band_z,
+        };
+        band_inverse(n, band, &b.x, &mut b.z, &mut ok, &mut plain, range)
+    };
     spd_inverse(n, &b.l, &mut b.p, &mut b.ti);
     let (p, y, r, z, sm) = (
         &b.p[..n * n],
@@ -698,28 +842,38 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
             m[i * n + j] = s;
         }
     }
-    // lu_abs_det(Y)
-    let t = &mut b.t[..n * n];
-    t.copy_from_slice(&b.y[..n * n]);
-    let mut dy = [1.0; L];
-    let mut nonzero = [true; L];
-    for k in 0..n {
-        let (best, piv) = pivot(n, t, k);
-        for q in 0..L {
-            nonzero[q] &= best[q] != 0.0;
+    // |det Y|: the band's closed form (`band::det`), or lu_abs_det(Y)
+    let (dy, nonzero) = if !b.band_a.is_empty() {
+        let mut d = band_det(n, b.band(), &b.xt, &mut ok, &mut plain, range);
+        for v in d.iter_mut() {
+            *v = v.abs();
         }
-        exchange(n, t, k, &piv, k);
-        let pv = t[k * n + k];
-        plain_mul(&mut dy, &mut plain, &best, range);
-        for i in k + 1..n {
-            let a = t[i * n + k];
-            let mut l = [0.0f64; L];
+        (d, [true; L])
+    } else {
+        // lu_abs_det(Y)
+        let t = &mut b.t[..n * n];
+        t.copy_from_slice(&b.y[..n * n]);
+        let mut dy = [1.0; L];
+        let mut nonzero = [true; L];
+        for k in 0..n {
+            let (best, piv) = pivot(n, t, k);
             for q in 0..L {
-                l[q] = a[q] / pv[q];
+                nonzero[q] &= best[q] != 0.0;
             }
-            eliminate(n, t, i, k, &l, k + 1);
+            exchange(n, t, k, &piv, k);
+            let pv = t[k * n + k];
+            plain_mul(&mut dy, &mut plain, &best, range);
+            for i in k + 1..n {
+                let a = t[i * n + k];
+                let mut l = [0.0f64; L];
+                for q in 0..L {
+                    l[q] = a[q] / pv[q];
+                }
+                eliminate(n, t, i, k, &l, k + 1);
+            }
         }
-    }
+        (dy, nonzero)
+    };
     // Scaled::div then ln
     let mut r = [0.0f64; L];
     for q in 0..L {

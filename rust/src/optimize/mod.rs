@@ -2,6 +2,7 @@
 //! of (mechanism, pattern) instances. See `objective` for the scaled problem, `single` for one
 //! instance, `newton` for the globalised Newton method.
 
+pub mod band;
 mod cycle3;
 pub mod diagonal;
 pub mod lockstep;

@@ -13,8 +13,9 @@
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
+use super::band::{self, BandCycle, BandDet};
 use crate::linalg::{
-    cholesky_into, gj_inverse, ldl_det, lu_abs_det, spd_inverse_from_chol, zeros, Mat, Size,
+    cholesky_into, gj_inverse, ldl_det, lu_abs_det, spd_inverse_from_chol, zeros, Mat, Scaled, Size,
 };
 
 /// Scratch matrices for one thread, reused for every instance of a chunk.
@@ -108,11 +109,13 @@ where
     Some(lu_abs_det(&mut w.t).div(dm))
 }
 
-/// F at `vars`, or `None` where Y is singular (F = -inf).
+/// F at `vars`, or `None` where Y is singular (F = -inf). `band`: the pattern's cycle, if it is
+/// a cyclic band (|det Y| in closed form, `band`).
 #[inline]
 pub fn value<D: Size>(
     c: &Mat<D>,
     free: &[(usize, usize)],
+    band: Option<&BandCycle>,
     vars: &[f64],
     w: &mut YWork<D>,
 ) -> Option<f64>
@@ -122,12 +125,24 @@ where
 {
     fill_y(free, vars, &mut w.y);
     let dm = det_m(c, w)?;
-    w.t.copy_from(&w.y);
-    let dy = lu_abs_det(&mut w.t);
+    let dy = match band.map(|b| band::det(b, vars)) {
+        Some(BandDet::Plain(d)) => plain(d),
+        Some(BandDet::Singular) => return None,
+        _ => {
+            w.t.copy_from(&w.y);
+            lu_abs_det(&mut w.t)
+        }
+    };
     if dy.m == 0.0 {
         return None;
     }
     Some(dy.div(dm).ln_fd())
+}
+
+/// |d| as the plain `Scaled` number that `lu_abs_det` or `gj_inverse` would hold.
+#[inline(always)]
+fn plain(d: f64) -> Scaled {
+    Scaled { m: d.abs(), e: 0.0 }
 }
 
 /// F at `vars` where |det Y| is known (`abs_det`, non-zero), from det(C + Y Y^T) alone; `None`
@@ -152,11 +167,13 @@ where
 }
 
 /// F, its gradient `g` and Hessian `h` (row-major, free x free) at `vars`; also returns the size of
-/// the two gradient terms, the scale against which convergence is judged.
+/// the two gradient terms, the scale against which convergence is judged. `band` as for `value`
+/// (Y^{-1} in closed form too).
 #[inline]
 pub fn derivs<D: Size>(
     c: &Mat<D>,
     free: &[(usize, usize)],
+    band: Option<&BandCycle>,
     vars: &[f64],
     w: &mut YWork<D>,
     g: &mut [f64],
@@ -172,7 +189,12 @@ where
     cholesky_into(&w.m, &mut w.l, 0.0)?;
     // log det M by `fdlog`, as the lockstep lanes take it
     let ldm = 2.0 * crate::linalg::chol_pivot_product(&w.l).ln_fd();
-    let dy = gj_inverse(&w.y, &mut w.t, &mut w.z)?;
+    let z = &mut w.z;
+    let dy = match band.map(|b| band::inverse(b, vars, |r, k, v| z[(r, k)] = v)) {
+        Some(BandDet::Plain(d)) => plain(d),
+        Some(BandDet::Singular) => return None,
+        _ => gj_inverse(&w.y, &mut w.t, &mut w.z)?,
+    };
     spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
     // R = P Y
     for i in 0..n {
@@ -241,32 +263,47 @@ mod tests {
     #[test]
     fn gradient_and_hessian_match_finite_differences() {
         let c = corr();
+        // a 3 x 3 cyclic band: rows 0 -> (0, 1), 1 -> (1, 2), 2 -> (2, 0)
         let free = vec![(0, 0), (0, 1), (1, 1), (1, 2), (2, 0), (2, 2)];
+        let cycle = BandCycle::new(&[0, 1, 2], &[0, 1, 2], &free);
         let x = vec![0.9, 0.2, 0.8, -0.3, 0.15, 1.1];
         let mut w = YWork::new(Const::<3>);
         let nv = free.len();
-        let (mut g, mut h) = (vec![0.0; nv], vec![0.0; nv * nv]);
-        let (f, _) = derivs(&c, &free, &x, &mut w, &mut g, Some(&mut h)).unwrap();
-        assert!((f - value(&c, &free, &x, &mut w).unwrap()).abs() < 1e-13);
-        let eps = 1e-5;
-        for a in 0..nv {
-            let (mut xp, mut xm) = (x.clone(), x.clone());
-            xp[a] += eps;
-            xm[a] -= eps;
-            let fd = (value(&c, &free, &xp, &mut w).unwrap()
-                - value(&c, &free, &xm, &mut w).unwrap())
-                / (2.0 * eps);
-            assert!((fd - g[a]).abs() < 1e-8, "grad {a}: {fd} vs {}", g[a]);
-            let (mut gp, mut gm) = (vec![0.0; nv], vec![0.0; nv]);
-            derivs(&c, &free, &xp, &mut w, &mut gp, None).unwrap();
-            derivs(&c, &free, &xm, &mut w, &mut gm, None).unwrap();
-            for b in 0..nv {
-                let fd = (gp[b] - gm[b]) / (2.0 * eps);
-                assert!(
-                    (fd - h[b * nv + a]).abs() < 1e-7,
-                    "hess {a},{b}: {fd} vs {}",
-                    h[b * nv + a]
-                );
+        let mut by_lu = None;
+        // with the pivoted elimination, then with the band's closed forms
+        for band in [None, Some(&cycle)] {
+            let (mut g, mut h) = (vec![0.0; nv], vec![0.0; nv * nv]);
+            let (f, _) = derivs(&c, &free, band, &x, &mut w, &mut g, Some(&mut h)).unwrap();
+            assert!((f - value(&c, &free, band, &x, &mut w).unwrap()).abs() < 1e-13);
+            let eps = 1e-5;
+            for a in 0..nv {
+                let (mut xp, mut xm) = (x.clone(), x.clone());
+                xp[a] += eps;
+                xm[a] -= eps;
+                let fd = (value(&c, &free, band, &xp, &mut w).unwrap()
+                    - value(&c, &free, band, &xm, &mut w).unwrap())
+                    / (2.0 * eps);
+                assert!((fd - g[a]).abs() < 1e-8, "grad {a}: {fd} vs {}", g[a]);
+                let (mut gp, mut gm) = (vec![0.0; nv], vec![0.0; nv]);
+                derivs(&c, &free, band, &xp, &mut w, &mut gp, None).unwrap();
+                derivs(&c, &free, band, &xm, &mut w, &mut gm, None).unwrap();
+                for b in 0..nv {
+                    let fd = (gp[b] - gm[b]) / (2.0 * eps);
+                    assert!(
+                        (fd - h[b * nv + a]).abs() < 1e-7,
+                        "hess {a},{b}: {fd} vs {}",
+                        h[b * nv + a]
+                    );
+                }
+            }
+            // both ways agree to rounding
+            match &by_lu {
+                None => by_lu = Some((f, g, h)),
+                Some((f0, g0, h0)) => {
+                    assert!((f - f0).abs() < 1e-14);
+                    assert!(g.iter().zip(g0).all(|(a, b)| (a - b).abs() < 1e-13));
+                    assert!(h.iter().zip(h0).all(|(a, b)| (a - b).abs() < 1e-12));
+                }
             }
         }
     }
@@ -282,7 +319,7 @@ mod tests {
         let x: Vec<f64> = free.iter().map(|&(i, k)| u[(i, k)]).collect();
         let mut w = YWork::new(Const::<3>);
         let mut g = vec![0.0; free.len()];
-        let (f, _) = derivs(&c, &free, &x, &mut w, &mut g, None).unwrap();
+        let (f, _) = derivs(&c, &free, None, &x, &mut w, &mut g, None).unwrap();
         let fmax = -3.0 * std::f64::consts::LN_2 - 0.5 * c.determinant().ln();
         assert!((f - fmax).abs() < 1e-12);
         assert!(g.iter().all(|v| v.abs() < 1e-12));

@@ -20,6 +20,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{cholesky_into, zeros, Mat, Scaled, Size};
 use crate::mechanism::spd_item_nolog;
 
+use super::band::BandCycle;
 use super::newton::{maximize, NewtonWork, Smooth, Stop};
 use super::objective::{self, fill_y, YWork};
 use super::single::{self, ScaledMech, SolveWork};
@@ -70,6 +71,7 @@ where
     kappa: &'a [f64],
     weights: &'a [f64],
     free: &'a [(usize, usize)],
+    band: Option<&'a BandCycle>,
     w: &'a mut YWork<D>,
     /// per-posture gradients (K x nv) and Hessian scratch (nv x nv)
     gk: &'a mut [f64],
@@ -104,7 +106,8 @@ where
                 let mut f = 0.0;
                 for (k, c) in self.c.iter().enumerate() {
                     f += self.weights[k]
-                        * (objective::value(c, self.free, &x[..nv], self.w)? + self.kappa[k]);
+                        * (objective::value(c, self.free, self.band, &x[..nv], self.w)?
+                            + self.kappa[k]);
                 }
                 Some(f)
             }
@@ -112,8 +115,9 @@ where
                 let t = x[nv];
                 let mut f = t;
                 for (k, c) in self.c.iter().enumerate() {
-                    let slack =
-                        objective::value(c, self.free, &x[..nv], self.w)? + self.kappa[k] - t;
+                    let slack = objective::value(c, self.free, self.band, &x[..nv], self.w)?
+                        + self.kappa[k]
+                        - t;
                     if !(slack > 0.0) {
                         return None;
                     }
@@ -140,6 +144,7 @@ where
             let (fk, sk) = objective::derivs(
                 c,
                 self.free,
+                self.band,
                 &x[..ny],
                 self.w,
                 gk,
@@ -416,7 +421,8 @@ where
         }
         pw.x[..ny].copy_from_slice(&pw.sw.best[..ny]);
         let (c, kappa) = (std::mem::take(&mut pw.c), std::mem::take(&mut pw.kappa));
-        let res = run_objective(args.objective, &c, &kappa, weights, free, opts, pw);
+        let band = info.band.as_ref();
+        let res = run_objective(args.objective, &c, &kappa, weights, (free, band), opts, pw);
         (pw.c, pw.kappa) = (c, kappa);
         if let Some(out) = res {
             if out.f > best_f || best_out.is_none() {
@@ -487,7 +493,7 @@ fn run_objective<D: Size>(
     c: &[Mat<D>],
     kappa: &[f64],
     weights: &[f64],
-    free: &[(usize, usize)],
+    (free, band): (&[(usize, usize)], Option<&BandCycle>),
     opts: &Options,
     pw: &mut PostureWork<D>,
 ) -> Option<Run>
@@ -504,6 +510,7 @@ where
         kappa,
         weights,
         free,
+        band,
         w,
         gk,
         hk,
@@ -524,7 +531,7 @@ where
         // strictly feasible t below the smallest posture value, then shrink mu
         let mut fmin = f64::INFINITY;
         for (k, ck) in c.iter().enumerate() {
-            fmin = fmin.min(objective::value(ck, free, &x[..ny], obj.w)? + kappa[k]);
+            fmin = fmin.min(objective::value(ck, free, band, &x[..ny], obj.w)? + kappa[k]);
         }
         x[ny] = fmin - 1.0;
         obj.objective = PostureObjective::Worst;

@@ -19,6 +19,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
+use super::band::{self, BandCycle, BandDet};
 use super::cycle3;
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
@@ -186,14 +187,25 @@ where
     /// Whether later runs are pruned against the best run so far (`best`, its point in
     /// `self.best`): only a converged one prunes (see `run_from_candidate`). Computes the
     /// inverse of its Y into `self.zinv` once per best (`newton::Beat`).
-    pub fn prunes(&mut self, best: &Option<Outcome>, free: &[(usize, usize)]) -> bool {
+    pub fn prunes(
+        &mut self,
+        best: &Option<Outcome>,
+        free: &[(usize, usize)],
+        band: Option<&BandCycle>,
+    ) -> bool {
         if !converged(best) {
             return false;
         }
         if self.zinv_ok.is_none() {
             self.best_y_and_gdiag(free);
-            let ok = crate::linalg::gj_inverse(&self.tmp2, &mut self.tmp, &mut self.zinv);
-            self.zinv_ok = Some(ok.is_some() && self.zinv.iter().all(|v| v.is_finite()));
+            // as `objective::derivs` inverts Y (the lanes' Y^{-1} at the best has these bits)
+            let (x, zinv) = (&self.best[..free.len()], &mut self.zinv);
+            let ok = match band.map(|b| band::inverse(b, x, |r, c, v| zinv[(r, c)] = v)) {
+                Some(BandDet::Plain(_)) => true,
+                Some(BandDet::Singular) => false,
+                _ => crate::linalg::gj_inverse(&self.tmp2, &mut self.tmp, &mut self.zinv).is_some(),
+            };
+            self.zinv_ok = Some(ok && self.zinv.iter().all(|v| v.is_finite()));
         }
         self.zinv_ok == Some(true)
     }
@@ -243,6 +255,7 @@ where
 {
     c: &'a Mat<D>,
     free: &'a [(usize, usize)],
+    band: Option<&'a BandCycle>,
     w: &'a mut YWork<D>,
 }
 
@@ -255,10 +268,10 @@ where
         self.free.len()
     }
     fn value(&mut self, x: &[f64]) -> Option<f64> {
-        objective::value(self.c, self.free, x, self.w)
+        objective::value(self.c, self.free, self.band, x, self.w)
     }
     fn derivs(&mut self, x: &[f64], g: &mut [f64], h: &mut [f64]) -> Option<(f64, f64)> {
-        objective::derivs(self.c, self.free, x, self.w, g, Some(h))
+        objective::derivs(self.c, self.free, self.band, x, self.w, g, Some(h))
     }
 }
 
@@ -874,7 +887,7 @@ where
         Plan::Solved(s) => return s,
         Plan::Runs(r) => r,
     };
-    let free = &info.free[..];
+    let (free, band) = (&info.free[..], info.band.as_ref());
     let nv = free.len();
     let fmax = f_max(mech);
     let mut best: Option<Outcome> = None;
@@ -885,7 +898,7 @@ where
         }
         let src = w.order[k] * nv;
         w.cand[..nv].copy_from_slice(&w.starts[src..src + nv]); // = run_start(k), borrowed apart
-        run_from_candidate(mech, free, tol, max_iter, w, &mut best, &mut unique);
+        run_from_candidate(mech, free, band, tol, max_iter, w, &mut best, &mut unique);
     }
     conclude(best, unique, free, w)
 }
@@ -911,9 +924,11 @@ fn push_start<D: Size>(
 }
 
 /// Newton from the candidate in `w.cand`; keeps it in `w.best` if it beats `best`.
+#[allow(clippy::too_many_arguments)]
 fn run_from_candidate<D: Size>(
     mech: &ScaledMech<D>,
     free: &[(usize, usize)],
+    band: Option<&BandCycle>,
     tol: f64,
     max_iter: u32,
     w: &mut SolveWork<D>,
@@ -924,11 +939,12 @@ fn run_from_candidate<D: Size>(
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let nv = free.len();
-    let prunes = w.prunes(best, free);
+    let prunes = w.prunes(best, free, band);
     let mut x = std::mem::take(&mut w.cand);
     let mut obj = Single {
         c: &mech.c,
         free,
+        band,
         w: &mut w.yw,
     };
     // Only a run that converged prunes later ones: a run heading for the point where another

@@ -6,6 +6,7 @@
 
 use std::collections::HashSet;
 
+use super::band::BandCycle;
 use crate::error::{Error, ErrorKind, Result};
 
 /// What the optimizer needs to know about one pattern.
@@ -36,6 +37,9 @@ pub struct PatternInfo {
     /// maxima differ in where the cycle is nearly broken, so the first matching's aligned order
     /// also starts from each of its rotations (`single::push_aligned`).
     pub cyclic_band: bool,
+    /// A cyclic band of any n from 3 to `band::MAX_N` (the cycle3 patterns and the cyclic bands
+    /// above): its cycle as indices, for the closed-form |det Y| and Y^{-1} of `band`.
+    pub band: Option<BandCycle>,
     /// Two blocks: row order p, column order q (length n) and k (1 <= n - k <= k) such that no
     /// free entry joins rows p[..k] with columns q[k..] or rows p[k..] with columns q[..k], and
     /// (p[a], q[b]) is free for a <= b < k and for k <= a <= b. Y Y^T then ranges over all SPD
@@ -117,6 +121,9 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         .filter(|_| n == 3)
         .map(|(p, q)| ([p[0], p[1], p[2]], [q[0], q[1], q[2]]));
     let cyclic_band = n >= 4 && band.is_some();
+    let band = band
+        .filter(|_| n <= super::band::MAX_N)
+        .map(|(p, q)| BandCycle::new(&p, &q, &free));
     let split = if n <= 31 && triangle.is_none() && free.len() > n {
         find_split(&adj, n)
     } else {
@@ -131,6 +138,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         triangle,
         cycle3,
         cyclic_band,
+        band,
         split,
     })
 }
@@ -949,6 +957,13 @@ mod tests {
                 let info = analyse("pattern", &e, n).unwrap();
                 assert!(info.cyclic_band && info.cycle3.is_none(), "n = {n}");
                 assert_eq!(info.aligned.len(), 2, "one start per matching");
+                // the closed forms' cycle: a_k and b_k in row k of the band, b_k beside a_{k+1}
+                let band = info.band.as_ref().expect("a band's cycle");
+                let at = |k: usize| info.free[k];
+                for k in 0..n {
+                    let (a, b, a1) = (at(band.a[k]), at(band.b[k]), at(band.a[(k + 1) % n]));
+                    assert!(a.0 == b.0 && a.1 != b.1 && b.1 == a1.1, "n = {n}, k = {k}");
+                }
             }
         }
         for rows in [
@@ -959,11 +974,11 @@ mod tests {
             &["1000", "0100", "0010", "0001"],
         ] {
             let info = analyse("pattern", &pat(rows), 4).unwrap();
-            assert!(!info.cyclic_band, "{rows:?}");
+            assert!(!info.cyclic_band && info.band.is_none(), "{rows:?}");
         }
         // n = 3 is `cycle3`'s
         let info = analyse("pattern", &pat(&["110", "011", "101"]), 3).unwrap();
-        assert!(info.cycle3.is_some() && !info.cyclic_band);
+        assert!(info.cycle3.is_some() && !info.cyclic_band && info.band.is_some());
     }
 
     #[test]
