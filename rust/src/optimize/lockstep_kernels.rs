@@ -165,6 +165,8 @@ impl<const L: usize> Bufs<L> {
             self.band_b.extend(&band.b);
             self.band_z
                 .extend(band.zpos.iter().map(|&(r, c)| r * n + c));
+            // `band_inverse` writes z at these positions unchecked (z has n * n entries)
+            assert!(self.band_z.len() == n * n && self.band_z.iter().all(|&e| e < n * n));
         }
         let is_free = |i: usize, j: usize| free.contains(&(i, j));
         self.yyt_k.clear();
@@ -555,7 +557,8 @@ fn band_inverse<const L: usize>(
         inv[q] = 1.0 / d[q];
         da[q] = d[q].abs();
     }
-    assert!(n <= MAX_N && band.z.len() == n * n && band.z.iter().all(|&e| e < z.len()));
+    // every position is < n * n (asserted once per group, in `resize`)
+    assert!(n <= MAX_N && band.z.len() == n * n && z.len() >= n * n);
     let mut ap = [[1.0f64; L]; MAX_N];
     for j in 0..n {
         // ap[len] = a_{j+1} ... a_{j+len}
@@ -576,7 +579,7 @@ fn band_inverse<const L: usize>(
                 plain[q] &= e.is_finite();
                 v[q] = if k % 2 == 1 { -e } else { e };
             }
-            // SAFETY: every position is < z.len() (asserted above)
+            // SAFETY: every position is < n * n <= z.len() (asserted here and in `resize`)
             unsafe {
                 *z.get_unchecked_mut(*band.z.get_unchecked(j * n + k)) = v;
             }

@@ -139,6 +139,28 @@ where
     Some(dy.div(dm).ln_fd())
 }
 
+/// z := Y^{-1} for Y = `y` (free entries `vars`), returning |det Y|, or `None` where Y is
+/// singular: on a cyclic band by its closed form (`band`), elsewhere, and where a product of the
+/// closed form leaves the plain range, by `gj_inverse` (`work` its scratch). The one place that
+/// chooses, so every Y^{-1} the solver compares (the lanes' too) has the same bits.
+pub fn y_inverse<D: Size>(
+    band: Option<&BandCycle>,
+    vars: &[f64],
+    y: &Mat<D>,
+    work: &mut Mat<D>,
+    z: &mut Mat<D>,
+) -> Option<Scaled>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    match band.map(|b| band::inverse(b, vars, |r, k, v| z[(r, k)] = v)) {
+        Some(BandDet::Plain(d)) => Some(plain(d)),
+        Some(BandDet::Singular) => None,
+        _ => gj_inverse(y, work, z),
+    }
+}
+
 /// |d| as the plain `Scaled` number that `lu_abs_det` or `gj_inverse` would hold.
 #[inline(always)]
 fn plain(d: f64) -> Scaled {
@@ -189,12 +211,7 @@ where
     cholesky_into(&w.m, &mut w.l, 0.0)?;
     // log det M by `fdlog`, as the lockstep lanes take it
     let ldm = 2.0 * crate::linalg::chol_pivot_product(&w.l).ln_fd();
-    let z = &mut w.z;
-    let dy = match band.map(|b| band::inverse(b, vars, |r, k, v| z[(r, k)] = v)) {
-        Some(BandDet::Plain(d)) => plain(d),
-        Some(BandDet::Singular) => return None,
-        _ => gj_inverse(&w.y, &mut w.t, &mut w.z)?,
-    };
+    let dy = y_inverse(band, vars, &w.y, &mut w.t, &mut w.z)?;
     spd_inverse_from_chol(&w.l, &mut w.p, &mut w.t);
     // R = P Y
     for i in 0..n {

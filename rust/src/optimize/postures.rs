@@ -421,8 +421,7 @@ where
         }
         pw.x[..ny].copy_from_slice(&pw.sw.best[..ny]);
         let (c, kappa) = (std::mem::take(&mut pw.c), std::mem::take(&mut pw.kappa));
-        let band = info.band.as_ref();
-        let res = run_objective(args.objective, &c, &kappa, weights, (free, band), opts, pw);
+        let res = run_objective(args.objective, &c, &kappa, weights, info, opts, pw);
         (pw.c, pw.kappa) = (c, kappa);
         if let Some(out) = res {
             if out.f > best_f || best_out.is_none() {
@@ -493,7 +492,7 @@ fn run_objective<D: Size>(
     c: &[Mat<D>],
     kappa: &[f64],
     weights: &[f64],
-    (free, band): (&[(usize, usize)], Option<&BandCycle>),
+    info: &PatternInfo,
     opts: &Options,
     pw: &mut PostureWork<D>,
 ) -> Option<Run>
@@ -501,6 +500,7 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    let (free, band) = (&info.free[..], info.band.as_ref());
     let ny = free.len();
     let (gk, hk, w, nw) = (&mut pw.gk, &mut pw.hk, &mut pw.sw.yw, &mut pw.nw);
     let mut x = std::mem::take(&mut pw.x);

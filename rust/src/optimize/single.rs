@@ -19,7 +19,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
-use super::band::{self, BandCycle, BandDet};
+use super::band::BandCycle;
 use super::cycle3;
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
@@ -199,12 +199,9 @@ where
         if self.zinv_ok.is_none() {
             self.best_y_and_gdiag(free);
             // as `objective::derivs` inverts Y (the lanes' Y^{-1} at the best has these bits)
-            let (x, zinv) = (&self.best[..free.len()], &mut self.zinv);
-            let ok = match band.map(|b| band::inverse(b, x, |r, c, v| zinv[(r, c)] = v)) {
-                Some(BandDet::Plain(_)) => true,
-                Some(BandDet::Singular) => false,
-                _ => crate::linalg::gj_inverse(&self.tmp2, &mut self.tmp, &mut self.zinv).is_some(),
-            };
+            let x = &self.best[..free.len()];
+            let ok =
+                objective::y_inverse(band, x, &self.tmp2, &mut self.tmp, &mut self.zinv).is_some();
             self.zinv_ok = Some(ok && self.zinv.iter().all(|v| v.is_finite()));
         }
         self.zinv_ok == Some(true)
