@@ -11,9 +11,10 @@
 //! Why: on the band, the pivoted elimination (per-lane pivot search and row exchanges by
 //! selects) was 36 % of the lockstep kernels' instructions at n = 6, and this form needs about
 //! 4 n^2 multiplications. `objective` (scalar) and `lockstep_kernels` (lanes) compute it in the
-//! same operation order, so the two paths keep the same bits. Where a product leaves the plain
-//! range (`RENORM_LO`..`RENORM_HI`, the range in which `Scaled` is not renormalised) the scalar
-//! path takes the pivoted elimination instead, and the lanes hand the instance to it.
+//! same operation order, so the two paths keep the same bits. Where an entry is outside
+//! `ENTRY_LO`..`ENTRY_HI` (so a product could leave the plain range) or det Y is outside
+//! `RENORM_LO`..`RENORM_HI` (the range in which `Scaled` is not renormalised) the scalar path takes
+//! the pivoted elimination instead, and the lanes hand the instance to it.
 
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
@@ -66,17 +67,25 @@ pub enum BandDet {
     NotPlain,
 }
 
-/// One step of a running product, and whether it stays plain: in range, or exactly zero because a
-/// factor is (the band's aligned starts have one b exactly zero).
+/// Band entries within `ENTRY_LO`..`ENTRY_HI` in magnitude (or exactly zero) keep every product
+/// of up to `MAX_N` of them (1e18^8 = 1e144) and each entry of Y^{-1} (a product of n - 1 of them
+/// over a det in the plain range: at most 1e126 x 1e150) inside the range where f64 is exact to
+/// rounding: no overflow, no subnormals.
+///
+/// Why the entries, not each partial product against `RENORM_LO`..`RENORM_HI`: the per-product test
+/// had been 6 % of the band's instructions at n = 6 (n^2 tests per inverse); this is 2 n, and the
+/// products themselves are unchanged. Entries outside the range (never seen on well-scaled
+/// problems, whose Y entries are near 1) take the pivoted elimination, as before.
+pub const ENTRY_LO: f64 = 1e-18;
+pub const ENTRY_HI: f64 = 1e18;
+
+/// Whether one entry keeps the closed form plain (see `ENTRY_LO`). Exact zeros do: the band's
+/// aligned starts have one b exactly zero.
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, as in the lanes
-pub fn step(acc: f64, x: f64) -> (f64, bool) {
-    let p = acc * x;
-    let a = p.abs();
-    (
-        p,
-        ((a >= RENORM_LO) & (a <= RENORM_HI)) | (x == 0.0) | (acc == 0.0),
-    )
+pub fn entry_plain(x: f64) -> bool {
+    let a = x.abs();
+    ((a >= ENTRY_LO) & (a <= ENTRY_HI)) | (x == 0.0)
 }
 
 /// det Y from the free entries `x`.
@@ -85,12 +94,10 @@ pub fn det(band: &BandCycle, x: &[f64]) -> BandDet {
     let n = band.n();
     let (mut pa, mut pb, mut plain) = (1.0, 1.0, true);
     for k in 0..n {
-        let (p, ok) = step(pa, x[band.a[k]]);
-        pa = p;
-        plain &= ok;
-        let (p, ok) = step(pb, x[band.b[k]]);
-        pb = p;
-        plain &= ok;
+        let (xa, xb) = (x[band.a[k]], x[band.b[k]]);
+        plain &= entry_plain(xa) & entry_plain(xb);
+        pa *= xa;
+        pb *= xb;
     }
     let d = if n % 2 == 1 { pa + pb } else { pa - pb };
     classify(d, plain)
@@ -117,34 +124,25 @@ pub fn inverse(band: &BandCycle, x: &[f64], mut z: impl FnMut(usize, usize, f64)
         BandDet::Plain(d) => d,
         other => return other,
     };
+    // every entry is plain (`det` checked them): the products below stay in range (`ENTRY_LO`)
     let inv = 1.0 / d;
-    let mut plain = true;
     let mut ap = [1.0f64; MAX_N];
     for j in 0..n {
         // ap[len] = a_{j+1} ... a_{j+len}
         for len in 1..n {
-            let (p, ok) = step(ap[len - 1], x[band.a[(j + len) % n]]);
-            ap[len] = p;
-            plain &= ok;
+            ap[len] = ap[len - 1] * x[band.a[(j + len) % n]];
         }
         let mut bp = 1.0;
         for k in 0..n {
             if k > 0 {
-                let (p, ok) = step(bp, x[band.b[(j + n - k) % n]]);
-                bp = p;
-                plain &= ok;
+                bp *= x[band.b[(j + n - k) % n]];
             }
             let e = (bp * ap[n - 1 - k]) * inv;
-            plain &= e.is_finite();
             let (r, c) = band.zpos[j * n + k];
             z(r, c, if k % 2 == 1 { -e } else { e });
         }
     }
-    if plain {
-        BandDet::Plain(d)
-    } else {
-        BandDet::NotPlain
-    }
+    BandDet::Plain(d)
 }
 
 /// The largest band on this path (the lanes' `MAX_N`; above it `structure` records no cycle).
@@ -228,19 +226,37 @@ mod tests {
         let mut x = ones.clone();
         x[band.a[0]] = f64::NAN;
         assert_eq!(det(&band, &x), BandDet::Singular);
-        // a product past RENORM_HI: the pivoted elimination takes over
+        // an entry past ENTRY_HI (a product past RENORM_HI): the pivoted elimination takes over
         let mut x = ones.clone();
         for k in 0..4 {
             x[band.a[k]] = 1e40;
         }
         assert_eq!(det(&band, &x), BandDet::NotPlain);
-        // a determinant in range whose inverse needs a product below RENORM_LO
+        // a determinant in range (1e80 1e-80 1e-80) whose inverse would need a product below
+        // RENORM_LO: its entries are out of range, so neither is taken
         let mut x = vec![1.0; 8];
         x[band.a[0]] = 1e80;
         x[band.a[1]] = 1e-80;
         x[band.a[2]] = 1e-80;
         x[band.b[0]] = 0.0;
-        assert!(matches!(det(&band, &x), BandDet::Plain(_)));
+        assert_eq!(det(&band, &x), BandDet::NotPlain);
         assert_eq!(inverse(&band, &x, |_, _, _| {}), BandDet::NotPlain);
+        // the edges of the entry range, and zero, are plain; just outside is not
+        for (v, plain) in [
+            (1e-18, true),
+            (1e18, true),
+            (0.0, true),
+            (9.9e-19, false),
+            (1.01e18, false),
+        ] {
+            let mut x = vec![1.5; 8];
+            x[band.b[1]] = -v;
+            assert_eq!(matches!(det(&band, &x), BandDet::Plain(_)), plain, "{v}");
+            assert_eq!(
+                matches!(inverse(&band, &x, |_, _, _| {}), BandDet::Plain(_)),
+                plain,
+                "{v}"
+            );
+        }
     }
 }

@@ -9,7 +9,7 @@
 //! checked instead, and a lane whose product would have been renormalised is reported `FALLBACK`:
 //! its instance is then solved by the scalar path.
 
-use super::band::BandCycle;
+use super::band::{BandCycle, ENTRY_HI, ENTRY_LO};
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
@@ -490,28 +490,11 @@ impl<const L: usize> Bufs<L> {
     }
 }
 
-/// `band::step` in every lane.
+/// `band::det` at the point `x`, every lane: det Y (signed); lanes where it is zero or not finite
+/// are cleared in `ok` (`BandDet::Singular`), lanes where an entry is out of `band::ENTRY_LO`..
+/// `ENTRY_HI` or det out of `range` in `plain` (`BandDet::NotPlain`).
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
-fn band_step<const L: usize>(
-    acc: &mut V<L>,
-    plain: &mut [bool; L],
-    x: &V<L>,
-    (lo, hi): (f64, f64),
-) {
-    for q in 0..L {
-        let p = acc[q] * x[q];
-        let a = p.abs();
-        plain[q] &= ((a >= lo) & (a <= hi)) | (x[q] == 0.0) | (acc[q] == 0.0);
-        acc[q] = p;
-    }
-}
-
-/// `band::det` at the point `x`, every lane: det Y (signed); lanes where it is zero or not finite
-/// are cleared in `ok` (`BandDet::Singular`), lanes where a product left the plain range in
-/// `plain` (`BandDet::NotPlain`).
-#[inline(always)]
-#[allow(clippy::manual_range_contains)]
 fn band_det<const L: usize>(
     n: usize,
     band: Band<'_>,
@@ -521,9 +504,17 @@ fn band_det<const L: usize>(
     range: (f64, f64),
 ) -> V<L> {
     let (mut pa, mut pb) = ([1.0f64; L], [1.0f64; L]);
+    let entry = |v: f64| {
+        let a = v.abs();
+        ((a >= ENTRY_LO) & (a <= ENTRY_HI)) | (v == 0.0)
+    };
     for k in 0..n {
-        band_step(&mut pa, plain, &x[band.a[k]], range);
-        band_step(&mut pb, plain, &x[band.b[k]], range);
+        let (xa, xb) = (&x[band.a[k]], &x[band.b[k]]);
+        for q in 0..L {
+            plain[q] &= entry(xa[q]) & entry(xb[q]);
+            pa[q] *= xa[q];
+            pb[q] *= xb[q];
+        }
     }
     let mut d = [0.0f64; L];
     for q in 0..L {
@@ -540,7 +531,7 @@ fn band_det<const L: usize>(
 }
 
 /// `band::inverse` at the point `x`, every lane: z := Y^{-1} (row-major), returns |det Y|; `ok`
-/// and `plain` as `band_det` and `gj_inverse` clear them.
+/// and `plain` as `band_det` clears them (the products of plain entries need no test of their own).
 #[inline(always)]
 fn band_inverse<const L: usize>(
     n: usize,
@@ -563,20 +554,23 @@ fn band_inverse<const L: usize>(
     for j in 0..n {
         // ap[len] = a_{j+1} ... a_{j+len}
         for len in 1..n {
-            let mut acc = ap[len - 1];
-            band_step(&mut acc, plain, &x[band.a[(j + len) % n]], range);
-            ap[len] = acc;
+            let xa = &x[band.a[(j + len) % n]];
+            for q in 0..L {
+                ap[len][q] = ap[len - 1][q] * xa[q];
+            }
         }
         let mut bp = [1.0f64; L];
         for k in 0..n {
             if k > 0 {
-                band_step(&mut bp, plain, &x[band.b[(j + n - k) % n]], range);
+                let xb = &x[band.b[(j + n - k) % n]];
+                for q in 0..L {
+                    bp[q] *= xb[q];
+                }
             }
             let am = &ap[n - 1 - k];
             let mut v = [0.0f64; L];
             for q in 0..L {
                 let e = (bp[q] * am[q]) * inv[q];
-                plain[q] &= e.is_finite();
                 v[q] = if k % 2 == 1 { -e } else { e };
             }
             // SAFETY: every position is < n * n <= z.len() (asserted here and in `resize`)

@@ -104,6 +104,17 @@ pub struct Beat<'a> {
 /// M_m: with a rank-2 M_m plus a ridge of 1e-4..1e-1 (eigenvalues of C near 3e-5), 8 of 4 x 10^4
 /// n = 6 cyclic-band instances ended up to 0.107 below the unpruned log A.C.
 pub fn near_best(z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
+    // n as a compile-time constant where the lanes serve it (n <= 8): the loops over W's columns
+    // have a known length, so they unroll without bounds checks (this test had been 12 % of the
+    // cyclic band's instructions at n = 6, most of it loop and index overhead)
+    crate::dispatch_n!(beat.n, near_best_in, z, beat)
+}
+
+/// `near_best` for n = `D::FIXED`, or any n (`Dyn`: the heap, no pre-test).
+#[inline(always)]
+fn near_best_in<D: crate::linalg::Size>(_: D, z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
+    const { assert!(D::FIXED <= 8) };
+    let fixed = D::FIXED;
     let Beat {
         zinv,
         gdiag,
@@ -111,51 +122,71 @@ pub fn near_best(z: impl Fn(usize) -> f64, beat: Beat<'_>) -> bool {
         n,
         rtol,
     } = beat;
+    let n = if fixed > 0 { fixed } else { n };
     let lim = rtol * rtol;
+    // the point's free entries, read once
+    let mut small_z = [0.0f64; 64];
+    let mut big_z = Vec::new();
+    let zv = if fixed > 0 {
+        &mut small_z[..free.len()]
+    } else {
+        big_z.resize(free.len(), 0.0);
+        &mut big_z[..]
+    };
+    for (a, v) in zv.iter_mut().enumerate() {
+        *v = z(a);
+    }
     // First a necessary condition that costs one pass over the free entries: within the
     // tolerance, Y Y^T - G_b = G_b^{1/2} E G_b^{1/2} with |E|_2 <= |E|_F <= rtol, so
     // |(Y Y^T - G_b)_ii| <= |E|_2 |G_b^{1/2} e_i|^2 <= rtol (G_b)_ii. Far from G_b (every
     // check of a run but the last one before it is pruned) this alone fails.
-    let mut dg = [0.0f64; 8];
-    if n <= 8 {
-        for (a, &(i, _)) in free.iter().enumerate() {
-            let za = z(a);
+    if fixed > 0 {
+        let mut dg = [0.0f64; 8];
+        for (&za, &(i, _)) in zv.iter().zip(free) {
             dg[i] += za * za;
         }
+        let gdiag = &gdiag[..n];
         if (0..n).any(|i| !((dg[i] - gdiag[i]).abs() <= rtol * gdiag[i])) {
             return false;
         }
     }
-    // W (row-major) on the stack for n <= 8, the heap above
+    // W = Y_b^{-1} Y, column-major, on the stack for n <= 8, the heap above
     let mut small = [0.0f64; 64];
     let mut big = Vec::new();
-    let wm = if n <= 8 {
+    let wm = if fixed > 0 {
         &mut small[..n * n]
     } else {
         big.resize(n * n, 0.0);
         &mut big[..]
     };
-    // column j of W = Y_b^{-1} (column j of Y), from the free entries (i, j)
-    for (a, &(i, j)) in free.iter().enumerate() {
-        let za = z(a);
+    let zinv = &zinv[..n * n];
+    // column j of W += (column i of Y_b^{-1}) Y_ij, over the free entries (i, j)
+    for (&za, &(i, j)) in zv.iter().zip(free) {
+        let (w, c) = (&mut wm[j * n..j * n + n], &zinv[i * n..i * n + n]);
         for r in 0..n {
-            wm[r * n + j] += zinv[r + i * n] * za;
+            w[r] += c[r] * za;
         }
     }
-    // |W W^T - I|_F^2, the diagonal first
-    let row = |r: usize| &wm[r * n..r * n + n];
-    let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    // |W^T W - I|_F^2 (= |W W^T - I|_F^2: the two have the same eigenvalues), the diagonal first
+    let col = |j: usize| &wm[j * n..j * n + n];
+    let dot = |a: &[f64], b: &[f64]| {
+        let mut s = 0.0;
+        for r in 0..n {
+            s += a[r] * b[r];
+        }
+        s
+    };
     let mut sq = 0.0;
-    for r in 0..n {
-        let e = dot(row(r), row(r)) - 1.0;
+    for j in 0..n {
+        let e = dot(col(j), col(j)) - 1.0;
         sq += e * e;
     }
     if !(sq <= lim) {
         return false;
     }
-    for r in 0..n {
-        for s in r + 1..n {
-            let e = dot(row(r), row(s));
+    for j in 0..n {
+        for k in j + 1..n {
+            let e = dot(col(j), col(k));
             sq += 2.0 * e * e;
         }
     }
