@@ -73,7 +73,7 @@ pub enum BandDet {
 /// rounding: no overflow, no subnormals.
 ///
 /// Why the entries, not each partial product against `RENORM_LO`..`RENORM_HI`: the per-product test
-/// had been 6 % of the band's instructions at n = 6 (n^2 tests per inverse); this is 2 n, and the
+/// had been 7 % of the band's solver instructions at n = 6 (n^2 tests per inverse); this is 2 n, and the
 /// products themselves are unchanged. Entries outside the range (never seen on well-scaled
 /// problems, whose Y entries are near 1) take the pivoted elimination, as before.
 pub const ENTRY_LO: f64 = 1e-18;

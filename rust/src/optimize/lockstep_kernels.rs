@@ -9,7 +9,7 @@
 //! checked instead, and a lane whose product would have been renormalised is reported `FALLBACK`:
 //! its instance is then solved by the scalar path.
 
-use super::band::{BandCycle, ENTRY_HI, ENTRY_LO};
+use super::band::{entry_plain, BandCycle};
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
@@ -504,14 +504,10 @@ fn band_det<const L: usize>(
     range: (f64, f64),
 ) -> V<L> {
     let (mut pa, mut pb) = ([1.0f64; L], [1.0f64; L]);
-    let entry = |v: f64| {
-        let a = v.abs();
-        ((a >= ENTRY_LO) & (a <= ENTRY_HI)) | (v == 0.0)
-    };
     for k in 0..n {
         let (xa, xb) = (&x[band.a[k]], &x[band.b[k]]);
         for q in 0..L {
-            plain[q] &= entry(xa[q]) & entry(xb[q]);
+            plain[q] &= entry_plain(xa[q]) & entry_plain(xb[q]);
             pa[q] *= xa[q];
             pb[q] *= xb[q];
         }

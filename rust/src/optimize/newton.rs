@@ -138,8 +138,10 @@ fn near_best_in<D: crate::linalg::Size>(_: D, z: impl Fn(usize) -> f64, beat: Be
     }
     // First a necessary condition that costs one pass over the free entries: within the
     // tolerance, Y Y^T - G_b = G_b^{1/2} E G_b^{1/2} with |E|_2 <= |E|_F <= rtol, so
-    // |(Y Y^T - G_b)_ii| <= |E|_2 |G_b^{1/2} e_i|^2 <= rtol (G_b)_ii. Far from G_b (every
-    // check of a run but the last one before it is pruned) this alone fails.
+    // |(Y Y^T - G_b)_ii| <= |E|_2 |G_b^{1/2} e_i|^2 <= rtol (G_b)_ii. At `PRUNE_RTOL` it alone
+    // rejects every check of a run but the last one before it is pruned; at `BAND_PRUNE_RTOL`
+    // far fewer (counted on the band at n = 6: 8 of 12.6 checks per instance pass it, and 5.6
+    // of those 8 prune).
     if fixed > 0 {
         let mut dg = [0.0f64; 8];
         for (&za, &(i, _)) in zv.iter().zip(free) {
