@@ -10,6 +10,7 @@
 //! its instance is then solved by the scalar path.
 
 use super::band::{entry_plain, BandCycle};
+use super::yyt::YytTerms;
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
 
@@ -87,7 +88,8 @@ pub struct Bufs<const L: usize> {
     pub res: [u8; L],
     /// The pattern's non-zero terms of the products with Y, as index lists (ascending, so the
     /// terms are added in the dense loops' order): for each entry (i, j <= i) of Y Y^T, in that
-    /// order, the k with (i, k) and (j, k) both free (`yyt_k[yyt_off[e]..yyt_off[e + 1]]`); for
+    /// order, the k with (i, k) and (j, k) both free (`yyt_k[yyt_off[e]..yyt_off[e + 1]]`, the
+    /// pattern's `YytTerms`); for
     /// each column j, the rows k with (k, j) free (`col_k`, `col_off`).
     yyt_k: Vec<usize>,
     yyt_off: Vec<usize>,
@@ -154,7 +156,13 @@ impl<const L: usize> Bufs<L> {
     /// upper triangles of the triangular factors) are zeroed here, once per group, instead of
     /// once per evaluation; the index lists of the products with Y are built here too, and the
     /// cycle of a cyclic band (`band`).
-    pub fn resize(&mut self, n: usize, free: &[(usize, usize)], band: Option<&BandCycle>) {
+    pub fn resize(
+        &mut self,
+        n: usize,
+        free: &[(usize, usize)],
+        band: Option<&BandCycle>,
+        yyt: &YytTerms,
+    ) {
         let nv = free.len();
         self.band_a.clear();
         self.band_b.clear();
@@ -168,17 +176,12 @@ impl<const L: usize> Bufs<L> {
             // `band_inverse` writes z at these positions unchecked (z has n * n entries)
             assert!(self.band_z.len() == n * n && self.band_z.iter().all(|&e| e < n * n));
         }
-        let is_free = |i: usize, j: usize| free.contains(&(i, j));
+        debug_assert_eq!(yyt.off.len(), n * (n + 1) / 2 + 1);
         self.yyt_k.clear();
+        self.yyt_k.extend_from_slice(&yyt.k);
         self.yyt_off.clear();
-        self.yyt_off.push(0);
-        for i in 0..n {
-            for j in 0..=i {
-                self.yyt_k
-                    .extend((0..n).filter(|&k| is_free(i, k) && is_free(j, k)));
-                self.yyt_off.push(self.yyt_k.len());
-            }
-        }
+        self.yyt_off.extend_from_slice(&yyt.off);
+        let is_free = |i: usize, j: usize| free.contains(&(i, j));
         self.col_k.clear();
         self.col_off.clear();
         self.col_off.push(0);

@@ -14,6 +14,7 @@ pub mod output;
 pub mod postures;
 pub mod single;
 pub mod structure;
+pub mod yyt;
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 use rayon::prelude::*;

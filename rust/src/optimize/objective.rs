@@ -14,6 +14,7 @@
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
 use super::band::{self, BandCycle, BandDet};
+use super::yyt::{c_plus_yyt_free, YytTerms};
 use crate::linalg::{
     cholesky_into, gj_inverse, ldl_det, lu_abs_det, spd_inverse_from_chol, zeros, Mat, Scaled, Size,
 };
@@ -169,9 +170,11 @@ fn plain(d: f64) -> Scaled {
 
 /// F at `vars` where |det Y| is known (`abs_det`, non-zero), from det(C + Y Y^T) alone; `None`
 /// where C + Y Y^T is not numerically SPD.
+/// C + Y Y^T is summed over the pattern's non-zero terms (`yyt`), the same bits as `det_m`'s dense
+/// sum; Y itself is not formed.
 pub fn value_with_abs_det<D: Size>(
     c: &Mat<D>,
-    free: &[(usize, usize)],
+    yyt: &YytTerms,
     vars: &[f64],
     abs_det: crate::linalg::Scaled,
     w: &mut YWork<D>,
@@ -183,8 +186,8 @@ where
     if abs_det.m == 0.0 {
         return None;
     }
-    fill_y(free, vars, &mut w.y);
-    let dm = det_m(c, w)?;
+    c_plus_yyt_free(c, vars, yyt, &mut w.m);
+    let dm = ldl_det(&mut w.m, 0.0)?;
     Some(abs_det.div(dm).ln_fd())
 }
 

@@ -103,6 +103,9 @@ where
     /// a rotated aligned order's rows and columns (`push_aligned`), kept to reuse their memory
     rot_p: Vec<usize>,
     rot_q: Vec<usize>,
+    /// the positions of each row in p and of each column in q (`triangle_factor`)
+    pos_p: Vec<usize>,
+    pos_q: Vec<usize>,
     /// Whether the aligned starts wait for `more_runs`, and on what.
     held: Held,
     pub y: Mat<D>,
@@ -144,6 +147,8 @@ where
             order: Vec::with_capacity(super::structure::MAX_MATCHINGS + 2),
             rot_p: Vec::with_capacity(n),
             rot_q: Vec::with_capacity(n),
+            pos_p: vec![0; n],
+            pos_q: vec![0; n],
             held: Held::Nothing,
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
@@ -282,12 +287,16 @@ where
     }
 }
 
-/// Y with Y Y^T = C inside the triangle (p[a], q[b]), a <= b: the reverse-Cholesky factor of C
-/// with rows taken in the order p.
+/// The free entries (`free`) of Y with Y Y^T = C inside the triangle (p[a], q[b]), a <= b, into
+/// `w.cand`: the reverse-Cholesky factor of C with rows taken in the order p, zero outside the
+/// triangle; the factor stays in `w.tmp2` (its diagonal: `push_aligned`'s |det Y|). What
+/// `reverse_factor_into_y` and `gather` would give, without forming Y. `false`: C in that order
+/// is not numerically SPD.
 fn triangle_factor<D: Size>(
     mech: &ScaledMech<D>,
     p: &[usize],
     q: &[usize],
+    free: &[(usize, usize)],
     w: &mut SolveWork<D>,
 ) -> bool
 where
@@ -300,7 +309,21 @@ where
             w.tmp[(a, b)] = mech.c[(p[n - 1 - a], p[n - 1 - b])];
         }
     }
-    reverse_factor_into_y(p, q, w)
+    if cholesky_into(&w.tmp, &mut w.tmp2, 0.0).is_none() {
+        return false;
+    }
+    for a in 0..n {
+        (w.pos_p[p[a]], w.pos_q[q[a]]) = (a, a);
+    }
+    for (v, &(i, j)) in w.cand.iter_mut().zip(free) {
+        let (a, b) = (w.pos_p[i], w.pos_q[j]);
+        *v = if a <= b {
+            w.tmp2[(n - 1 - a, n - 1 - b)]
+        } else {
+            0.0
+        };
+    }
+    true
 }
 
 /// Y with Y Y^T = G inside the triangle (p[a], q[b]), a <= b, where `w.tmp` holds G in the
@@ -565,8 +588,7 @@ where
 
     if let Some((p, q)) = &info.triangle {
         // the exact optimum: one run, which only confirms it
-        if triangle_factor(mech, p, q, w) {
-            gather(&w.y, free, &mut w.cand[..nv]);
+        if triangle_factor(mech, p, q, free, w) {
             w.starts.extend_from_slice(&w.cand[..nv]);
             w.order.push(0);
             return Plan::Runs(1);
@@ -719,8 +741,7 @@ where
             qr.extend(q0[r..].iter().chain(&q0[..r]));
             (&pr, &qr)
         };
-        if triangle_factor(mech, p, q, w) {
-            gather(&w.y, free, &mut w.cand[..nv]);
+        if triangle_factor(mech, p, q, free, w) {
             if only {
                 // a start's value only orders the starts (and it is triangular with a positive
                 // diagonal in its orders, so nonsingular); the run's first step evaluates it
@@ -733,7 +754,7 @@ where
                 for a in 0..p.len() {
                     dy.mul(w.tmp2[(a, a)]);
                 }
-                push_start(mech, free, dy, w);
+                push_start(mech, info, dy, w);
             }
         }
     }
@@ -905,16 +926,16 @@ where
 /// needed (`objective::value` had been 4 % of a cyclic band solve at n = 6, most of it the LU).
 fn push_start<D: Size>(
     mech: &ScaledMech<D>,
-    free: &[(usize, usize)],
+    info: &PatternInfo,
     abs_det: Scaled,
     w: &mut SolveWork<D>,
 ) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let nv = free.len();
-    if let Some(f) = objective::value_with_abs_det(&mech.c, free, &w.cand[..nv], abs_det, &mut w.yw)
-    {
+    let nv = info.free.len();
+    let (c, yyt) = (&mech.c, &info.yyt);
+    if let Some(f) = objective::value_with_abs_det(c, yyt, &w.cand[..nv], abs_det, &mut w.yw) {
         w.starts.extend_from_slice(&w.cand[..nv]);
         w.start_f.push(f);
     }

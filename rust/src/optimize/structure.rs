@@ -7,6 +7,7 @@
 use std::collections::HashSet;
 
 use super::band::BandCycle;
+use super::yyt::YytTerms;
 use crate::error::{Error, ErrorKind, Result};
 
 /// What the optimizer needs to know about one pattern.
@@ -46,6 +47,8 @@ pub struct PatternInfo {
     /// matrices with that two-block structure, and the optimum is a closed form
     /// (`single::split_factor`). n - k = 1: an entry alone in its row and its column.
     pub split: Option<(Vec<usize>, Vec<usize>, usize)>,
+    /// The non-zero terms of Y Y^T on the pattern (for C + Y Y^T in the start values and lanes).
+    pub yyt: YytTerms,
 }
 
 impl PatternInfo {
@@ -129,6 +132,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
     } else {
         None
     };
+    let yyt = YytTerms::new(n, &free);
     Ok(PatternInfo {
         n,
         free,
@@ -140,6 +144,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         cyclic_band,
         band,
         split,
+        yyt,
     })
 }
 
