@@ -1044,6 +1044,57 @@ mod tests {
         mech
     }
 
+    /// `triangle_factor` reads the start's free entries straight off the factor: the same bits
+    /// as forming Y (`reverse_factor_into_y`) and gathering it, for random orders (p, q), random
+    /// patterns (free entries inside and outside the triangle) and n = 1..8.
+    #[test]
+    fn the_start_read_off_the_factor_is_the_formed_and_gathered_y() {
+        use crate::test_rng::Lcg;
+        use nalgebra::Dyn;
+        let mut rng = Lcg(5);
+        let (mut inside, mut outside) = (0, 0);
+        let perm = |n: usize, rng: &mut Lcg| {
+            let mut v: Vec<usize> = (0..n).collect();
+            for i in (1..n).rev() {
+                v.swap(i, (rng.next_u64() >> 33) as usize % (i + 1));
+            }
+            v
+        };
+        for trial in 0..200 {
+            let n = 1 + trial % 8;
+            // an SPD M_m: G G^T + I
+            let g: Vec<f64> = (0..n * n).map(|_| rng.unit() - 0.5).collect();
+            let mut m = vec![0.0; n * n];
+            for i in 0..n {
+                for j in 0..n {
+                    m[i * n + j] = (0..n).map(|k| g[i * n + k] * g[j * n + k]).sum::<f64>()
+                        + if i == j { 1.0 } else { 0.0 };
+                }
+            }
+            let op = Operand::new("Mm", &m, vec![1], n * n).unwrap();
+            let mut mech = ScaledMech::new(Dyn(n), n);
+            super::super::scaled_mech_into(Dyn(n), &op, 0, &mut mech).unwrap();
+            let (p, q) = (perm(n, &mut rng), perm(n, &mut rng));
+            let free: Vec<(usize, usize)> = (0..n * n)
+                .map(|e| (e / n, e % n))
+                .filter(|_| rng.unit() < 0.5)
+                .collect();
+            let mut w = SolveWork::new(Dyn(n), n);
+            assert!(triangle_factor(&mech, &p, &q, &free, &mut w));
+            let got = w.cand[..free.len()].to_vec();
+            // the factor left in tmp2, formed into Y and gathered
+            assert!(reverse_factor_into_y(&p, &q, &mut w));
+            let mut want = vec![0.0; free.len()];
+            gather(&w.y, &free, &mut want);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "trial {trial}");
+            // both kinds of entries occur: inside the triangle (non-zero) and outside (zero)
+            inside += got.iter().filter(|&&v| v != 0.0).count();
+            outside += got.iter().filter(|&&v| v == 0.0).count();
+        }
+        assert!(inside > 100 && outside > 100, "{inside} {outside}");
+    }
+
     #[test]
     fn the_rotated_orders_and_the_pruning_radius_follow_the_band_and_the_mechanism() {
         // the n = 4 cyclic band: two matchings, one aligned order each
