@@ -339,7 +339,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
 {
     let free = &info.free[..];
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
-    b.resize(n, free, info.band.as_ref(), &info.yyt);
+    b.resize(n, free, info.band.as_ref(), info.yyt());
     let mut cx = Ctx {
         info,
         count,

@@ -154,8 +154,8 @@ impl<const L: usize> Bufs<L> {
     /// Sizes every buffer for n and the pattern's free entries (contents: finite values, so idle
     /// lanes stay harmless). Entries that the kernels never write (Y outside the pattern, the
     /// upper triangles of the triangular factors) are zeroed here, once per group, instead of
-    /// once per evaluation; the index lists of the products with Y are built here too, and the
-    /// cycle of a cyclic band (`band`).
+    /// once per evaluation; the index lists of the products with Y are built here too (those of
+    /// Y Y^T copied from the pattern's `yyt`), and the cycle of a cyclic band (`band`).
     pub fn resize(
         &mut self,
         n: usize,

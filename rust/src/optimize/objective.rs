@@ -169,9 +169,8 @@ fn plain(d: f64) -> Scaled {
 }
 
 /// F at `vars` where |det Y| is known (`abs_det`, non-zero), from det(C + Y Y^T) alone; `None`
-/// where C + Y Y^T is not numerically SPD.
-/// C + Y Y^T is summed over the pattern's non-zero terms (`yyt`), the same bits as `det_m`'s dense
-/// sum; Y itself is not formed.
+/// where C + Y Y^T is not numerically SPD. C + Y Y^T is summed over the pattern's non-zero terms
+/// (`yyt`), the same bits as `det_m`'s dense sum; Y itself is not formed.
 pub fn value_with_abs_det<D: Size>(
     c: &Mat<D>,
     yyt: &YytTerms,

@@ -934,7 +934,7 @@ fn push_start<D: Size>(
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let nv = info.free.len();
-    let (c, yyt) = (&mech.c, &info.yyt);
+    let (c, yyt) = (&mech.c, info.yyt());
     if let Some(f) = objective::value_with_abs_det(c, yyt, &w.cand[..nv], abs_det, &mut w.yw) {
         w.starts.extend_from_slice(&w.cand[..nv]);
         w.start_f.push(f);

@@ -5,6 +5,7 @@
 //! cyclic band, or splits into two blocks with a triangle each (closed forms too).
 
 use std::collections::HashSet;
+use std::sync::OnceLock;
 
 use super::band::BandCycle;
 use super::yyt::YytTerms;
@@ -47,13 +48,20 @@ pub struct PatternInfo {
     /// matrices with that two-block structure, and the optimum is a closed form
     /// (`single::split_factor`). n - k = 1: an entry alone in its row and its column.
     pub split: Option<(Vec<usize>, Vec<usize>, usize)>,
-    /// The non-zero terms of Y Y^T on the pattern (for C + Y Y^T in the start values and lanes).
-    pub yyt: YytTerms,
+    /// The non-zero terms of Y Y^T on the pattern (`yyt`), listed when first asked for: only the
+    /// start values of several starts and the lockstep lanes use them, and a topology sweep
+    /// analyses tens of thousands of patterns that need neither.
+    yyt: OnceLock<YytTerms>,
 }
 
 impl PatternInfo {
     pub fn is(&self, i: usize, j: usize) -> bool {
         self.free.binary_search(&(i, j)).is_ok()
+    }
+
+    /// The non-zero terms of Y Y^T on the pattern (for C + Y Y^T in the start values and lanes).
+    pub fn yyt(&self) -> &YytTerms {
+        self.yyt.get_or_init(|| YytTerms::new(self.n, &self.free))
     }
 
     /// Exactly one free entry per row and column: the optimum is the matching (diagonal) solution.
@@ -132,7 +140,6 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
     } else {
         None
     };
-    let yyt = YytTerms::new(n, &free);
     Ok(PatternInfo {
         n,
         free,
@@ -144,7 +151,7 @@ pub fn analyse(name: &'static str, entries: &[f64], n: usize) -> Result<PatternI
         cyclic_band,
         band,
         split,
-        yyt,
+        yyt: OnceLock::new(),
     })
 }
 
