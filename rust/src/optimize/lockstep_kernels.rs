@@ -88,9 +88,9 @@ pub struct Bufs<const L: usize> {
     pub res: [u8; L],
     /// The pattern's non-zero terms of the products with Y, as index lists (ascending, so the
     /// terms are added in the dense loops' order): for each entry (i, j <= i) of Y Y^T, in that
-    /// order, the k with (i, k) and (j, k) both free (`yyt_k[yyt_off[e]..yyt_off[e + 1]]`, the
-    /// pattern's `YytTerms`); for
-    /// each column j, the rows k with (k, j) free (`col_k`, `col_off`).
+    /// order, the k with (i, k) and (j, k) both free (`yyt_k[yyt_off[e]..yyt_off[e + 1]]`, a copy
+    /// of the pattern's `YytTerms`, so the kernels read only `Bufs`); for each column j, the rows
+    /// k with (k, j) free (`col_k`, `col_off`).
     yyt_k: Vec<usize>,
     yyt_off: Vec<usize>,
     col_k: Vec<usize>,
