@@ -28,20 +28,41 @@ pub fn par_map_first_err<T: Send>(
     Ok(out)
 }
 
+/// Whether every entry is finite: one pass without a branch per entry (the exponent field plus
+/// one carries into the sign bit exactly for inf and NaN), which the compiler vectorises. As an
+/// early-exit search in a function of its own it was 4 % of a 3 x 3 cyclic band's instructions.
+#[inline]
+fn all_finite(v: &[f64]) -> bool {
+    const EXP: u64 = 0x7ff0_0000_0000_0000;
+    const ONE: u64 = 1 << 52;
+    v.iter()
+        .fold(0u64, |acc, x| acc | ((x.to_bits() & EXP) + ONE))
+        >> 63
+        == 0
+}
+
+/// Item k of `op` has finite entries only; else the error names the first that is not.
+#[inline]
 pub fn check_finite(op: &Operand, k: usize) -> Result<()> {
-    if let Some(j) = op.item(k).iter().position(|x| !x.is_finite()) {
-        return Err(Error::new(
-            ErrorKind::NonFinite,
-            op.name,
-            format!(
-                "entry {} is {}; all entries must be finite",
-                j,
-                op.item(k)[j]
-            ),
-        )
-        .at(op.unravel(k)));
+    if all_finite(op.item(k)) {
+        Ok(())
+    } else {
+        Err(non_finite(op, k))
     }
-    Ok(())
+}
+
+/// The error for an item with a non-finite entry (kept out of line: the valid path is the hot one).
+#[cold]
+#[inline(never)]
+fn non_finite(op: &Operand, k: usize) -> Error {
+    let v = op.item(k);
+    let j = v.iter().position(|x| !x.is_finite()).unwrap_or(0);
+    Error::new(
+        ErrorKind::NonFinite,
+        op.name,
+        format!("entry {} is {}; all entries must be finite", j, v[j]),
+    )
+    .at(op.unravel(k))
 }
 
 /// A validated symmetric positive-definite matrix: symmetrized, with its Cholesky factor.
@@ -207,5 +228,43 @@ pub fn half_exp(l: f64) -> Scaled {
         Scaled { m: v, e: 0.0 }
     } else {
         Scaled { m: 1.0, e: 0.5 * l }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::all_finite;
+
+    #[test]
+    fn all_finite_agrees_with_is_finite_on_every_kind_of_value() {
+        let specials = [
+            0.0,
+            -0.0,
+            1.0,
+            -1.5e300,
+            f64::MAX,
+            f64::MIN,
+            f64::MIN_POSITIVE,
+            5e-324,
+            -5e-324,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            -f64::NAN,
+            f64::from_bits(0x7ff0_0000_0000_0001), // a signalling NaN
+            f64::from_bits(0x7fef_ffff_ffff_ffff), // the largest finite, by its bits
+        ];
+        for (i, &a) in specials.iter().enumerate() {
+            assert_eq!(all_finite(&[a]), a.is_finite(), "{a:e}");
+            for &b in &specials[i..] {
+                let v = [1.0, a, 2.0, b, 3.0];
+                assert_eq!(
+                    all_finite(&v),
+                    a.is_finite() && b.is_finite(),
+                    "{a:e} {b:e}"
+                );
+            }
+        }
+        assert!(all_finite(&[]));
     }
 }

@@ -128,20 +128,17 @@ pub fn exact_factor(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
     let us = roots(qu)?;
     let vs = roots(qv)?;
     // the larger u goes with the smaller v
-    let mut best: Option<([[f64; 3]; 3], f64)> = None;
-    for (u, v) in [(us[0], vs[1]), (us[1], vs[0])] {
-        let Some(y) = factor_at(c, u, v) else {
-            continue;
-        };
-        if !(residual(c, &y) <= MAX_RESIDUAL) {
-            continue;
-        }
-        let largest = largest_entry(&y);
-        if best.as_ref().is_none_or(|b| largest < b.1) {
-            best = Some((y, largest));
-        }
-    }
-    best.map(|b| b.0)
+    let [p, q] = [(us[0], vs[1]), (us[1], vs[0])].map(|(u, v)| factor_at(c, u, v));
+    // the one with the smaller largest entry (the first on a tie) among those whose residual is
+    // in range: the residual of the other is computed only when the preferred one fails it
+    let (first, second) = match (p, q) {
+        (Some(p), Some(q)) if largest_entry(&q) < largest_entry(&p) => (Some(q), Some(p)),
+        (p, q) => (p.or(q), q.filter(|_| p.is_some())),
+    };
+    [first, second]
+        .into_iter()
+        .flatten()
+        .find(|y| residual(c, y) <= MAX_RESIDUAL)
 }
 
 /// The smallest eigenvalue of a symmetric 3 x 3 matrix and a unit eigenvector (trigonometric
@@ -203,14 +200,18 @@ fn flip(c: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
 /// fails, the point nearest in the Frobenius norm itself (`frobenius_nearest`). `None` when C lies
 /// in the cone, or neither point has a factor in floating point.
 pub fn nearest_fold_factor(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
-    [metric_nearest(c), frobenius_nearest(c)]
-        .into_iter()
-        .flatten()
-        .find_map(|g| {
-            // G lies on the cone's boundary, where each quadratic has a double root: its vertex
-            let [(a2, a1, _), (b2, b1, _)] = coefficients(&g);
-            factor_at(&g, -a1 / (2.0 * a2), -b1 / (2.0 * b2))
-        })
+    // the Frobenius point (an eigenvalue problem: acos, cos) is computed only where the metric
+    // point gives no factor
+    metric_nearest(c)
+        .and_then(|g| vertex_factor(&g))
+        .or_else(|| frobenius_nearest(c).and_then(|g| vertex_factor(&g)))
+}
+
+/// The band's factor of a point G on the cone's boundary, where each quadratic has a double
+/// root: its vertex.
+fn vertex_factor(g: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
+    let [(a2, a1, _), (b2, b1, _)] = coefficients(g);
+    factor_at(g, -a1 / (2.0 * a2), -b1 / (2.0 * b2))
 }
 
 /// The point of the cone nearest to C in the Frobenius norm: the flip is an isometry that maps

@@ -237,16 +237,21 @@ where
 
 /// Sign convention: the largest-magnitude entry of each column of A is positive (first on ties).
 pub fn canonical_signs(a: &mut [f64], n: usize) {
+    if n == 0 {
+        return;
+    }
+    let a = &mut a[..n * n];
     for j in 0..n {
-        let mut best = 0;
-        for i in 1..n {
-            if a[i * n + j].abs() > a[best * n + j].abs() {
-                best = i;
+        // the column's largest |entry| so far and its sign, by rows (whole rows: no index checks)
+        let (mut best, mut neg) = (a[j].abs(), a[j] < 0.0);
+        for row in a.chunks_exact(n).skip(1) {
+            if row[j].abs() > best {
+                (best, neg) = (row[j].abs(), row[j] < 0.0);
             }
         }
-        if a[best * n + j] < 0.0 {
-            for i in 0..n {
-                a[i * n + j] = -a[i * n + j];
+        if neg {
+            for row in a.chunks_exact_mut(n) {
+                row[j] = -row[j];
             }
         }
     }
@@ -769,4 +774,56 @@ where
 /// Optimal structure matrices for every broadcast (mechanism, pattern) combination.
 pub fn optimize(args: &OptimizeArgs, opts: &Options) -> Result<OptimizeOutput> {
     crate::dispatch_n!(args.n, optimize_impl, args, opts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::canonical_signs;
+    use crate::test_rng::Lcg;
+
+    /// The convention written out index by index: the first row of the largest |entry| of each
+    /// column, which must not be negative.
+    fn by_definition(a: &[f64], n: usize) -> Vec<f64> {
+        let mut out = a.to_vec();
+        for j in 0..n {
+            let col: Vec<f64> = (0..n).map(|i| a[i * n + j]).collect();
+            let top = col.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let first = col.iter().position(|v| v.abs() == top).unwrap_or(0);
+            if col[first] < 0.0 {
+                for i in 0..n {
+                    out[i * n + j] = -a[i * n + j];
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn canonical_signs_follow_the_convention_with_ties_and_zeros() {
+        let mut rng = Lcg(7);
+        for n in 1..=8 {
+            for _ in 0..300 {
+                // few distinct magnitudes, so that ties and zero columns are common
+                let a: Vec<f64> = (0..n * n)
+                    .map(|_| {
+                        let m = (rng.unit() * 3.0).floor();
+                        if rng.unit() < 0.5 {
+                            -m
+                        } else {
+                            m
+                        }
+                    })
+                    .collect();
+                let mut got = a.clone();
+                canonical_signs(&mut got, n);
+                let want = by_definition(&a, n);
+                assert_eq!(
+                    got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                    "n = {n}, a = {a:?}"
+                );
+            }
+        }
+        canonical_signs(&mut [], 0);
+    }
 }
