@@ -133,7 +133,7 @@ pub fn exact_factor(c: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
     // in range: the residual of the other is computed only when the preferred one fails it
     let (first, second) = match (p, q) {
         (Some(p), Some(q)) if largest_entry(&q) < largest_entry(&p) => (Some(q), Some(p)),
-        (p, q) => (p.or(q), q.filter(|_| p.is_some())),
+        both => both,
     };
     [first, second]
         .into_iter()
