@@ -16,6 +16,9 @@ pub struct Operand<'a> {
     pub data: &'a [f64],
     pub batch: Vec<usize>,
     pub item_len: usize,
+    /// prod(batch), kept: the matching kernels ask for it once per group of eight instances,
+    /// where the product over the batch shape cost 6 % of an n = 2 diagonal solve.
+    count: usize,
 }
 
 impl<'a> Operand<'a> {
@@ -43,11 +46,13 @@ impl<'a> Operand<'a> {
             data,
             batch,
             item_len,
+            count,
         })
     }
 
+    #[inline]
     pub fn count(&self) -> usize {
-        self.batch.iter().product()
+        self.count
     }
 
     pub fn item(&self, k: usize) -> &'a [f64] {

@@ -183,16 +183,48 @@ impl Block {
     /// n x n matrices each, lane q's at q): the matrices `lane(q)` and `LaneOut::write_matrices`
     /// give, written as whole lanes (`output::Cols::store_block`).
     pub fn write_matrices(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
-        let n = matching.len();
-        let (a, m_r) = (&mut a[..LANES * n * n], &mut m_r[..LANES * n * n]);
-        // zeros in whole vectors, then the n non-zeros of each matrix (no test per element)
-        a.fill(0.0);
-        m_r.fill(0.0);
-        for (i, &j) in matching.iter().enumerate() {
-            let (pa, pm) = (i * n + j, i * n + i);
-            for q in 0..LANES {
-                a[q * n * n + pa] = self.entries[i][q];
-                m_r[q * n * n + pm] = self.m_r_diag[i][q];
+        // n fixed at compile time, as in `LaneOut::write_matrices`: at n = 2 the loop with n
+        // known only at run time (two `memset` calls, a bounds check per entry) was 18 % of a solve
+        match matching.len() {
+            1 => self.write_n::<1>(matching, a, m_r),
+            2 => self.write_n::<2>(matching, a, m_r),
+            3 => self.write_n::<3>(matching, a, m_r),
+            4 => self.write_n::<4>(matching, a, m_r),
+            5 => self.write_n::<5>(matching, a, m_r),
+            6 => self.write_n::<6>(matching, a, m_r),
+            7 => self.write_n::<7>(matching, a, m_r),
+            8 => self.write_n::<8>(matching, a, m_r),
+            n => {
+                let (a, m_r) = (&mut a[..LANES * n * n], &mut m_r[..LANES * n * n]);
+                // zeros in whole vectors, then the n non-zeros of each matrix
+                a.fill(0.0);
+                m_r.fill(0.0);
+                for (i, &j) in matching.iter().enumerate() {
+                    let (pa, pm) = (i * n + j, i * n + i);
+                    for q in 0..LANES {
+                        a[q * n * n + pa] = self.entries[i][q];
+                        m_r[q * n * n + pm] = self.m_r_diag[i][q];
+                    }
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn write_n<const N: usize>(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
+        let matching = &matching[..N];
+        let a = a[..LANES * N * N].chunks_exact_mut(N * N);
+        let m_r = m_r[..LANES * N * N].chunks_exact_mut(N * N);
+        for (q, (aq, mq)) in a.zip(m_r).enumerate() {
+            for i in 0..N {
+                for j in 0..N {
+                    aq[i * N + j] = if j == matching[i] {
+                        self.entries[i][q]
+                    } else {
+                        0.0
+                    };
+                    mq[i * N + j] = if i == j { self.m_r_diag[i][q] } else { 0.0 };
+                }
             }
         }
     }
@@ -213,6 +245,10 @@ pub struct Run<'a> {
     w_phi: Option<&'a Operand<'a>>,
     follows: [bool; MAX_OPERANDS],
     first: usize,
+    /// How many instances the operands that follow the batch hold (the least of their counts;
+    /// `usize::MAX` if none follows): the run's instances end there. Kept, so that a group's
+    /// checks are one comparison (the loop over the operands cost 10 % of an n = 2 solve).
+    end: usize,
     matching: &'a [usize],
 }
 
@@ -227,18 +263,30 @@ impl<'a> Run<'a> {
         first: usize,
         matching: &'a [usize],
     ) -> Option<Run<'a>> {
-        let run = Run {
+        let mut run = Run {
             ops: [mm, jtwj, rotor],
             w_phi,
             follows,
             first,
+            end: usize::MAX,
             matching,
         };
+        // an operand for all instances needs its one item; the others bound the run's end
         let mut has_items = true;
         for (op, follows) in run.operands().into_iter().flatten() {
-            has_items &= op.count() > if follows { first } else { 0 };
+            if follows {
+                run.end = run.end.min(op.count());
+            } else {
+                has_items &= op.count() > 0;
+            }
         }
-        has_items.then_some(run)
+        (has_items && first < run.end).then_some(run)
+    }
+
+    /// The run of the same operands from instance `first` on; `None` past their end.
+    #[inline]
+    pub fn at(&self, first: usize) -> Option<Run<'a>> {
+        (first < self.end).then_some(Run { first, ..*self })
     }
 
     /// The run's operands (mm, jtwj, rotor, w_phi; the pattern has none here), each with whether
@@ -255,14 +303,9 @@ impl<'a> Run<'a> {
     }
 
     /// How many instances from `first` on the operands hold (at most `LANES`).
+    #[inline]
     pub fn available(&self) -> usize {
-        let mut n = LANES;
-        for (op, follows) in self.operands().into_iter().flatten() {
-            if follows {
-                n = n.min(op.count() - self.first);
-            }
-        }
-        n
+        (self.end - self.first).min(LANES)
     }
 
     /// Instance q of the run. Private: q < `available()` is the caller's to keep (the run
@@ -1534,6 +1577,15 @@ mod tests {
         assert!(Run::new([&three, &one, &three], None, f, 3, &sigma).is_none());
         assert!(Run::new([&three, &one, &three], Some(&none), f, 0, &sigma).is_none());
         assert!(Run::new([&three, &none, &three], None, f, 0, &sigma).is_none());
+        // `at` moves along the same operands and ends where they do
+        let from = Run::new([&three, &one, &three], None, f, 0, &sigma).unwrap();
+        assert_eq!(from.available(), 3);
+        assert_eq!(from.at(2).unwrap().available(), 1);
+        assert!(from.at(3).is_none());
+        // no operand following the batch: every run holds a full group
+        let all = [false; MAX_OPERANDS];
+        let one_item = Run::new([&one, &one, &one], None, all, 0, &sigma).unwrap();
+        assert_eq!(one_item.at(1000).unwrap().available(), LANES);
         let run = Run::new([&three, &one, &three], None, f, 1, &sigma).unwrap();
         let mut block = Block::EMPTY;
         let too_many =

@@ -405,12 +405,19 @@ where
         matching: &[usize],
         end: usize,
     ) {
+        if self.start >= end {
+            return;
+        }
         let mut block = matching::Block::EMPTY;
+        let a = self.args;
+        let ops = [&a.mm, &a.jtwj, &a.rotor];
+        // the operands' checks once per chunk; a group's run is then one comparison
+        let from = matching::Run::new(ops, a.w_phi.as_ref(), follows, self.start, matching)
+            .expect("the broadcast's operands hold every instance of the batch");
         for first in (self.start..end).step_by(matching::LANES) {
             let cnt = (end - first).min(matching::LANES);
-            let a = self.args;
-            let ops = [&a.mm, &a.jtwj, &a.rotor];
-            let run = matching::Run::new(ops, a.w_phi.as_ref(), follows, first, matching)
+            let run = from
+                .at(first)
                 .expect("the broadcast's operands hold every instance of the batch");
             rf(&run, cnt, self.opts.tol, self.opts.max_iter, &mut block);
             if cnt == matching::LANES && block.ok.iter().all(|&o| o) {

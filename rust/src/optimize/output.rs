@@ -172,10 +172,13 @@ impl Cols<'_> {
         self.grad_norm[r.clone()].copy_from_slice(&b.grad_norm);
         self.converged[r.clone()].fill(true);
         self.unique[r.clone()].fill(true);
-        self.status[r].fill(status::OK as i64);
-        for q in 0..LANES {
-            self.attains_bound[k + q] = b.attains(q);
-            self.iterations[k + q] = b.iterations[q] as i64;
+        self.status[r.clone()].fill(status::OK as i64);
+        // whole slices, so that one bounds check covers the lanes
+        for (q, x) in self.attains_bound[r.clone()].iter_mut().enumerate() {
+            *x = b.attains(q);
+        }
+        for (x, &it) in self.iterations[r].iter_mut().zip(&b.iterations) {
+            *x = it as i64;
         }
     }
 
