@@ -501,17 +501,23 @@ impl Factors {
 #[inline(always)]
 fn gather<'a, const N: usize>(item: impl Fn(usize) -> &'a [f64]) -> (Sq<N>, Mask) {
     let mut m = [[splat(0.0); N]; N];
+    // the lengths first, for the whole group: in the common case (every lane's item of the size,
+    // as in any run) the mask starts as a constant. Why: a mask set byte by byte in the copy loop
+    // and read back as one word stalls on the store buffer (5 % of an n = 2 solve).
     let mut good = [true; LANES];
+    if !(0..LANES).all(|q| item(q).len() == N * N) {
+        for (q, g) in good.iter_mut().enumerate() {
+            *g = item(q).len() == N * N;
+        }
+    }
     for q in 0..LANES {
-        let src = item(q);
-        if src.len() == N * N {
+        if good[q] {
+            let src = &item(q)[..N * N];
             for i in 0..N {
                 for j in 0..N {
                     m[i][j][q] = src[i * N + j];
                 }
             }
-        } else {
-            good[q] = false;
         }
     }
     for i in 0..N {
@@ -726,10 +732,19 @@ fn load_roots<'a, const N: usize>(
 ) -> ([V; N], [V; N]) {
     let mut rot = [splat(1.0); N];
     let mut w = [splat(1.0); N];
+    // the lengths for the whole group first, as in `gather`
+    let sized = |q: usize| {
+        let it = inst(q);
+        it.rotor.len() == N && it.w_phi.is_none_or(|w| w.len() == N)
+    };
     let mut good = [true; LANES];
+    if !(0..LANES).all(sized) {
+        for (q, g) in good.iter_mut().enumerate() {
+            *g = sized(q);
+        }
+    }
     for q in 0..LANES {
         let it = inst(q);
-        good[q] = it.rotor.len() == N && it.w_phi.is_none_or(|w| w.len() == N);
         if good[q] {
             for i in 0..N {
                 rot[i][q] = it.rotor[i];
