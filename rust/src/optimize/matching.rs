@@ -316,9 +316,11 @@ impl<'a> Run<'a> {
         let i = self.first + q;
         let item = |op: &'a Operand<'a>, follows: bool| {
             let k = if follows { i } else { 0 };
-            // SAFETY: `new` checked that the run's operands hold item first (or 0), and the
-            // caller keeps q < available(), so item k is inside `data` (whose length `Operand::
-            // new` checked). Unchecked, so that what a kernel does not read is not computed.
+            // SAFETY: `new` and `at` keep first < end, the least count of the operands that
+            // follow the batch, and `new` checked that the others hold item 0; the caller keeps
+            // q < available() <= end - first, so item k is inside `data` (whose length
+            // `Operand::new` checked). Unchecked, so that what a kernel does not read is not
+            // computed.
             unsafe {
                 op.data
                     .get_unchecked(k * op.item_len..(k + 1) * op.item_len)
@@ -774,9 +776,14 @@ fn roots_checked<const N: usize>(v: &mut [V; N], good: &mut Mask) {
     for vi in v.iter_mut() {
         for q in 0..LANES {
             let x = vi[q];
-            let pos = (x > 0.0) & (x < f64::INFINITY);
+            // x in (0, inf) by two vector comparisons: written as (x > 0) & (x < inf), LLVM
+            // turns the test into a floating-point class test done lane by lane in integer
+            // registers, a sixth of an n = 2 solve (x * 0 is 0 exactly for finite x, NaN else).
+            // The root for every lane, then a select (where x > 0 it is x.sqrt() itself).
+            let r = x.abs().sqrt();
+            let pos = (x > 0.0) & (x * 0.0 == 0.0);
             good[q] &= pos;
-            vi[q] = if pos { x.sqrt() } else { 1.0 };
+            vi[q] = if pos { r } else { 1.0 };
         }
     }
 }
@@ -1464,6 +1471,48 @@ mod tests {
                     assert!((r.scalars[2] / bound - 1.0).abs() < 1e-10);
                     assert!((r.scalars[3] - r.scalars[0] / r.scalars[2]).abs() < 1e-12);
                     assert!(r.scalars[3] <= 1.0 + 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn roots_checked_accepts_exactly_the_finite_positive_entries() {
+        // the special values against the definition: x in (0, inf) gets x.sqrt(), else 1 and the
+        // lane is cleared
+        let specials = [
+            0.0,
+            -0.0,
+            f64::MIN_POSITIVE / 4.0,
+            f64::MIN_POSITIVE,
+            1.0,
+            f64::MAX,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            -1.0,
+            -f64::MIN_POSITIVE / 4.0,
+            2.5e-300,
+        ];
+        for start in 0..specials.len() {
+            let mut v = [[0.0; LANES]; 2];
+            for (k, slot) in v.iter_mut().flatten().enumerate() {
+                *slot = specials[(start + k) % specials.len()];
+            }
+            let before = v;
+            let mut good = [true; LANES];
+            roots_checked(&mut v, &mut good);
+            for q in 0..LANES {
+                let ok = (0..2).all(|i| before[i][q] > 0.0 && before[i][q].is_finite());
+                assert_eq!(good[q], ok, "lane {q}: {:?}", [before[0][q], before[1][q]]);
+                for i in 0..2 {
+                    let x = before[i][q];
+                    let want = if x > 0.0 && x.is_finite() {
+                        x.sqrt()
+                    } else {
+                        1.0
+                    };
+                    assert_eq!(v[i][q].to_bits(), want.to_bits(), "x = {x:e}");
                 }
             }
         }
