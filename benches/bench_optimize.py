@@ -1,11 +1,12 @@
 """Throughput of gearcap.optimize on batches of random instances, against baselines measured in the same run.
 
-    python benches/bench_optimize.py [--quick] [--count 100000] [--scipy-cases 200] [--repeat 3]
+    python benches/bench_optimize.py [--quick] [--count 100000] [--scipy-cases 200] [--repeat 3] [--min-time 1]
 
 For each case (one pattern per run: diagonal n = 2, 3, 6; upper-with-zeros and cyclic band n = 3, 6; and,
 without a target, the bidiagonal pattern at n = 3, whose solve takes the Newton path) it builds
 `count` random instances (random SPD M_m and J^T W J, random rotor inertias), times gearcap.optimize on the whole
-batch (best of `repeat`), and measures in the same run
+batch (the best of at least `repeat` calls, and of as many more as fit in `min_time` seconds), and measures
+in the same run
 
   (a) for the diagonal pattern, a batched-numpy Newton baseline: Newton in u = log x, x_i = I_i g_ii^2 / M_m,ii,
       on G(u) = 0.5 sum u - log det(C + diag e^u) (C the correlation matrix of M_m), vectorised over the
@@ -13,7 +14,8 @@ batch (best of `repeat`), and measures in the same run
   (b) scipy.optimize.minimize (BFGS, analytic gradient, started at the 1-DOF inertia match) per case on a
       sample of `scipy_cases` instances;
 
-and prints solves/s, the ratios, the targets of issue 3 and the agreement of gearcap's log A.C. with the
+each timed the same way (the numpy baseline: at least `repeat - 1` calls; scipy: at least two passes over
+the sample, the best pass), and prints solves/s, the ratios, the targets of issue 3 and the agreement of gearcap's log A.C. with the
 baselines on the sample (gearcap must agree to 1e-9 and scipy must never be better by more than 1e-9).
 `--quick` uses 10^4 instances and 50 scipy cases. Needs an optimised build (`maturin develop --release`).
 """
@@ -143,12 +145,21 @@ def scipy_one(Mm, rotor, P):
 # ---- driver ---------------------------------------------------------------------------------------
 
 
-def best_time(fn, repeat):
-    best, out = float("inf"), None
-    for _ in range(repeat):
+def best_time(fn, repeat, min_time):
+    """The best of at least `repeat` calls, and of as many more as start within `min_time` seconds.
+
+    Why a time window and not only a count: on a shared 2-core machine another tenant's load comes
+    and goes, and `repeat` calls of a fast case (2 ms each) all fall inside one such episode: the
+    same build's best of 15 calls ranged 3.2e7-6.1e7 solves/s between runs, the best over one second
+    5.9e7-6.1e7. Every rate here (gearcap, numpy, scipy) is timed this way.
+    """
+    best, out, k = float("inf"), None, 0
+    t_end = time.perf_counter() + min_time
+    while k < repeat or time.perf_counter() < t_end:
         t0 = time.perf_counter()
         out = fn()
         best = min(best, time.perf_counter() - t0)
+        k += 1
     return best, out
 
 
@@ -162,10 +173,14 @@ def main(argv=None) -> int:
     p.add_argument("--count", type=int, default=None)
     p.add_argument("--scipy-cases", type=int, default=None)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--min-time", type=float, default=None,
+                   help="seconds over which each rate's best call is taken (default 1; 0.2 with --quick)")
     args = p.parse_args(argv)
     count = args.count or (10_000 if args.quick else 100_000)
     ns = args.scipy_cases or (50 if args.quick else 200)
+    min_time = args.min_time if args.min_time is not None else (0.2 if args.quick else 1.0)
     print(f"gearcap {gearcap.__version__}  count={count}  scipy sample={ns}  tol={TOL:g}  "
+          f"best over >= {args.repeat} calls and {min_time:g} s  "
           f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}  cpus={os.cpu_count()}")
     head = (f"{'pattern':<12}{'n':>2} | {'gearcap/s':>9} {'target':>9} {'ok':>3} | {'numpy/s':>9} {'gc/np':>9} | "
             f"{'scipy/s':>9} {'gc/scipy':>9} {'ok':>3} | {'max dlog np':>11} {'max dlog sp':>11} {'sp better':>9}")
@@ -177,14 +192,14 @@ def main(argv=None) -> int:
         Mm, J, rot = instances(n, count, rng)
         P = pattern(kind, n)
         gearcap.optimize(Mm[:100], J[:100], rot[:100], P)  # warm-up
-        t_gc, res = best_time(lambda: gearcap.optimize(Mm, J, rot, P, tol=TOL), args.repeat)
+        t_gc, res = best_time(lambda: gearcap.optimize(Mm, J, rot, P, tol=TOL), args.repeat, min_time)
         gc_rate = count / t_gc
         conv = np.asarray(res.converged)
         lac_gc = np.asarray(res.log_ac)
 
         np_rate = gc_np = d_np = None
         if kind == "diagonal":
-            t_np, (A_np, _) = best_time(lambda: numpy_diagonal_newton(Mm, rot), max(1, args.repeat - 1))
+            t_np, (A_np, _) = best_time(lambda: numpy_diagonal_newton(Mm, rot), max(1, args.repeat - 1), min_time)
             np_rate = count / t_np
             gc_np = gc_rate / np_rate
             sample = rng.choice(count, size=min(count, 2000), replace=False)
@@ -193,9 +208,7 @@ def main(argv=None) -> int:
             d_np = max(d_np, float(dA))
 
         idx = rng.choice(count, size=min(ns, count), replace=False)
-        t0 = time.perf_counter()
-        A_sp = np.array([scipy_one(Mm[k], rot[k], P) for k in idx])
-        t_sp = time.perf_counter() - t0
+        t_sp, A_sp = best_time(lambda: np.array([scipy_one(Mm[k], rot[k], P) for k in idx]), 2, min_time)
         sp_rate = len(idx) / t_sp
         diff = log_ac(Mm[idx], J[idx], rot[idx], A_sp) - lac_gc[idx]
         d_sp = float(np.max(np.abs(diff)))
