@@ -89,37 +89,66 @@ impl Default for LaneOut {
 impl LaneOut {
     /// The full row-major A and M_r (n x n each) of this result into `a` and `m_r`.
     pub fn write_matrices(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
-        // n fixed at compile time: a few stores per row, not two `memset` calls per instance
-        match matching.len() {
-            2 => self.write_n::<2>(matching, a, m_r),
-            3 => self.write_n::<3>(matching, a, m_r),
-            4 => self.write_n::<4>(matching, a, m_r),
-            5 => self.write_n::<5>(matching, a, m_r),
-            6 => self.write_n::<6>(matching, a, m_r),
-            7 => self.write_n::<7>(matching, a, m_r),
-            8 => self.write_n::<8>(matching, a, m_r),
-            n => {
-                a[..n * n].fill(0.0);
-                m_r[..n * n].fill(0.0);
-                for i in 0..n {
-                    a[i * n + matching[i]] = self.entries[i];
-                    m_r[i * n + i] = self.m_r_diag[i];
+        let (e, d) = (&self.entries, &self.m_r_diag);
+        write_matching(matching, 1, |_, i| e[i], |_, i| d[i], a, m_r);
+    }
+}
+
+/// A and M_r of `count` consecutive results that share `matching` (row-major n x n each, one
+/// after the other in `a` and `m_r`), from result q's entries `entry(q, i)` = A_{i, matching[i]}
+/// and diagonal `diag(q, i)` = (M_r)_ii. With n fixed at compile time up to `MAX_N`: a few stores
+/// per row, where n known only at run time had cost two `memset` calls and a bounds check per
+/// entry (18 % of an n = 2 solve when a group's results were stored that way).
+#[inline(always)]
+fn write_matching(
+    matching: &[usize],
+    count: usize,
+    entry: impl Fn(usize, usize) -> f64,
+    diag: impl Fn(usize, usize) -> f64,
+    a: &mut [f64],
+    m_r: &mut [f64],
+) {
+    match matching.len() {
+        1 => write_fixed::<1>(matching, count, entry, diag, a, m_r),
+        2 => write_fixed::<2>(matching, count, entry, diag, a, m_r),
+        3 => write_fixed::<3>(matching, count, entry, diag, a, m_r),
+        4 => write_fixed::<4>(matching, count, entry, diag, a, m_r),
+        5 => write_fixed::<5>(matching, count, entry, diag, a, m_r),
+        6 => write_fixed::<6>(matching, count, entry, diag, a, m_r),
+        7 => write_fixed::<7>(matching, count, entry, diag, a, m_r),
+        8 => write_fixed::<8>(matching, count, entry, diag, a, m_r),
+        n => {
+            let (a, m_r) = (&mut a[..count * n * n], &mut m_r[..count * n * n]);
+            // zeros in whole vectors, then the n non-zeros of each matrix
+            a.fill(0.0);
+            m_r.fill(0.0);
+            for (i, &j) in matching.iter().enumerate() {
+                for q in 0..count {
+                    a[q * n * n + i * n + j] = entry(q, i);
+                    m_r[q * n * n + i * n + i] = diag(q, i);
                 }
             }
         }
     }
+}
 
-    #[inline(always)]
-    fn write_n<const N: usize>(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
-        let (matching, a, m_r) = (&matching[..N], &mut a[..N * N], &mut m_r[..N * N]);
+#[inline(always)]
+fn write_fixed<const N: usize>(
+    matching: &[usize],
+    count: usize,
+    entry: impl Fn(usize, usize) -> f64,
+    diag: impl Fn(usize, usize) -> f64,
+    a: &mut [f64],
+    m_r: &mut [f64],
+) {
+    let matching = &matching[..N];
+    let a = a[..count * N * N].chunks_exact_mut(N * N);
+    let m_r = m_r[..count * N * N].chunks_exact_mut(N * N);
+    for (q, (aq, mq)) in a.zip(m_r).enumerate() {
         for i in 0..N {
             for j in 0..N {
-                a[i * N + j] = if j == matching[i] {
-                    self.entries[i]
-                } else {
-                    0.0
-                };
-                m_r[i * N + j] = if i == j { self.m_r_diag[i] } else { 0.0 };
+                aq[i * N + j] = if j == matching[i] { entry(q, i) } else { 0.0 };
+                mq[i * N + j] = if i == j { diag(q, i) } else { 0.0 };
             }
         }
     }
@@ -183,50 +212,8 @@ impl Block {
     /// n x n matrices each, lane q's at q): the matrices `lane(q)` and `LaneOut::write_matrices`
     /// give, written as whole lanes (`output::Cols::store_block`).
     pub fn write_matrices(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
-        // n fixed at compile time, as in `LaneOut::write_matrices`: at n = 2 the loop with n
-        // known only at run time (two `memset` calls, a bounds check per entry) was 18 % of a solve
-        match matching.len() {
-            1 => self.write_n::<1>(matching, a, m_r),
-            2 => self.write_n::<2>(matching, a, m_r),
-            3 => self.write_n::<3>(matching, a, m_r),
-            4 => self.write_n::<4>(matching, a, m_r),
-            5 => self.write_n::<5>(matching, a, m_r),
-            6 => self.write_n::<6>(matching, a, m_r),
-            7 => self.write_n::<7>(matching, a, m_r),
-            8 => self.write_n::<8>(matching, a, m_r),
-            n => {
-                let (a, m_r) = (&mut a[..LANES * n * n], &mut m_r[..LANES * n * n]);
-                // zeros in whole vectors, then the n non-zeros of each matrix
-                a.fill(0.0);
-                m_r.fill(0.0);
-                for (i, &j) in matching.iter().enumerate() {
-                    let (pa, pm) = (i * n + j, i * n + i);
-                    for q in 0..LANES {
-                        a[q * n * n + pa] = self.entries[i][q];
-                        m_r[q * n * n + pm] = self.m_r_diag[i][q];
-                    }
-                }
-            }
-        }
-    }
-
-    #[inline(always)]
-    fn write_n<const N: usize>(&self, matching: &[usize], a: &mut [f64], m_r: &mut [f64]) {
-        let matching = &matching[..N];
-        let a = a[..LANES * N * N].chunks_exact_mut(N * N);
-        let m_r = m_r[..LANES * N * N].chunks_exact_mut(N * N);
-        for (q, (aq, mq)) in a.zip(m_r).enumerate() {
-            for i in 0..N {
-                for j in 0..N {
-                    aq[i * N + j] = if j == matching[i] {
-                        self.entries[i][q]
-                    } else {
-                        0.0
-                    };
-                    mq[i * N + j] = if i == j { self.m_r_diag[i][q] } else { 0.0 };
-                }
-            }
-        }
+        let (e, d) = (&self.entries, &self.m_r_diag);
+        write_matching(matching, LANES, |q, i| e[i][q], |q, i| d[i][q], a, m_r);
     }
 }
 
