@@ -17,7 +17,8 @@ in the same run
 each timed the same way (the numpy baseline: at least `repeat - 1` calls; scipy: at least two passes over
 the sample, the best pass), and prints solves/s, the ratios, the targets of issue 3 and the agreement of gearcap's log A.C. with the
 baselines on the sample (gearcap must agree to 1e-9 and scipy must never be better by more than 1e-9).
-`--quick` uses 10^4 instances and 50 scipy cases. Needs an optimised build (`maturin develop --release`).
+`--quick` uses 10^4 instances, 50 scipy cases and a 0.2 s window (too few instances for the second thread
+to pay off: its figures are not comparable with the targets). Needs an optimised build (`maturin develop --release`).
 """
 
 from __future__ import annotations
