@@ -117,18 +117,9 @@ fn write_matching(
         6 => write_fixed::<6>(matching, count, entry, diag, a, m_r),
         7 => write_fixed::<7>(matching, count, entry, diag, a, m_r),
         8 => write_fixed::<8>(matching, count, entry, diag, a, m_r),
-        n => {
-            let (a, m_r) = (&mut a[..count * n * n], &mut m_r[..count * n * n]);
-            // zeros in whole vectors, then the n non-zeros of each matrix
-            a.fill(0.0);
-            m_r.fill(0.0);
-            for (i, &j) in matching.iter().enumerate() {
-                for q in 0..count {
-                    a[q * n * n + i * n + j] = entry(q, i);
-                    m_r[q * n * n + i * n + i] = diag(q, i);
-                }
-            }
-        }
+        // the lane kernels exist for n = 1..=MAX_N only (`kernels`), and their results hold MAX_N
+        // entries: a run-time-n writer here would be dead code
+        n => unreachable!("a matching kernel's result at n = {n}"),
     }
 }
 
