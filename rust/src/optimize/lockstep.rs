@@ -98,6 +98,8 @@ struct State {
     unique: bool,
     /// the outcome of the run whose uniqueness test is due (`Need::Unique`)
     pending: Option<Outcome>,
+    /// whether `Bufs::beats` holds this lane's current best to prune against (`prune_checks`)
+    beat_loaded: bool,
     // the run
     first: bool,
     f: f64,
@@ -126,6 +128,7 @@ impl State {
         best: None,
         unique: false,
         pending: None,
+        beat_loaded: false,
         first: true,
         f: 0.0,
         scale: 0.0,
@@ -403,9 +406,10 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
                 }
             }
             kern::factor(b, unique > 0);
+            let near = prune_checks(n, lanes, b, info);
             for (q, lane) in lanes.iter_mut().enumerate() {
                 match lane.st.need {
-                    Need::Factor => on_factor(q, lane, b, &mut cx, host),
+                    Need::Factor => on_factor(q, lane, b, &mut cx, host, near[q]),
                     Need::Unique => on_unique(q, lane, b, &mut cx, host),
                     _ => {}
                 }
@@ -429,6 +433,39 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
             }
         }
     }
+}
+
+/// After a factorisation call: for each lane that `on_factor` will ask whether its Newton step
+/// lands near its best optimum (an undamped step, a converged best to prune against), the answer
+/// of `newton::near_best`, computed for all of them at once (`lockstep_prune`); false elsewhere.
+#[inline(always)]
+fn prune_checks<D: Size, const L: usize>(
+    n: usize,
+    lanes: &mut [Lane<D>],
+    b: &mut Bufs<L>,
+    info: &PatternInfo,
+) -> [bool; L]
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let mut want = [false; L];
+    for (q, lane) in lanes.iter_mut().enumerate() {
+        let st = &mut lane.st;
+        // `on_factor`'s condition (`single::run_from_candidate`: only a converged best prunes)
+        want[q] = st.need == Need::Factor
+            && b.res[q] == OK
+            && st.mu == 0.0
+            && lane.w.prunes(&st.best, &info.free, info.band.as_ref());
+        if want[q] && !st.beat_loaded {
+            b.beats.load(q, lane.w.beat(&info.free));
+            st.beat_loaded = true;
+        }
+    }
+    if !want.contains(&true) {
+        return want;
+    }
+    b.beats.near(n, &info.free, &b.x, &b.dir, want)
 }
 
 /// Lanes that must ask again for a factorisation / a line-search value before the kernel runs
@@ -593,6 +630,10 @@ fn go_on<D: Size, H: Host<D>, const L: usize>(
 {
     let nv = b.nv;
     let better = definite.is_some();
+    if single::improves(&out, &lane.st.best) {
+        // a new best: the lanes' copy of the old one is stale
+        lane.st.beat_loaded = false;
+    }
     single::record(
         out,
         nv,
@@ -690,13 +731,15 @@ fn on_derivs<D: Size, H: Host<D>, const L: usize>(
     st.need = Need::Factor;
 }
 
-/// After factoring -H + mu I: damping, the Newton step's tests, the line search's start.
+/// After factoring -H + mu I: damping, the Newton step's tests, the line search's start. `near`:
+/// the pruning test's verdict on this step (`prune_checks`; false where it does not apply).
 fn on_factor<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
     cx: &mut Ctx<'_>,
     host: &mut H,
+    near: bool,
 ) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -724,17 +767,11 @@ fn on_factor<D: Size, H: Host<D>, const L: usize>(
     } else {
         st.tiny = 0;
     }
-    // only a converged best prunes (`single::run_from_candidate`)
-    if st.mu == 0.0
-        && lane
-            .w
-            .prunes(&st.best, &cx.info.free, cx.info.band.as_ref())
-    {
-        let beat = lane.w.beat(&cx.info.free);
-        if newton::near_best(|k| b.x[k][q] + b.dir[k][q], beat) {
-            let out = outcome(st, Stop::Pruned);
-            return end_run(q, lane, b, cx, host, out);
-        }
+    // undamped, and near a converged best (`single::run_from_candidate`'s pruning)
+    if near {
+        debug_assert!(st.mu == 0.0);
+        let out = outcome(st, Stop::Pruned);
+        return end_run(q, lane, b, cx, host, out);
     }
     // dec_tol = 0 for the single-instance problem
     if dd <= 0.0 * (1.0 + f.abs()) {

@@ -10,6 +10,7 @@
 //! its instance is then solved by the scalar path.
 
 use super::band::{entry_plain, BandCycle};
+use super::lockstep_prune::Beats;
 use super::yyt::YytTerms;
 use crate::fdlog::ln_lanes;
 use crate::linalg::{RENORM_HI, RENORM_LO};
@@ -100,6 +101,8 @@ pub struct Bufs<const L: usize> {
     band_a: Vec<usize>,
     band_b: Vec<usize>,
     band_z: Vec<usize>,
+    /// each lane's optimum to prune against, and the pruning test's scratch
+    pub beats: Beats<L>,
     /// the plain range, [RENORM_LO, RENORM_HI] (narrowed by tests to exercise the fallback)
     pub lo: f64,
     pub hi: f64,
@@ -146,6 +149,7 @@ impl<const L: usize> Bufs<L> {
             band_a: Vec::new(),
             band_b: Vec::new(),
             band_z: Vec::new(),
+            beats: Beats::new(),
             lo: RENORM_LO,
             hi: RENORM_HI,
         }
@@ -191,6 +195,7 @@ impl<const L: usize> Bufs<L> {
         }
         self.n = n;
         self.nv = nv;
+        self.beats.resize(n, nv);
         for b in [
             &mut self.c,
             &mut self.y,
