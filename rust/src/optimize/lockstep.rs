@@ -10,7 +10,8 @@
 //! What stays scalar, per lane: the starts of each instance (`single::plan`, the same code as the
 //! scalar path), and the control of `newton::maximize`, replayed here as a state machine: each lane
 //! asks for derivatives, a factorisation or a line-search value, and the kernels serve all lanes
-//! asking for the same thing at once. Lanes are persistent: a lane that finishes an instance takes
+//! asking for the same thing at once (after a factorisation, the pruning test too:
+//! `lockstep_prune`). Lanes are persistent: a lane that finishes an instance takes
 //! the next one of the group. Each lane computes bit for bit what the scalar path computes for
 //! its instance (the kernels mirror the scalar operation order, no FMA; the state machine mirrors
 //! `maximize` and `single::solve` decision by decision; tests compare the two bitwise), so
