@@ -167,6 +167,22 @@ where
     narrow: Bufs<NARROW>,
     wide: Bufs<LANES>,
     lanes: Vec<Lane<D>>,
+    stage: Stage<D>,
+}
+
+/// Instances loaded ahead of the lanes that take them, so that their aligned starts are computed
+/// for all lanes at once (`lockstep_plan`, on a cyclic band: `single::plan_is_band_aligned`).
+struct Stage<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    /// whether this group's pattern is planned here
+    active: bool,
+    /// (index, mechanism key, data) of each loaded instance; `slots[next..len]` wait for a lane
+    slots: Vec<(usize, usize, Loaded<D>)>,
+    next: usize,
+    len: usize,
 }
 
 impl<D: Size> GroupWork<D>
@@ -192,6 +208,12 @@ where
                     st: State::IDLE,
                 })
                 .collect(),
+            stage: Stage {
+                active: false,
+                slots: (0..LANES).map(|_| (0, 0, Loaded::new(d, n))).collect(),
+                next: 0,
+                len: 0,
+            },
         }
     }
 }
@@ -261,8 +283,14 @@ pub fn solve_group_plain<D: Size, H: Host<D>>(
     run(info, count, tol, max_iter, gw, host)
 }
 
-struct Ctx<'a> {
+struct Ctx<'a, D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
     info: &'a PatternInfo,
+    /// instances loaded and planned ahead (`next_instance`)
+    stage: &'a mut Stage<D>,
     count: usize,
     next: usize,
     tol: f64,
@@ -271,7 +299,7 @@ struct Ctx<'a> {
 
 /// Loads the group's next valid instance into `into`: (index, mechanism key), or `None` at the end.
 fn next_loaded<D: Size, H: Host<D>>(
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
     into: &mut Loaded<D>,
 ) -> Option<(usize, usize)>
@@ -279,9 +307,23 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    while cx.next < cx.count {
-        let idx = cx.next;
-        cx.next += 1;
+    load_next(&mut cx.next, cx.count, host, into)
+}
+
+/// `next_loaded` on the group's position `next` of `count` instances.
+fn load_next<D: Size, H: Host<D>>(
+    next: &mut usize,
+    count: usize,
+    host: &mut H,
+    into: &mut Loaded<D>,
+) -> Option<(usize, usize)>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    while *next < count {
+        let idx = *next;
+        *next += 1;
         if let Some(key) = host.load(idx, into) {
             return Some((idx, key));
         }
@@ -313,6 +355,7 @@ fn run<D: Size, H: Host<D>>(
             max_iter,
             &mut gw.wide,
             &mut gw.lanes[..LANES],
+            &mut gw.stage,
             host,
         )
     } else {
@@ -323,12 +366,14 @@ fn run<D: Size, H: Host<D>>(
             max_iter,
             &mut gw.narrow,
             &mut gw.lanes[..NARROW],
+            &mut gw.stage,
             host,
         )
     }
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn run_lanes<D: Size, H: Host<D>, const L: usize>(
     info: &PatternInfo,
     count: usize,
@@ -336,6 +381,7 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
     max_iter: u32,
     b: &mut Bufs<L>,
     lanes: &mut [Lane<D>],
+    stage: &mut Stage<D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -344,8 +390,10 @@ fn run_lanes<D: Size, H: Host<D>, const L: usize>(
     let free = &info.free[..];
     let n = if D::FIXED > 0 { D::FIXED } else { info.n };
     b.resize(n, free, info.band.as_ref(), info.yyt());
+    (stage.active, stage.next, stage.len) = (single::plan_is_band_aligned(info), 0, 0);
     let mut cx = Ctx {
         info,
+        stage,
         count,
         next: 0,
         tol,
@@ -485,21 +533,26 @@ fn assign<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     lane.st.need = Need::Nothing;
-    while let Some((idx, key)) = next_loaded(cx, host, &mut lane.data) {
+    while let Some((idx, key, planned)) = next_instance(cx, host, b, &mut lane.data) {
         lane.w.mech_key = key;
-        let runs = match single::plan(&lane.data.mech, cx.info, cx.tol, cx.max_iter, &mut lane.w) {
-            Plan::Solved(s) => {
-                host.done(idx, &lane.data, &s, &mut lane.w);
-                continue;
+        let runs = if let Some(k) = planned {
+            lane.w
+                .set_band_plan(&b.planner.starts[k], &b.planner.start_f[k])
+        } else {
+            match single::plan(&lane.data.mech, cx.info, cx.tol, cx.max_iter, &mut lane.w) {
+                Plan::Solved(s) => {
+                    host.done(idx, &lane.data, &s, &mut lane.w);
+                    continue;
+                }
+                Plan::Runs(r) => r,
             }
-            Plan::Runs(r) => r,
         };
         let n = cx.info.n;
         for i in 0..n {
@@ -518,6 +571,48 @@ fn assign<D: Size, H: Host<D>, const L: usize>(
         }
         finish_instance(lane, cx, host);
     }
+}
+
+/// The group's next valid instance, swapped into `into`: (index, mechanism key, and its lane in
+/// `b.planner` where its starts were computed there), or `None` at the end. With the stage
+/// active, instances are loaded L at a time and planned together (`lockstep_plan`); loading
+/// ahead changes only when `Host::load` is called, not what it does.
+fn next_instance<D: Size, H: Host<D>, const L: usize>(
+    cx: &mut Ctx<'_, D>,
+    host: &mut H,
+    b: &mut Bufs<L>,
+    into: &mut Loaded<D>,
+) -> Option<(usize, usize, Option<usize>)>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    if !cx.stage.active {
+        return next_loaded(cx, host, into).map(|(idx, key)| (idx, key, None));
+    }
+    if cx.stage.next == cx.stage.len {
+        let (slots, mut len) = (&mut cx.stage.slots, 0);
+        while len < L {
+            let slot = &mut slots[len];
+            let Some((idx, key)) = load_next(&mut cx.next, cx.count, host, &mut slot.2) else {
+                break;
+            };
+            (slot.0, slot.1) = (idx, key);
+            len += 1;
+        }
+        (cx.stage.next, cx.stage.len) = (0, len);
+        if len == 0 {
+            return None;
+        }
+        let slots = &cx.stage.slots;
+        b.planner
+            .plan(cx.info, len, |k| &slots[k].2.mech, (b.lo, b.hi));
+    }
+    let k = cx.stage.next;
+    cx.stage.next += 1;
+    let (idx, key, data) = &mut cx.stage.slots[k];
+    std::mem::swap(into, data);
+    Some((*idx, *key, b.planner.planned[k].then_some(k)))
 }
 
 /// Starts the lane's next run, unless none is left or the best run reached the bound.
@@ -557,7 +652,7 @@ where
     true
 }
 
-fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx<'_>, host: &mut H)
+fn finish_instance<D: Size, H: Host<D>>(lane: &mut Lane<D>, cx: &Ctx<'_, D>, host: &mut H)
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
@@ -576,7 +671,7 @@ fn end_run<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
     out: Outcome,
 ) where
@@ -601,7 +696,7 @@ fn on_unique<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -621,7 +716,7 @@ fn go_on<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
     out: Outcome,
     definite: Option<bool>,
@@ -665,7 +760,7 @@ fn drop_to_scalar<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -689,7 +784,7 @@ fn on_derivs<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,
@@ -738,7 +833,7 @@ fn on_factor<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
     near: bool,
 ) where
@@ -790,7 +885,7 @@ fn on_value<D: Size, H: Host<D>, const L: usize>(
     q: usize,
     lane: &mut Lane<D>,
     b: &mut Bufs<L>,
-    cx: &mut Ctx<'_>,
+    cx: &mut Ctx<'_, D>,
     host: &mut H,
 ) where
     DefaultAllocator: Allocator<D, D>,

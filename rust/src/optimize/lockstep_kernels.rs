@@ -10,6 +10,7 @@
 //! its instance is then solved by the scalar path.
 
 use super::band::{entry_plain, BandCycle};
+use super::lockstep_plan::Planner;
 use super::lockstep_prune::Beats;
 use super::yyt::YytTerms;
 use crate::fdlog::ln_lanes;
@@ -103,6 +104,8 @@ pub struct Bufs<const L: usize> {
     band_z: Vec<usize>,
     /// each lane's optimum to prune against, and the pruning test's scratch
     pub beats: Beats<L>,
+    /// the aligned starts of a cyclic band, computed for all lanes at once
+    pub planner: Planner<L>,
     /// the plain range, [RENORM_LO, RENORM_HI] (narrowed by tests to exercise the fallback)
     pub lo: f64,
     pub hi: f64,
@@ -150,6 +153,7 @@ impl<const L: usize> Bufs<L> {
             band_b: Vec::new(),
             band_z: Vec::new(),
             beats: Beats::new(),
+            planner: Planner::new(),
             lo: RENORM_LO,
             hi: RENORM_HI,
         }
@@ -256,7 +260,7 @@ impl<const L: usize> Default for Bufs<L> {
 /// `Scaled::mul` on a plain mantissa: the product, and whether it stayed plain.
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
-fn plain_mul<const L: usize>(
+pub(super) fn plain_mul<const L: usize>(
     acc: &mut V<L>,
     plain: &mut [bool; L],
     x: &V<L>,
@@ -271,7 +275,12 @@ fn plain_mul<const L: usize>(
 
 /// Y from the free entries (the others stay zero from `Bufs<L>::resize`).
 #[inline(always)]
-fn fill_y<const L: usize>(n: usize, free: &[(usize, usize)], x: &[V<L>], y: &mut [V<L>]) {
+pub(super) fn fill_y<const L: usize>(
+    n: usize,
+    free: &[(usize, usize)],
+    x: &[V<L>],
+    y: &mut [V<L>],
+) {
     for (k, &(i, j)) in free.iter().enumerate() {
         y[i * n + j] = x[k];
     }
@@ -282,7 +291,7 @@ fn fill_y<const L: usize>(n: usize, free: &[(usize, usize)], x: &[V<L>], y: &mut
 /// +-0, and adding +-0 changes no sum that is not -0; a sum here starts at C_ij, which is never
 /// -0 (`scaled_mech_into` adds +0 to every entry), and a sum of terms is -0 only if all are.
 #[inline(always)]
-fn c_plus_yyt<const L: usize>(
+pub(super) fn c_plus_yyt<const L: usize>(
     n: usize,
     c: &[V<L>],
     y: &[V<L>],
@@ -316,7 +325,7 @@ fn c_plus_yyt<const L: usize>(
 
 /// `linalg::cholesky_into` with rel_floor 0; lanes with a failed pivot are cleared in `ok`.
 #[inline(always)]
-fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok: &mut [bool; L]) {
+pub(super) fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok: &mut [bool; L]) {
     let (m, l) = (&m[..n * n], &mut l[..n * n]); // the upper triangle of l stays zero
     for j in 0..n {
         let mut d = m[j * n + j];
@@ -806,43 +815,9 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
     }
     fill_y(n, free, &b.xt, &mut b.y);
     c_plus_yyt(n, &b.c, &b.y, &mut b.m, (&b.yyt_k, &b.yyt_off));
-    // ldl_det(m, 0)
-    let m = &mut b.m[..n * n];
     let mut ok = [true; L];
     let mut plain = [true; L];
-    let mut dm = [1.0; L];
-    for j in 0..n {
-        let orig = m[j * n + j];
-        let mut d = orig;
-        for k in 0..j {
-            let (l, mkk) = (m[j * n + k], m[k * n + k]);
-            for q in 0..L {
-                d[q] -= l[q] * l[q] * mkk[q];
-            }
-        }
-        for q in 0..L {
-            ok[q] &= (d[q] > 0.0 * orig[q]) & d[q].is_finite();
-        }
-        m[j * n + j] = d;
-        plain_mul(&mut dm, &mut plain, &d, range);
-        let mut inv = [0.0f64; L];
-        for q in 0..L {
-            inv[q] = 1.0 / d[q];
-        }
-        for i in j + 1..n {
-            let mut s = m[i * n + j];
-            for k in 0..j {
-                let (a, c, e) = (m[i * n + k], m[j * n + k], m[k * n + k]);
-                for q in 0..L {
-                    s[q] -= a[q] * c[q] * e[q];
-                }
-            }
-            for q in 0..L {
-                s[q] *= inv[q];
-            }
-            m[i * n + j] = s;
-        }
-    }
+    let dm = ldl_det(n, &mut b.m, &mut ok, &mut plain, range);
     // |det Y|: the band's closed form (`band::det`), or lu_abs_det(Y)
     let (dy, nonzero) = if !b.band_a.is_empty() {
         let mut d = band_det(n, b.band(), &b.xt, &mut ok, &mut plain, range);
@@ -875,23 +850,85 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
         }
         (dy, nonzero)
     };
-    // Scaled::div then ln
-    let mut r = [0.0f64; L];
+    let (ft, in_range) = ln_ratio(&dy, &dm, range);
     for q in 0..L {
-        r[q] = dy[q] * (1.0 / dm[q]);
-    }
-    let lr = ln_lanes(&r);
-    for q in 0..L {
-        let r = r[q];
-        b.ft[q] = lr[q] + 0.0;
+        b.ft[q] = ft[q];
         b.res[q] = if !ok[q] || !nonzero[q] {
             NONE
-        } else if !(plain[q] & (r >= range.0) & (r <= range.1)) {
+        } else if !(plain[q] & in_range[q]) {
             FALLBACK
         } else {
             OK
         };
     }
+}
+
+/// `linalg::ldl_det(m, 0)` in place: det(m) as the plain product of the pivots (`plain` cleared
+/// where a product left `range`, `ok` where a pivot failed).
+#[inline(always)]
+pub(super) fn ldl_det<const L: usize>(
+    n: usize,
+    m: &mut [V<L>],
+    ok: &mut [bool; L],
+    plain: &mut [bool; L],
+    range: (f64, f64),
+) -> V<L> {
+    let m = &mut m[..n * n];
+    let mut dm = [1.0; L];
+    for j in 0..n {
+        let orig = m[j * n + j];
+        let mut d = orig;
+        for k in 0..j {
+            let (l, mkk) = (m[j * n + k], m[k * n + k]);
+            for q in 0..L {
+                d[q] -= l[q] * l[q] * mkk[q];
+            }
+        }
+        for q in 0..L {
+            ok[q] &= (d[q] > 0.0 * orig[q]) & d[q].is_finite();
+        }
+        m[j * n + j] = d;
+        plain_mul(&mut dm, plain, &d, range);
+        let mut inv = [0.0f64; L];
+        for q in 0..L {
+            inv[q] = 1.0 / d[q];
+        }
+        for i in j + 1..n {
+            let mut s = m[i * n + j];
+            for k in 0..j {
+                let (a, c, e) = (m[i * n + k], m[j * n + k], m[k * n + k]);
+                for q in 0..L {
+                    s[q] -= a[q] * c[q] * e[q];
+                }
+            }
+            for q in 0..L {
+                s[q] *= inv[q];
+            }
+            m[i * n + j] = s;
+        }
+    }
+    dm
+}
+
+/// `dy.div(dm).ln_fd()` of plain `Scaled` numbers: ln(dy / dm), and whether the ratio stayed in
+/// `range` (else `Scaled::div` would have renormalised it).
+#[inline(always)]
+pub(super) fn ln_ratio<const L: usize>(
+    dy: &V<L>,
+    dm: &V<L>,
+    range: (f64, f64),
+) -> (V<L>, [bool; L]) {
+    let mut r = [0.0f64; L];
+    for q in 0..L {
+        r[q] = dy[q] * (1.0 / dm[q]);
+    }
+    let lr = ln_lanes(&r);
+    let (mut ft, mut in_range) = ([0.0f64; L], [false; L]);
+    for q in 0..L {
+        ft[q] = lr[q] + 0.0;
+        in_range[q] = (r[q] >= range.0) & (r[q] <= range.1);
+    }
+    (ft, in_range)
 }
 
 /// Factors -H + mu I (`newton::ldl_in_place`, relative floor `rel`) and solves L D L^T dir = g

@@ -7,6 +7,7 @@ mod cycle3;
 pub mod diagonal;
 pub mod lockstep;
 mod lockstep_kernels;
+mod lockstep_plan;
 mod lockstep_prune;
 pub mod matching;
 pub mod newton;

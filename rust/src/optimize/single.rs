@@ -172,6 +172,22 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    /// What `plan` leaves for a cyclic band whose mechanism is not nearly singular
+    /// (`plan_is_band_aligned`, not `rotations_due`), from starts computed elsewhere with the same
+    /// bits (`lockstep_plan`): the starts (concatenated) that `push_start` kept and their values.
+    /// Returns the number of runs.
+    pub fn set_band_plan(&mut self, starts: &[f64], start_f: &[f64]) -> usize {
+        self.starts.clear();
+        self.starts.extend_from_slice(starts);
+        self.start_f.clear();
+        self.start_f.extend_from_slice(start_f);
+        self.order.clear();
+        self.held = Held::Nothing;
+        self.prune_rtol = BAND_PRUNE_RTOL;
+        order_runs(0, self);
+        self.order.len()
+    }
+
     /// The k-th start of the plan (nv free entries).
     pub fn run_start(&self, k: usize, nv: usize) -> &[f64] {
         let s = self.order[k] * nv;
@@ -707,40 +723,16 @@ where
     // Measured against a 24-start search, 72 000 correlated mechanisms at n = 4..6: session 19's
     // one start per matching missed the best maximum on about 1 in 1 000 (by up to 0.17 in log
     // A.C.), this rule on 1; all 2n rotations on none, at 2-3 times this rule's cost (docs/solver.md)
-    let n = mech.s.len();
     let all = rotations_due(mech);
     // the band's later runs are pruned within a wider radius, except on a nearly singular
     // mechanism (`newton::BAND_PRUNE_RTOL`)
     if info.cyclic_band && !all {
         w.prune_rtol = BAND_PRUNE_RTOL;
     }
-    let turns = |k: usize| {
-        if all || (info.cyclic_band && k == 0) {
-            n
-        } else {
-            1
-        }
-    };
-    let only = info.aligned.len() == 1 && turns(0) == 1;
+    let only = info.aligned.len() == 1 && aligned_turns(info, all, 0) == 1;
     // taken out of `w` while `w` is lent to `triangle_factor`, and put back
     let (mut pr, mut qr) = (std::mem::take(&mut w.rot_p), std::mem::take(&mut w.rot_q));
-    for ((p0, q0), r) in info
-        .aligned
-        .iter()
-        .enumerate()
-        .flat_map(|(k, pq)| (0..turns(k)).map(move |r| (pq, r)))
-    {
-        // rotation r of the order: rows p0[r..] then p0[..r], columns alike (the matching's
-        // pairs (p[a], q[a]) stay on the diagonal)
-        let (p, q): (&[usize], &[usize]) = if r == 0 {
-            (p0, q0)
-        } else {
-            pr.clear();
-            pr.extend(p0[r..].iter().chain(&p0[..r]));
-            qr.clear();
-            qr.extend(q0[r..].iter().chain(&q0[..r]));
-            (&pr, &qr)
-        };
+    for_each_aligned_order(info, all, &mut pr, &mut qr, |p, q| {
         if triangle_factor(mech, p, q, free, w) {
             if only {
                 // a start's value only orders the starts (and it is triangular with a positive
@@ -757,8 +749,54 @@ where
                 push_start(mech, info, dy, w);
             }
         }
-    }
+    });
     (w.rot_p, w.rot_q) = (pr, qr);
+    order_runs(base, w);
+}
+
+/// How many rotations of aligned order k start (`push_aligned`): all of them on a nearly
+/// singular mechanism (`all`, from `rotations_due`), all of the first matching's on a cyclic
+/// band, else one.
+fn aligned_turns(info: &PatternInfo, all: bool, k: usize) -> usize {
+    if all || (info.cyclic_band && k == 0) {
+        info.n
+    } else {
+        1
+    }
+}
+
+/// Calls `f(p, q)` for each aligned start's orders, in the order `push_aligned` runs them (the
+/// lockstep planner, `lockstep_plan`, takes the same sequence): rotation r of order k is rows
+/// p0[r..] then p0[..r], columns alike (the matching's pairs (p[a], q[a]) stay on the diagonal).
+/// `pr`, `qr`: scratch for the rotated orders.
+pub fn for_each_aligned_order(
+    info: &PatternInfo,
+    all: bool,
+    pr: &mut Vec<usize>,
+    qr: &mut Vec<usize>,
+    mut f: impl FnMut(&[usize], &[usize]),
+) {
+    for (k, (p0, q0)) in info.aligned.iter().enumerate() {
+        for r in 0..aligned_turns(info, all, k) {
+            if r == 0 {
+                f(p0, q0);
+            } else {
+                pr.clear();
+                pr.extend(p0[r..].iter().chain(&p0[..r]));
+                qr.clear();
+                qr.extend(q0[r..].iter().chain(&q0[..r]));
+                f(pr, qr);
+            }
+        }
+    }
+}
+
+/// The runs of the starts from index `base` on, best start value first (ties: the earlier start).
+fn order_runs<D: Size>(base: usize, w: &mut SolveWork<D>)
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
     let first = w.order.len();
     w.order.extend(base..w.start_f.len());
     let sf = &w.start_f;
@@ -768,6 +806,17 @@ where
             .unwrap_or(std::cmp::Ordering::Equal)
             .then(a.cmp(&b))
     });
+}
+
+/// Whether `plan` on this pattern is `push_aligned` alone for every mechanism: a cyclic band at
+/// n >= 4 (no full triangle, no split, no 3 x 3 closed form). The lockstep planner computes those
+/// starts for many instances at once, for the mechanisms that are not nearly singular.
+pub fn plan_is_band_aligned(info: &PatternInfo) -> bool {
+    info.cyclic_band
+        && !info.is_matching_only()
+        && info.triangle.is_none()
+        && info.split.is_none()
+        && info.cycle3.is_none()
 }
 
 /// Whether the aligned starts also run from every rotation of their orders: on a nearly singular
@@ -782,7 +831,7 @@ where
 /// 0.2^n and 0.3^n (pinned in `tests/test_optimize.py`). Of 10^5 benchmark mechanisms, 56 fall
 /// below 0.3^n at n = 3, 2 at n = 4 and none at n = 5 or 6; on 3 x 10^4 others per benchmark
 /// pattern the results moved by at most 3.1e-15 in log A.C.
-fn rotations_due<D: Size>(mech: &ScaledMech<D>) -> bool
+pub fn rotations_due<D: Size>(mech: &ScaledMech<D>) -> bool
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
