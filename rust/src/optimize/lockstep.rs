@@ -297,20 +297,8 @@ where
     max_iter: u32,
 }
 
-/// Loads the group's next valid instance into `into`: (index, mechanism key), or `None` at the end.
-fn next_loaded<D: Size, H: Host<D>>(
-    cx: &mut Ctx<'_, D>,
-    host: &mut H,
-    into: &mut Loaded<D>,
-) -> Option<(usize, usize)>
-where
-    DefaultAllocator: Allocator<D, D>,
-    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
-{
-    load_next(&mut cx.next, cx.count, host, into)
-}
-
-/// `next_loaded` on the group's position `next` of `count` instances.
+/// Loads the group's next valid instance (from position `next` of `count`) into `into`: (index,
+/// mechanism key), or `None` at the end.
 fn load_next<D: Size, H: Host<D>>(
     next: &mut usize,
     count: usize,
@@ -588,7 +576,7 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     if !cx.stage.active {
-        return next_loaded(cx, host, into).map(|(idx, key)| (idx, key, None));
+        return load_next(&mut cx.next, cx.count, host, into).map(|(idx, key)| (idx, key, None));
     }
     if cx.stage.next == cx.stage.len {
         let (slots, mut len) = (&mut cx.stage.slots, 0);

@@ -100,7 +100,7 @@ impl<const L: usize> Planner<L> {
             }
             self.starts[q].clear();
             self.start_f[q].clear();
-            self.planned[q] = q < count && !single::rotations_due(mech(q.min(count - 1)));
+            self.planned[q] = q < count && !single::rotations_due(mech(q));
         }
         let yyt = info.yyt();
         let (mut pr, mut qr) = (std::mem::take(&mut self.pr), std::mem::take(&mut self.qr));
