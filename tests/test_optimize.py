@@ -482,6 +482,9 @@ def test_nearly_rank_2_mechanisms_below_0_3_to_the_n_reach_the_best_maximum(ridg
 # the better maximum lies 0.014-0.037 away (checked against builds with those rules). The
 # "band-radius-" case: the cyclic band's radius of 0.3 (newton::BAND_PRUNE_RTOL) lost 2.3e-3 there
 # before nearly singular mechanisms were given 1e-3 again (session 21, checked with the exclusion off).
+# The "band-wide-" cases (session 29): bands at n = 4 and 5 on mechanisms that are not nearly
+# singular, where a radius of 0.5 instead of 0.3 lost 3.6e-6 to 4.0e-4 (checked with that build);
+# two of their better maxima lie only 0.32 and 0.40 from the best in the radius's metric.
 def _data(name):
     return json.loads((pathlib.Path(__file__).parent / "data" / name).read_text())
 
@@ -519,6 +522,17 @@ def test_the_cyclic_band_reaches_the_best_of_its_maxima(key):
 @pytest.mark.xfail(strict=True, reason="known: every rotated start of the band ends at the poorer maximum")
 def test_known_missed_maximum_band_n5():
     _optimize_matching_multistart(*_case_arrays(_BAND_MAXIMA["known_miss"]), seed=0)
+
+
+# Known limitation: the cyclic band's pruning radius (newton::BAND_PRUNE_RTOL, 0.3) stops a run that
+# was heading for a better maximum, 3.3e-4 higher in log A.C. and 0.985 from the best in the
+# radius's metric: its Newton step landed near the best on the way (1 of 2.4 x 10^6 mechanisms
+# against the 1e-3 radius, session 29; docs/solver.md, "Pruning"). Strict: fails loudly once the
+# solver finds the better maximum.
+@pytest.mark.xfail(strict=True, reason="known: the band's radius prunes a run on its way to a better maximum")
+def test_known_missed_maximum_band_radius_n6():
+    case = _data("band_radius_miss.json")
+    _optimize_matching_multistart(*_case_arrays(case), seed=0)
 
 
 # Known limitation: two maxima 1.8e-4 apart in log A.C., on a random sparse n = 6 pattern (1 miss in

@@ -936,7 +936,25 @@ pub(super) fn ln_ratio<const L: usize>(
 /// also L D L^T dir2 = dir, the uniqueness test's second solve (`newton::neg_definite`).
 #[inline(always)]
 pub fn factor<const L: usize>(b: &mut Bufs<L>, second: bool) {
-    let nv = b.nv;
+    // The free-entry counts of the cyclic bands the lanes serve (2n, n = 4..8) get their size as a
+    // constant: the loops unroll with no bounds checks, the same operations in the same order (so
+    // the same bits). Only these five: one arm per size is inlined into every solver (each n,
+    // instruction set and lane count), and every size up to 21 had doubled the crate's build time.
+    match b.nv {
+        8 => factor_n::<L, 8>(b, second),
+        10 => factor_n::<L, 10>(b, second),
+        12 => factor_n::<L, 12>(b, second),
+        14 => factor_n::<L, 14>(b, second),
+        16 => factor_n::<L, 16>(b, second),
+        _ => factor_n::<L, 0>(b, second),
+    }
+}
+
+/// `factor` with the size a constant `NV` (0: `b.nv`, known at run time).
+#[inline(always)]
+fn factor_n<const L: usize, const NV: usize>(b: &mut Bufs<L>, second: bool) {
+    debug_assert!(NV == 0 || NV == b.nv);
+    let nv = if NV > 0 { NV } else { b.nv };
     // the factor is built from -H entry by entry as it is first read (`ldl_in_place` gets a copy
     // of -H first; negation is exact, so the values are the same)
     let (a, h, dinv, wk) = (

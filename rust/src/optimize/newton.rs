@@ -76,6 +76,10 @@ pub const PRUNE_RTOL: f64 = 1e-3;
 /// changed by more than 1e-9; against the 28-start search, the same single miss as at 1e-3 (0.5
 /// the same; 1 lost one more). Nearly singular mechanisms keep 1e-3: with a ridge of 1e-6..1e-1
 /// on rank 2, 0.3 lost one instance by 2.3e-3 (pinned in tests/data/pruning_cases.json).
+/// Session 29, on a larger draw (2.4 x 10^6 mechanisms, n = 4..8, the band as is and shuffled):
+/// against 1e-3, 0.3 lost 1 (by 3.3e-4: a run stopped on its way, its maximum 0.985 away;
+/// `test_known_missed_maximum_band_radius_n6`) and 0.5 lost 7, two of them to maxima only 0.32
+/// and 0.40 from the best (pinned as "band-wide-" cases): not widened.
 pub const BAND_PRUNE_RTOL: f64 = 0.3;
 
 /// The optimum of an earlier start, against which a run may be pruned (see `Stop::Pruned`):
