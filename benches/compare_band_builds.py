@@ -5,7 +5,7 @@
 
 `run` imports gearcap from <dir> (a copy of `python/gearcap` with the build under test, so that two
 builds can be run side by side) and solves the cyclic band at n = 4..8 on six distributions of M_m:
-the benchmark's, Wishart (n + 2 degrees of freedom), rank 2 plus a ridge of 1e-6..1e-1, 1e-3..1e-1
+the benchmark's G G^T + 0.1 n I (not its joint scaling), Wishart (n + 2 degrees of freedom), rank 2 plus a ridge of 1e-6..1e-1, 1e-3..1e-1
 and 0.1..3, and unit-row Gram matrices plus 0.05 I; joints scaled by e^(+-3), rotor inertias
 e^(-8..0); the band as is and with its rows and columns shuffled. It saves log A.C., `converged` and
 the iterations. `compare` counts, per row, the instances whose log A.C. the second build has lower
@@ -47,6 +47,8 @@ def mechanisms(kind: str, n: int, count: int, rng: np.random.Generator):
 
 
 def band(n: int) -> np.ndarray:
+    # not bench_optimize.pattern: importing that module imports gearcap before `run` has put
+    # the build under test first on sys.path
     P = np.eye(n, dtype=bool)
     P[np.arange(n), (np.arange(n) + 1) % n] = True
     return P
