@@ -257,18 +257,35 @@ impl<const L: usize> Default for Bufs<L> {
     }
 }
 
+/// A per-lane flag as a mask: every bit set (true) or none (false). Why not `[bool; L]`: a
+/// comparison of f64 lanes yields this mask in a vector register, and `&=` of two is one vector
+/// AND, while bools are packed to bytes (and unpacked) at every update: on the cyclic band at
+/// n = 6 the masks took the solver from 468.9 M to 464.1 M instructions for 4 000 instances.
+pub(super) type Mask<const L: usize> = [u64; L];
+
+/// All lanes set.
+pub(super) const fn all_set<const L: usize>() -> Mask<L> {
+    [!0; L]
+}
+
+/// `c` as a lane mask (a sign extension of the comparison: no branch, no packing).
+#[inline(always)]
+pub(super) fn bit(c: bool) -> u64 {
+    (c as u64).wrapping_neg()
+}
+
 /// `Scaled::mul` on a plain mantissa: the product, and whether it stayed plain.
 #[inline(always)]
 #[allow(clippy::manual_range_contains)] // `&` of comparisons: branch-free, so the loop vectorises
 pub(super) fn plain_mul<const L: usize>(
     acc: &mut V<L>,
-    plain: &mut [bool; L],
+    plain: &mut Mask<L>,
     x: &V<L>,
     (lo, hi): (f64, f64),
 ) {
     for q in 0..L {
         let p = acc[q] * x[q];
-        plain[q] &= (p >= lo) & (p <= hi);
+        plain[q] &= bit((p >= lo) & (p <= hi));
         acc[q] = p;
     }
 }
@@ -287,6 +304,8 @@ pub(super) fn fill_y<const L: usize>(
 }
 
 /// m := C + Y Y^T (`objective::c_plus_yyt`), over the pattern's non-zero terms only (`yyt_k`).
+/// Its lower triangle only: `cholesky` and `ldl_det`, its only readers, read nothing above the
+/// diagonal (the mirror store had been 0.9 % of the band's solver instructions at n = 6).
 /// The same bits as the dense loop: the terms it skips are products with a structural zero of Y,
 /// +-0, and adding +-0 changes no sum that is not -0; a sum here starts at C_ij, which is never
 /// -0 (`scaled_mech_into` adds +0 to every entry), and a sum of terms is -0 only if all are.
@@ -317,7 +336,6 @@ pub(super) fn c_plus_yyt<const L: usize>(
                 }
             }
             m[i * n + j] = s;
-            m[j * n + i] = s;
             e += 1;
         }
     }
@@ -325,7 +343,7 @@ pub(super) fn c_plus_yyt<const L: usize>(
 
 /// `linalg::cholesky_into` with rel_floor 0; lanes with a failed pivot are cleared in `ok`.
 #[inline(always)]
-pub(super) fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok: &mut [bool; L]) {
+pub(super) fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok: &mut Mask<L>) {
     let (m, l) = (&m[..n * n], &mut l[..n * n]); // the upper triangle of l stays zero
     for j in 0..n {
         let mut d = m[j * n + j];
@@ -338,7 +356,7 @@ pub(super) fn cholesky<const L: usize>(n: usize, m: &[V<L>], l: &mut [V<L>], ok:
         let mjj = m[j * n + j];
         let mut ljj = [0.0f64; L];
         for q in 0..L {
-            ok[q] &= (d[q] > 0.0 * mjj[q]) & d[q].is_finite();
+            ok[q] &= bit((d[q] > 0.0 * mjj[q]) & d[q].is_finite());
             ljj[q] = d[q].sqrt();
         }
         l[j * n + j] = ljj;
@@ -442,8 +460,8 @@ fn gj_inverse<const L: usize>(
     y: &[V<L>],
     t: &mut [V<L>],
     z: &mut [V<L>],
-    ok: &mut [bool; L],
-    plain: &mut [bool; L],
+    ok: &mut Mask<L>,
+    plain: &mut Mask<L>,
     range: (f64, f64),
 ) -> V<L> {
     let (y, t, z) = (&y[..n * n], &mut t[..n * n], &mut z[..n * n]);
@@ -457,7 +475,7 @@ fn gj_inverse<const L: usize>(
     for k in 0..n {
         let (best, piv) = pivot(n, t, k);
         for q in 0..L {
-            ok[q] &= (best[q] != 0.0) & best[q].is_finite();
+            ok[q] &= bit((best[q] != 0.0) & best[q].is_finite());
         }
         exchange(n, t, k, &piv, k);
         exchange(n, z, k, &piv, 0);
@@ -516,15 +534,15 @@ fn band_det<const L: usize>(
     n: usize,
     band: Band<'_>,
     x: &[V<L>],
-    ok: &mut [bool; L],
-    plain: &mut [bool; L],
+    ok: &mut Mask<L>,
+    plain: &mut Mask<L>,
     range: (f64, f64),
 ) -> V<L> {
     let (mut pa, mut pb) = ([1.0f64; L], [1.0f64; L]);
     for k in 0..n {
         let (xa, xb) = (&x[band.a[k]], &x[band.b[k]]);
         for q in 0..L {
-            plain[q] &= entry_plain(xa[q]) & entry_plain(xb[q]);
+            plain[q] &= bit(entry_plain(xa[q]) & entry_plain(xb[q]));
             pa[q] *= xa[q];
             pb[q] *= xb[q];
         }
@@ -537,8 +555,8 @@ fn band_det<const L: usize>(
             pa[q] - pb[q]
         };
         let a = d[q].abs();
-        ok[q] &= (a != 0.0) & a.is_finite();
-        plain[q] &= (a >= range.0) & (a <= range.1);
+        ok[q] &= bit((a != 0.0) & a.is_finite());
+        plain[q] &= bit((a >= range.0) & (a <= range.1));
     }
     d
 }
@@ -551,8 +569,8 @@ fn band_inverse<const L: usize>(
     band: Band<'_>,
     x: &[V<L>],
     z: &mut [V<L>],
-    ok: &mut [bool; L],
-    plain: &mut [bool; L],
+    ok: &mut Mask<L>,
+    plain: &mut Mask<L>,
     range: (f64, f64),
 ) -> V<L> {
     let d = band_det(n, band, x, ok, plain, range);
@@ -667,8 +685,8 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
     debug_assert!(n == b.n && free.iter().all(|&(i, j)| i < n && j < n));
     fill_y(n, free, &b.x, &mut b.y);
     c_plus_yyt(n, &b.c, &b.y, &mut b.m, (&b.yyt_k, &b.yyt_off));
-    let mut ok = [true; L];
-    let mut plain = [true; L];
+    let mut ok = all_set::<L>();
+    let mut plain = all_set::<L>();
     cholesky(n, &b.m, &mut b.l, &mut ok);
     // chol_logdet: 2 ln(prod l_ii)
     let mut pl = [1.0; L];
@@ -787,9 +805,9 @@ pub fn derivs<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)]
             .max(1e-300);
     }
     for q in 0..L {
-        b.res[q] = if !ok[q] {
+        b.res[q] = if ok[q] == 0 {
             NONE
-        } else if !plain[q] {
+        } else if plain[q] == 0 {
             FALLBACK
         } else {
             OK
@@ -815,8 +833,8 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
     }
     fill_y(n, free, &b.xt, &mut b.y);
     c_plus_yyt(n, &b.c, &b.y, &mut b.m, (&b.yyt_k, &b.yyt_off));
-    let mut ok = [true; L];
-    let mut plain = [true; L];
+    let mut ok = all_set::<L>();
+    let mut plain = all_set::<L>();
     let dm = ldl_det(n, &mut b.m, &mut ok, &mut plain, range);
     // |det Y|: the band's closed form (`band::det`), or lu_abs_det(Y)
     let (dy, nonzero) = if !b.band_a.is_empty() {
@@ -824,17 +842,17 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
         for v in d.iter_mut() {
             *v = v.abs();
         }
-        (d, [true; L])
+        (d, all_set::<L>())
     } else {
         // lu_abs_det(Y)
         let t = &mut b.t[..n * n];
         t.copy_from_slice(&b.y[..n * n]);
         let mut dy = [1.0; L];
-        let mut nonzero = [true; L];
+        let mut nonzero = all_set::<L>();
         for k in 0..n {
             let (best, piv) = pivot(n, t, k);
             for q in 0..L {
-                nonzero[q] &= best[q] != 0.0;
+                nonzero[q] &= bit(best[q] != 0.0);
             }
             exchange(n, t, k, &piv, k);
             let pv = t[k * n + k];
@@ -853,9 +871,9 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
     let (ft, in_range) = ln_ratio(&dy, &dm, range);
     for q in 0..L {
         b.ft[q] = ft[q];
-        b.res[q] = if !ok[q] || !nonzero[q] {
+        b.res[q] = if (ok[q] & nonzero[q]) == 0 {
             NONE
-        } else if !(plain[q] & in_range[q]) {
+        } else if (plain[q] & in_range[q]) == 0 {
             FALLBACK
         } else {
             OK
@@ -869,12 +887,11 @@ pub fn value<const L: usize>(b: &mut Bufs<L>, n: usize, free: &[(usize, usize)])
 pub(super) fn ldl_det<const L: usize>(
     n: usize,
     m: &mut [V<L>],
-    ok: &mut [bool; L],
-    plain: &mut [bool; L],
+    ok: &mut Mask<L>,
+    plain: &mut Mask<L>,
     range: (f64, f64),
 ) -> V<L> {
     let m = &mut m[..n * n];
-    let mut dm = [1.0; L];
     for j in 0..n {
         let orig = m[j * n + j];
         let mut d = orig;
@@ -885,10 +902,9 @@ pub(super) fn ldl_det<const L: usize>(
             }
         }
         for q in 0..L {
-            ok[q] &= (d[q] > 0.0 * orig[q]) & d[q].is_finite();
+            ok[q] &= bit((d[q] > 0.0 * orig[q]) & d[q].is_finite());
         }
         m[j * n + j] = d;
-        plain_mul(&mut dm, plain, &d, range);
         let mut inv = [0.0f64; L];
         for q in 0..L {
             inv[q] = 1.0 / d[q];
@@ -907,26 +923,30 @@ pub(super) fn ldl_det<const L: usize>(
             m[i * n + j] = s;
         }
     }
+    // det(m): the pivots' product in their order, as `linalg::ldl_det` takes it, once they are
+    // all known. Taken inside the loop, pivot by pivot, the product's lanes had been compiled to
+    // scalars on the stack, gathered into vectors at every pivot (band at n = 6: 464.1 M ->
+    // 456.0 M solver instructions for 4 000 instances).
+    let mut dm = [1.0; L];
+    for j in 0..n {
+        plain_mul(&mut dm, plain, &m[j * n + j], range);
+    }
     dm
 }
 
 /// `dy.div(dm).ln_fd()` of plain `Scaled` numbers: ln(dy / dm), and whether the ratio stayed in
 /// `range` (else `Scaled::div` would have renormalised it).
 #[inline(always)]
-pub(super) fn ln_ratio<const L: usize>(
-    dy: &V<L>,
-    dm: &V<L>,
-    range: (f64, f64),
-) -> (V<L>, [bool; L]) {
+pub(super) fn ln_ratio<const L: usize>(dy: &V<L>, dm: &V<L>, range: (f64, f64)) -> (V<L>, Mask<L>) {
     let mut r = [0.0f64; L];
     for q in 0..L {
         r[q] = dy[q] * (1.0 / dm[q]);
     }
     let lr = ln_lanes(&r);
-    let (mut ft, mut in_range) = ([0.0f64; L], [false; L]);
+    let (mut ft, mut in_range) = ([0.0f64; L], [0u64; L]);
     for q in 0..L {
         ft[q] = lr[q] + 0.0;
-        in_range[q] = (r[q] >= range.0) & (r[q] <= range.1);
+        in_range[q] = bit((r[q] >= range.0) & (r[q] <= range.1));
     }
     (ft, in_range)
 }
@@ -983,7 +1003,7 @@ fn factor_n<const L: usize, const NV: usize>(b: &mut Bufs<L>, second: bool) {
         floor[q] = b.rel[q] * (dmax[q] + mu[q]).max(f64::MIN_POSITIVE);
     }
     b.dmax = dmax;
-    let mut ok = [true; L];
+    let mut ok = all_set::<L>();
     // L D L^T: the pivots on the diagonal, their reciprocals to `dinv` (as `ldl_in_place`)
     for j in 0..nv {
         let mut d = neg(h[j * nv + j]);
@@ -999,7 +1019,7 @@ fn factor_n<const L: usize, const NV: usize>(b: &mut Bufs<L>, second: bool) {
         }
         let mut inv = [0.0f64; L];
         for q in 0..L {
-            ok[q] &= (d[q] > floor[q]) & d[q].is_finite();
+            ok[q] &= bit((d[q] > floor[q]) & d[q].is_finite());
             inv[q] = 1.0 / d[q];
         }
         a[j * nv + j] = d;
@@ -1027,7 +1047,7 @@ fn factor_n<const L: usize, const NV: usize>(b: &mut Bufs<L>, second: bool) {
         ldl_solve(a, dinv, nv, p2);
     }
     for q in 0..L {
-        b.res[q] = if ok[q] { OK } else { NONE };
+        b.res[q] = if ok[q] != 0 { OK } else { NONE };
     }
 }
 
@@ -1101,7 +1121,7 @@ mod tests {
                     }
                 }
                 let (mut t, mut z) = (vec![[0.0; L]; n * n], vec![[0.0; L]; n * n]);
-                let (mut ok, mut plain) = ([true; L], [true; L]);
+                let (mut ok, mut plain) = (all_set::<L>(), all_set::<L>());
                 gj_inverse(
                     n,
                     &y,
@@ -1115,8 +1135,8 @@ mod tests {
                     let a = nalgebra::DMatrix::from_fn(n, n, |i, j| y[i * n + j][q]);
                     let (mut w, mut inv) = (a.clone(), a.clone());
                     let got = crate::linalg::gj_inverse(&a, &mut w, &mut inv);
-                    assert_eq!(got.is_some(), ok[q], "n {n} lane {q}");
-                    if ok[q] {
+                    assert_eq!(got.is_some(), ok[q] != 0, "n {n} lane {q}");
+                    if ok[q] != 0 {
                         for i in 0..n {
                             for j in 0..n {
                                 assert_eq!(

@@ -16,7 +16,9 @@
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
-use super::lockstep_kernels::{c_plus_yyt, cholesky, fill_y, ldl_det, ln_ratio, plain_mul, V};
+use super::lockstep_kernels::{
+    all_set, c_plus_yyt, cholesky, fill_y, ldl_det, ln_ratio, plain_mul, V,
+};
 use super::single::{self, ScaledMech};
 use super::structure::PatternInfo;
 use crate::linalg::Size;
@@ -128,7 +130,7 @@ impl<const L: usize> Planner<L> {
                 self.tmp[a * n + b] = self.c[p[n - 1 - a] * n + p[n - 1 - b]];
             }
         }
-        let mut factored = [true; L];
+        let mut factored = all_set::<L>();
         cholesky(n, &self.tmp, &mut self.l, &mut factored);
         for a in 0..n {
             (self.pos_p[p[a]], self.pos_q[q[a]]) = (a, a);
@@ -143,28 +145,28 @@ impl<const L: usize> Planner<L> {
             };
         }
         // |det Y|: the product of the factor's diagonal (Y is triangular in the orders p, q)
-        let (mut dy, mut dy_plain) = ([1.0; L], [true; L]);
+        let (mut dy, mut dy_plain) = ([1.0; L], all_set::<L>());
         for a in 0..n {
             plain_mul(&mut dy, &mut dy_plain, &self.l[a * n + a], range);
         }
         // objective::value_with_abs_det: det(C + Y Y^T) by L D L^T, then ln(|det Y| / det)
         fill_y(n, free, &self.cand, &mut self.y);
         c_plus_yyt(n, &self.c, &self.y, &mut self.m, yyt);
-        let (mut valued, mut dm_plain) = ([true; L], [true; L]);
+        let (mut valued, mut dm_plain) = (all_set::<L>(), all_set::<L>());
         let dm = ldl_det(n, &mut self.m, &mut valued, &mut dm_plain, range);
         let (f, in_range) = ln_ratio(&dy, &dm, range);
         for lane in 0..L {
-            if !self.planned[lane] || !factored[lane] {
+            if !self.planned[lane] || factored[lane] == 0 {
                 continue; // not this planner's lane, or no start here (C not SPD in this order)
             }
-            if !dy_plain[lane] {
+            if dy_plain[lane] == 0 {
                 self.planned[lane] = false; // the scalar |det Y| was renormalised
                 continue;
             }
-            if !valued[lane] {
+            if valued[lane] == 0 {
                 continue; // value None: the start is not kept
             }
-            if !(dm_plain[lane] & in_range[lane]) {
+            if (dm_plain[lane] & in_range[lane]) == 0 {
                 self.planned[lane] = false;
                 continue;
             }
