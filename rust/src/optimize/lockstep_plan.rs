@@ -16,8 +16,9 @@
 
 use nalgebra::{allocator::Allocator, DefaultAllocator};
 
+use super::band_scaling;
 use super::lockstep_kernels::{
-    all_set, c_plus_yyt, cholesky, fill_y, ldl_det, ln_ratio, plain_mul, V,
+    all_set, bit, c_plus_yyt, cholesky, fill_y, ldl_det, ln_ratio, plain_mul, Mask, V,
 };
 use super::single::{self, ScaledMech};
 use super::structure::PatternInfo;
@@ -40,6 +41,8 @@ pub struct Planner<const L: usize> {
     pub start_f: Vec<Vec<f64>>,
     /// per lane: whether its plan is the one above (else `single::plan` must run)
     pub planned: [bool; L],
+    /// per lane: whether its starts take the column scaling (`band_scaling::due`)
+    scaled: Mask<L>,
 }
 
 impl<const L: usize> Planner<L> {
@@ -58,6 +61,7 @@ impl<const L: usize> Planner<L> {
             starts: (0..L).map(|_| Vec::new()).collect(),
             start_f: (0..L).map(|_| Vec::new()).collect(),
             planned: [false; L],
+            scaled: [0; L],
         }
     }
 
@@ -103,6 +107,8 @@ impl<const L: usize> Planner<L> {
             self.starts[q].clear();
             self.start_f[q].clear();
             self.planned[q] = q < count && !single::rotations_due(mech(q));
+            let m = mech(if q < count { q } else { 0 });
+            self.scaled[q] = bit(band_scaling::due(m.det_c, n));
         }
         let yyt = info.yyt();
         let (mut pr, mut qr) = (std::mem::take(&mut self.pr), std::mem::take(&mut self.qr));
@@ -155,6 +161,8 @@ impl<const L: usize> Planner<L> {
         let (mut valued, mut dm_plain) = (all_set::<L>(), all_set::<L>());
         let dm = ldl_det(n, &mut self.m, &mut valued, &mut dm_plain, range);
         let (f, in_range) = ln_ratio(&dy, &dm, range);
+        // `single::push_aligned`'s column scaling of the start, on the factor just taken
+        band_scaling::scale_columns_lanes(n, free, &mut self.cand, &self.m, &self.scaled);
         for lane in 0..L {
             if !self.planned[lane] || factored[lane] == 0 {
                 continue; // not this planner's lane, or no start here (C not SPD in this order)

@@ -3,6 +3,7 @@
 //! instance, `newton` for the globalised Newton method.
 
 pub mod band;
+mod band_scaling;
 mod cycle3;
 pub mod diagonal;
 pub mod lockstep;

@@ -20,6 +20,7 @@ use nalgebra::{allocator::Allocator, DefaultAllocator};
 use crate::linalg::{cholesky_into, spd_inverse_from_chol, Mat, Scaled, Size};
 
 use super::band::BandCycle;
+use super::band_scaling;
 use super::cycle3;
 use super::diagonal::{self, DiagOutcome};
 use super::matching::{self, DiagInput, DiagLane};
@@ -730,6 +731,12 @@ where
         w.prune_rtol = BAND_PRUNE_RTOL;
     }
     let only = info.aligned.len() == 1 && aligned_turns(info, all, 0) == 1;
+    // a band's starts take one Newton step in their column scales (`band_scaling`), where the
+    // lanes' planner serves the band (it does the same)
+    let scaled = !all
+        && plan_is_band_aligned(info)
+        && info.n <= band_scaling::MAX_N
+        && band_scaling::due(mech.det_c, info.n);
     // taken out of `w` while `w` is lent to `triangle_factor`, and put back
     let (mut pr, mut qr) = (std::mem::take(&mut w.rot_p), std::mem::take(&mut w.rot_q));
     for_each_aligned_order(info, all, &mut pr, &mut qr, |p, q| {
@@ -746,7 +753,15 @@ where
                 for a in 0..p.len() {
                     dy.mul(w.tmp2[(a, a)]);
                 }
+                let kept = w.start_f.len();
                 push_start(mech, info, dy, w);
+                if scaled && w.start_f.len() > kept {
+                    // the factor of C + Y Y^T that `push_start` valued the start with
+                    let (m, s) = (&w.yw.m, w.starts.len() - nv);
+                    band_scaling::scale_columns(p.len(), free, &mut w.starts[s..], |i, k| {
+                        m[(i, k)]
+                    });
+                }
             }
         }
     });
