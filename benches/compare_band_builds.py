@@ -8,7 +8,7 @@ builds can be run side by side) and solves the cyclic band at n = 4..8 on six di
 the benchmark's G G^T + 0.1 n I (not its joint scaling), Wishart (n + 2 degrees of freedom), rank 2 plus a ridge of 1e-6..1e-1, 1e-3..1e-1
 and 0.1..3, and unit-row Gram matrices plus 0.05 I; joints scaled by e^(+-3), rotor inertias
 e^(-8..0); the band as is and with its rows and columns shuffled. It saves log A.C., `converged` and
-the iterations. `compare` counts, per row, the instances whose log A.C. the second build has lower
+the iterations (and det(C)^(1/n), which the solver's start rules switch on). `compare` counts, per row, the instances whose log A.C. the second build has lower
 (or higher) by more than 1e-9 and where `converged` differs. Session 29 used it to check the band's
 pruning radius (docs/solver.md, "Pruning"): 2.4 x 10^6 mechanisms in about five minutes per build.
 """
@@ -67,27 +67,39 @@ def run(pkg: str, out: str, seed: int, count: int) -> None:
             P = band(n)
             shuffled = P[rng.permutation(n)][:, rng.permutation(n)]
             J = np.broadcast_to(np.eye(n), Mm.shape)
+            # C's eigenvalues' geometric mean, det(C)^(1/n) (C: M_m with a unit diagonal), which
+            # the solver's start rules switch on (`single::rotations_due`, `band_scaling::due`)
+            d = np.sqrt(np.einsum("kii->ki", Mm))
+            gm = np.exp(np.linalg.slogdet(Mm / d[:, :, None] / d[:, None, :])[1] / n)
             for tag, pattern in (("std", P), ("shuf", shuffled)):
                 r = gearcap.optimize(Mm, J, rot, pattern, errors="nan")
                 key = f"{n}_{kind}_{tag}"
                 res[key + "_lac"] = np.asarray(r.log_ac)
                 res[key + "_conv"] = np.asarray(r.converged)
                 res[key + "_it"] = np.asarray(r.iterations)
+                res[key + "_gm"] = gm
     np.savez(out, **res)
 
 
 def compare(before: str, after: str) -> None:
     a, b = np.load(before), np.load(after)
     total = lower = higher = cdiff = 0
+    gms: dict[str, list[float]] = {"lower": [], "higher": []}
     for key in sorted(k[:-4] for k in a.files if k.endswith("_lac")):
         d = b[key + "_lac"] - a[key + "_lac"]
         lo, hi = int(np.sum(d < -1e-9)), int(np.sum(d > 1e-9))
         cd = int(np.sum(a[key + "_conv"] != b[key + "_conv"]))
         total, lower, higher, cdiff = total + len(d), lower + lo, higher + hi, cdiff + cd
+        if key + "_gm" in a.files:
+            gms["lower"] += a[key + "_gm"][d < -1e-9].tolist()
+            gms["higher"] += a[key + "_gm"][d > 1e-9].tolist()
         if lo or hi or cd:
             print(f"{key:18s} lower {lo} higher {hi} converged differs {cd} "
                   f"(worst {np.nanmin(d, initial=0.0):.3g}; at {np.flatnonzero(d < -1e-9)[:5].tolist()})")
     print(f"{total} instances: after lower by > 1e-9 on {lower}, higher on {higher}, converged differs on {cdiff}")
+    for what, g in gms.items():
+        if g:
+            print(f"  {what}: det(C)^(1/n) from {min(g):.3f} to {max(g):.3f}")
 
 
 def main(argv=None) -> int:
