@@ -1018,3 +1018,39 @@ def test_inertia_match_1dof_batch_and_errors():
         gearcap.inertia_match_1dof(1.0, 1.0, np.nan)
     with pytest.raises(GearcapError):
         gearcap.inertia_match_1dof([1.0, 2.0], [1.0, 2.0, 3.0])
+
+
+# ---- result buffers are reused between calls (rust/src/pool.rs) ------------------------------------
+
+
+@pytest.mark.parametrize("log", [False, True])
+def test_capacity_results_in_reused_buffers_are_this_calls(log):
+    """A.C. results come from the pool of freed result buffers and are written without a fill
+    pass: every element must be this call's. Consecutive batches (at least 256 KiB of results, so
+    the pool serves them) with different A, singular ones among them, and a failed call between
+    them, each checked against numpy's slogdet."""
+    rng = np.random.default_rng(11)
+    n, N = 3, 40_000
+    Mm, JtJ, rotor, _ = ref.random_mechanism(rng, n)
+    fn = gearcap.log_acceleration_capacity if log else gearcap.acceleration_capacity
+    for round_ in range(4):
+        A = rng.normal(size=(N, n, n)) * (1 + round_)
+        A[round_::97, :, 0] = 0.0  # singular: A.C. exactly 0 (log: -inf)
+        got = fn(Mm, JtJ, rotor, A)
+        D = A * rotor[None, None, :]
+        sign_m, ld_m = np.linalg.slogdet(Mm[None] + D @ A.transpose(0, 2, 1))
+        _, ld_a = np.linalg.slogdet(A)
+        want = 0.5 * np.linalg.slogdet(JtJ)[1] + ld_a - ld_m
+        assert np.all(sign_m > 0)
+        if not log:
+            want = np.exp(want)
+        assert np.array_equal(np.isinf(got), np.isinf(want))
+        fin = np.isfinite(want)
+        assert np.allclose(got[fin], want[fin], rtol=1e-9, atol=0), round_
+        if not log:
+            assert np.all(got[~fin] == 0) and np.all(got[round_::97] == 0)
+        del got  # its buffer goes back to the pool for the next round
+        bad = A.copy()
+        bad[N // 2, 0, 0] = np.nan
+        with pytest.raises(GearcapError, match=r"A\[" + str(N // 2)):
+            fn(Mm, JtJ, rotor, bad)

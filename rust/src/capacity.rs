@@ -336,7 +336,8 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let mut out = vec![0.0; s.bc.total];
+    // every element is written below (`crate::pool`: a kept buffer, not fresh pages)
+    let mut out: Vec<f64> = crate::pool::take_unfilled(s.bc.total);
     let first_bad = out
         .par_chunks_mut(CHUNK)
         .enumerate()
@@ -415,7 +416,8 @@ where
     let bc = Broadcast::new(&mechanism_shapes(args))?;
     let p = prepare(d, args)?;
     let n = args.n as f64;
-    let mut out = vec![0.0; bc.total];
+    // every element is written below (`crate::pool`: a kept buffer, not fresh pages)
+    let mut out: Vec<f64> = crate::pool::take_unfilled(bc.total);
     out.par_chunks_mut(CHUNK)
         .enumerate()
         .for_each(|(ci, chunk)| {

@@ -468,7 +468,8 @@ pub(super) fn run<const N: usize>(
     args: &CapacityArgs,
     log: bool,
 ) -> Result<Vec<f64>> {
-    let mut out = vec![0.0; s.bc.total];
+    // every element is written below (`crate::pool`: a kept buffer, not fresh pages)
+    let mut out: Vec<f64> = crate::pool::take_unfilled(s.bc.total);
     let data = args.a.data;
     #[cfg(target_arch = "x86_64")]
     let avx2 = std::is_x86_feature_detected!("avx2");
