@@ -15,7 +15,8 @@
 //! them, while that chunk is in cache: a separate fill pass over the whole batch first cost 12 %
 //! of an n = 2 diagonal batch). The A.C. kernels take theirs the same way: until session 34 they
 //! allocated afresh while their freed results went into the pool, so each call faulted its
-//! output in anew (n = 2, 10^6 matrices: 7.0-8.1 ms per call on 2 threads, now 3.7-4.3). Either way no result of an earlier call can leak into a later one.
+//! output in anew (n = 2, 10^6 matrices: 7.0-8.1 ms per call on 2 threads, now 3.7-4.3).
+//! Either way no result of an earlier call can leak into a later one.
 
 use std::sync::{Mutex, OnceLock};
 
