@@ -7,9 +7,10 @@
 builds can be run side by side) and solves the cyclic band at n = 4..8 on six distributions of M_m:
 the benchmark's G G^T + 0.1 n I (not its joint scaling), Wishart (n + 2 degrees of freedom), rank 2 plus a ridge of 1e-6..1e-1, 1e-3..1e-1
 and 0.1..3, and unit-row Gram matrices plus 0.05 I; joints scaled by e^(+-3), rotor inertias
-e^(-8..0); the band as is and with its rows and columns shuffled. It saves log A.C., `converged` and
-the iterations (and det(C)^(1/n), which the solver's start rules switch on). `compare` counts, per row, the instances whose log A.C. the second build has lower
-(or higher) by more than 1e-9 and where `converged` differs. Session 29 used it to check the band's
+e^(-8..0); the band as is and with its rows and columns shuffled. It saves log A.C., `converged`, the
+iterations and det(C)^(1/n) (which the solver's start rules switch on). `compare` counts, per row,
+the instances whose log A.C. the second build has lower (or higher) by more than 1e-9 and where
+`converged` differs, and prints the range of det(C)^(1/n) over those lower and higher. Session 29 used it to check the band's
 pruning radius (docs/solver.md, "Pruning"): 2.4 x 10^6 mechanisms in about five minutes per build.
 """
 

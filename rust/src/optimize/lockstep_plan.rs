@@ -98,16 +98,15 @@ impl<const L: usize> Planner<L> {
         self.pos_q.resize(n, 0);
         // C lane-major; lanes past the instances repeat the first (their results are dropped)
         for q in 0..L {
-            let c = &mech(if q < count { q } else { 0 }).c;
+            let m = mech(if q < count { q } else { 0 });
             for i in 0..n {
                 for j in 0..n {
-                    self.c[i * n + j][q] = c[(i, j)];
+                    self.c[i * n + j][q] = m.c[(i, j)];
                 }
             }
             self.starts[q].clear();
             self.start_f[q].clear();
-            self.planned[q] = q < count && !single::rotations_due(mech(q));
-            let m = mech(if q < count { q } else { 0 });
+            self.planned[q] = q < count && !single::rotations_due(m);
             self.scaled[q] = bit(band_scaling::due(m.det_c, n));
         }
         let yyt = info.yyt();
