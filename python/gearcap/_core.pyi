@@ -30,6 +30,7 @@ def optimize(
     tol: float = 1e-12,
     max_iter: int = 100,
     raise_errors: bool = True,
+    thorough: bool = False,
 ) -> dict[str, np.ndarray]: ...
 # keys: "A", "M_r" (..., n, n) float64; "ac", "log_ac", "bound", "ratio", "grad_norm" float64;
 # "converged", "attains_bound", "unique" bool; "iterations", "status" int64 (all of the batch shape)

@@ -107,7 +107,8 @@ def _warn_unconverged(res: OptimizeResult) -> None:
         )
 
 
-def optimize(Mm, JtWJ, rotor_inertia, pattern, w_phi=None, *, tol=1e-12, max_iter=100, errors="raise") -> OptimizeResult:
+def optimize(Mm, JtWJ, rotor_inertia, pattern, w_phi=None, *, tol=1e-12, max_iter=100, errors="raise",
+             thorough=False) -> OptimizeResult:
     """Gear ratios that maximise the acceleration capacity for a gearing pattern.
 
     Maximises F(A) = log|det A| - log det(M_m + A diag(I) A^T) over the free entries of A by a
@@ -120,11 +121,22 @@ def optimize(Mm, JtWJ, rotor_inertia, pattern, w_phi=None, *, tol=1e-12, max_ite
     raises `GearcapError` naming its index; instances that do not converge are returned flagged
     (``converged`` False, a RuntimeWarning). ``errors="nan"``: invalid or non-converged instances
     get NaN results and a status code; the rest of the batch is unaffected.
+
+    ``thorough=True`` searches general patterns harder, for a designer's few instances: Newton runs
+    from every rotation of every aligned start (2n on a cyclic band instead of n + 1) with the
+    tight pruning radius, one instance at a time. It reaches the rare better maxima that the
+    default search misses (the pinned cases in tests/test_optimize.py) at several times the cost;
+    for sweeps keep the default.
+    Patterns whose optimum is known in closed form (a full triangle, one entry per row and
+    column) give the same result either way.
     """
     tol, max_iter = _check_options(tol, max_iter, errors)
+    if not isinstance(thorough, (bool, np.bool_)):
+        raise GearcapError(f"thorough: expected True or False; got {thorough!r}")
     mm, j, r, w = _mechanism(Mm, JtWJ, rotor_inertia, w_phi)
     p = pattern_array(pattern, mm.shape[-1])
-    d = _core.optimize(mm, j, r, p, w, tol=tol, max_iter=max_iter, raise_errors=(errors == "raise"))
+    d = _core.optimize(mm, j, r, p, w, tol=tol, max_iter=max_iter, raise_errors=(errors == "raise"),
+                       thorough=bool(thorough))
     res = _result_from(d)
     if errors == "raise":
         _warn_unconverged(res)

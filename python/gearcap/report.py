@@ -124,7 +124,9 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
     optimize = get_optimizer()
     designs = []
     for lab, p in todo:
-        res = optimize(mm, jj, rot, p, wp)
+        # one mechanism and a handful of patterns: the thorough search costs microseconds here and
+        # reaches the rare better maxima that the default (built for sweeps) misses
+        res = optimize(mm, jj, rot, p, wp, thorough=True)
         designs.append(_design(problem, lab, p, res, bound))
     best = int(np.argmax([d["ac"] for d in designs])) if designs else None
     results: dict[str, Any] = {"n": n, "bound": bound, "log_bound": log_bound, "as_built": as_built, "designs": designs, "best": best}

@@ -61,6 +61,9 @@ pub struct Options {
     pub max_iter: u32,
     /// true: the first invalid element raises; false: it gets NaN results and a status code.
     pub raise: bool,
+    /// The thorough search of general patterns (`SolveWork::thorough`), one instance at a time
+    /// on the scalar path: for a designer's few instances, not for sweeps.
+    pub thorough: bool,
 }
 
 impl Options {
@@ -680,7 +683,11 @@ where
                 start,
                 cols,
                 cache: MechCache::new(d, n),
-                w: SolveWork::new(d, n),
+                w: {
+                    let mut w = SolveWork::new(d, n);
+                    w.thorough = opts.thorough;
+                    w
+                },
                 first: None,
             };
             if let (Some(rf), Some((follows, matching))) = (run_kernel, one_matching) {
@@ -737,7 +744,7 @@ where
                         flush(&mut insts, &who, &mut cx);
                     }
                 }
-                Ok(p) if lockstep::serves(p) => general.push((i, *o)),
+                Ok(p) if !opts.thorough && lockstep::serves(p) => general.push((i, *o)),
                 _ => cx.emit(i, o, None),
             });
             flush(&mut insts, &who, &mut cx);

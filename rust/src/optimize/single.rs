@@ -109,6 +109,9 @@ where
     pos_q: Vec<usize>,
     /// Whether the aligned starts wait for `more_runs`, and on what.
     held: Held,
+    /// The thorough search (`Options::thorough`): every rotation of every aligned start, the tight
+    /// pruning radius, and held-back starts run whenever the bound is not reached.
+    pub thorough: bool,
     pub y: Mat<D>,
     tmp: Mat<D>,
     tmp2: Mat<D>,
@@ -151,6 +154,7 @@ where
             pos_p: vec![0; n],
             pos_q: vec![0; n],
             held: Held::Nothing,
+            thorough: false,
             y: crate::linalg::zeros(d),
             tmp: crate::linalg::zeros(d),
             tmp2: crate::linalg::zeros(d),
@@ -696,7 +700,10 @@ where
 {
     match std::mem::replace(&mut w.held, Held::Nothing) {
         Held::BelowBound => push_aligned(mech, info, w),
-        Held::NotConverged if !converged => push_aligned(mech, info, w),
+        // (a two-block pattern's run from its proved global optimum needs no more, thorough or not)
+        Held::NotConverged if !converged || (w.thorough && info.split.is_none()) => {
+            push_aligned(mech, info, w)
+        }
         _ => {}
     }
     w.order.len()
@@ -724,7 +731,11 @@ where
     // Measured against a 24-start search, 72 000 correlated mechanisms at n = 4..6: session 19's
     // one start per matching missed the best maximum on about 1 in 1 000 (by up to 0.17 in log
     // A.C.), this rule on 1; all 2n rotations on none, at 2-3 times this rule's cost (docs/solver.md)
-    let all = rotations_due(mech);
+    // The thorough search takes every rotation too, and the tight radius: it reaches the maxima
+    // that this rule misses (the pinned cases of `tests/test_optimize.py`), at several times the
+    // cost (docs/solver.md, "The thorough search").
+    let near_singular = rotations_due(mech);
+    let all = near_singular || w.thorough;
     // the band's later runs are pruned within a wider radius, except on a nearly singular
     // mechanism (`newton::BAND_PRUNE_RTOL`)
     if info.cyclic_band && !all {
@@ -733,7 +744,7 @@ where
     let only = info.aligned.len() == 1 && aligned_turns(info, all, 0) == 1;
     // a band's starts take one Newton step in their column scales (`band_scaling`), where the
     // lanes' planner serves the band (it does the same)
-    let scaled = !all
+    let scaled = !near_singular
         && plan_is_band_aligned(info)
         && info.n <= band_scaling::MAX_N
         && band_scaling::due(mech.det_c, info.n);
@@ -1222,6 +1233,32 @@ mod tests {
         };
         assert_eq!(r, info.aligned.len());
         assert_eq!(w.beat(&info.free).rtol, PRUNE_RTOL);
+        // the thorough search: every rotation of every order, the narrow radius, on both
+        // mechanisms; on the band its starts include the default's (scaled alike)
+        let band = super::super::structure::analyse("pattern", &pat, 4).unwrap();
+        let mut d = SolveWork::new(Const::<4>, 4);
+        let Plan::Runs(rd) = plan(&well, &band, 1e-12, 100, &mut d) else {
+            panic!("a general pattern has runs")
+        };
+        w.thorough = true;
+        for (m, inf, most) in [
+            (&well, &band, 8),
+            (&near, &band, 8),
+            (&well, &info, 4 * info.aligned.len()),
+        ] {
+            let Plan::Runs(r) = plan(m, inf, 1e-12, 100, &mut w) else {
+                panic!("a general pattern has runs")
+            };
+            assert!(r > inf.aligned.len() && r <= most, "{r}");
+            assert_eq!(w.beat(&inf.free).rtol, PRUNE_RTOL);
+        }
+        let Plan::Runs(r) = plan(&well, &band, 1e-12, 100, &mut w) else {
+            panic!("a general pattern has runs")
+        };
+        let thorough: Vec<&[f64]> = (0..r).map(|k| w.run_start(k, 8)).collect();
+        for k in 0..rd {
+            assert!(thorough.contains(&d.run_start(k, 8)), "default start {k}");
+        }
     }
 
     #[test]

@@ -58,7 +58,7 @@ pub(crate) fn output_dict<'py>(
 }
 
 #[pyfunction]
-#[pyo3(signature = (mm, jtwj, rotor_inertia, pattern, w_phi=None, tol=1e-12, max_iter=100, raise_errors=true))]
+#[pyo3(signature = (mm, jtwj, rotor_inertia, pattern, w_phi=None, tol=1e-12, max_iter=100, raise_errors=true, thorough=false))]
 #[allow(clippy::too_many_arguments)]
 fn optimize<'py>(
     py: Python<'py>,
@@ -70,6 +70,7 @@ fn optimize<'py>(
     tol: f64,
     max_iter: u32,
     raise_errors: bool,
+    thorough: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let (mm_d, mm_s) = buf(&mm);
     let (j_d, j_s) = buf(&jtwj);
@@ -93,6 +94,7 @@ fn optimize<'py>(
                     tol,
                     max_iter,
                     raise: raise_errors,
+                    thorough,
                 },
             )
         })
@@ -188,6 +190,7 @@ fn optimize_postures<'py>(
                     tol,
                     max_iter,
                     raise: raise_errors,
+                    thorough: false,
                 },
             )
         })

@@ -1,0 +1,118 @@
+"""The thorough search, `gearcap.optimize(..., thorough=True)`: every rotation of every aligned start
+and the tight pruning radius, one instance at a time (docs/solver.md, "The thorough search").
+
+The references are independent: scipy's multi-start (`opt_reference.multistart`), and the default
+search on the same instances (the thorough one runs a superset of its starts)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+import gearcap
+from gearcap import GearcapError
+
+import opt_reference as R
+
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+def _case(name, key=None):
+    """(Mm, rotor inertias, boolean pattern) of a pinned case in tests/data."""
+    case = json.loads((DATA / name).read_text())
+    case = case if key is None else case[key]
+    return np.array(case["Mm"]), np.array(case["rotor_inertia"]), np.array(case["pattern"], dtype=bool)
+
+
+# The three maxima that the default search is known to miss (the strict xfails of test_optimize.py).
+KNOWN_MISSES = {
+    "band-n5-rotations": ("band_maxima_cases.json", "known_miss"),
+    "band-n6-radius": ("band_radius_miss.json", None),
+    "sparse-n6-long-step": ("sparse_miss_n6.json", None),
+}
+
+
+@pytest.mark.parametrize("key", sorted(KNOWN_MISSES))
+def test_thorough_search_reaches_the_maxima_the_default_misses(key):
+    Mm, rot, P = _case(*KNOWN_MISSES[key])
+    J = np.eye(len(Mm))
+    A, _, _ = R.multistart(Mm, rot, P, starts=30, seed=6)
+    ref = R.log_ac_A(Mm, J, rot, A)
+    default = gearcap.optimize(Mm, J, rot, P)
+    thorough = gearcap.optimize(Mm, J, rot, P, thorough=True)
+    # the case pins something: the default ends measurably below scipy's best
+    assert float(default.log_ac) < ref - 1e-7, (float(default.log_ac), ref)
+    assert thorough.converged
+    assert float(thorough.log_ac) >= ref - 1e-9 * max(1.0, abs(ref)), (float(thorough.log_ac), ref)
+
+
+def _correlated(n, count, seed):
+    """Mechanisms with several maxima on the band: M_m of rank 2 plus a ridge of 1e-3..1e-1, joints
+    scaled by e^(+-3), rotor inertias e^(-8..0) (benches/compare_band_builds.py's "rank2b")."""
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(count, n, 2))
+    Mm = G @ G.transpose(0, 2, 1) + 10 ** rng.uniform(-3, -1, size=(count, 1, 1)) * np.eye(n)
+    d = np.exp(rng.uniform(-3, 3, size=(count, n)))
+    Mm = d[:, :, None] * Mm * d[:, None, :]
+    return 0.5 * (Mm + Mm.transpose(0, 2, 1)), np.exp(rng.uniform(-8, 0, size=(count, n)))
+
+
+def _patterns():
+    rng = np.random.default_rng(3)
+    out = [(f"band-{n}", R.cyclic_band(n)) for n in (4, 5, 6)]
+    out += [(f"upper-zeros-{n}", R.upper_with_zeros(n)) for n in (4, 6)]
+    for n in (5, 6):
+        for k in range(2):
+            P = R.random_sparse(rng, n, density=0.35)
+            while R.contains_triangle(P):
+                P = R.random_sparse(rng, n, density=0.35)
+            out.append((f"sparse-{n}-{k}", P))
+    return out
+
+
+@pytest.mark.parametrize("name,P", _patterns(), ids=[k for k, _ in _patterns()])
+def test_thorough_is_never_below_the_default(name, P):
+    n = len(P)
+    Mm, rot = _correlated(n, 150, seed=n + len(name))
+    J = np.broadcast_to(np.eye(n), Mm.shape)
+    default = gearcap.optimize(Mm, J, rot, P, errors="nan")
+    thorough = gearcap.optimize(Mm, J, rot, P, errors="nan", thorough=True)
+    dc, tc = np.asarray(default.converged), np.asarray(thorough.converged)
+    assert tc.sum() >= dc.sum()
+    both = dc & tc
+    d, t = np.asarray(default.log_ac)[both], np.asarray(thorough.log_ac)[both]
+    assert np.all(t >= d - 1e-10 * (1 + np.abs(d))), float(np.max(d - t))
+    # every thorough result is a real point of the problem: its A.C. recomputed independently
+    A = np.asarray(thorough.A)
+    k = int(np.flatnonzero(tc)[0])
+    assert abs(R.log_ac_A(Mm[k], J[k], rot[k], A[k]) - float(np.asarray(thorough.log_ac)[k])) <= 1e-9
+
+
+@pytest.mark.parametrize("pattern", ["diagonal", "upper", "lower", "full"])
+def test_thorough_changes_nothing_where_the_optimum_is_closed_form(pattern):
+    """A full triangle (upper, lower, full) attains the bound; the diagonal is one concave problem."""
+    Mm, rot = _correlated(5, 40, seed=11)
+    J = np.broadcast_to(np.eye(5), Mm.shape)
+    a = gearcap.optimize(Mm, J, rot, pattern)
+    b = gearcap.optimize(Mm, J, rot, pattern, thorough=True)
+    assert np.array_equal(np.asarray(a.A), np.asarray(b.A))
+    assert np.array_equal(np.asarray(a.log_ac), np.asarray(b.log_ac))
+
+
+def test_thorough_batch_equals_its_instances_one_by_one():
+    Mm, rot = _correlated(6, 12, seed=5)
+    J = np.broadcast_to(np.eye(6), Mm.shape)
+    P = R.cyclic_band(6)
+    batch = gearcap.optimize(Mm, J, rot, P, thorough=True)
+    for k in range(len(Mm)):
+        one = gearcap.optimize(Mm[k], J[k], rot[k], P, thorough=True)
+        assert np.array_equal(np.asarray(batch.A)[k], np.asarray(one.A))
+
+
+@pytest.mark.parametrize("bad", ["yes", 1, None, 0.0])
+def test_thorough_must_be_a_bool(bad):
+    with pytest.raises(GearcapError, match="thorough: expected True or False"):
+        gearcap.optimize(np.eye(2), np.eye(2), [1.0, 1.0], "upper", thorough=bad)
