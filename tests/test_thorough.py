@@ -11,6 +11,8 @@ import pathlib
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import gearcap
 from gearcap import GearcapError
@@ -116,3 +118,52 @@ def test_thorough_batch_equals_its_instances_one_by_one():
 def test_thorough_must_be_a_bool(bad):
     with pytest.raises(GearcapError, match="thorough: expected True or False"):
         gearcap.optimize(np.eye(2), np.eye(2), [1.0, 1.0], "upper", thorough=bad)
+
+
+def _corr(rng, n):
+    """A random correlation matrix (unit diagonal), from a random SPD matrix."""
+    G = rng.normal(size=(n, n + 1))
+    M = G @ G.T
+    s = np.sqrt(np.diag(M))
+    return M / s[:, None] / s[None, :]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(3, 6), kind=st.sampled_from(["cyclic", "upper_zeros", "sparse"]), seed=st.integers(0, 2**31 - 1),
+       lo=st.floats(-150, 150), span=st.floats(0, 150), rot_exp=st.floats(-150, 150))
+def test_thorough_is_scale_free_and_finite(n, kind, seed, lo, span, rot_exp):
+    """M_m -> D M_m D with D from 1e-150..1e150, absurd rotor inertias: the same ratio, finite
+    results, never below the default."""
+    rng = np.random.default_rng(seed)
+    P = {"cyclic": R.cyclic_band, "upper_zeros": R.upper_with_zeros}.get(kind, lambda n: R.random_sparse(rng, n, 0.4))(n)
+    C, rot0 = _corr(rng, n), np.exp(rng.uniform(-2, 2, n))
+    base = gearcap.optimize(C, np.eye(n), rot0, P, thorough=True)
+    D = 10.0 ** np.clip(lo + span * rng.uniform(-1, 1, n), -150, 150)
+    Mm, rot = D[:, None] * C * D[None, :], rot0 * 10.0**rot_exp
+    Mm = 0.5 * (Mm + Mm.T)
+    res = gearcap.optimize(Mm, np.eye(n), rot, P, thorough=True)
+    default = gearcap.optimize(Mm, np.eye(n), rot, P)
+    assert res.converged
+    # ac and bound themselves may over/underflow legitimately (log A.C. up to about 1 400 here)
+    for v in (res.A, res.M_r, res.log_ac, res.ratio, res.grad_norm):
+        assert np.all(np.isfinite(v))
+    if abs(float(res.log_ac)) < 700:
+        assert float(res.ac) == pytest.approx(np.exp(float(res.log_ac)), rel=1e-9)
+    assert np.all(np.asarray(res.A)[~P] == 0)
+    assert float(res.ratio) == pytest.approx(float(base.ratio), rel=1e-11)
+    assert float(res.log_ac) >= float(default.log_ac) - 1e-10 * (1 + abs(float(default.log_ac)))
+
+
+def test_thorough_flags_a_bad_instance_and_solves_the_rest():
+    Mm, rot = _correlated(5, 3, seed=9)
+    Mm[1] = -Mm[1]  # not positive definite
+    J = np.broadcast_to(np.eye(5), Mm.shape)
+    P = R.cyclic_band(5)
+    res = gearcap.optimize(Mm, J, rot, P, errors="nan", thorough=True)
+    status = np.asarray(res.status)
+    assert status[1] != 0 and np.isnan(np.asarray(res.log_ac)[1])
+    for k in (0, 2):
+        one = gearcap.optimize(Mm[k], J[k], rot[k], P, thorough=True)
+        assert status[k] == 0 and np.array_equal(np.asarray(res.A)[k], np.asarray(one.A))
+    with pytest.raises(GearcapError, match=r"^Mm\[1\]: expected a symmetric positive-definite"):
+        gearcap.optimize(Mm, J, rot, P, thorough=True)
