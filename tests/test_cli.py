@@ -196,3 +196,24 @@ def test_pr2_example_as_built_has_the_wrist_differential():
     assert A.shape == (6, 6)
     assert np.count_nonzero(A[4:, 4:]) == 4 and np.count_nonzero(A) == 8  # 4 simple + one 2x2 differential block
     assert prob.actuator_names[4:] == ["r_wrist_r_motor", "r_wrist_l_motor"]
+
+
+@needs_optimizer
+def test_optimize_command_takes_the_thorough_search(tmp_path, capsys):
+    """A pinned mechanism whose better maximum the default search misses (tests/test_thorough.py):
+    the designer's command reports the better one."""
+    case = json.loads((Path(__file__).parent / "data" / "sparse_miss_n6.json").read_text())
+    Mm, rot, P = np.array(case["Mm"]), np.array(case["rotor_inertia"]), np.array(case["pattern"], dtype=bool)
+    cfg = tmp_path / "sparse.toml"
+    rows = lambda m: "[" + ", ".join("[" + ", ".join(repr(float(v)) for v in r) + "]" for r in m) + "]"
+    cfg.write_text(f"[mechanism]\ninertia = {rows(Mm)}\njtwj = {rows(np.eye(6))}\n\n"
+                   f"[motors]\nrotor_inertia = [{', '.join(repr(float(v)) for v in rot)}]\n")
+    pfile = tmp_path / "sparse.txt"
+    pfile.write_text("\n".join(" ".join(str(int(v)) for v in r) for r in P) + "\n")
+    doc = run_json(capsys, "optimize", str(cfg), "--pattern", str(pfile))
+    assert doc["results"]["search"] == "thorough"
+    (design,) = doc["results"]["designs"]
+    default = gearcap.optimize(Mm, np.eye(6), rot, P)
+    thorough = gearcap.optimize(Mm, np.eye(6), rot, P, thorough=True)
+    assert float(thorough.log_ac) > float(default.log_ac) + 1e-7
+    assert design["ac"] == pytest.approx(float(thorough.ac), rel=1e-12)

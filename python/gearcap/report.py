@@ -129,7 +129,8 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         res = optimize(mm, jj, rot, p, wp, thorough=True)
         designs.append(_design(problem, lab, p, res, bound))
     best = int(np.argmax([d["ac"] for d in designs])) if designs else None
-    results: dict[str, Any] = {"n": n, "bound": bound, "log_bound": log_bound, "as_built": as_built, "designs": designs, "best": best}
+    results: dict[str, Any] = {"n": n, "bound": bound, "log_bound": log_bound, "as_built": as_built, "designs": designs, "best": best,
+                               "search": "thorough"}
     if command == "evaluate":
         results["own_pattern"] = 0
         if as_built is not None and designs:
