@@ -167,3 +167,33 @@ def test_thorough_flags_a_bad_instance_and_solves_the_rest():
         assert status[k] == 0 and np.array_equal(np.asarray(res.A)[k], np.asarray(one.A))
     with pytest.raises(GearcapError, match=r"^Mm\[1\]: expected a symmetric positive-definite"):
         gearcap.optimize(Mm, J, rot, P, thorough=True)
+
+
+@pytest.mark.parametrize("objective", ["mean_log", "worst"])
+@pytest.mark.parametrize("name,P", [("band-5", R.cyclic_band(5)), ("sparse-6", _patterns()[-1][1])])
+def test_thorough_postures_never_below_the_default(objective, name, P):
+    """One design for K = 3 postures: the thorough search adds runs from each posture's thorough
+    optimum, after the default's, so its design is at least as good, and its per-posture A.C. is
+    that of its own A."""
+    n, B, K = len(P), 25, 3
+    Mm, rot = _correlated(n, B * K, seed=21 + n)
+    Mm = Mm.reshape(B, K, n, n)
+    rot = rot[::K]
+    J = np.eye(n)
+    default = gearcap.optimize_over_postures(Mm, J, rot, P, objective=objective, errors="nan")
+    thorough = gearcap.optimize_over_postures(Mm, J, rot, P, objective=objective, errors="nan", thorough=True)
+    ok = np.asarray(default.converged) & np.asarray(thorough.converged)
+    assert ok.mean() > 0.8
+    d, t = np.asarray(default.objective), np.asarray(thorough.objective)
+    if objective == "worst":
+        d, t = np.log(d), np.log(t)
+    assert np.all(t[ok] >= d[ok] - 1e-9 * (1 + np.abs(d[ok]))), float(np.max((d - t)[ok]))
+    b = int(np.flatnonzero(ok)[0])
+    for k in range(K):
+        lac = R.log_ac_A(Mm[b, k], J, rot[b], np.asarray(thorough.A)[b])
+        assert lac == pytest.approx(float(np.asarray(thorough.log_ac)[b, k]), abs=1e-9)
+
+
+def test_thorough_postures_must_be_a_bool():
+    with pytest.raises(GearcapError, match="thorough: expected True or False"):
+        gearcap.optimize_over_postures(np.stack([np.eye(2)] * 2), np.eye(2), [1.0, 1.0], "upper", thorough="no")

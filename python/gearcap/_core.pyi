@@ -45,6 +45,7 @@ def optimize_postures(
     tol: float = 1e-12,
     max_iter: int = 100,
     raise_errors: bool = True,
+    thorough: bool = False,
 ) -> dict[str, np.ndarray]: ...
 def pattern_family_chunk(
     n: int,

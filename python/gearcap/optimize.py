@@ -85,6 +85,12 @@ def _check_options(tol, max_iter, errors):
     return tol, int(max_iter)
 
 
+def _check_thorough(thorough) -> bool:
+    if not isinstance(thorough, (bool, np.bool_)):
+        raise GearcapError(f"thorough: expected True or False; got {thorough!r}")
+    return bool(thorough)
+
+
 def _mechanism(Mm, JtWJ, rotor_inertia, w_phi):
     mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (..., n, n) array")
     j = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (..., n, n) array")
@@ -131,12 +137,11 @@ def optimize(Mm, JtWJ, rotor_inertia, pattern, w_phi=None, *, tol=1e-12, max_ite
     column) give the same result either way.
     """
     tol, max_iter = _check_options(tol, max_iter, errors)
-    if not isinstance(thorough, (bool, np.bool_)):
-        raise GearcapError(f"thorough: expected True or False; got {thorough!r}")
+    thorough = _check_thorough(thorough)
     mm, j, r, w = _mechanism(Mm, JtWJ, rotor_inertia, w_phi)
     p = pattern_array(pattern, mm.shape[-1])
     d = _core.optimize(mm, j, r, p, w, tol=tol, max_iter=max_iter, raise_errors=(errors == "raise"),
-                       thorough=bool(thorough))
+                       thorough=thorough)
     res = _result_from(d)
     if errors == "raise":
         _warn_unconverged(res)

@@ -9,7 +9,7 @@ import numpy as np
 from . import _core
 from ._arrays import as_float_array
 from ._core import GearcapError
-from .optimize import _check_options, _scalar
+from .optimize import _check_options, _check_thorough, _scalar
 from .patterns import pattern_array
 
 __all__ = ["PostureResult", "optimize_over_postures"]
@@ -51,6 +51,7 @@ def optimize_over_postures(
     tol=1e-12,
     max_iter=100,
     errors="raise",
+    thorough=False,
 ) -> PostureResult:
     """The structure matrix that is best over K postures at once.
 
@@ -58,8 +59,11 @@ def optimize_over_postures(
     rotor_inertia (..., n), pattern a name or (..., n, n), weights (K,) positive (default equal).
     ``objective="mean_log"`` maximises sum_k w_k log A.C._k (the geometric-mean capacity);
     ``objective="worst"`` maximises min_k A.C._k exactly (a log-barrier path to the max-min optimum).
+    ``thorough=True`` also starts from each posture's thorough single-posture optimum
+    (`gearcap.optimize`'s ``thorough``), after the default ones: never below the default.
     """
     tol, max_iter = _check_options(tol, max_iter, errors)
+    thorough = _check_thorough(thorough)
     if objective not in OBJECTIVES:
         raise GearcapError(f"objective: expected one of {OBJECTIVES}; got {objective!r}")
     mm = as_float_array(Mm, "Mm", min_ndim=3, what="a (..., K, n, n) stack of postures")
@@ -79,7 +83,8 @@ def optimize_over_postures(
             raise GearcapError("weights: expected finite values > 0")
     p = pattern_array(pattern, mm.shape[-1])
     d = _core.optimize_postures(
-        mm, j, r, p, [float(v) for v in wts], objective, w, tol=tol, max_iter=max_iter, raise_errors=(errors == "raise")
+        mm, j, r, p, [float(v) for v in wts], objective, w, tol=tol, max_iter=max_iter, raise_errors=(errors == "raise"),
+        thorough=thorough,
     )
     log_ac, log_bound = d["log_ac"], d["log_bound"]
     status = d["status"].astype(np.int64)

@@ -209,6 +209,9 @@ where
     hk: Vec<f64>,
     x: Vec<f64>,
     best: Vec<f64>,
+    /// the default single-posture start of the current posture (the thorough search skips its own
+    /// start where it is the same)
+    start0: Vec<f64>,
 }
 
 fn fail_index(e: Error, design: &[usize], k: Option<usize>) -> Error {
@@ -285,6 +288,7 @@ where
                 hk: vec![0.0; maxnv * maxnv],
                 x: vec![0.0; maxnv],
                 best: vec![0.0; maxnv],
+                start0: vec![0.0; maxnv],
             };
             let mut first: Option<(usize, Error)> = None;
             let start = ci * ch;
@@ -406,7 +410,15 @@ where
     let mut best_f = f64::NEG_INFINITY;
     let mut best_out = None;
     let n_starts = 1 + kk.min(3);
-    for sidx in 0..n_starts {
+    // The thorough search (`Options::thorough`) starts from the thorough single-posture optimum as
+    // well, after the default one (where the two differ): a superset of the default's runs, so
+    // never below it.
+    let searches: &[bool] = if opts.thorough {
+        &[false, true]
+    } else {
+        &[false]
+    };
+    for (sidx, &thorough) in (0..n_starts).flat_map(|s| searches.iter().map(move |t| (s, t))) {
         let c0 = if sidx == 0 {
             cbar.clone()
         } else {
@@ -415,9 +427,13 @@ where
         if !set_mech(&mut pw.mech, &c0) {
             continue;
         }
+        pw.sw.thorough = thorough;
         let s0 = single::solve(&pw.mech, info, 1e-10, opts.max_iter, &mut pw.sw);
-        if s0.stop == Stop::Infeasible {
+        if s0.stop == Stop::Infeasible || (thorough && pw.start0[..ny] == pw.sw.best[..ny]) {
             continue;
+        }
+        if !thorough {
+            pw.start0[..ny].copy_from_slice(&pw.sw.best[..ny]);
         }
         pw.x[..ny].copy_from_slice(&pw.sw.best[..ny]);
         let (c, kappa) = (std::mem::take(&mut pw.c), std::mem::take(&mut pw.kappa));

@@ -132,7 +132,7 @@ fn posture_stack<'a>(
 }
 
 #[pyfunction]
-#[pyo3(signature = (mm, jtwj, rotor_inertia, pattern, weights, objective, w_phi=None, tol=1e-12, max_iter=100, raise_errors=true))]
+#[pyo3(signature = (mm, jtwj, rotor_inertia, pattern, weights, objective, w_phi=None, tol=1e-12, max_iter=100, raise_errors=true, thorough=false))]
 #[allow(clippy::too_many_arguments)]
 fn optimize_postures<'py>(
     py: Python<'py>,
@@ -146,6 +146,7 @@ fn optimize_postures<'py>(
     tol: f64,
     max_iter: u32,
     raise_errors: bool,
+    thorough: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let obj = match objective {
         "mean_log" => PostureObjective::MeanLog,
@@ -190,7 +191,7 @@ fn optimize_postures<'py>(
                     tol,
                     max_iter,
                     raise: raise_errors,
-                    thorough: false,
+                    thorough,
                 },
             )
         })
