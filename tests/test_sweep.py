@@ -390,6 +390,20 @@ def test_cli_table_and_plot(tmp_path):
     assert bad.returncode == 2
 
 
+def test_cli_thorough_flag(tmp_path):
+    cfg = tmp_path / "arm.toml"
+    Mm, JtJ, I = write_config(cfg, n=3, seed=12)
+    docs = []
+    for flag in ([], ["--thorough"]):
+        r = cli("enumerate", str(cfg), "--family", "general", "--top", "5", "--json", "--no-progress", *flag)
+        assert r.returncode == 0, r.stderr
+        docs.append(json.loads(r.stdout))
+    # the top patterns attain the bound (closed form): the same ranking either way
+    assert [row["pattern_id"] for row in docs[0]["summary"]["top"]] == [row["pattern_id"] for row in docs[1]["summary"]["top"]]
+    s = sweep(Mm, JtJ, I, "general", top=5, thorough=True).summary()
+    assert [row["ratio"] for row in docs[1]["summary"]["top"]] == pytest.approx([row["ratio"] for row in s.top], rel=1e-12)
+
+
 def test_sweep_keeps_no_tables():
     """Memory is flat in the number of patterns: a table is dropped once the consumer drops it."""
     import gc

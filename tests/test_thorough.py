@@ -197,3 +197,36 @@ def test_thorough_postures_never_below_the_default(objective, name, P):
 def test_thorough_postures_must_be_a_bool():
     with pytest.raises(GearcapError, match="thorough: expected True or False"):
         gearcap.optimize_over_postures(np.stack([np.eye(2)] * 2), np.eye(2), [1.0, 1.0], "upper", thorough="no")
+
+
+def test_thorough_sweep_and_its_fingerprint():
+    """`gearcap.sweep(..., thorough=True)` solves each pattern as `optimize(..., thorough=True)` does,
+    and only a thorough sweep gets a new fingerprint: default sweeps resume the result files they
+    wrote before the option existed."""
+    import hashlib
+
+    from gearcap.sweep import _mechanism, sweep
+
+    Mm, rot, P = _case("sparse_miss_n6.json")
+    J = np.eye(6)
+    pats = np.stack([P, R.cyclic_band(6), np.triu(np.ones((6, 6), bool))])
+    rows = {}
+    for th in (False, True):
+        tables = list(sweep(Mm, J, rot, pats, thorough=th))
+        rows[th] = np.concatenate([t["ac"] for t in tables])
+        assert np.array_equal(rows[th], np.asarray(gearcap.optimize(Mm, J, rot, pats, thorough=th).ac))
+    assert rows[True][0] > rows[False][0] * (1 + 1e-7)  # the pinned better maximum
+    assert rows[True][2] == rows[False][2]  # the full triangle: closed form either way
+    default = _mechanism(Mm, J, rot, None, None, None, 1e-12, 100)
+    h = hashlib.sha256()  # the fingerprint as it was computed before `thorough`
+    for a in (default.Mm, default.JtWJ, default.rotor_inertia, None, None):
+        if a is None:
+            h.update(b"none")
+        else:
+            h.update(str(a.shape).encode())
+            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    h.update(repr((None, 1e-12, 100)).encode())
+    assert default.fingerprint() == h.hexdigest()
+    assert _mechanism(Mm, J, rot, None, None, None, 1e-12, 100, True).fingerprint() != h.hexdigest()
+    with pytest.raises(GearcapError, match="thorough: expected True or False"):
+        sweep(Mm, J, rot, pats, thorough="yes")

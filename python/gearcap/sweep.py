@@ -166,6 +166,7 @@ class _Problem:
     weights: np.ndarray | None  # (P,)
     tol: float
     max_iter: int
+    thorough: bool = False
 
     @property
     def n(self) -> int:
@@ -183,7 +184,9 @@ class _Problem:
             else:
                 h.update(str(a.shape).encode())
                 h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-        h.update(repr((self.objective, self.tol, self.max_iter)).encode())
+        # the thorough search only where it is on: default sweeps keep the fingerprints (and so the
+        # resumable result files) they had before it existed
+        h.update(repr((self.objective, self.tol, self.max_iter) + ((True,) if self.thorough else ())).encode())
         return h.hexdigest()
 
 
@@ -293,10 +296,11 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     K = len(ids)
     pats = patterns_from_ids(ids, n)
     cols: dict[str, np.ndarray] = {}
+    extra = {"thorough": True} if problem.thorough else {}
     if problem.objective is None:
         res = _optimize_fn()(
             problem.Mm[None], problem.JtWJ[None], problem.rotor_inertia, pats[:, None], problem.w_phi,
-            tol=problem.tol, max_iter=problem.max_iter, errors="nan",
+            tol=problem.tol, max_iter=problem.max_iter, errors="nan", **extra,
         )
         A = np.asarray(res.A).reshape(K, P, n, n)
         per_row = {
@@ -307,7 +311,7 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     else:
         res = _over_postures_fn()(
             problem.Mm, problem.JtWJ, problem.rotor_inertia, pats, weights=problem.weights,
-            objective=problem.objective, w_phi=problem.w_phi, errors="nan",
+            objective=problem.objective, w_phi=problem.w_phi, errors="nan", **extra,
         )
         A = np.broadcast_to(np.asarray(res.A).reshape(K, 1, n, n), (K, P, n, n))
         ac = np.asarray(res.ac, dtype=np.float64).reshape(K, P)
@@ -536,7 +540,7 @@ class _Ranker:
 # the sweep
 
 
-def _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, objective, tol, max_iter) -> _Problem:
+def _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, objective, tol, max_iter, thorough=False) -> _Problem:
     mm = np.asarray(Mm, dtype=np.float64)
     j = np.asarray(JtWJ, dtype=np.float64)
     if mm.ndim not in (2, 3) or mm.shape[-1] != mm.shape[-2]:
@@ -563,7 +567,9 @@ def _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, objective, tol, max_iter
         wt = np.ascontiguousarray(weights, dtype=np.float64)
         if wt.shape != (P,) or not np.all(wt >= 0) or not wt.sum() > 0:
             raise GearcapError(f"weights: expected {P} non-negative weights (one per posture), not all zero; got {wt.shape}")
-    return _Problem(mm, j, r, w, objective, wt, float(tol), int(max_iter))
+    if not isinstance(thorough, (bool, np.bool_)):
+        raise GearcapError(f"thorough: expected True or False; got {thorough!r}")
+    return _Problem(mm, j, r, w, objective, wt, float(tol), int(max_iter), bool(thorough))
 
 
 class _IdChunks:
@@ -689,7 +695,8 @@ def _default_chunk(postures: int) -> int:
 
 
 def sweep(Mm, JtWJ, rotor_inertia, patterns, w_phi=None, *, postures_objective=None, weights=None, chunk=None,
-          merge_symmetric=False, top=10, tol=1e-12, max_iter=100, executor=None, skip=(), progress=None) -> Sweep:
+          merge_symmetric=False, top=10, tol=1e-12, max_iter=100, thorough=False, executor=None, skip=(),
+          progress=None) -> Sweep:
     """Optimize the gear ratios of every pattern and rank the patterns, chunk by chunk.
 
     ``Mm``, ``JtWJ``: (n, n) for one posture or (P, n, n) for P postures; ``rotor_inertia``,
@@ -703,9 +710,10 @@ def sweep(Mm, JtWJ, rotor_inertia, patterns, w_phi=None, *, postures_objective=N
     Returns a `Sweep`: iterate it for one `SweepTable` per chunk, then call ``summary()`` for the
     `RankingSummary` (the ``top`` best patterns, which attain the bound, and the theory check).
     ``executor`` runs chunks elsewhere (see `gearcap.distributed`); ``skip`` lists chunk indices not to
-    compute; ``progress(k)`` is called as k more patterns are done.
+    compute; ``progress(k)`` is called as k more patterns are done. ``thorough``: each pattern by
+    `gearcap.optimize`'s thorough search (several times slower; for small families).
     """
-    problem = _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, postures_objective, tol, max_iter)
+    problem = _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, postures_objective, tol, max_iter, thorough)
     if chunk is None:
         chunk = _default_chunk(problem.postures)
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:

@@ -176,7 +176,7 @@ def cmd_enumerate(args) -> int:
         total = fam.count()
         bar = _Progress(total, not args.no_progress and not args.json)
         run = sweep(Mm, JtWJ, rotor, fam, w_phi, chunk=args.chunk, top=args.top, executor=executor,
-                    progress=bar.advance)
+                    progress=bar.advance, thorough=args.thorough)
         delay = float(os.environ.get(_DELAY_ENV, "0") or 0)
         if args.out:
             out = Path(args.out)
@@ -266,6 +266,8 @@ def register(sub) -> None:
     p.add_argument("--max-nonzeros", type=_nonneg, default=None, metavar="K")
     p.add_argument("--merge-symmetric", action="store_true",
                    help="merge patterns related by permuting columns with equal rotor inertias (and W_phi)")
+    p.add_argument("--thorough", action="store_true",
+                   help="gearcap.optimize's thorough search for every pattern (several times slower; small families)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file or partial run")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
