@@ -31,6 +31,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from ._core import GearcapError
+from .optimize import _check_thorough
 from .enumerate import (
     FAMILIES,
     _as_ids,
@@ -567,9 +568,7 @@ def _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, objective, tol, max_iter
         wt = np.ascontiguousarray(weights, dtype=np.float64)
         if wt.shape != (P,) or not np.all(wt >= 0) or not wt.sum() > 0:
             raise GearcapError(f"weights: expected {P} non-negative weights (one per posture), not all zero; got {wt.shape}")
-    if not isinstance(thorough, (bool, np.bool_)):
-        raise GearcapError(f"thorough: expected True or False; got {thorough!r}")
-    return _Problem(mm, j, r, w, objective, wt, float(tol), int(max_iter), bool(thorough))
+    return _Problem(mm, j, r, w, objective, wt, float(tol), int(max_iter), _check_thorough(thorough))
 
 
 class _IdChunks:
