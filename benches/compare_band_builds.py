@@ -1,6 +1,6 @@
 """Whether a change to the solver's rules (a pruning radius, the starts) loses maxima on the cyclic band.
 
-    python benches/compare_band_builds.py run <dir> <out.npz> [--seed 21] [--count 20000]
+    python benches/compare_band_builds.py run <dir> <out.npz> [--seed 21] [--count 20000] [--thorough]
     python benches/compare_band_builds.py compare <before.npz> <after.npz>
 
 `run` imports gearcap from <dir> (a copy of `python/gearcap` with the build under test, so that two
@@ -12,6 +12,8 @@ iterations and det(C)^(1/n) (which the solver's start rules switch on). `compare
 the instances whose log A.C. the second build has lower (or higher) by more than 1e-9 and where
 `converged` differs, and prints the range of det(C)^(1/n) over those lower and higher. Session 29 used it to check the band's
 pruning radius (docs/solver.md, "Pruning"): 2.4 x 10^6 mechanisms in about five minutes per build.
+`--thorough` runs the same build's thorough search instead (session 35: how many maxima the default
+misses; docs/solver.md, "The thorough search").
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ def band(n: int) -> np.ndarray:
     return P
 
 
-def run(pkg: str, out: str, seed: int, count: int) -> None:
+def run(pkg: str, out: str, seed: int, count: int, thorough: bool = False) -> None:
     sys.path.insert(0, pkg)
     import gearcap
 
@@ -73,7 +75,7 @@ def run(pkg: str, out: str, seed: int, count: int) -> None:
             d = np.sqrt(np.einsum("kii->ki", Mm))
             gm = np.exp(np.linalg.slogdet(Mm / d[:, :, None] / d[:, None, :])[1] / n)
             for tag, pattern in (("std", P), ("shuf", shuffled)):
-                r = gearcap.optimize(Mm, J, rot, pattern, errors="nan")
+                r = gearcap.optimize(Mm, J, rot, pattern, errors="nan", **({"thorough": True} if thorough else {}))
                 key = f"{n}_{kind}_{tag}"
                 res[key + "_lac"] = np.asarray(r.log_ac)
                 res[key + "_conv"] = np.asarray(r.converged)
@@ -111,12 +113,13 @@ def main(argv=None) -> int:
     r.add_argument("out")
     r.add_argument("--seed", type=int, default=21)
     r.add_argument("--count", type=int, default=20000)
+    r.add_argument("--thorough", action="store_true", help="gearcap.optimize(..., thorough=True)")
     c = sub.add_parser("compare")
     c.add_argument("before")
     c.add_argument("after")
     args = p.parse_args(argv)
     if args.cmd == "run":
-        run(args.pkg, args.out, args.seed, args.count)
+        run(args.pkg, args.out, args.seed, args.count, args.thorough)
     else:
         compare(args.before, args.after)
     return 0
