@@ -74,8 +74,10 @@ def run(pkg: str, out: str, seed: int, count: int, thorough: bool = False) -> No
             # the solver's start rules switch on (`single::rotations_due`, `band_scaling::due`)
             d = np.sqrt(np.einsum("kii->ki", Mm))
             gm = np.exp(np.linalg.slogdet(Mm / d[:, :, None] / d[:, None, :])[1] / n)
+            # the keyword only when asked: builds from before session 35 have no `thorough`
+            opt = {"thorough": True} if thorough else {}
             for tag, pattern in (("std", P), ("shuf", shuffled)):
-                r = gearcap.optimize(Mm, J, rot, pattern, errors="nan", **({"thorough": True} if thorough else {}))
+                r = gearcap.optimize(Mm, J, rot, pattern, errors="nan", **opt)
                 key = f"{n}_{kind}_{tag}"
                 res[key + "_lac"] = np.asarray(r.log_ac)
                 res[key + "_conv"] = np.asarray(r.converged)

@@ -297,11 +297,10 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     K = len(ids)
     pats = patterns_from_ids(ids, n)
     cols: dict[str, np.ndarray] = {}
-    extra = {"thorough": True} if problem.thorough else {}
     if problem.objective is None:
         res = _optimize_fn()(
             problem.Mm[None], problem.JtWJ[None], problem.rotor_inertia, pats[:, None], problem.w_phi,
-            tol=problem.tol, max_iter=problem.max_iter, errors="nan", **extra,
+            tol=problem.tol, max_iter=problem.max_iter, errors="nan", thorough=problem.thorough,
         )
         A = np.asarray(res.A).reshape(K, P, n, n)
         per_row = {
@@ -312,7 +311,7 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     else:
         res = _over_postures_fn()(
             problem.Mm, problem.JtWJ, problem.rotor_inertia, pats, weights=problem.weights,
-            objective=problem.objective, w_phi=problem.w_phi, errors="nan", **extra,
+            objective=problem.objective, w_phi=problem.w_phi, errors="nan", thorough=problem.thorough,
         )
         A = np.broadcast_to(np.asarray(res.A).reshape(K, 1, n, n), (K, P, n, n))
         ac = np.asarray(res.ac, dtype=np.float64).reshape(K, P)
