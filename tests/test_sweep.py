@@ -280,6 +280,23 @@ def test_one_design_over_postures():
     assert sw.theory_ok is None
 
 
+@pytest.mark.parametrize("objective", ["mean_log", "worst"])
+def test_over_postures_sweep_passes_tol_and_max_iter(objective):
+    # a sweep's tol and max_iter reach optimize_over_postures: a cap of 2 iterations leaves designs
+    # unconverged, as the same call made directly does, and a loose tol stops them earlier
+    Mm, JtJ, I = mechanism(3, 9, postures=4)
+    pats = enumerate_patterns(3, "upper")
+    for kw in ({"max_iter": 2}, {"tol": 1e-3}):
+        c = concat(list(sweep(Mm, JtJ, I, "upper", postures_objective=objective, **kw)))
+        direct = gearcap.optimize_over_postures(Mm, JtJ, I, pats, objective=objective, errors="nan", **kw)
+        assert np.array_equal(c["converged"].reshape(8, 4)[:, 0], direct.converged)
+        assert np.array_equal(c["ac"].reshape(8, 4), np.asarray(direct.ac), equal_nan=True)
+    capped = concat(list(sweep(Mm, JtJ, I, "upper", postures_objective=objective, max_iter=2)))
+    assert not capped["converged"].all()
+    full = concat(list(sweep(Mm, JtJ, I, "upper", postures_objective=objective)))
+    assert full["converged"].all()
+
+
 # ---- result files -------------------------------------------------------------------------------
 
 

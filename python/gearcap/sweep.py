@@ -311,7 +311,8 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
     else:
         res = _over_postures_fn()(
             problem.Mm, problem.JtWJ, problem.rotor_inertia, pats, weights=problem.weights,
-            objective=problem.objective, w_phi=problem.w_phi, errors="nan", thorough=problem.thorough,
+            objective=problem.objective, w_phi=problem.w_phi, tol=problem.tol, max_iter=problem.max_iter,
+            errors="nan", thorough=problem.thorough,
         )
         A = np.broadcast_to(np.asarray(res.A).reshape(K, 1, n, n), (K, P, n, n))
         ac = np.asarray(res.ac, dtype=np.float64).reshape(K, P)
@@ -709,7 +710,8 @@ def sweep(Mm, JtWJ, rotor_inertia, patterns, w_phi=None, *, postures_objective=N
     `RankingSummary` (the ``top`` best patterns, which attain the bound, and the theory check).
     ``executor`` runs chunks elsewhere (see `gearcap.distributed`); ``skip`` lists chunk indices not to
     compute; ``progress(k)`` is called as k more patterns are done. ``thorough``: each pattern by
-    `gearcap.optimize`'s thorough search (several times slower; for small families).
+    `gearcap.optimize`'s thorough search (several times slower; for small families). ``tol`` and
+    ``max_iter`` go to whichever solver runs (`gearcap.optimize` or `gearcap.optimize_over_postures`).
     """
     problem = _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, postures_objective, tol, max_iter, thorough)
     if chunk is None:
