@@ -124,6 +124,8 @@ pub fn scale_columns(
         if !u[j].is_finite() {
             return;
         }
+        // max/min, as the lanes' loop below (where clamp's NaN would differ), for the same bits
+        #[allow(clippy::manual_clamp)]
         let t = u[j].max(-U_MAX).min(U_MAX);
         sc[j] = (1.0 + t + 0.5 * t * t).sqrt();
     }
@@ -252,6 +254,9 @@ pub fn scale_columns_lanes<const L: usize>(
     for j in 0..n {
         for q in 0..L {
             ok[q] &= bit(u[j][q].is_finite());
+            // not clamp: a NaN here (a lane already marked not ok) maps into the range instead of
+            // flowing on, and max/min vectorise without clamp's NaN test
+            #[allow(clippy::manual_clamp)]
             let t = u[j][q].max(-U_MAX).min(U_MAX);
             sc[j][q] = (1.0 + t + 0.5 * t * t).sqrt();
         }
