@@ -1112,6 +1112,22 @@ def test_raise_bad_options(kw):
         gearcap.optimize(Mm, J, rot, "upper", **kw)
 
 
+def test_bad_option_messages_name_the_argument_and_range():
+    Mm, J, rot = _batch()
+    with pytest.raises(GearcapError, match=r"max_iter: expected an integer in \[0, 2\*\*32\); got 4294967296"):
+        gearcap.optimize(Mm, J, rot, "upper", max_iter=2**32)
+
+
+@pytest.mark.parametrize("pattern", ["upper", "diagonal", np.zeros((0, 0), dtype=bool)], ids=repr)
+def test_empty_matrices_name_mm(pattern):
+    # a pattern name is resolved with Mm's n: an empty Mm is reported as Mm's fault, as the kernels do
+    z = np.zeros((0, 0))
+    with pytest.raises(GearcapError, match=r"^Mm: expected n >= 1; got n = 0$"):
+        gearcap.optimize(z, z, np.zeros(0), pattern)
+    with pytest.raises(GearcapError, match=r"^Mm: expected n >= 1; got n = 0$"):
+        gearcap.optimize_over_postures(z[None], z[None], np.zeros(0), pattern)
+
+
 def test_raise_bad_shapes():
     Mm, J, rot = _batch()
     with pytest.raises(GearcapError):

@@ -81,7 +81,7 @@ def _check_options(tol, max_iter, errors):
     if not (0.0 < tol < 1.0):
         raise GearcapError(f"tol: expected a float in (0, 1); got {tol!r}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or not (0 <= max_iter < 2**32):
-        raise GearcapError(f"max_iter: expected a non-negative integer; got {max_iter!r}")
+        raise GearcapError(f"max_iter: expected an integer in [0, 2**32); got {max_iter!r}")
     return tol, int(max_iter)
 
 

@@ -38,7 +38,10 @@ def named_pattern(name: str, n: int) -> np.ndarray:
 
 
 def pattern_array(pattern, n: int, name: str = "pattern") -> np.ndarray:
-    """A float64 0/1 array of shape (..., n, n) from a name or an array-like (bool or 0/1)."""
+    """A float64 0/1 array of shape (..., n, n) from a name or an array-like (bool or 0/1); ``n`` is
+    the size of Mm (the argument named when it is not a positive size, as the kernels name it)."""
+    if n < 1:
+        raise GearcapError(f"Mm: expected n >= 1; got n = {n}")
     if isinstance(pattern, str):
         return named_pattern(pattern, n).astype(np.float64)
     p = as_float_array(pattern, name, min_ndim=2, what="a 0/1 or boolean (..., n, n) array or a pattern name")
