@@ -60,8 +60,11 @@ def test_ids_and_bits():
         want = ["".join("1" if b else "0" for b in p.reshape(-1)) for p in P]
         assert list(bits) == want
         assert [int(b, 2) for b in want] == [int(i) for i in ids]
-    with pytest.raises(gearcap.GearcapError):
+    with pytest.raises(gearcap.GearcapError, match=r"16 is not the id of a 2 x 2 pattern \(ids are < 2\^4\)"):
         pattern_from_id(16, 2)
+    # beyond uint64: the message still gives the range
+    with pytest.raises(gearcap.GearcapError, match=r"^id: expected non-negative integers below 2\^9; got 1180591620717411303424$"):
+        pattern_from_id(2**70, 3)
     with pytest.raises(gearcap.GearcapError):
         pattern_id(np.zeros((9, 9)))
 

@@ -297,6 +297,27 @@ def test_over_postures_sweep_passes_tol_and_max_iter(objective):
     assert full["converged"].all()
 
 
+@pytest.mark.parametrize("kw, match", [
+    (dict(top=-1), r"^top: expected a non-negative integer"),
+    (dict(top=2.5), r"^top: expected a non-negative integer"),
+    (dict(top=True), r"^top: expected a non-negative integer"),
+    (dict(skip=[-1]), r"^skip: expected an iterable of chunk indices"),
+    (dict(skip="a"), r"^skip: expected an iterable of chunk indices"),
+    (dict(skip=3), r"^skip: expected an iterable of chunk indices"),
+    (dict(skip=[1.0]), r"^skip: expected an iterable of chunk indices"),
+])
+def test_bad_sweep_options_name_the_argument(kw, match):
+    Mm, JtJ, I = mechanism(3, 11)
+    with pytest.raises(gearcap.GearcapError, match=match):
+        sweep(Mm, JtJ, I, "upper", **kw)
+
+
+def test_skip_accepts_any_iterable_of_indices():
+    Mm, JtJ, I = mechanism(3, 11)
+    done = [t.chunk for t in sweep(Mm, JtJ, I, "upper", chunk=3, skip=np.array([0, 2]))]
+    assert done == [1]
+
+
 # ---- result files -------------------------------------------------------------------------------
 
 

@@ -441,7 +441,9 @@ class _Ranker:
 
     def __init__(self, n: int, postures: int, objective: str | None, weights: np.ndarray | None, top: int = 10):
         self.s = RankingSummary(n, postures, objective, theory_checked=(objective is None or postures == 1))
-        self.top_k = max(int(top), 0)
+        if isinstance(top, bool) or not isinstance(top, (int, np.integer)) or top < 0:
+            raise GearcapError(f"top: expected a non-negative integer (how many patterns to list); got {top!r}")
+        self.top_k = int(top)
         self.w = None if weights is None else np.asarray(weights, np.float64) / np.sum(weights)
         self._top: dict[str, np.ndarray] | None = None
 
@@ -622,6 +624,19 @@ class LocalExecutor:
             yield fn(problem, *item)
 
 
+def _chunk_indices(skip) -> frozenset[int]:
+    """``skip`` as a set of chunk indices (non-negative integers)."""
+    try:
+        ks = list(skip)
+    except TypeError:
+        ks = None
+    if isinstance(skip, (str, bytes)) or ks is None or not all(
+        not isinstance(k, bool) and isinstance(k, (int, np.integer)) and k >= 0 for k in ks
+    ):
+        raise GearcapError(f"skip: expected an iterable of chunk indices (non-negative integers); got {skip!r}")
+    return frozenset(int(k) for k in ks)
+
+
 class Sweep:
     """A sweep in progress: iterate for one `SweepTable` per chunk (in chunk order), then
     `summary()`. Chunks whose index is in ``skip`` are not computed (a resumed run)."""
@@ -632,7 +647,7 @@ class Sweep:
         self.chunk = chunk
         self._chunks, self.total_patterns, self.source = _source(patterns, problem, chunk, merge_symmetric)
         self.executor = executor or LocalExecutor()
-        self.skip = frozenset(int(k) for k in skip)
+        self.skip = _chunk_indices(skip)
         self.progress = progress
         self.top = top
         self._ranker = _Ranker(problem.n, problem.postures, problem.objective, problem.weights, top)
