@@ -456,3 +456,13 @@ def test_sweep_keeps_no_tables():
         gc.collect()
         assert all(r() is None for r in refs[:-1])  # at most the chunk in hand is alive
     assert len(refs) == 16 and run.summary().patterns == 1024
+
+
+@pytest.mark.parametrize("flag, value, what", [("--top", "-1", "a non-negative integer"), ("--chunk", "0", "a positive integer"),
+                                               ("--chunk", "x", "a positive integer"), ("--workers", "0", "a positive integer")])
+def test_cli_bad_integer_flags_say_what_is_expected(tmp_path, flag, value, what):
+    cfg = tmp_path / "arm.toml"
+    write_config(cfg)
+    r = cli("enumerate", str(cfg), flag, value)
+    assert r.returncode == 2
+    assert f"argument {flag}: expected {what}; got '{value}'" in r.stderr

@@ -10,6 +10,8 @@ Exit codes: 0 ok, 1 the theory check failed, 2 bad input, 130 interrupted.
 
 from __future__ import annotations
 
+import argparse
+
 import json
 import os
 import sys
@@ -226,18 +228,23 @@ def cmd_enumerate(args) -> int:
     return 0
 
 
-def _positive(s: str) -> int:
-    v = int(s)
-    if v < 1:
-        raise ValueError(s)
-    return v
+def _int_at_least(lo: int, what: str):
+    """An argparse type: an integer >= lo, with an error that says so (not the function's name)."""
+
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            v = None
+        if v is None or v < lo:
+            raise argparse.ArgumentTypeError(f"expected {what}; got {s!r}")
+        return v
+
+    return parse
 
 
-def _nonneg(s: str) -> int:
-    v = int(s)
-    if v < 0:
-        raise ValueError(s)
-    return v
+_positive = _int_at_least(1, "a positive integer")
+_nonneg = _int_at_least(0, "a non-negative integer")
 
 
 def register(sub) -> None:
