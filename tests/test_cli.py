@@ -108,6 +108,30 @@ def test_out_file_is_complete_and_can_be_rerun(tmp_path, capsys):
 
 
 @needs_optimizer
+def test_cyclic_pattern_by_name_round_trips(tmp_path, capsys):
+    # --pattern cyclic on the paper's arm (n = 2: the band is the full pattern) and in a result
+    # file: written by name, re-run to the same A.C., which is eq. (14) of the design's A
+    out = tmp_path / "r.json"
+    pfile = tmp_path / "coupled.txt"
+    pfile.write_text("1 1\n0 1\n")
+    doc = run_json(capsys, "optimize", "--pattern", "cyclic", "--pattern", "diagonal", "--pattern", str(pfile),
+                   "--out", str(out))
+    labels = [d["label"] for d in doc["results"]["designs"]]
+    assert labels[0].endswith("cyclic") and labels[1].endswith("diagonal") and labels[2].endswith("coupled.txt")
+    # what was studied is what the file's inputs say (a pattern file inlined as its matrix)
+    assert json.loads(out.read_text())["inputs"]["gearing"]["pattern"] == ["cyclic", "diagonal", [[1, 1], [0, 1]]]
+    again = run_json(capsys, "optimize", str(out))
+    Mm = np.array(doc["inputs"]["mechanism"]["inertia"])
+    Jm = np.array(doc["inputs"]["mechanism"]["jacobian"])
+    rot = np.array(doc["inputs"]["motors"]["rotor_inertia"])
+    for a, b in zip(doc["results"]["designs"], again["results"]["designs"]):
+        assert b["ac"] == pytest.approx(a["ac"], rel=1e-12)
+        assert a["ac"] == pytest.approx(ac_eq14(Mm, Jm.T @ Jm, rot, np.array(a["A"])), rel=1e-9)
+    # the full pattern attains the bound (n = 2: contains a full triangle)
+    assert doc["results"]["designs"][0]["ratio"] == pytest.approx(1.0, rel=1e-9)
+
+
+@needs_optimizer
 def test_pattern_file_and_plots(tmp_path, capsys):
     pytest.importorskip("matplotlib")
     pfile = tmp_path / "coupled.txt"

@@ -150,6 +150,10 @@ def test_pattern_files(tmp_path):
     np.testing.assert_array_equal(parse_pattern(str(tml), 3)[1], [[1, 0, 0], [1, 1, 0], [0, 1, 1]])
     lab, P = parse_pattern("lower", 3)
     np.testing.assert_array_equal(P, np.tril(np.ones((3, 3))).astype(bool))
+    # every name the Python API knows is a config name too (the cyclic band among them)
+    lab, P = parse_pattern("cyclic", 4)
+    assert lab == "cyclic"
+    np.testing.assert_array_equal(P, [[1, 1, 0, 0], [0, 1, 1, 0], [0, 0, 1, 1], [1, 0, 0, 1]])
     with pytest.raises(ConfigError, match="expected shape"):
         parse_pattern(str(txt), 2)
     # a pattern file given in the config is found relative to the config

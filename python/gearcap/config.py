@@ -22,15 +22,20 @@ from typing import Any
 import numpy as np
 
 from ._core import GearcapError
+from .patterns import PATTERN_NAMES as _PATTERNS
+from .patterns import named_pattern
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["ConfigError", "Problem", "load_config", "parse_config", "parse_pattern", "paper_problem", "PATTERN_NAMES"]
+__all__ = ["ConfigError", "Problem", "load_config", "parse_config", "parse_pattern", "paper_problem", "PATTERN_NAMES", "DEFAULT_PATTERNS"]
 
-PATTERN_NAMES = ("diagonal", "upper", "lower", "full")
+#: the pattern names a config or --pattern accepts: every name `gearcap.named_pattern` knows
+PATTERN_NAMES = tuple(_PATTERNS)
+#: the patterns studied when a config names none
+DEFAULT_PATTERNS = ("diagonal", "upper", "lower", "full")
 
 
 class ConfigError(GearcapError):
@@ -248,14 +253,7 @@ def parse_pattern(spec, n: int, where: str = "pattern", origin: str = "pattern")
 
 
 def _named_pattern(name: str, n: int) -> np.ndarray:
-    try:  # the optimizer's definition, once it exists
-        from .patterns import named_pattern  # type: ignore
-
-        return np.asarray(named_pattern(name, n), dtype=bool)
-    except ImportError:
-        pass
-    i, j = np.indices((n, n))
-    return {"diagonal": i == j, "upper": i <= j, "lower": i >= j, "full": np.ones((n, n), bool)}[name]
+    return np.asarray(named_pattern(name, n), dtype=bool)
 
 
 def _read_pattern_file(p: Path, ctx: _Ctx, where: str):

@@ -8,6 +8,7 @@ section is a valid config, so ``gearcap optimize result.json`` re-runs it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -18,7 +19,7 @@ import numpy as np
 from . import __version__
 from ._core import GearcapError
 from .capacity import acceleration_capacity, capacity_bound, log_capacity_bound, reflected_inertia
-from .config import PATTERN_NAMES, Problem, _named_pattern
+from .config import DEFAULT_PATTERNS, Problem, _named_pattern
 
 __all__ = ["analyze", "render", "to_json", "write_result", "read_result", "units_note", "get_optimizer", "RESULT_FORMAT"]
 
@@ -96,6 +97,9 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
     patterns). ``command="evaluate"``: needs an as-built A; reports its A.C. and ratio to the bound, the
     best A.C. for its own pattern, and the best over its own and the named patterns.
     """
+    if patterns:
+        # the patterns studied are the inputs: a result file re-runs what was run (--pattern too)
+        problem = dataclasses.replace(problem, patterns=list(patterns))
     n = problem.n
     mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     bound = float(capacity_bound(mm, jj, rot, wp))
@@ -112,7 +116,7 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         if own is None:
             raise GearcapError("evaluate needs an as-built structure matrix: [gearing] as_built, or a URDF with <transmission> elements")
         todo = [("as-built pattern", own)]
-        for name in PATTERN_NAMES:
+        for name in DEFAULT_PATTERNS:
             p = _named_pattern(name, n)
             if not any(_same(p, q) for _, q in todo):
                 todo.append((name, p))
@@ -120,7 +124,7 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
             if not any(_same(p, q) for _, q in todo):
                 todo.append((lab, p))
     else:
-        todo = list(patterns or problem.patterns or [(name, _named_pattern(name, n)) for name in PATTERN_NAMES])
+        todo = list(patterns or problem.patterns or [(name, _named_pattern(name, n)) for name in DEFAULT_PATTERNS])
     optimize = get_optimizer()
     designs = []
     for lab, p in todo:

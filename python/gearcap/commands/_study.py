@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 
 from .._core import GearcapError
+from ..config import PATTERN_NAMES
 from . import debug_parent
 
 
 def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pattern", action="append", metavar="NAME|FILE",
-                   help="gearing pattern to optimize: diagonal, upper, lower, full, or a file with a 0/1 matrix "
+                   help=f"gearing pattern to optimize: {', '.join(PATTERN_NAMES)}, or a file with a 0/1 matrix "
                         "(repeatable; overrides [gearing] pattern)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.add_argument("--out", metavar="FILE", help="write the result (inputs, units note, results, version) as JSON")
