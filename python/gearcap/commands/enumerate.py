@@ -11,7 +11,6 @@ Exit codes: 0 ok, 1 the theory check failed, 2 bad input, 130 interrupted.
 from __future__ import annotations
 
 import argparse
-
 import json
 import os
 import sys
