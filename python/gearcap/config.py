@@ -244,16 +244,12 @@ def parse_pattern(spec, n: int, where: str = "pattern", origin: str = "pattern")
     ctx = _Ctx(origin)
     if isinstance(spec, str):
         if spec in PATTERN_NAMES:
-            return spec, _named_pattern(spec, n)
+            return spec, named_pattern(spec, n)
         p = Path(spec)
         if not p.exists():
             raise ctx.err(where, f"expected a pattern name ({', '.join(PATTERN_NAMES)}) or a file; got {spec!r}")
         return p.name, _pattern_matrix(_read_pattern_file(p, ctx, where), n, ctx, where)
     return "custom", _pattern_matrix(spec, n, ctx, where)
-
-
-def _named_pattern(name: str, n: int) -> np.ndarray:
-    return np.asarray(named_pattern(name, n), dtype=bool)
 
 
 def _read_pattern_file(p: Path, ctx: _Ctx, where: str):
@@ -633,7 +629,7 @@ def paper_problem() -> Problem:
     n = 2
     return Problem(
         name="Chen & Tsai 2-DOF arm (Section VII)", Mm=MM.copy(), JtWJ=J.T @ J, rotor_inertia=ROTOR_INERTIA.copy(), J=J.copy(),
-        patterns=[("diagonal", _named_pattern("diagonal", n)), ("upper", _named_pattern("upper", n))],
+        patterns=[("diagonal", named_pattern("diagonal", n)), ("upper", named_pattern("upper", n))],
         joint_names=["joint1", "joint2"], output_names=["x", "y"],
         units={"inertia": "kg cm^2", "length": "cm"}, kind="matrices",
         source={"kind": "builtin", "reference": "Chen & Tsai, eqs. (57)-(58)"}, path=None,

@@ -140,7 +140,7 @@ def _as_ids(ids, n: int) -> np.ndarray:
         try:
             a = np.asarray(a, dtype=np.uint64)
         except (OverflowError, TypeError, ValueError):
-            raise GearcapError(f"id: expected non-negative integers below 2^{min(n * n, 64)}; got {ids!r}"[:200]) from None
+            raise GearcapError(f"id: expected non-negative integers below 2^{min(n * n, 64)}; got {ids!r:.120}") from None
     if a.dtype.kind not in "iu":
         raise GearcapError(f"id: expected integers; got dtype {a.dtype}")
     if a.dtype.kind == "i" and np.any(a < 0):

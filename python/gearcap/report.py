@@ -19,7 +19,8 @@ import numpy as np
 from . import __version__
 from ._core import GearcapError
 from .capacity import acceleration_capacity, capacity_bound, log_capacity_bound, reflected_inertia
-from .config import DEFAULT_PATTERNS, Problem, _named_pattern
+from .config import DEFAULT_PATTERNS, Problem
+from .patterns import named_pattern
 
 __all__ = ["analyze", "render", "to_json", "write_result", "read_result", "units_note", "get_optimizer", "RESULT_FORMAT"]
 
@@ -117,14 +118,14 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
             raise GearcapError("evaluate needs an as-built structure matrix: [gearing] as_built, or a URDF with <transmission> elements")
         todo = [("as-built pattern", own)]
         for name in DEFAULT_PATTERNS:
-            p = _named_pattern(name, n)
+            p = named_pattern(name, n)
             if not any(_same(p, q) for _, q in todo):
                 todo.append((name, p))
-        for lab, p in patterns or problem.patterns:
+        for lab, p in problem.patterns:
             if not any(_same(p, q) for _, q in todo):
                 todo.append((lab, p))
     else:
-        todo = list(patterns or problem.patterns or [(name, _named_pattern(name, n)) for name in DEFAULT_PATTERNS])
+        todo = list(problem.patterns or [(name, named_pattern(name, n)) for name in DEFAULT_PATTERNS])
     optimize = get_optimizer()
     designs = []
     for lab, p in todo:

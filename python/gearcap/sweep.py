@@ -626,15 +626,18 @@ class LocalExecutor:
 
 def _chunk_indices(skip) -> frozenset[int]:
     """``skip`` as a set of chunk indices (non-negative integers)."""
-    try:
-        ks = list(skip)
-    except TypeError:
-        ks = None
-    if isinstance(skip, (str, bytes)) or ks is None or not all(
-        not isinstance(k, bool) and isinstance(k, (int, np.integer)) and k >= 0 for k in ks
-    ):
-        raise GearcapError(f"skip: expected an iterable of chunk indices (non-negative integers); got {skip!r}")
-    return frozenset(int(k) for k in ks)
+
+    def index(k) -> bool:
+        return not isinstance(k, bool) and isinstance(k, (int, np.integer)) and k >= 0
+
+    if not isinstance(skip, (str, bytes)):
+        try:
+            ks = list(skip)
+        except TypeError:
+            ks = None
+        if ks is not None and all(index(k) for k in ks):
+            return frozenset(int(k) for k in ks)
+    raise GearcapError(f"skip: expected an iterable of chunk indices (non-negative integers); got {skip!r}")
 
 
 class Sweep:
