@@ -182,7 +182,7 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
     bad.write_text("nonsense = true\n")
     p = subprocess.run([sys.executable, "-m", "gearcap", "optimize", str(bad)], capture_output=True, text=True)
     assert p.returncode == 2
-    assert p.stderr.strip() == f"gearcap: error: {bad}: nonsense: unknown key (expected one of: gearing, mechanism, motors, name, plot, task, units)"
+    assert p.stderr.strip() == f"gearcap: error: {bad}: nonsense: unknown key (expected one of: gearing, mechanism, motors, name, plot, postures, task, units)"
     p = subprocess.run([sys.executable, "-m", "gearcap", "--debug", "optimize", str(bad)], capture_output=True, text=True)
     assert p.returncode != 0 and "Traceback" in p.stderr
 

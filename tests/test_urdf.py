@@ -322,3 +322,19 @@ def test_pr2_wrist_transmission_matches_pr2_velocity_equations():
     roll = (-phi_r / n_r - phi_l / n_l) / (2 * n_roll)
     # gearcap: phi' = A^T theta'
     np.testing.assert_allclose(ab.A.T @ [flex, roll], [phi_r, phi_l], rtol=1e-12)
+
+
+def test_postures_from_a_trajectory_csv_match_numpy_kinematics(tmp_path, urdf_file):
+    # a designer's trajectory: a CSV with a time column and the joints in another order
+    pytest.importorskip("pinocchio")
+    qs = np.array([[20.0, -35.0, 60.0], [0.0, 10.0, -20.0], [-45.0, 30.0, 90.0]])
+    rows = ["t,j3,j1,j2"] + [f"{0.5 * k},{q[2]},{q[0]},{q[1]}" for k, q in enumerate(qs)]
+    (tmp_path / "traj.csv").write_text("\n".join(rows) + "\n")
+    c = _config(tmp_path, urdf_file).read_text().replace("posture_deg = [20.0, -35.0, 60.0]", 'postures_deg = "traj.csv"')
+    (tmp_path / "robot.toml").write_text(c)
+    prob = load_config(tmp_path / "robot.toml")
+    assert prob.Mm.shape == (3, 3, 3) and prob.J.shape == (3, 3, 3) and prob.postures == 3
+    ref = NumpyURDF(urdf_file)
+    for k, q in enumerate(qs):
+        qd = dict(zip(["j1", "j2", "j3"], np.deg2rad(q)))
+        np.testing.assert_allclose(prob.Mm[k], ref.mass_matrix(["j1", "j2", "j3"], qd), rtol=1e-9, atol=1e-12)

@@ -1,10 +1,14 @@
-"""The gearcap configuration file (TOML): a mechanism at a posture, its motors, task weights and gearing.
+"""The gearcap configuration file (TOML): a mechanism at one or more postures, its motors, task weights and gearing.
 
 `load_config(path)` reads and validates a file and returns a `Problem`: the numbers gearcap works on
 (M_m, J^T W_x J, rotor inertias, W_phi, the patterns to optimize, an as-built structure matrix) plus
 what is needed to report them (names, units, where they came from). Every error is a `ConfigError`
 (a `GearcapError`) whose one-line message names the file and the key path, e.g.
 ``robot.toml: mechanism.planar.masses: expected 3 numbers (one per link); got 2``.
+
+Several postures (``postures_deg`` / ``postures_rad``, a list or a CSV file; or stacked matrices)
+ask for one design for all of them: ``[postures]`` gives their names, weights and the objective
+(`gearcap.optimize_over_postures`).
 
 A result file written by ``gearcap optimize --out`` is also accepted: its ``inputs`` section is a
 config in the matrices form, so results can be checked in and re-run. See docs/config.md.
@@ -44,14 +48,18 @@ class ConfigError(GearcapError):
 
 @dataclass
 class Problem:
-    """One mechanism at one posture, with its motors and the gearing questions asked about it."""
+    """One mechanism at one posture or at K postures, with its motors and the gearing questions asked about it.
+
+    With K postures (``objective`` set), Mm and JtWJ are (K, n, n) and J is (K, m, n): one design is
+    sought for all of them.
+    """
 
     name: str
-    Mm: np.ndarray  # (n, n) link inertia matrix
-    JtWJ: np.ndarray  # (n, n) J^T W_x J
+    Mm: np.ndarray  # (n, n) link inertia matrix, or (K, n, n)
+    JtWJ: np.ndarray  # (n, n) J^T W_x J, or (K, n, n)
     rotor_inertia: np.ndarray  # (n,)
     w_phi: np.ndarray | None = None  # (n,) or None (ones)
-    J: np.ndarray | None = None  # (m, n) Jacobian when known
+    J: np.ndarray | None = None  # (m, n) or (K, m, n) Jacobian when known
     w_x: np.ndarray | None = None  # (m,) task weights when J is known
     patterns: list[tuple[str, np.ndarray]] = field(default_factory=list)  # (label, bool (n, n))
     as_built: np.ndarray | None = None  # (n, n)
@@ -64,10 +72,22 @@ class Problem:
     notes: list[str] = field(default_factory=list)
     plot: dict[str, Any] = field(default_factory=dict)
     path: str | None = None
+    objective: str | None = None  # None: one posture; "mean_log" | "worst": one design for K postures
+    posture_names: list[str] = field(default_factory=list)  # K names when objective is set
+    posture_weights: np.ndarray | None = None  # (K,) for "mean_log", None: equal
 
     @property
     def n(self) -> int:
-        return int(self.Mm.shape[0])
+        return int(self.Mm.shape[-1])
+
+    @property
+    def multi_posture(self) -> bool:
+        return self.objective is not None
+
+    @property
+    def postures(self) -> int:
+        """K, the number of postures (1 for a single-posture problem)."""
+        return int(self.Mm.shape[0]) if self.multi_posture else 1
 
     def inputs(self) -> dict[str, Any]:
         """This problem as a config dict in the matrices form (what ``--out`` files store as ``inputs``)."""
@@ -99,6 +119,11 @@ class Problem:
             out["gearing"] = gearing
         if self.plot:
             out["plot"] = dict(self.plot)
+        if self.multi_posture:
+            post: dict[str, Any] = {"names": list(self.posture_names), "objective": self.objective}
+            if self.posture_weights is not None:
+                post["weights"] = self.posture_weights.tolist()
+            out["postures"] = post
         return out
 
 
@@ -179,7 +204,21 @@ class _Ctx:
     def matrix(self, t: dict, key: str, path: str, shape: tuple[int | None, int | None] = (None, None)) -> np.ndarray | None:
         if key not in t:
             return None
+        return self._matrix_value(t[key], path, shape)
+
+    def matrices(self, t: dict, key: str, path: str, shape: tuple[int | None, int | None] = (None, None)) -> np.ndarray | None:
+        """One matrix (2-D) or a list of K matrices, one per posture (3-D); entry k is reported as ``path[k]``."""
+        if key not in t:
+            return None
         v = t[key]
+        if not (isinstance(v, list) and v and isinstance(v[0], list) and v[0] and isinstance(v[0][0], list)):
+            return self._matrix_value(v, path, shape)
+        mats = [self._matrix_value(m, f"{path}[{k}]", shape) for k, m in enumerate(v)]
+        if len({m.shape for m in mats}) != 1:
+            raise self.err(path, f"the matrices differ in shape ({', '.join(str(m.shape) for m in mats)})")
+        return np.stack(mats)
+
+    def _matrix_value(self, v, path: str, shape: tuple[int | None, int | None]) -> np.ndarray:
         ok = isinstance(v, list) and v and all(isinstance(r, list) and r and all(_is_num(x) for x in r) for r in v)
         if not ok:
             raise self.err(path, f"expected a matrix (a list of rows of numbers); got {_tname(v)}")
@@ -211,6 +250,12 @@ class _Ctx:
         if np.linalg.cond(a) > 1e14:
             raise self.err(path, f"{what} is numerically singular (condition number {np.linalg.cond(a):.2g})")
         return a
+
+    def spd_stack(self, a: np.ndarray, path: str, what: str) -> np.ndarray:
+        """`spd` for one matrix or for each of a (K, n, n) stack (entry k reported as ``path[k]``)."""
+        if a.ndim == 2:
+            return self.spd(a, path, what)
+        return np.stack([self.spd(m, f"{path}[{k}]", what) for k, m in enumerate(a)])
 
 
 def _is_num(x) -> bool:
@@ -294,16 +339,20 @@ def _pattern_matrix(v, n: int, ctx: _Ctx, where: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # the file
 
-TOP_KEYS = {"name", "units", "mechanism", "motors", "task", "gearing", "plot"}
+TOP_KEYS = {"name", "units", "mechanism", "motors", "task", "gearing", "plot", "postures"}
 UNIT_KEYS = {"inertia", "length", "angle", "note"}
 MECH_KEYS = {"inertia", "jacobian", "jtwj", "joints", "outputs", "planar", "urdf"}
-PLANAR_KEYS = {"lengths", "masses", "com", "inertias", "posture_deg", "posture_rad", "end_effector", "outputs", "joints"}
-URDF_KEYS = {"file", "example_robot_data", "joints", "posture_deg", "posture_rad", "other_joints_deg", "other_joints_rad",
+POSTURE_KEYS = ("posture_deg", "posture_rad", "postures_deg", "postures_rad")
+PLANAR_KEYS = {"lengths", "masses", "com", "inertias", *POSTURE_KEYS, "end_effector", "outputs", "joints"}
+URDF_KEYS = {"file", "example_robot_data", "joints", *POSTURE_KEYS, "other_joints_deg", "other_joints_rad",
              "end_effector", "outputs", "reference_frame", "transmissions"}
 MOTOR_KEYS = {"rotor_inertia", "w_phi", "names"}
 TASK_KEYS = {"w_x"}
 GEARING_KEYS = {"pattern", "as_built"}
 PLOT_KEYS = {"format", "slice", "span"}
+POSTURES_KEYS = {"names", "weights", "objective"}
+#: what [postures] objective accepts (gearcap.optimize_over_postures)
+OBJECTIVES = ("mean_log", "worst")
 
 
 def load_config(path: str | Path) -> Problem:
@@ -372,19 +421,21 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         kind = "matrices"
         if "inertia" not in mech:
             raise ctx.err("mechanism.inertia", "missing (the link inertia matrix M_m)")
-        Mm = ctx.matrix(mech, "inertia", "mechanism.inertia")
-        n = Mm.shape[0]
-        Mm = ctx.spd(Mm, "mechanism.inertia", "M_m")
+        # one (n, n) matrix, or a list of K, one per posture (then J or J^T W_x J may be one for all)
+        Mm = ctx.matrices(mech, "inertia", "mechanism.inertia")
+        n = Mm.shape[-1]
+        Mm = ctx.spd_stack(Mm, "mechanism.inertia", "M_m")
+        K = Mm.shape[0] if Mm.ndim == 3 else None
         if ("jacobian" in mech) == ("jtwj" in mech):
             raise ctx.err("mechanism", "give exactly one of 'jacobian' (J) and 'jtwj' (J^T W_x J)")
         if "jacobian" in mech:
-            J = ctx.matrix(mech, "jacobian", "mechanism.jacobian", (None, n))
+            J = _per_posture(ctx, ctx.matrices(mech, "jacobian", "mechanism.jacobian", (None, n)), K, "mechanism.jacobian")
         else:
-            jtwj_given = ctx.matrix(mech, "jtwj", "mechanism.jtwj", (n, n))
-            jtwj_given = ctx.spd(jtwj_given, "mechanism.jtwj", "J^T W_x J")
+            jtwj_given = ctx.matrices(mech, "jtwj", "mechanism.jtwj", (n, n))
+            jtwj_given = _per_posture(ctx, ctx.spd_stack(jtwj_given, "mechanism.jtwj", "J^T W_x J"), K, "mechanism.jtwj")
         joint_names = ctx.strings(mech, "joints", "mechanism.joints", n) or []
         if J is not None:
-            output_names = ctx.strings(mech, "outputs", "mechanism.outputs", J.shape[0]) or []
+            output_names = ctx.strings(mech, "outputs", "mechanism.outputs", J.shape[-2]) or []
         elif "outputs" in mech:
             raise ctx.err("mechanism.outputs", "only meaningful with 'jacobian'")
         source = {"kind": "matrices"}
@@ -394,10 +445,12 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
             if k in mech:
                 raise ctx.err(f"mechanism.{k}", "put it inside [mechanism.planar]")
         pl = ctx.table(mech, "planar", "mechanism.planar", PLANAR_KEYS)
-        Mm, J, joint_names, output_names = _planar(ctx, pl)
-        n = Mm.shape[0]
+        Mm, J, joint_names, output_names, q = _planar(ctx, pl, base_dir)
+        n = Mm.shape[-1]
         units.setdefault("inertia", "kg m^2 (if lengths in m and masses in kg)")
         source = {"kind": "planar", "planar": pl}
+        if q.ndim == 2:
+            source["postures_rad"] = q.tolist()
     else:
         kind = "urdf"
         for k in ("joints", "outputs"):
@@ -406,26 +459,34 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         ut = ctx.table(mech, "urdf", "mechanism.urdf", URDF_KEYS)
         info = _urdf(ctx, ut, base_dir)
         Mm, J, joint_names, output_names = info["Mm"], info["J"], info["joints"], info["outputs"]
-        n = Mm.shape[0]
+        n = Mm.shape[-1]
         urdf_A, urdf_rotors, actuator_names = info.get("A"), info.get("rotor_inertia"), info.get("actuators", [])
         notes += info.get("notes", [])
         units.setdefault("inertia", "kg m^2")
         units.setdefault("length", "m")
         source = {"kind": "urdf", "urdf": {k: v for k, v in ut.items()}, "urdf_path": info["path"]}
+        if info["q"].ndim == 2:
+            source["postures_rad"] = info["q"].tolist()
 
     # task weights
     w_x = None
     if "w_x" in task:
         if J is None:
             raise ctx.err("task.w_x", "needs the Jacobian; 'mechanism.jtwj' already includes W_x")
-        w_x = ctx.vector(task, "w_x", "task.w_x", J.shape[0], positive=True, what=" (one per row of J)")
+        w_x = ctx.vector(task, "w_x", "task.w_x", J.shape[-2], positive=True, what=" (one per row of J)")
     if J is not None:
-        JtWJ = J.T @ (J * (w_x[:, None] if w_x is not None else 1.0))
-        JtWJ = 0.5 * (JtWJ + JtWJ.T)
-        if J.shape[0] < n or np.linalg.matrix_rank(JtWJ, tol=1e-12 * max(np.max(np.abs(JtWJ)), 1e-300)) < n:
-            where = {"matrices": "mechanism.jacobian", "planar": "mechanism.planar.outputs", "urdf": "mechanism.urdf.outputs"}[kind]
-            raise ctx.err(where, f"J^T W_x J is singular: the {J.shape[0]} task coordinate(s) do not determine the {n} joint "
-                          "rates (use more outputs or fewer joints, or move away from a singular posture)")
+        m = J.shape[-2]
+        JtWJ = np.einsum("...ki,k,...kj->...ij", J, w_x if w_x is not None else np.ones(m), J)
+        JtWJ = 0.5 * (JtWJ + np.swapaxes(JtWJ, -1, -2))
+        for k, jj in enumerate(JtWJ.reshape(-1, n, n)):
+            if m < n or np.linalg.matrix_rank(jj, tol=1e-12 * max(np.max(np.abs(jj)), 1e-300)) < n:
+                where = {"matrices": "mechanism.jacobian", "planar": "mechanism.planar.outputs", "urdf": "mechanism.urdf.outputs"}[kind]
+                if JtWJ.ndim == 3 and m >= n:  # several postures: name the one that is singular
+                    where = "mechanism.jacobian" if kind == "matrices" else \
+                        f"mechanism.{kind}.{next(key for key in POSTURE_KEYS if key in mech[kind])}"
+                    where += f"[{k}]"
+                raise ctx.err(where, f"J^T W_x J is singular: the {m} task coordinate(s) do not determine the {n} joint "
+                              "rates (use more outputs or fewer joints, or move away from a singular posture)")
     else:
         JtWJ = jtwj_given
 
@@ -487,12 +548,45 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
             raise ctx.err("plot.span", f"expected a number > 1 (the slice covers optimum/span .. optimum*span); got {_tname(sp)}")
         plot_opts["span"] = float(sp)
 
+    objective, posture_names, posture_weights = _postures_table(ctx, data, Mm)
+
     return Problem(
         name=name or (Path(origin).stem if origin not in ("config", "") else "mechanism"),
         Mm=Mm, JtWJ=JtWJ, rotor_inertia=rot, w_phi=w_phi, J=J, w_x=w_x, patterns=patterns, as_built=as_built,
         joint_names=joint_names, actuator_names=actuator_names, output_names=output_names, units=units, kind=kind,
         source=source, notes=notes, plot=plot_opts, path=origin,
+        objective=objective, posture_names=posture_names, posture_weights=posture_weights,
     )
+
+
+def _per_posture(ctx: _Ctx, a: np.ndarray, K: int | None, path: str) -> np.ndarray:
+    """A Jacobian (or J^T W_x J) given once or per posture, as one per posture when there are K."""
+    if a.ndim == 3:
+        if K is None:
+            raise ctx.err(path, f"a list of {a.shape[0]} matrices (one per posture) needs one inertia matrix per posture too "
+                          "(mechanism.inertia as a list of matrices)")
+        if a.shape[0] != K:
+            raise ctx.err(path, f"expected {K} matrices, one per posture of mechanism.inertia; got {a.shape[0]}")
+        return a
+    return a if K is None else np.broadcast_to(a, (K, *a.shape)).copy()
+
+
+def _postures_table(ctx: _Ctx, data: dict, Mm: np.ndarray) -> tuple[str | None, list[str], np.ndarray | None]:
+    """[postures]: (objective, names, weights); objective None for a single-posture config."""
+    t = ctx.table(data, "postures", "postures", POSTURES_KEYS)
+    if Mm.ndim == 2:
+        if t is not None:
+            raise ctx.err("postures", "only with several postures: postures_deg / postures_rad in [mechanism.planar] or "
+                          "[mechanism.urdf], or mechanism.inertia as a list of matrices")
+        return None, [], None
+    K = Mm.shape[0]
+    t = t or {}
+    objective = ctx.string(t, "objective", "postures.objective", choices=OBJECTIVES, default="mean_log")
+    names = ctx.strings(t, "names", "postures.names", K) or [f"posture {k + 1}" for k in range(K)]
+    weights = ctx.vector(t, "weights", "postures.weights", K, positive=True, what=" (one per posture)")
+    if weights is not None and objective != "mean_log":
+        raise ctx.err("postures.weights", f"only used by objective = 'mean_log' ({objective!r} maximizes the smallest A.C.)")
+    return objective, names, weights
 
 
 def _pattern_specs(spec) -> list:
@@ -502,16 +596,76 @@ def _pattern_specs(spec) -> list:
     return [spec]
 
 
-def _posture(ctx: _Ctx, t: dict, path: str, n: int) -> np.ndarray:
-    has_deg, has_rad = "posture_deg" in t, "posture_rad" in t
-    if has_deg == has_rad:
-        raise ctx.err(path, "give exactly one of 'posture_deg' and 'posture_rad' (joint angles, units stated by the key)")
-    key = "posture_deg" if has_deg else "posture_rad"
-    q = ctx.vector(t, key, f"{path}.{key}", n, what=" (one per joint)")
-    return np.deg2rad(q) if has_deg else q
+def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir: Path) -> np.ndarray:
+    """Joint angles in radians: (n,) from posture_deg / posture_rad, or (K, n) from postures_deg /
+    postures_rad (a list of K postures or a CSV file of them). The key states the unit."""
+    given = [k for k in POSTURE_KEYS if k in t]
+    if len(given) != 1:
+        raise ctx.err(path, "give exactly one of " + ", ".join(f"'{k}'" for k in POSTURE_KEYS)
+                      + " (joint angles, units stated by the key; postures_*: several postures, a list or a CSV file)"
+                      + (f"; got {', '.join(given)}" if given else ""))
+    key = given[0]
+    kp = f"{path}.{key}"
+    deg = key.endswith("_deg")
+    if key.startswith("posture_"):
+        q = ctx.vector(t, key, kp, n, what=" (one per joint)")
+    elif isinstance(t[key], str):
+        q = _postures_csv(ctx, kp, base_dir / t[key] if not Path(t[key]).is_absolute() else Path(t[key]), n, joints)
+    else:
+        v = t[key]
+        if not isinstance(v, list) or not v:
+            raise ctx.err(kp, f"expected a list of postures (each a list of {n} joint angles) or a CSV file name; got {_tname(v)}")
+        q = np.stack([ctx.vector({"q": row}, "q", f"{kp}[{k}]", n, what=" (one per joint)") for k, row in enumerate(v)])
+    return np.deg2rad(q) if deg else q
 
 
-def _planar(ctx: _Ctx, pl: dict):
+def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> np.ndarray:
+    """A (K, n) array of joint angles from a CSV file: one row per posture, ``#`` comments allowed.
+
+    With a header row of column names, the chain's joints are picked by name (other columns, e.g.
+    time, are ignored); without one, each row holds exactly n angles in joint order.
+    """
+    try:
+        lines = f.read_text().splitlines()
+    except OSError as exc:
+        raise ctx.err(key, f"cannot read {f}: {exc.strerror}") from None
+    rows = [(i + 1, [c.strip() for c in line.split(",")]) for i, line in enumerate(lines)
+            if line.strip() and not line.lstrip().startswith("#")]
+    if not rows:
+        raise ctx.err(key, f"{f.name}: no postures")
+
+    def number(c: str) -> float | None:
+        try:
+            return float(c)
+        except ValueError:
+            return None
+
+    cols = list(range(n))
+    if any(number(c) is None for c in rows[0][1]):
+        header = rows[0][1]
+        missing = [j for j in joints if j not in header]
+        if missing:
+            raise ctx.err(key, f"{f.name}: the header has no column for joint(s) {', '.join(missing)} "
+                          f"(columns: {', '.join(header)})")
+        cols = [header.index(j) for j in joints]
+        width, rows = len(header), rows[1:]
+        if not rows:
+            raise ctx.err(key, f"{f.name}: no postures after the header")
+    else:
+        width = n
+    q = np.empty((len(rows), n))
+    for k, (line, cells) in enumerate(rows):
+        if len(cells) != width:
+            raise ctx.err(key, f"{f.name}, line {line}: expected {width} comma-separated values; got {len(cells)}")
+        for i, c in enumerate(cols):
+            v = number(cells[c])
+            if v is None or not math.isfinite(v):
+                raise ctx.err(key, f"{f.name}, line {line}: expected a finite number for {joints[i]}; got {cells[c]!r}")
+            q[k, i] = v
+    return q
+
+
+def _planar(ctx: _Ctx, pl: dict, base_dir: Path):
     from .models.planar import PLANAR_OUTPUTS, planar_chain
 
     path = "mechanism.planar"
@@ -534,16 +688,17 @@ def _planar(ctx: _Ctx, pl: dict):
             raise ctx.err(f"{path}.com", f"expected {n} distances along the links or {n} [x, y] pairs in the link frames")
     else:
         com = np.stack([L / 2, np.zeros(n)], 1)
-    q = _posture(ctx, pl, path, n)
+    joints = ctx.strings(pl, "joints", f"{path}.joints", n) or [f"joint{i + 1}" for i in range(n)]
+    q = _posture(ctx, pl, path, n, joints, base_dir)
     ee = ctx.vector(pl, "end_effector", f"{path}.end_effector", 2, what=" ([x, y] in the last link's frame)")
     outs = ctx.strings(pl, "outputs", f"{path}.outputs")
     if outs is not None:
         bad = [o for o in outs if o not in PLANAR_OUTPUTS]
         if bad or not outs:
             raise ctx.err(f"{path}.outputs", f"expected a non-empty subset of {list(PLANAR_OUTPUTS)}; got {outs}")
-    joints = ctx.strings(pl, "joints", f"{path}.joints", n) or [f"joint{i + 1}" for i in range(n)]
-    Mm, J, outputs = planar_chain(L, m, com, inertias, q, end_effector=ee, outputs=outs)
-    return Mm, J, joints, list(outputs)
+    per = [planar_chain(L, m, com, inertias, qk, end_effector=ee, outputs=outs) for qk in np.atleast_2d(q)]
+    Mm, J = (np.stack([r[i] for r in per]) if q.ndim == 2 else per[0][i] for i in (0, 1))
+    return Mm, J, joints, list(per[0][2]), q
 
 
 def _urdf(ctx: _Ctx, ut: dict, base_dir: Path) -> dict:
@@ -595,12 +750,15 @@ def _urdf(ctx: _Ctx, ut: dict, base_dir: Path) -> dict:
     if joints is None:
         joints = urdf_mod.actuated_joints(model)
     n = len(joints)
-    q = _posture(ctx, ut, path, n)
+    q = _posture(ctx, ut, path, n, joints, base_dir)
     try:
-        Mm, J, outputs = urdf_mod.mechanism_matrices(model, joints, q, ee, outputs=outs, reference_frame=ref, other_joints=others)
+        per = [urdf_mod.mechanism_matrices(model, joints, qk, ee, outputs=outs, reference_frame=ref, other_joints=others)
+               for qk in np.atleast_2d(q)]
     except urdf_mod.UrdfInputError as exc:
         raise ctx.err(f"{path}.{exc.key}", str(exc)) from None
-    info: dict[str, Any] = {"Mm": Mm, "J": J, "joints": joints, "outputs": list(outputs), "path": str(fpath), "notes": []}
+    Mm, J = (np.stack([r[i] for r in per]) if q.ndim == 2 else per[0][i] for i in (0, 1))
+    info: dict[str, Any] = {"Mm": Mm, "J": J, "joints": joints, "outputs": list(per[0][2]), "path": str(fpath), "notes": [],
+                            "q": q}
     if use_tr:
         from .models.transmissions import as_built_from_urdf
 

@@ -1,4 +1,4 @@
-"""The three figures of ``--plot DIR`` (matplotlib, optional extra ``gearcap[plot]``).
+"""The figures of ``--plot DIR`` (matplotlib, optional extra ``gearcap[plot]``).
 
 - `fig_inertia_match`: Fig. 2b, output acceleration against gear ratio of a 1-DOF drive (each joint
   alone, load (M_m)_ii, unit motor torque), optimum g = sqrt(I_L / I_i) marked (eqs. 5-7).
@@ -8,6 +8,9 @@
   xi^T W_xi xi = 1 and W_xi = W_phi^-1 (the reading under which its volume is eq. 14's A.C.), for the
   as-built and optimal designs; for three or more task coordinates, its projections on the planes of
   the first three.
+
+- `fig_posture_ratios` (a config with several postures, instead of the three above): each design's
+  A.C. over the bound of eq. (42) at every posture.
 
 Figures are built on `matplotlib.figure.Figure` (no pyplot state, any backend). Marked points carry a
 ``gid`` ("optimum", "optimal", "as_built") so that their data can be read back from the artists.
@@ -22,7 +25,8 @@ import numpy as np
 from ._core import GearcapError
 from .capacity import acceleration_capacity, inertia_match_1dof
 
-__all__ = ["fig_inertia_match", "fig_capacity_slice", "fig_acceleration_ellipse", "ellipse_matrix", "slice_entries", "write_plots"]
+__all__ = ["fig_inertia_match", "fig_capacity_slice", "fig_acceleration_ellipse", "fig_posture_ratios", "ellipse_matrix", "slice_entries",
+           "write_plots"]
 
 
 def _figure(**kw):
@@ -178,8 +182,36 @@ def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_n
     return fig
 
 
+def fig_posture_ratios(result: dict):
+    """For a result over several postures: each design's A.C. over the bound of eq. (42) at every
+    posture (one structure matrix for all of them), the as-built design dashed."""
+    r = result["results"]
+    names = r["postures"]["names"]
+    K = len(names)
+    fig = _figure(figsize=(min(max(6.5, 4 + 0.35 * K), 14), 4.2), layout="constrained")
+    ax = fig.add_subplot(1, 1, 1)
+    x = np.arange(K)
+    marker = "o" if K <= 60 else None
+    if r["as_built"] is not None:
+        ax.plot(x, r["as_built"]["ratio"], ls="--", marker=marker, color="k", gid="as_built", label="as built")
+    for k, des in enumerate(r["designs"]):
+        best = " (best)" if k == r["best"] else ""
+        ax.plot(x, [np.nan if v is None else v for v in des["ratio"]], marker=marker, gid=f"design{k}",
+                lw=2.2 if best else 1.2, label=f"optimal, {des['label']}{best}")
+    ax.axhline(1.0, color="C3", lw=0.8, ls=":")
+    if K <= 30:
+        ax.set_xticks(x, names, rotation=30 if K > 6 else 0, ha="right" if K > 6 else "center", fontsize=8)
+    ax.set_xlabel("posture")
+    ax.set_ylabel("A.C. / bound (eq. 42) at the posture")
+    ax.set_ylim(0, 1.05)
+    ax.set_title(f"one design for {K} postures (objective {r['postures']['objective']})", fontsize=10)
+    ax.legend(fontsize=8, loc="lower left")
+    return fig
+
+
 def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[Path]:
-    """Write the three figures for ``problem`` and its analysis ``result`` under ``outdir``."""
+    """Write the figures for ``problem`` and its analysis ``result`` under ``outdir``: the three of one
+    posture, or for several postures the design's A.C./bound at each (`fig_posture_ratios`)."""
     fmt = fmt or problem.plot.get("format", "png")
     out = Path(outdir)
     try:
@@ -187,6 +219,8 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
     except OSError as exc:
         raise GearcapError(f"--plot {outdir}: cannot create the folder ({exc.strerror})") from None
     r = result["results"]
+    if "postures" in r:
+        return _save({"posture_ratios": fig_posture_ratios(result)}, out, fmt)
     A_built = None if r["as_built"] is None else np.asarray(r["as_built"]["A"])
     best = r["designs"][r["best"]] if r["designs"] else None
     A_opt = None if best is None else np.asarray(best["A"])
@@ -203,6 +237,10 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
         designs = ([("as built", A_built)] if A_built is not None else []) + [
             (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked]
         figs["acceleration_ellipse"] = fig_acceleration_ellipse(J, problem.Mm, problem.rotor_inertia, designs, problem.w_phi, names)
+    return _save(figs, out, fmt)
+
+
+def _save(figs: dict, out: Path, fmt: str) -> list[Path]:
     paths = []
     for name, fig in figs.items():
         if fig is None:

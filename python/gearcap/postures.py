@@ -56,7 +56,7 @@ def optimize_over_postures(
     """The structure matrix that is best over K postures at once.
 
     Mm and JtWJ are (K, n, n) or (..., K, n, n) (JtWJ may also be one (n, n) for all postures);
-    rotor_inertia (..., n), pattern a name or (..., n, n), weights (K,) positive (default equal).
+    rotor_inertia (..., n), pattern a name or (..., n, n), weights (K,) positive (default equal; mean_log only).
     ``objective="mean_log"`` maximises sum_k w_k log A.C._k (the geometric-mean capacity);
     ``objective="worst"`` maximises min_k A.C._k exactly (a log-barrier path to the max-min optimum).
     ``thorough=True`` also starts from each posture's thorough single-posture optimum
@@ -73,6 +73,9 @@ def optimize_over_postures(
     r = as_float_array(rotor_inertia, "rotor_inertia", min_ndim=1, what="an (..., n) array")
     w = None if w_phi is None else as_float_array(w_phi, "w_phi", min_ndim=1, what="an (..., n) array")
     k = mm.shape[-3]
+    if weights is not None and objective == "worst":
+        # the max-min objective has no weights; ignoring them would answer another question than asked
+        raise GearcapError("weights: only used by objective='mean_log' ('worst' maximizes the smallest A.C.)")
     if weights is None:
         wts = np.ones(k)
     else:

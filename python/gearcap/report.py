@@ -22,7 +22,7 @@ from .capacity import acceleration_capacity, capacity_bound, log_capacity_bound,
 from .config import DEFAULT_PATTERNS, Problem
 from .patterns import named_pattern
 
-__all__ = ["analyze", "render", "to_json", "write_result", "read_result", "units_note", "get_optimizer", "RESULT_FORMAT"]
+__all__ = ["analyze", "render", "to_json", "write_result", "read_result", "units_note", "get_optimizer", "best_design", "RESULT_FORMAT"]
 
 #: Version of the result-file layout (bumped on incompatible changes).
 RESULT_FORMAT = 1
@@ -102,21 +102,10 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         # the patterns studied are the inputs: a result file re-runs what was run (--pattern too)
         problem = dataclasses.replace(problem, patterns=list(patterns))
     n = problem.n
-    mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
-    bound = float(capacity_bound(mm, jj, rot, wp))
-    log_bound = float(log_capacity_bound(mm, jj, rot, wp))
-    as_built = None
-    own = None
-    if problem.as_built is not None:
-        A = problem.as_built
-        ac = float(acceleration_capacity(mm, jj, rot, A, wp))
-        own = A != 0
-        as_built = {"A": A.tolist(), "pattern": own.astype(int).tolist(), "M_r": np.asarray(reflected_inertia(A, rot)).tolist(),
-                    "ac": ac, "ratio": ac / bound}
     if command == "evaluate":
-        if own is None:
+        if problem.as_built is None:
             raise GearcapError("evaluate needs an as-built structure matrix: [gearing] as_built, or a URDF with <transmission> elements")
-        todo = [("as-built pattern", own)]
+        todo = [("as-built pattern", problem.as_built != 0)]
         for name in DEFAULT_PATTERNS:
             p = named_pattern(name, n)
             if not any(_same(p, q) for _, q in todo):
@@ -127,20 +116,13 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
     else:
         todo = list(problem.patterns or [(name, named_pattern(name, n)) for name in DEFAULT_PATTERNS])
     optimize = get_optimizer()
-    designs = []
-    for lab, p in todo:
-        # one mechanism and a handful of patterns: the thorough search costs microseconds here and
-        # reaches the rare better maxima that the default (built for sweeps) misses
-        res = optimize(mm, jj, rot, p, wp, thorough=True)
-        designs.append(_design(problem, lab, p, res, bound))
-    best = int(np.argmax([d["ac"] for d in designs])) if designs else None
-    results: dict[str, Any] = {"n": n, "bound": bound, "log_bound": log_bound, "as_built": as_built, "designs": designs, "best": best,
-                               "search": "thorough"}
-    if command == "evaluate":
-        results["own_pattern"] = 0
-        if as_built is not None and designs:
-            results["gain_own_pattern"] = designs[0]["ac"] / as_built["ac"] - 1.0 if as_built["ac"] > 0 else None
-            results["gain_best_pattern"] = designs[best]["ac"] / as_built["ac"] - 1.0 if as_built["ac"] > 0 else None
+    if problem.multi_posture:
+        from .postures import optimize_over_postures
+        from .report_postures import posture_results
+
+        results = posture_results(problem, command, todo, optimize, optimize_over_postures)
+    else:
+        results = _one_posture_results(problem, command, todo, optimize)
     return {
         "gearcap_version": __version__,
         "format": RESULT_FORMAT,
@@ -152,6 +134,45 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         "notes": list(problem.notes),
         "results": results,
     }
+
+
+def _one_posture_results(problem: Problem, command: str, todo: list[tuple[str, np.ndarray]], optimize) -> dict[str, Any]:
+    mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
+    bound = float(capacity_bound(mm, jj, rot, wp))
+    log_bound = float(log_capacity_bound(mm, jj, rot, wp))
+    as_built = None
+    if problem.as_built is not None:
+        A = problem.as_built
+        ac = float(acceleration_capacity(mm, jj, rot, A, wp))
+        as_built = {"A": A.tolist(), "pattern": (A != 0).astype(int).tolist(), "M_r": np.asarray(reflected_inertia(A, rot)).tolist(),
+                    "ac": ac, "ratio": ac / bound}
+    designs = []
+    for lab, p in todo:
+        # one mechanism and a handful of patterns: the thorough search costs microseconds here and
+        # reaches the rare better maxima that the default (built for sweeps) misses
+        res = optimize(mm, jj, rot, p, wp, thorough=True)
+        designs.append(_design(problem, lab, p, res, bound))
+    best = best_design([d["ac"] for d in designs], [p for _, p in todo])
+    results: dict[str, Any] = {"n": problem.n, "bound": bound, "log_bound": log_bound, "as_built": as_built, "designs": designs,
+                               "best": best, "search": "thorough"}
+    if command == "evaluate":
+        results["own_pattern"] = 0
+        if as_built is not None and designs:
+            results["gain_own_pattern"] = designs[0]["ac"] / as_built["ac"] - 1.0 if as_built["ac"] > 0 else None
+            results["gain_best_pattern"] = designs[best]["ac"] / as_built["ac"] - 1.0 if as_built["ac"] > 0 else None
+    return results
+
+
+def best_design(values, patterns) -> int | None:
+    """Index of the best design: the largest value; designs within 1e-9 (relative) of it are ties, won by
+    fewer free gear ratios, then by the earlier one (upper, lower and full all attain the bound; the
+    simplest gearing that does is the one to build)."""
+    if not values:
+        return None
+    v = np.asarray(values, float)
+    top = np.nanmax(v)
+    tied = [k for k in range(len(v)) if v[k] >= top * (1 - 1e-9)]
+    return min(tied, key=lambda k: (int(np.count_nonzero(patterns[k])), k))
 
 
 def _jsonable(x):
@@ -227,6 +248,22 @@ def _fmt_pattern(P) -> str:
     return "\n".join(" ".join("x" if v else "." for v in row) for row in np.asarray(P))
 
 
+def _flags(des: dict, best: bool, per_posture: bool = False) -> list[str]:
+    """The remarks column of a design's row."""
+    flags = []
+    if des.get("attains_bound"):
+        flags.append("attains bound (M_r = M_m)")
+    if per_posture and min(des["ratio"]) >= 1 - 1e-9:
+        flags.append("attains the bound at every posture")
+    if des.get("unique") is False:
+        flags.append("one of a family of optima")
+    if des.get("converged") is False:
+        flags.append("[red]not converged[/red]")
+    if best:
+        flags.append("[bold green]best[/bold green]")
+    return flags
+
+
 def render(result: dict, console=None) -> None:
     """Print a result dict as rich tables."""
     from rich.console import Console
@@ -237,6 +274,11 @@ def render(result: dict, console=None) -> None:
 
         console = Console(width=None if sys.stdout.isatty() else 160)
     r = result["results"]
+    if "postures" in r:
+        from .report_postures import render_postures
+
+        render_postures(result, console)
+        return
     inp = result["inputs"]
     mech = inp["mechanism"]
     console.print(f"[bold]{result['name']}[/bold]  (n = {r['n']}, gearcap {result['gearcap_version']}, {result['command']})")
@@ -265,17 +307,9 @@ def render(result: dict, console=None) -> None:
         ab = r["as_built"]
         d.add_row("as built", _fmt_pattern(ab["pattern"]), _fmt_matrix(ab["A"]), _fmt_num(ab["ac"]), f"{ab['ratio']:.6f}", "")
     for k, des in enumerate(r["designs"]):
-        flags = []
-        if des.get("attains_bound"):
-            flags.append("attains bound (M_r = M_m)")
-        if des.get("unique") is False:
-            flags.append("one of a family of optima")
-        if des.get("converged") is False:
-            flags.append("[red]not converged[/red]")
-        if k == r["best"]:
-            flags.append("[bold green]best[/bold green]")
         name = f"optimal, {des['label']}"
-        d.add_row(name, _fmt_pattern(des["pattern"]), _fmt_matrix(des["A"]), _fmt_num(des["ac"]), f"{des['ratio']:.6f}", "\n".join(flags))
+        d.add_row(name, _fmt_pattern(des["pattern"]), _fmt_matrix(des["A"]), _fmt_num(des["ac"]), f"{des['ratio']:.6f}",
+                  "\n".join(_flags(des, k == r["best"])))
     console.print(d)
     console.print(f"bound of eq. (42): [bold]{_fmt_num(r['bound'])}[/bold]")
     if r.get("gain_own_pattern") is not None:

@@ -21,7 +21,6 @@ import functools
 import hashlib
 import importlib
 import json
-import math
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
@@ -566,10 +565,14 @@ def _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, objective, tol, max_iter
     if objective is not None and objective not in OBJECTIVES:
         raise GearcapError(f"postures_objective: expected None or one of {list(OBJECTIVES)}; got {objective!r}")
     wt = None
+    if weights is not None and objective == "worst":
+        raise GearcapError("weights: only used by postures_objective='mean_log' or None ('worst' maximizes the smallest A.C.)")
     if weights is not None:
         wt = np.ascontiguousarray(weights, dtype=np.float64)
         if wt.shape != (P,) or not np.all(wt >= 0) or not wt.sum() > 0:
             raise GearcapError(f"weights: expected {P} non-negative weights (one per posture), not all zero; got {wt.shape}")
+        if objective == "mean_log" and not np.all(wt > 0):
+            raise GearcapError("weights: postures_objective='mean_log' needs every posture weight > 0")
     return _Problem(mm, j, r, w, objective, wt, float(tol), int(max_iter), _check_thorough(thorough))
 
 

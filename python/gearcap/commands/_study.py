@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from .._core import GearcapError
-from ..config import PATTERN_NAMES
+from ..config import OBJECTIVES, PATTERN_NAMES
 from . import debug_parent
 
 
@@ -13,10 +14,32 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pattern", action="append", metavar="NAME|FILE",
                    help=f"gearing pattern to optimize: {', '.join(PATTERN_NAMES)}, or a file with a 0/1 matrix "
                         "(repeatable; overrides [gearing] pattern)")
+    add_objective(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.add_argument("--out", metavar="FILE", help="write the result (inputs, units note, results, version) as JSON")
     p.add_argument("--plot", metavar="DIR", help="write the figures (Fig. 2b, capacity slice, acceleration ellipse) here")
     p.add_argument("--format", choices=["png", "svg"], default=None, help="figure format (default: [plot] format or png)")
+
+
+def add_objective(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--objective", choices=OBJECTIVES, default=None,
+                   help="for a config with several postures: one design maximizing the geometric-mean A.C. (mean_log) "
+                        "or the smallest A.C. (worst) over them (overrides [postures] objective)")
+
+
+def with_objective(problem, objective: str | None):
+    """``problem`` with ``--objective`` applied (it needs several postures; 'worst' drops the weights, with a note)."""
+    if objective is None:
+        return problem
+    if not problem.multi_posture:
+        raise GearcapError("--objective: needs a config with several postures (postures_deg / postures_rad, or "
+                           "mechanism.inertia as a list of matrices)")
+    notes = list(problem.notes)
+    weights = problem.posture_weights
+    if objective == "worst" and weights is not None:
+        notes.append("--objective worst ignores postures.weights (it maximizes the smallest A.C.)")
+        weights = None
+    return dataclasses.replace(problem, objective=objective, posture_weights=weights, notes=notes)
 
 
 def new_parser(sub, name: str, **kw) -> argparse.ArgumentParser:
@@ -27,7 +50,7 @@ def run(args, command: str) -> int:
     from ..config import load_config, paper_problem, parse_pattern
     from ..report import analyze, render, to_json, write_result
 
-    problem = paper_problem() if args.config is None else load_config(args.config)
+    problem = with_objective(paper_problem() if args.config is None else load_config(args.config), args.objective)
     patterns = None
     if args.pattern:
         patterns = [parse_pattern(s, problem.n, "--pattern", "--pattern") for s in args.pattern]
@@ -51,4 +74,4 @@ def run(args, command: str) -> int:
     return 0
 
 
-__all__ = ["add_common", "new_parser", "run", "GearcapError"]
+__all__ = ["add_common", "add_objective", "with_objective", "new_parser", "run", "GearcapError"]

@@ -19,51 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .._core import GearcapError
 
 ORDER = 40
 
 #: Seconds to sleep after each chunk is written (for tests that interrupt a run mid-way).
 _DELAY_ENV = "GEARCAP_ENUMERATE_CHUNK_DELAY"
-
-
-def _load_matrices(path: str):
-    """Fallback reader for the matrices form: [mechanism] inertia, jtwj or jacobian; [motors]
-    rotor_inertia, w_phi; [task] w_x."""
-    import tomllib
-
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise GearcapError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise GearcapError(f"{path}: invalid TOML ({exc})") from None
-    mech = data.get("mechanism", {})
-    motors = data.get("motors", {})
-    if "inertia" not in mech or "rotor_inertia" not in motors:
-        raise GearcapError(f"{path}: expected [mechanism] inertia and [motors] rotor_inertia")
-    Mm = np.asarray(mech["inertia"], dtype=float)
-    if "jtwj" in mech:
-        JtWJ = np.asarray(mech["jtwj"], dtype=float)
-    elif "jacobian" in mech:
-        J = np.asarray(mech["jacobian"], dtype=float)
-        w = np.asarray(data.get("task", {}).get("w_x", np.ones(J.shape[0])), dtype=float)
-        JtWJ = J.T @ (w[:, None] * J)
-    else:
-        raise GearcapError(f"{path}: mechanism: expected jtwj or jacobian")
-    w_phi = motors.get("w_phi")
-    return (data.get("name") or Path(path).stem, Mm, JtWJ, np.asarray(motors["rotor_inertia"], dtype=float),
-            None if w_phi is None else np.asarray(w_phi, dtype=float))
-
-
-def load_problem(path: str):
-    """(name, Mm, JtWJ, rotor_inertia, w_phi) from a config file (gearcap.config when available)."""
-    try:
-        from ..config import load_config
-    except ImportError:
-        return _load_matrices(path)
-    p = load_config(path)
-    return p.name, p.Mm, p.JtWJ, p.rotor_inertia, p.w_phi
 
 
 class _Progress:
@@ -143,9 +103,12 @@ def _render(summary, name: str, family: str, elapsed: float, out) -> None:
     con = Console()
     if not con.is_terminal:
         con = Console(width=max(con.width, 150))  # files and pipes: no truncated columns
+    obj = summary.postures_objective
     t = Table(title=f"{name}: {family} family, n = {summary.n}, {summary.patterns} patterns"
-                    f" ({summary.weighted_patterns} before merging), {summary.postures} posture(s)")
-    for col in ("rank", "pattern id", "bits", "nz", "mult", "best A.C.", "A.C./bound", "bound", "triangle"):
+                    f" ({summary.weighted_patterns} before merging), {summary.postures} posture(s)"
+                    + (f", one design per pattern for all of them ({obj})" if obj else ""))
+    score = {"worst": "smallest A.C.", "mean_log": "geom.-mean A.C."}.get(obj, "best A.C.")
+    for col in ("rank", "pattern id", "bits", "nz", "mult", score, "A.C./bound", "bound", "triangle"):
         t.add_column(col, justify="left" if col == "bits" else "right")
     for r in summary.top:
         t.add_row(str(r["rank"]), str(r["pattern_id"]), r["bits"], str(r["nonzeros"]), str(r["multiplicity"]),
@@ -159,11 +122,14 @@ def _render(summary, name: str, family: str, elapsed: float, out) -> None:
 
 
 def cmd_enumerate(args) -> int:
+    from ..config import load_config
     from ..enumerate import PatternFamily, interchangeable_columns
     from ..sweep import ResultStore, sweep
+    from ._study import with_objective
 
-    name, Mm, JtWJ, rotor, w_phi = load_problem(args.config)
-    n = int(np.shape(Mm)[-1])
+    problem = with_objective(load_config(args.config), args.objective)
+    name, Mm, JtWJ, rotor, w_phi = problem.name, problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
+    n = problem.n
     groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()
@@ -176,8 +142,9 @@ def cmd_enumerate(args) -> int:
             executor = connect(args.dask, n_workers=args.workers)
         total = fam.count()
         bar = _Progress(total, not args.no_progress and not args.json)
-        run = sweep(Mm, JtWJ, rotor, fam, w_phi, chunk=args.chunk, top=args.top, executor=executor,
-                    progress=bar.advance, thorough=args.thorough)
+        # several postures in the config: one design per pattern for all of them (its objective and weights)
+        run = sweep(Mm, JtWJ, rotor, fam, w_phi, postures_objective=problem.objective, weights=problem.posture_weights,
+                    chunk=args.chunk, top=args.top, executor=executor, progress=bar.advance, thorough=args.thorough)
         delay = float(os.environ.get(_DELAY_ENV, "0") or 0)
         if args.out:
             out = Path(args.out)
@@ -189,14 +156,14 @@ def cmd_enumerate(args) -> int:
                     print(f"gearcap: pyarrow is not installed; writing CSV to {out} instead", file=sys.stderr)
             store = ResultStore(out, run.manifest(), overwrite=args.overwrite)
             if store.complete:
-                summary = store.summary(top=args.top)
+                summary = store.summary(top=args.top, weights=problem.posture_weights)
             else:
                 run.skip = frozenset(store.done())
                 for table in run:
                     store.write(table)
                     if delay:
                         time.sleep(delay)
-                summary = store.finalize(run.chunks_total, top=args.top)
+                summary = store.finalize(run.chunks_total, top=args.top, weights=problem.posture_weights)
         else:
             out = None
             summary = run.summary()
@@ -247,13 +214,10 @@ _nonneg = _int_at_least(0, "a non-negative integer")
 
 
 def register(sub) -> None:
-    try:
-        from . import debug_parent
+    from . import debug_parent
+    from ._study import add_objective
 
-        parents = [debug_parent()]
-    except ImportError:
-        parents = []
-    p = sub.add_parser("enumerate", parents=parents,
+    p = sub.add_parser("enumerate", parents=[debug_parent()],
                        help="optimize and rank every gearing pattern of a family",
                        description="Optimize the gear ratios of every pattern of a family (streamed in chunks) and rank "
                                    "the patterns by their best acceleration capacity; checks that every pattern "
@@ -272,6 +236,7 @@ def register(sub) -> None:
     p.add_argument("--max-nonzeros", type=_nonneg, default=None, metavar="K")
     p.add_argument("--merge-symmetric", action="store_true",
                    help="merge patterns related by permuting columns with equal rotor inertias (and W_phi)")
+    add_objective(p)
     p.add_argument("--thorough", action="store_true",
                    help="gearcap.optimize's thorough search for every pattern (several times slower; small families)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file or partial run")

@@ -1,0 +1,149 @@
+"""Configs with several postures: postures_deg / postures_rad (lists or CSV files), stacked matrices,
+the [postures] table, and the errors that name the key (and the posture, the CSV line)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gearcap.config import ConfigError, load_config, parse_config
+
+PLANAR = """
+name = "3R"
+[mechanism.planar]
+lengths = [0.4, 0.3, 0.15]
+masses = [4.0, 2.5, 1.0]
+com = [0.2, 0.15, 0.06]
+inertias = [0.06, 0.02, 0.003]
+{posture}
+outputs = ["x", "y", "phi"]
+[motors]
+rotor_inertia = [1.2e-4, 6.0e-5, 2.0e-5]
+"""
+Q_DEG = [[30.0, 60.0, -45.0], [0.0, 90.0, 0.0], [60.0, 30.0, 30.0]]
+
+
+def write(tmp_path, text, name="c.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def planar(tmp_path, posture, extra="", name="c.toml"):
+    return load_config(write(tmp_path, PLANAR.format(posture=posture) + extra, name))
+
+
+def test_planar_postures_match_single_posture_configs(tmp_path):
+    prob = planar(tmp_path, f"postures_deg = {Q_DEG}")
+    assert prob.multi_posture and prob.postures == 3 and prob.objective == "mean_log"
+    assert prob.Mm.shape == (3, 3, 3) and prob.J.shape == (3, 3, 3) and prob.JtWJ.shape == (3, 3, 3)
+    assert prob.posture_names == ["posture 1", "posture 2", "posture 3"] and prob.posture_weights is None
+    for k, q in enumerate(Q_DEG):
+        one = planar(tmp_path, f"posture_deg = {q}", name=f"one{k}.toml")
+        assert not one.multi_posture and one.postures == 1
+        np.testing.assert_array_equal(prob.Mm[k], one.Mm)
+        np.testing.assert_array_equal(prob.J[k], one.J)
+        np.testing.assert_allclose(prob.JtWJ[k], one.JtWJ, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(prob.source["postures_rad"], np.deg2rad(Q_DEG), rtol=1e-15)
+
+
+def test_radians_and_csv_files_give_the_same_postures(tmp_path):
+    ref = planar(tmp_path, f"postures_deg = {Q_DEG}")
+    rad = planar(tmp_path, f"postures_rad = {np.deg2rad(Q_DEG).tolist()}", name="rad.toml")
+    np.testing.assert_allclose(rad.Mm, ref.Mm, rtol=1e-13)
+    # no header: n angles per row in joint order; comments and blank lines skipped
+    (tmp_path / "plain.csv").write_text("# a trajectory\n" + "\n".join(", ".join(map(str, q)) for q in Q_DEG) + "\n\n")
+    plain = planar(tmp_path, 'postures_deg = "plain.csv"', name="plain.toml")
+    np.testing.assert_array_equal(plain.Mm, ref.Mm)
+    # a header: the joints picked by name, in any column order, other columns (time) ignored
+    rows = ["time,joint3,joint1,joint2"] + [f"{0.1 * k},{q[2]},{q[0]},{q[1]}" for k, q in enumerate(Q_DEG)]
+    (tmp_path / "named.csv").write_text("\n".join(rows) + "\n")
+    named = planar(tmp_path, 'postures_deg = "named.csv"', name="named.toml")
+    np.testing.assert_array_equal(named.Mm, ref.Mm)
+    np.testing.assert_array_equal(named.J, ref.J)
+
+
+def test_postures_table(tmp_path):
+    prob = planar(tmp_path, f"postures_deg = {Q_DEG}",
+                  '[postures]\nnames = ["a", "b", "c"]\nweights = [1.0, 2.0, 3.0]\n')
+    assert prob.posture_names == ["a", "b", "c"] and prob.objective == "mean_log"
+    np.testing.assert_array_equal(prob.posture_weights, [1.0, 2.0, 3.0])
+    worst = planar(tmp_path, f"postures_deg = {Q_DEG}", '[postures]\nobjective = "worst"\n', name="w.toml")
+    assert worst.objective == "worst"
+
+
+def test_matrices_form_stacks_and_round_trip(tmp_path):
+    prob = planar(tmp_path, f"postures_deg = {Q_DEG}", '[postures]\nnames = ["a", "b", "c"]\nweights = [1, 1, 2]\n')
+    again = parse_config(prob.inputs(), origin="inputs")
+    np.testing.assert_array_equal(again.Mm, prob.Mm)
+    np.testing.assert_array_equal(again.J, prob.J)
+    np.testing.assert_allclose(again.JtWJ, prob.JtWJ, rtol=1e-15)
+    assert again.posture_names == ["a", "b", "c"] and again.objective == "mean_log"
+    np.testing.assert_array_equal(again.posture_weights, [1, 1, 2])
+    # one jtwj shared by every posture of a stacked inertia
+    doc = {"mechanism": {"inertia": prob.Mm.tolist(), "jtwj": prob.JtWJ[0].tolist()},
+           "motors": {"rotor_inertia": prob.rotor_inertia.tolist()}}
+    shared = parse_config(doc)
+    assert shared.JtWJ.shape == (3, 3, 3)
+    for k in range(3):
+        np.testing.assert_array_equal(shared.JtWJ[k], prob.JtWJ[0])
+
+
+def _err(tmp_path, posture, extra="", files=None):
+    for name, text in (files or {}).items():
+        (tmp_path / name).write_text(text)
+    with pytest.raises(ConfigError) as e:
+        planar(tmp_path, posture, extra)
+    return str(e.value)
+
+
+@pytest.mark.parametrize(
+    "posture, extra, files, expected",
+    [
+        (f"posture_deg = [0, 0, 0]\npostures_deg = {Q_DEG}", "", None, "mechanism.planar: give exactly one of"),
+        ("postures_deg = [[0, 0, 0], [1, 2]]", "", None, "mechanism.planar.postures_deg[1]: expected 3 numbers (one per joint); got 2"),
+        ("postures_deg = []", "", None, "mechanism.planar.postures_deg: expected a list of postures"),
+        ("postures_deg = 5", "", None, "mechanism.planar.postures_deg: expected a list of postures"),
+        ('postures_deg = "none.csv"', "", None, "mechanism.planar.postures_deg: cannot read"),
+        ('postures_deg = "t.csv"', "", {"t.csv": "t,joint1,joint3\n0,1,2\n"},
+         "mechanism.planar.postures_deg: t.csv: the header has no column for joint(s) joint2"),
+        ('postures_deg = "t.csv"', "", {"t.csv": "1,2,3\n4,x,6\n"}, "t.csv, line 2: expected a finite number for joint2; got 'x'"),
+        ('postures_deg = "t.csv"', "", {"t.csv": "1,2,3\n4,5\n"}, "t.csv, line 2: expected 3 comma-separated values; got 2"),
+        ('postures_deg = "t.csv"', "", {"t.csv": "# nothing\n"}, "t.csv: no postures"),
+        ('postures_deg = "t.csv"', "", {"t.csv": "joint1,joint2,joint3\n"}, "t.csv: no postures after the header"),
+        ("posture_deg = [0, 10, 20]", '[postures]\nobjective = "worst"\n', None, "postures: only with several postures"),
+        (f"postures_deg = {Q_DEG}", '[postures]\nnames = ["a", "b"]\n', None, "postures.names: expected 3 names; got 2"),
+        (f"postures_deg = {Q_DEG}", '[postures]\nweights = [1, 0, 1]\n', None, "postures.weights: expected values > 0; entry 1 is 0"),
+        (f"postures_deg = {Q_DEG}", '[postures]\nobjective = "worst"\nweights = [1, 2, 1]\n', None,
+         "postures.weights: only used by objective = 'mean_log'"),
+        (f"postures_deg = {Q_DEG}", '[postures]\nobjective = "min"\n', None, "postures.objective: expected one of 'mean_log', 'worst'"),
+        (f"postures_deg = {Q_DEG}", '[postures]\nspeed = 1\n', None, "postures.speed: unknown key"),
+    ],
+)
+def test_errors_name_the_key(tmp_path, posture, extra, files, expected):
+    assert expected in _err(tmp_path, posture, extra, files)
+
+
+def test_singular_posture_is_named(tmp_path):
+    # a stretched-out 2R arm with outputs x, y is singular at q2 = 0: the message names the posture
+    text = PLANAR.replace("lengths = [0.4, 0.3, 0.15]", "lengths = [0.4, 0.3]").replace("masses = [4.0, 2.5, 1.0]", "masses = [4.0, 2.5]")
+    text = text.replace("com = [0.2, 0.15, 0.06]", "com = [0.2, 0.15]").replace("inertias = [0.06, 0.02, 0.003]", "inertias = [0.06, 0.02]")
+    text = text.replace('outputs = ["x", "y", "phi"]', 'outputs = ["x", "y"]').replace("[1.2e-4, 6.0e-5, 2.0e-5]", "[1.2e-4, 6.0e-5]")
+    with pytest.raises(ConfigError, match=r"mechanism.planar.postures_deg\[1\]: J\^T W_x J is singular"):
+        load_config(write(tmp_path, text.format(posture="postures_deg = [[10, 20], [30, 0]]")))
+
+
+def test_matrices_form_errors():
+    M = [[2.0, 0.1], [0.1, 1.0]]
+    base = {"motors": {"rotor_inertia": [0.1, 0.1]}}
+    cases = [
+        ({"inertia": M, "jtwj": [M, M]}, "mechanism.jtwj: a list of 2 matrices (one per posture) needs one inertia matrix per posture"),
+        ({"inertia": [M, M, M], "jtwj": [M, M]}, "mechanism.jtwj: expected 3 matrices, one per posture"),
+        ({"inertia": [M, [[1.0, 2.0], [2.0, 1.0]]], "jtwj": M}, "mechanism.inertia[1]: M_m must be positive definite"),
+        ({"inertia": [M, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]], "jtwj": M}, "mechanism.inertia: the matrices differ in shape"),
+        ({"inertia": [M, M], "jacobian": [M, [[1.0, 0.0]]]}, "mechanism.jacobian: the matrices differ in shape"),
+    ]
+    for mech, expected in cases:
+        with pytest.raises(ConfigError) as e:
+            parse_config({**base, "mechanism": mech})
+        assert expected in str(e.value), (mech, str(e.value))
