@@ -150,3 +150,22 @@ class Reference:
         if -r.fun > best:
             best, bx = -r.fun, r.x
         return best, bx
+
+
+# ---- the config tests' mechanism: a planar 3R arm (SI units) at three postures ----------------------
+
+Q_DEG = [[30.0, 60.0, -45.0], [0.0, 90.0, 0.0], [60.0, 30.0, 30.0]]
+#: a config with ``{posture}`` (the posture key and value) and ``{extra}`` (more tables) to fill in
+PLANAR_3R = """
+name = "3R at three postures"
+[mechanism.planar]
+lengths = [0.4, 0.3, 0.15]
+masses = [4.0, 2.5, 1.0]
+com = [0.2, 0.15, 0.06]
+inertias = [0.06, 0.02, 0.003]
+{posture}
+outputs = ["x", "y", "phi"]
+[motors]
+rotor_inertia = [1.2e-4, 6.0e-5, 2.0e-5]
+{extra}
+"""

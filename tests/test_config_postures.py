@@ -7,21 +7,7 @@ import numpy as np
 import pytest
 
 from gearcap.config import ConfigError, load_config, parse_config
-
-PLANAR = """
-name = "3R"
-[mechanism.planar]
-lengths = [0.4, 0.3, 0.15]
-masses = [4.0, 2.5, 1.0]
-com = [0.2, 0.15, 0.06]
-inertias = [0.06, 0.02, 0.003]
-{posture}
-outputs = ["x", "y", "phi"]
-[motors]
-rotor_inertia = [1.2e-4, 6.0e-5, 2.0e-5]
-"""
-Q_DEG = [[30.0, 60.0, -45.0], [0.0, 90.0, 0.0], [60.0, 30.0, 30.0]]
-
+from posture_reference import PLANAR_3R, Q_DEG
 
 def write(tmp_path, text, name="c.toml"):
     p = tmp_path / name
@@ -30,7 +16,7 @@ def write(tmp_path, text, name="c.toml"):
 
 
 def planar(tmp_path, posture, extra="", name="c.toml"):
-    return load_config(write(tmp_path, PLANAR.format(posture=posture) + extra, name))
+    return load_config(write(tmp_path, PLANAR_3R.format(posture=posture, extra=extra), name))
 
 
 def test_planar_postures_match_single_posture_configs(tmp_path):
@@ -126,11 +112,11 @@ def test_errors_name_the_key(tmp_path, posture, extra, files, expected):
 
 def test_singular_posture_is_named(tmp_path):
     # a stretched-out 2R arm with outputs x, y is singular at q2 = 0: the message names the posture
-    text = PLANAR.replace("lengths = [0.4, 0.3, 0.15]", "lengths = [0.4, 0.3]").replace("masses = [4.0, 2.5, 1.0]", "masses = [4.0, 2.5]")
+    text = PLANAR_3R.replace("lengths = [0.4, 0.3, 0.15]", "lengths = [0.4, 0.3]").replace("masses = [4.0, 2.5, 1.0]", "masses = [4.0, 2.5]")
     text = text.replace("com = [0.2, 0.15, 0.06]", "com = [0.2, 0.15]").replace("inertias = [0.06, 0.02, 0.003]", "inertias = [0.06, 0.02]")
     text = text.replace('outputs = ["x", "y", "phi"]', 'outputs = ["x", "y"]').replace("[1.2e-4, 6.0e-5, 2.0e-5]", "[1.2e-4, 6.0e-5]")
     with pytest.raises(ConfigError, match=r"mechanism.planar.postures_deg\[1\]: J\^T W_x J is singular"):
-        load_config(write(tmp_path, text.format(posture="postures_deg = [[10, 20], [30, 0]]")))
+        load_config(write(tmp_path, text.format(posture="postures_deg = [[10, 20], [30, 0]]", extra="")))
 
 
 def test_matrices_form_errors():

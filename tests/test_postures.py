@@ -1,14 +1,7 @@
 """gearcap.optimize_over_postures (issue 3, "Beyond the paper: one design for many postures").
 
-The reference here is independent of gearcap: log A.C. is eq. (14) with eq. (22) in plain numpy
-(slogdet / Cholesky, det(A W A^T) = det(A)^2 det(W) as ERRATA.md recommends), the bound is eq. (42),
-and the optimisers are scipy's:
-- "mean_log": BFGS multi-start over the free entries of A (analytic gradient
-  d log A.C._k / dA = A^-T - 2 (M_m,k + A D A^T)^-1 A D), maximising sum_k w_k log A.C._k;
-- "worst": SLSQP on the epigraph form  max t  s.t.  log A.C._k(A) >= t  for every k, from the mean_log
-  optimum and random starts, then a Nelder-Mead polish of min_k log A.C._k.
-The free entries are scaled by our own choice (arithmetic mean over postures of sqrt(M_m,ii), and
-sqrt(I_j)), not gearcap's.
+The reference is independent of gearcap (numpy eq. 14 / eq. 42 and scipy optimisers): see
+posture_reference.py.
 """
 
 from __future__ import annotations

@@ -17,31 +17,19 @@ import pytest
 
 from gearcap.config import load_config
 from gearcap.report import analyze
-from posture_reference import Reference, log_ac_np, log_bound_np
+from posture_reference import PLANAR_3R, Q_DEG, Reference, log_ac_np, log_bound_np
 
-Q_DEG = [[30.0, 60.0, -45.0], [0.0, 90.0, 0.0], [60.0, 30.0, 30.0]]
-CONFIG = """
-name = "3R at three postures"
-[mechanism.planar]
-lengths = [0.4, 0.3, 0.15]
-masses = [4.0, 2.5, 1.0]
-com = [0.2, 0.15, 0.06]
-inertias = [0.06, 0.02, 0.003]
-{posture}
-outputs = ["x", "y", "phi"]
-[motors]
-rotor_inertia = [1.2e-4, 6.0e-5, 2.0e-5]
+GEARING = """
 [gearing]
 pattern = ["diagonal", "upper", [[1, 1, 0], [0, 1, 1], [1, 0, 1]]]
 as_built = [[100.0, 0.0, 0.0], [0.0, 100.0, 0.0], [0.0, 0.0, 50.0]]
-{extra}
 """
 PATTERNS = [np.eye(3, dtype=bool), np.triu(np.ones((3, 3), bool)), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]], bool)]
 
 
 def _write(tmp_path, posture=f"postures_deg = {Q_DEG}", extra="", name="robot.toml"):
     p = tmp_path / name
-    p.write_text(CONFIG.format(posture=posture, extra=extra))
+    p.write_text(PLANAR_3R.format(posture=posture, extra=GEARING + extra))
     return p
 
 

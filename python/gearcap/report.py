@@ -291,12 +291,7 @@ def render(result: dict, console=None) -> None:
         t.add_row("J (Jacobian)" + (f"\nrows: {', '.join(mech['outputs'])}" if mech.get("outputs") else ""), _fmt_matrix(mech["jacobian"]))
     else:
         t.add_row("J^T W_x J", _fmt_matrix(mech["jtwj"]))
-    rot_names = inp["motors"].get("names")
-    t.add_row("rotor inertia I" + (f"\n{', '.join(rot_names)}" if rot_names else ""), "  ".join(_fmt_num(v) for v in inp["motors"]["rotor_inertia"]))
-    if inp["motors"].get("w_phi"):
-        t.add_row("W_phi", "  ".join(_fmt_num(v) for v in inp["motors"]["w_phi"]))
-    if mech.get("joints"):
-        t.add_row("joints (rows of A)", ", ".join(mech["joints"]))
+    _motor_rows(t, inp)
     console.print(t)
 
     d = Table(title="designs", show_lines=True)
@@ -312,8 +307,25 @@ def render(result: dict, console=None) -> None:
                   "\n".join(_flags(des, k == r["best"])))
     console.print(d)
     console.print(f"bound of eq. (42): [bold]{_fmt_num(r['bound'])}[/bold]")
+    _footer(result, console, "A.C.")
+
+
+def _motor_rows(t, inp: dict) -> None:
+    """The mechanism table's rows for the motors and the joint names."""
+    rot_names = inp["motors"].get("names")
+    t.add_row("rotor inertia I" + (f"\n{', '.join(rot_names)}" if rot_names else ""),
+              "  ".join(_fmt_num(v) for v in inp["motors"]["rotor_inertia"]))
+    if inp["motors"].get("w_phi"):
+        t.add_row("W_phi", "  ".join(_fmt_num(v) for v in inp["motors"]["w_phi"]))
+    if inp["mechanism"].get("joints"):
+        t.add_row("joints (rows of A)", ", ".join(inp["mechanism"]["joints"]))
+
+
+def _footer(result: dict, console, what: str) -> None:
+    """The gains of re-choosing (``what``: the quantity compared), the notes and the units note."""
+    r = result["results"]
     if r.get("gain_own_pattern") is not None:
-        console.print(f"re-choosing the gear ratios of the as-built pattern: A.C. {100 * r['gain_own_pattern']:+.3f} %; "
+        console.print(f"re-choosing the gear ratios of the as-built pattern: {what} {100 * r['gain_own_pattern']:+.3f} %; "
                       f"best pattern ({r['designs'][r['best']]['label']}): {100 * r['gain_best_pattern']:+.3f} %")
     for note in result.get("notes", []):
         console.print(f"note: {note}")

@@ -16,7 +16,7 @@ import numpy as np
 
 from .capacity import log_acceleration_capacity, log_capacity_bound, reflected_inertia
 from .config import Problem
-from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, best_design
+from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, _footer, _motor_rows, best_design
 
 __all__ = ["posture_results", "render_postures", "score", "SCORE_NAMES", "MAX_POSTURE_ROWS"]
 
@@ -116,7 +116,6 @@ def render_postures(result: dict, console) -> None:
     r = result["results"]
     post = r["postures"]
     names = post["names"]
-    inp = result["inputs"]
     console.print(f"[bold]{result['name']}[/bold]  (n = {r['n']}, {post['count']} postures, objective {post['objective']}, "
                   f"gearcap {result['gearcap_version']}, {result['command']})")
 
@@ -127,13 +126,7 @@ def render_postures(result: dict, console) -> None:
     t.add_row("objective", f"{post['objective']}: one design maximizing the {post['score']} over the postures")
     if post.get("weights"):
         t.add_row("weights", "  ".join(_fmt_num(v) for v in post["weights"][:12]) + (" ..." if len(post["weights"]) > 12 else ""))
-    rot_names = inp["motors"].get("names")
-    t.add_row("rotor inertia I" + (f"\n{', '.join(rot_names)}" if rot_names else ""),
-              "  ".join(_fmt_num(v) for v in inp["motors"]["rotor_inertia"]))
-    if inp["motors"].get("w_phi"):
-        t.add_row("W_phi", "  ".join(_fmt_num(v) for v in inp["motors"]["w_phi"]))
-    if inp["mechanism"].get("joints"):
-        t.add_row("joints (rows of A)", ", ".join(inp["mechanism"]["joints"]))
+    _motor_rows(t, result["inputs"])
     console.print(t)
 
     d = Table(title="designs (one structure matrix for all postures)", show_lines=True)
@@ -170,9 +163,4 @@ def render_postures(result: dict, console) -> None:
             cells.append(f"{r['designs'][r['best']]['share_of_own_optimum'][k]:.6f}")
         pt.add_row(*cells)
     console.print(pt)
-    if r.get("gain_own_pattern") is not None:
-        console.print(f"re-choosing the gear ratios of the as-built pattern: {post['score']} {100 * r['gain_own_pattern']:+.3f} %; "
-                      f"best pattern ({r['designs'][r['best']]['label']}): {100 * r['gain_best_pattern']:+.3f} %")
-    for note in result.get("notes", []):
-        console.print(f"note: {note}")
-    console.print(f"[dim]{result['units_note']}[/dim]")
+    _footer(result, console, post["score"])
