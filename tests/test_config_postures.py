@@ -3,8 +3,11 @@ the [postures] table, and the errors that name the key (and the posture, the CSV
 
 from __future__ import annotations
 
+import hypothesis.extra.numpy as hnp
+import hypothesis.strategies as st
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
 
 from gearcap.config import ConfigError, load_config, parse_config
 from posture_reference import PLANAR_3R, Q_DEG
@@ -133,3 +136,20 @@ def test_matrices_form_errors():
         with pytest.raises(ConfigError) as e:
             parse_config({**base, "mechanism": mech})
         assert expected in str(e.value), (mech, str(e.value))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# angles away from 0 and 180 degrees: a 3R arm with outputs x, y, phi is singular when stretched or folded
+@given(q=hnp.arrays(np.float64, st.tuples(st.integers(1, 6), st.just(3)), elements=st.floats(15, 165)),
+       order=st.permutations([0, 1, 2]), time_column=st.booleans())
+def test_csv_with_any_column_order_equals_the_list(tmp_path, q, order, time_column):
+    """A CSV of way points (columns in any order, a time column or not) gives the postures of the list form."""
+    names = [f"joint{i + 1}" for i in order]
+    header = (["t"] if time_column else []) + names
+    rows = [",".join(([f"{0.1 * k!r}"] if time_column else []) + [repr(float(v)) for v in qk[list(order)]]) for k, qk in enumerate(q)]
+    (tmp_path / "wp.csv").write_text("\n".join([",".join(header)] + rows) + "\n")
+    from_csv = planar(tmp_path, 'postures_deg = "wp.csv"', name="csv.toml")
+    from_list = planar(tmp_path, f"postures_deg = {[[repr(float(v)) for v in qk] for qk in q]}".replace("'", ""), name="list.toml")
+    np.testing.assert_array_equal(from_csv.Mm, from_list.Mm)
+    np.testing.assert_array_equal(from_csv.J, from_list.J)
+    np.testing.assert_allclose(from_csv.source["postures_rad"], np.deg2rad(q), rtol=1e-15, atol=0)
