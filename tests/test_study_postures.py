@@ -151,17 +151,30 @@ def test_objective_flag(tmp_path):
 
 def test_plot_shows_each_designs_ratios(tmp_path):
     pytest.importorskip("matplotlib")
-    from gearcap.plots import fig_posture_ratios
+    from gearcap.plots import fig_capacity_slice, fig_posture_ratios, posture_score
 
     cfg = _write(tmp_path)
     p = _cli("optimize", cfg, "--plot", tmp_path / "plots")
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "plots" / "posture_ratios.png").stat().st_size > 0
-    result = analyze(load_config(cfg), "optimize")
+    assert (tmp_path / "plots" / "capacity_slice.png").stat().st_size > 0
+    prob = load_config(cfg)
+    result = analyze(prob, "optimize")
     fig = fig_posture_ratios(result)
     lines = {ln.get_gid(): ln for ax in fig.axes for ln in ax.get_lines() if ln.get_gid()}
     for k, d in enumerate(result["results"]["designs"]):
         np.testing.assert_allclose(lines[f"design{k}"].get_ydata(), d["ratio"])
+    # the slice shows the score over the postures: numpy's at sampled grid points, never above the optimum
+    best = result["results"]["designs"][result["results"]["best"]]
+    A = np.asarray(best["A"])
+    sl = fig_capacity_slice(prob.Mm, prob.JtWJ, prob.rotor_inertia, A, npts=9, value=posture_score(prob), value_name="score")
+    (e1, e2), Z = sl.gearcap_data["entries"], sl.gearcap_data["ac"]
+    Mm, J, rot = _stack(tmp_path)
+    for i, j in [(0, 0), (4, 4), (8, 2), (3, 7)]:
+        B = A.copy()
+        B[e1], B[e2] = np.sign(A[e1]) * sl.gearcap_data["x"][j], np.sign(A[e2]) * sl.gearcap_data["y"][i]
+        assert np.isclose(np.log(Z[i, j]), np.mean(log_ac_np(Mm, J, rot, B)), rtol=1e-12)
+    assert np.max(Z) <= best["score"] * (1 + 1e-9)
 
 
 def test_enumerate_ranks_one_design_for_all_postures(tmp_path):

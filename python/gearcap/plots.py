@@ -9,8 +9,8 @@
   as-built and optimal designs; for three or more task coordinates, its projections on the planes of
   the first three.
 
-- `fig_posture_ratios` (a config with several postures, instead of the three above): each design's
-  A.C. over the bound of eq. (42) at every posture.
+- `fig_posture_ratios` (a config with several postures, with the capacity slice of the design's
+  score instead of the three above): each design's A.C. over the bound of eq. (42) at every posture.
 
 Figures are built on `matplotlib.figure.Figure` (no pyplot state, any backend). Marked points carry a
 ``gid`` ("optimum", "optimal", "as_built") so that their data can be read back from the artists.
@@ -25,7 +25,7 @@ import numpy as np
 from ._core import GearcapError
 from .capacity import acceleration_capacity, inertia_match_1dof
 
-__all__ = ["fig_inertia_match", "fig_capacity_slice", "fig_acceleration_ellipse", "fig_posture_ratios", "ellipse_matrix", "slice_entries",
+__all__ = ["fig_inertia_match", "fig_capacity_slice", "fig_acceleration_ellipse", "fig_posture_ratios", "posture_score", "ellipse_matrix", "slice_entries",
            "write_plots"]
 
 
@@ -90,8 +90,16 @@ def slice_entries(A_opt, requested=None) -> list[tuple[int, int]]:
     return ent
 
 
-def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None, entries=None, span=3.0, npts=81):
-    """A.C. over |A[e1]|, |A[e2]| in [opt/span, opt*span] (log), other entries of A_opt held; designs marked."""
+def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None, entries=None, span=3.0, npts=81,
+                       value=None, value_name="A.C."):
+    """A.C. over |A[e1]|, |A[e2]| in [opt/span, opt*span] (log), other entries of A_opt held; designs marked.
+
+    ``value(A)`` (A of shape (..., n, n) -> (...)) replaces eq. (14) as the quantity drawn, e.g. the score
+    of one design over several postures (`posture_score`); ``value_name`` names it.
+    """
+    if value is None:
+        def value(A):
+            return np.asarray(acceleration_capacity(Mm, JtWJ, rotor_inertia, A, w_phi))
     A_opt = np.asarray(A_opt, float)
     n = A_opt.shape[0]
     if n < 2:
@@ -110,8 +118,8 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     batch = np.broadcast_to(A_opt, X.shape + (n, n)).copy()
     batch[..., e1[0], e1[1]] = np.sign(A_opt[e1]) * X
     batch[..., e2[0], e2[1]] = np.sign(A_opt[e2]) * Y
-    Z = np.asarray(acceleration_capacity(Mm, JtWJ, rotor_inertia, batch, w_phi))
-    ac_opt = float(acceleration_capacity(Mm, JtWJ, rotor_inertia, A_opt, w_phi))
+    Z = np.stack([value(row) for row in batch])  # a grid row at a time: memory flat in the grid
+    ac_opt = float(value(A_opt))
 
     fig = _figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
@@ -120,22 +128,22 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     if np.nanmin(Z) < levels[-1]:
         cs = ax.contour(X, Y, Z, levels=levels[levels > np.nanmin(Z)], colors="white", linewidths=0.8)
         ax.clabel(cs, fmt=lambda v: f"{v / ac_opt:.0%}", fontsize=7)
-    fig.colorbar(mesh, ax=ax, label="A.C. (eq. 14)")
+    fig.colorbar(mesh, ax=ax, label="A.C. (eq. 14)" if value_name == "A.C." else value_name)
     lab = [f"|A[{e[0] + 1},{e[1] + 1}]|" for e in (e1, e2)]
-    ax.plot([abs(A_opt[e1])], [abs(A_opt[e2])], "*", color="red", ms=14, gid="optimal", label=f"optimal (A.C. = {ac_opt:.5g})")
+    ax.plot([abs(A_opt[e1])], [abs(A_opt[e2])], "*", color="red", ms=14, gid="optimal", label=f"optimal ({value_name} = {ac_opt:.5g})")
     if A_built is not None and A_built[e1] != 0 and A_built[e2] != 0:
-        ac_b = float(acceleration_capacity(Mm, JtWJ, rotor_inertia, A_built, w_phi))
+        ac_b = float(value(A_built))
         others = np.ones_like(A_opt, bool)
         others[e1] = others[e2] = False
         same = np.allclose(A_built[others], A_opt[others], rtol=1e-9, atol=0)
         note = "" if same else "; its other entries differ"
         ax.plot([abs(A_built[e1])], [abs(A_built[e2])], "o", color="orange", ms=9, gid="as_built",
-                label=f"as built (A.C. = {ac_b:.5g}{note})")
+                label=f"as built ({value_name} = {ac_b:.5g}{note})")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel(f"gear ratio {lab[0]}")
     ax.set_ylabel(f"gear ratio {lab[1]}")
-    ax.set_title("A.C. on a slice through the optimal design (other entries held)", fontsize=10)
+    ax.set_title(f"{value_name} on a slice through the optimal design (other entries held)", fontsize=10)
     ax.legend(fontsize=8, loc="upper right")
     fig.gearcap_data = {"x": x, "y": y, "ac": Z, "entries": (e1, e2)}
     return fig
@@ -182,6 +190,23 @@ def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_n
     return fig
 
 
+def posture_score(problem):
+    """``A (..., n, n) -> (...)``: a design's score over ``problem``'s postures (the weighted geometric-mean
+    A.C. for "mean_log", the smallest A.C. for "worst"), from eq. (14) in log space."""
+    from .capacity import log_acceleration_capacity
+
+    w = np.ones(problem.postures) if problem.posture_weights is None else np.asarray(problem.posture_weights, float)
+    w = w / w.sum()
+
+    def value(A):
+        A = np.asarray(A, float)
+        lac = np.asarray(log_acceleration_capacity(problem.Mm, problem.JtWJ, problem.rotor_inertia, A[..., None, :, :],
+                                                   problem.w_phi))
+        return np.exp(lac.min(axis=-1) if problem.objective == "worst" else lac @ w)
+
+    return value
+
+
 def fig_posture_ratios(result: dict):
     """For a result over several postures: each design's A.C. over the bound of eq. (42) at every
     posture (one structure matrix for all of them), the as-built design dashed."""
@@ -219,11 +244,16 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
     except OSError as exc:
         raise GearcapError(f"--plot {outdir}: cannot create the folder ({exc.strerror})") from None
     r = result["results"]
-    if "postures" in r:
-        return _save({"posture_ratios": fig_posture_ratios(result)}, out, fmt)
     A_built = None if r["as_built"] is None else np.asarray(r["as_built"]["A"])
     best = r["designs"][r["best"]] if r["designs"] else None
     A_opt = None if best is None else np.asarray(best["A"])
+    if "postures" in r:
+        figs = {"posture_ratios": fig_posture_ratios(result)}
+        if A_opt is not None:
+            figs["capacity_slice"] = fig_capacity_slice(
+                problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built, problem.plot.get("slice"),
+                problem.plot.get("span", 3.0), value=posture_score(problem), value_name=r["postures"]["score"])
+        return _save(figs, out, fmt)
     figs = {"fig2b_inertia_match": fig_inertia_match(problem.Mm, problem.rotor_inertia, A_built, problem.joint_names or None)}
     if A_opt is not None:
         figs["capacity_slice"] = fig_capacity_slice(problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built,
