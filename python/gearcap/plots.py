@@ -143,7 +143,7 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     ax.set_yscale("log")
     ax.set_xlabel(f"gear ratio {lab[0]}")
     ax.set_ylabel(f"gear ratio {lab[1]}")
-    ax.set_title(f"{value_name} on a slice through the optimal design (other entries held)", fontsize=10)
+    ax.set_title(f"{value_name} on a slice through the optimal design\n(other entries held)", fontsize=10)
     ax.legend(fontsize=8, loc="upper right")
     fig.gearcap_data = {"x": x, "y": y, "ac": Z, "entries": (e1, e2)}
     return fig
