@@ -128,6 +128,8 @@ def test_evaluate_result_file_and_rerun(tmp_path):
     doc = json.loads(out.read_text())
     r = doc["results"]
     assert doc["inputs"]["postures"] == {"names": ["reach", "up", "folded"], "objective": "mean_log"}
+    assert doc["format"] == 2  # per-posture lists: gearcap versions without several postures refuse it
+    assert json.loads(_cli("evaluate", _singles(tmp_path)[0], "--json").stdout)["format"] == 1
     Mm, J, rot = _stack(tmp_path)
     A0 = np.array([[100.0, 0, 0], [0, 100.0, 0], [0, 0, 50.0]])
     np.testing.assert_allclose(r["as_built"]["log_ac"], log_ac_np(Mm, J, rot, A0), rtol=1e-12)

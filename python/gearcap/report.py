@@ -24,8 +24,10 @@ from .patterns import named_pattern
 
 __all__ = ["analyze", "render", "to_json", "write_result", "read_result", "units_note", "get_optimizer", "best_design", "RESULT_FORMAT"]
 
-#: Version of the result-file layout (bumped on incompatible changes).
-RESULT_FORMAT = 1
+#: Version of the result-file layout (bumped on incompatible changes): the newest this gearcap reads.
+#: 1: one posture; 2: several postures (per-posture lists where 1 has numbers). A one-posture result is
+#: still written as format 1, so gearcap versions that predate several postures keep reading it.
+RESULT_FORMAT = 2
 
 
 def get_optimizer():
@@ -125,7 +127,7 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         results = _one_posture_results(problem, command, todo, optimize)
     return {
         "gearcap_version": __version__,
-        "format": RESULT_FORMAT,
+        "format": 2 if problem.multi_posture else 1,
         "command": command,
         "name": problem.name,
         "units_note": units_note(problem),
