@@ -241,3 +241,14 @@ def test_optimize_command_takes_the_thorough_search(tmp_path, capsys):
     thorough = gearcap.optimize(Mm, np.eye(6), rot, P, thorough=True)
     assert float(thorough.log_ac) > float(default.log_ac) + 1e-7
     assert design["ac"] == pytest.approx(float(thorough.ac), rel=1e-12)
+
+
+def test_result_file_from_a_newer_gearcap_is_refused(tmp_path):
+    from gearcap.report import RESULT_FORMAT
+
+    f = tmp_path / "new.json"
+    f.write_text(json.dumps({"gearcap_version": "9.0", "format": RESULT_FORMAT + 1, "inputs": {}, "results": {}}))
+    with pytest.raises(gearcap.GearcapError, match=f"result format {RESULT_FORMAT + 1} is newer than this gearcap understands"):
+        read_result(f)
+    f.write_text(json.dumps({"gearcap_version": "0.1", "format": 2, "inputs": {}, "results": {}}))
+    assert read_result(f)["format"] == 2  # several postures: this gearcap reads it
