@@ -77,6 +77,20 @@ def test_cli_dask_matches_local_run(tmp_path, cluster):
     assert all(x.equals(y) for x, y in zip(ta, tb))
 
 
+def test_dask_one_design_over_postures_is_identical_to_local(cluster):
+    # the researcher's sweep over a trajectory: every pattern, one design for all postures, weighted
+    stack = [mechanism(3, 10 + k) for k in range(4)]
+    Mm, JtJ = np.stack([m[0] for m in stack]), np.stack([m[1] for m in stack])
+    I = stack[0][2]
+    for objective, w in (("mean_log", np.array([1.0, 2.0, 1.0, 4.0])), ("worst", None)):
+        local = sweep(Mm, JtJ, I, "general", postures_objective=objective, weights=w, chunk=40)
+        remote = sweep(Mm, JtJ, I, "general", postures_objective=objective, weights=w, chunk=40, executor=cluster)
+        a, b = list(local), list(remote)
+        assert len(a) == len(b) == 7
+        assert all(x.equals(y) for x, y in zip(a, b))
+        assert local.summary().to_dict() == remote.summary().to_dict()
+
+
 def test_connect_to_a_running_scheduler_by_address(cluster):
     Mm, JtJ, I = mechanism(3, 3)
     address = cluster.client.scheduler.address
