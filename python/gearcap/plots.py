@@ -194,15 +194,12 @@ def posture_score(problem):
     """``A (..., n, n) -> (...)``: a design's score over ``problem``'s postures (the weighted geometric-mean
     A.C. for "mean_log", the smallest A.C. for "worst"), from eq. (14) in log space."""
     from .capacity import log_acceleration_capacity
-
-    w = np.ones(problem.postures) if problem.posture_weights is None else np.asarray(problem.posture_weights, float)
-    w = w / w.sum()
+    from .report_postures import score
 
     def value(A):
         A = np.asarray(A, float)
-        lac = np.asarray(log_acceleration_capacity(problem.Mm, problem.JtWJ, problem.rotor_inertia, A[..., None, :, :],
-                                                   problem.w_phi))
-        return np.exp(lac.min(axis=-1) if problem.objective == "worst" else lac @ w)
+        lac = log_acceleration_capacity(problem.Mm, problem.JtWJ, problem.rotor_inertia, A[..., None, :, :], problem.w_phi)
+        return score(lac, problem.objective, problem.posture_weights)
 
     return value
 

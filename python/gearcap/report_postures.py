@@ -26,14 +26,14 @@ SCORE_NAMES = {"mean_log": "geometric-mean A.C.", "worst": "smallest A.C."}
 MAX_POSTURE_ROWS = 20
 
 
-def score(log_ac: np.ndarray, objective: str, weights: np.ndarray | None) -> float:
-    """The objective of a design from its per-posture log A.C., as an A.C.: exp(weighted mean of log A.C.)
-    for "mean_log", min A.C. for "worst"."""
+def score(log_ac, objective: str, weights=None):
+    """The objective of a design from its log A.C. at each posture (last axis), as an A.C.:
+    exp(weighted mean of log A.C.) for "mean_log", the smallest A.C. for "worst"."""
     log_ac = np.asarray(log_ac, float)
     if objective == "worst":
-        return float(np.exp(np.min(log_ac)))
-    w = np.ones_like(log_ac) if weights is None else np.asarray(weights, float)
-    return float(np.exp(np.sum(w * log_ac) / np.sum(w)))
+        return np.exp(np.min(log_ac, axis=-1))
+    w = np.ones(log_ac.shape[-1]) if weights is None else np.asarray(weights, float)
+    return np.exp(log_ac @ (w / w.sum()))
 
 
 def _log_ac(problem: Problem, A: np.ndarray) -> np.ndarray:
@@ -47,7 +47,7 @@ def _evaluated(problem: Problem, A: np.ndarray, log_bound: np.ndarray) -> dict[s
         "A": A.tolist(),
         "pattern": (A != 0).astype(int).tolist(),
         "M_r": np.asarray(reflected_inertia(A, problem.rotor_inertia)).tolist(),
-        "score": score(lac, problem.objective, problem.posture_weights),
+        "score": float(score(lac, problem.objective, problem.posture_weights)),
         "ac": np.exp(lac).tolist(),
         "log_ac": lac.tolist(),
         "ratio": np.exp(lac - log_bound).tolist(),
