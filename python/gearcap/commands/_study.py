@@ -17,7 +17,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
     add_objective(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.add_argument("--out", metavar="FILE", help="write the result (inputs, units note, results, version) as JSON")
-    p.add_argument("--plot", metavar="DIR", help="write the figures (Fig. 2b, capacity slice, acceleration ellipse) here")
+    p.add_argument("--plot", metavar="DIR", help="write the figures here (Fig. 2b, capacity slice, acceleration ellipse; with several "
+                                                         "postures: A.C./bound per posture and the score's capacity slice)")
     p.add_argument("--format", choices=["png", "svg"], default=None, help="figure format (default: [plot] format or png)")
 
 
