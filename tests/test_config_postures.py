@@ -153,3 +153,26 @@ def test_csv_with_any_column_order_equals_the_list(tmp_path, q, order, time_colu
     np.testing.assert_array_equal(from_csv.Mm, from_list.Mm)
     np.testing.assert_array_equal(from_csv.J, from_list.J)
     np.testing.assert_allclose(from_csv.source["postures_rad"], np.deg2rad(q), rtol=1e-15, atol=0)
+
+
+_leaf = st.one_of(st.floats(-200, 200), st.integers(-5, 5), st.booleans(), st.text(max_size=3), st.none())
+_junk = st.recursive(_leaf, lambda inner: st.lists(inner, max_size=4), max_leaves=20).filter(lambda v: v is not None)
+
+
+@settings(max_examples=150, deadline=None)
+@given(value=_junk, key=st.sampled_from(["postures_deg", "postures_rad"]),
+       table=st.dictionaries(st.sampled_from(["names", "weights", "objective", "other"]), _junk, max_size=3))
+def test_any_postures_value_is_parsed_or_named(value, key, table):
+    """Whatever a user writes for the postures: they parse, or a ConfigError names the key, never another error."""
+    import tomllib
+
+    data = tomllib.loads(PLANAR_3R.format(posture="", extra=""))
+    data["mechanism"]["planar"][key] = value
+    if table:
+        data["postures"] = table
+    try:
+        prob = parse_config(data, origin="c.toml")
+    except ConfigError as exc:
+        assert str(exc).startswith("c.toml: ") and (key in str(exc) or "postures" in str(exc) or "mechanism.planar" in str(exc))
+        return
+    assert prob.Mm.ndim == 3 and prob.Mm.shape[1:] == (3, 3) and np.all(np.isfinite(prob.Mm))
