@@ -96,6 +96,8 @@ def _err(tmp_path, posture, extra="", files=None):
         ('postures_deg = "none.csv"', "", None, "mechanism.planar.postures_deg: cannot read"),
         ('postures_deg = "t.csv"', "", {"t.csv": "t,joint1,joint3\n0,1,2\n"},
          "mechanism.planar.postures_deg: t.csv: the header has no column for joint(s) joint2"),
+        ('postures_deg = "t.csv"', "", {"t.csv": "joint1,joint2,joint3,joint2\n1,2,3,4\n"},
+         "t.csv: the header names column(s) joint2 more than once"),
         ('postures_deg = "t.csv"', "", {"t.csv": "1,2,3\n4,x,6\n"}, "t.csv, line 2: expected a finite number for joint2; got 'x'"),
         ('postures_deg = "t.csv"', "", {"t.csv": "1,2,3\n4,5\n"}, "t.csv, line 2: expected 3 comma-separated values; got 2"),
         ('postures_deg = "t.csv"', "", {"t.csv": "# nothing\n"}, "t.csv: no postures"),

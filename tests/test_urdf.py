@@ -338,3 +338,28 @@ def test_postures_from_a_trajectory_csv_match_numpy_kinematics(tmp_path, urdf_fi
     for k, q in enumerate(qs):
         qd = dict(zip(["j1", "j2", "j3"], np.deg2rad(q)))
         np.testing.assert_allclose(prob.Mm[k], ref.mass_matrix(["j1", "j2", "j3"], qd), rtol=1e-9, atol=1e-12)
+
+
+def test_joints_outside_the_chain_follow_the_postures_file(tmp_path, urdf_file):
+    # a joint-state log holds every joint: j2 is not in the chain, yet each posture sets it
+    pytest.importorskip("pinocchio")
+    qs = np.array([[20.0, -35.0, 60.0], [0.0, 10.0, -20.0], [-45.0, 70.0, 90.0]])  # j1, j2, j3
+    rows = ["j3,j2,j1,t"] + [f"{q[2]},{q[1]},{q[0]},{0.1 * k}" for k, q in enumerate(qs)]
+    (tmp_path / "log.csv").write_text("\n".join(rows) + "\n")
+    text = _config(tmp_path, urdf_file).read_text()
+    text = text.replace('joints = ["j1", "j2", "j3"]', 'joints = ["j1", "j3"]').replace(
+        "posture_deg = [20.0, -35.0, 60.0]", 'postures_deg = "log.csv"\ntransmissions = false')
+    text += "[motors]\nrotor_inertia = [1e-5, 1e-5]\n"
+    (tmp_path / "robot.toml").write_text(text)
+    prob = load_config(tmp_path / "robot.toml")
+    ref = NumpyURDF(urdf_file)
+    for k, q in enumerate(qs):
+        qd = dict(zip(["j1", "j2", "j3"], np.deg2rad(q)))
+        np.testing.assert_allclose(prob.Mm[k], ref.mass_matrix(["j1", "j3"], qd), rtol=1e-9, atol=1e-12)
+    assert not np.allclose(prob.Mm[0], prob.Mm[2])  # j2 moved between them
+    assert any("outside the chain" in note and "j2" in note for note in prob.notes)
+    np.testing.assert_allclose(prob.source["outside_joints_rad"]["j2"], np.deg2rad(qs[:, 1]))
+    # given in two places: an error naming the key
+    (tmp_path / "robot.toml").write_text(text.replace('end_effector = "tool"', 'end_effector = "tool"\nother_joints_deg = { j2 = 5.0 }'))
+    with pytest.raises(ConfigError, match=r"mechanism.urdf.other_joints_deg: joint 'j2' is also a column of the postures file"):
+        load_config(tmp_path / "robot.toml")

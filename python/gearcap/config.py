@@ -467,6 +467,8 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         source = {"kind": "urdf", "urdf": {k: v for k, v in ut.items()}, "urdf_path": info["path"]}
         if info["q"].ndim == 2:
             source["postures_rad"] = info["q"].tolist()
+        if info["follow"]:
+            source["outside_joints_rad"] = {c: a.tolist() for c, a in info["follow"].items()}
 
     # task weights
     w_x = None
@@ -596,9 +598,13 @@ def _pattern_specs(spec) -> list:
     return [spec]
 
 
-def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir: Path) -> np.ndarray:
+def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Joint angles in radians: (n,) from posture_deg / posture_rad, or (K, n) from postures_deg /
-    postures_rad (a list of K postures or a CSV file of them). The key states the unit."""
+    postures_rad (a list of K postures or a CSV file of them). The key states the unit.
+
+    Also returns the CSV's other numeric columns by name, (K,) each and converted alike (a URDF's
+    joints outside the chain follow them), or {}.
+    """
     given = [k for k in POSTURE_KEYS if k in t]
     if len(given) != 1:
         raise ctx.err(path, "give exactly one of " + ", ".join(f"'{k}'" for k in POSTURE_KEYS)
@@ -606,24 +612,27 @@ def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir:
                       + (f"; got {', '.join(given)}" if given else ""))
     key = given[0]
     kp = f"{path}.{key}"
-    deg = key.endswith("_deg")
+    columns: dict[str, np.ndarray] = {}
     if key.startswith("posture_"):
         q = ctx.vector(t, key, kp, n, what=" (one per joint)")
     elif isinstance(t[key], str):
-        q = _postures_csv(ctx, kp, base_dir / t[key] if not Path(t[key]).is_absolute() else Path(t[key]), n, joints)
+        q, columns = _postures_csv(ctx, kp, base_dir / t[key] if not Path(t[key]).is_absolute() else Path(t[key]), n, joints)
     else:
         v = t[key]
         if not isinstance(v, list) or not v:
             raise ctx.err(kp, f"expected a list of postures (each a list of {n} joint angles) or a CSV file name; got {_tname(v)}")
         q = np.stack([ctx.vector({"q": row}, "q", f"{kp}[{k}]", n, what=" (one per joint)") for k, row in enumerate(v)])
-    return np.deg2rad(q) if deg else q
+    if key.endswith("_deg"):
+        return np.deg2rad(q), {c: np.deg2rad(a) for c, a in columns.items()}
+    return q, columns
 
 
-def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> np.ndarray:
+def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """A (K, n) array of joint angles from a CSV file: one row per posture, ``#`` comments allowed.
 
-    With a header row of column names, the chain's joints are picked by name (other columns, e.g.
-    time, are ignored); without one, each row holds exactly n angles in joint order.
+    With a header row of column names, the chain's joints are picked by name; the other columns
+    whose values are all finite numbers are returned by name (e.g. time, or joints outside the
+    chain), the rest ignored. Without a header, each row holds exactly n angles in joint order.
     """
     try:
         lines = f.read_text().splitlines()
@@ -647,12 +656,15 @@ def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> np
         if missing:
             raise ctx.err(key, f"{f.name}: the header has no column for joint(s) {', '.join(missing)} "
                           f"(columns: {', '.join(header)})")
+        twice = sorted({h for h in header if header.count(h) > 1})
+        if twice:
+            raise ctx.err(key, f"{f.name}: the header names column(s) {', '.join(twice)} more than once")
         cols = [header.index(j) for j in joints]
         width, rows = len(header), rows[1:]
         if not rows:
             raise ctx.err(key, f"{f.name}: no postures after the header")
     else:
-        width = n
+        header, width = [], n
     q = np.empty((len(rows), n))
     for k, (line, cells) in enumerate(rows):
         if len(cells) != width:
@@ -662,7 +674,12 @@ def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> np
             if v is None or not math.isfinite(v):
                 raise ctx.err(key, f"{f.name}, line {line}: expected a finite number for {joints[i]}; got {cells[c]!r}")
             q[k, i] = v
-    return q
+    columns = {}
+    for c, name in enumerate(header):
+        vals = [number(cells[c]) for _, cells in rows]
+        if name not in joints and all(v is not None and math.isfinite(v) for v in vals):
+            columns[name] = np.asarray(vals, float)
+    return q, columns
 
 
 def _planar(ctx: _Ctx, pl: dict, base_dir: Path):
@@ -689,7 +706,7 @@ def _planar(ctx: _Ctx, pl: dict, base_dir: Path):
     else:
         com = np.stack([L / 2, np.zeros(n)], 1)
     joints = ctx.strings(pl, "joints", f"{path}.joints", n) or [f"joint{i + 1}" for i in range(n)]
-    q = _posture(ctx, pl, path, n, joints, base_dir)
+    q, _ = _posture(ctx, pl, path, n, joints, base_dir)  # a planar chain has no joints outside it
     ee = ctx.vector(pl, "end_effector", f"{path}.end_effector", 2, what=" ([x, y] in the last link's frame)")
     outs = ctx.strings(pl, "outputs", f"{path}.outputs")
     if outs is not None:
@@ -750,15 +767,25 @@ def _urdf(ctx: _Ctx, ut: dict, base_dir: Path) -> dict:
     if joints is None:
         joints = urdf_mod.actuated_joints(model)
     n = len(joints)
-    q = _posture(ctx, ut, path, n, joints, base_dir)
+    q, columns = _posture(ctx, ut, path, n, joints, base_dir)
+    # a trajectory CSV (e.g. a joint-state log) may hold joints outside the chain: they follow it
+    outside = set(urdf_mod.actuated_joints(model)) - set(joints)
+    follow = {c: a for c, a in columns.items() if c in outside}
+    for c in follow:
+        if c in others:
+            okey = next(k for k in ("other_joints_deg", "other_joints_rad") if k in ut and c in ut[k])
+            raise ctx.err(f"{path}.{okey}", f"joint {c!r} is also a column of the postures file: give it in one place")
     try:
-        per = [urdf_mod.mechanism_matrices(model, joints, qk, ee, outputs=outs, reference_frame=ref, other_joints=others)
-               for qk in np.atleast_2d(q)]
+        per = [urdf_mod.mechanism_matrices(model, joints, qk, ee, outputs=outs, reference_frame=ref,
+                                           other_joints={**others, **{c: float(a[k]) for c, a in follow.items()}})
+               for k, qk in enumerate(np.atleast_2d(q))]
     except urdf_mod.UrdfInputError as exc:
         raise ctx.err(f"{path}.{exc.key}", str(exc)) from None
     Mm, J = (np.stack([r[i] for r in per]) if q.ndim == 2 else per[0][i] for i in (0, 1))
     info: dict[str, Any] = {"Mm": Mm, "J": J, "joints": joints, "outputs": list(per[0][2]), "path": str(fpath), "notes": [],
-                            "q": q}
+                            "q": q, "follow": follow}
+    if follow:
+        info["notes"].append(f"joints outside the chain set from the postures file at each posture: {', '.join(sorted(follow))}")
     if use_tr:
         from .models.transmissions import as_built_from_urdf
 
