@@ -52,6 +52,17 @@ def test_radians_and_csv_files_give_the_same_postures(tmp_path):
     np.testing.assert_array_equal(named.J, ref.J)
 
 
+def test_sampled_postures(tmp_path):
+    ranges = [[-90.0, 90.0], [20.0, 160.0], [-160.0, -20.0]]
+    prob = planar(tmp_path, f"postures_deg = {{ count = 40, seed = 9, ranges = {ranges} }}")
+    q = np.random.default_rng(9).uniform(*np.asarray(ranges).T, size=(40, 3))  # uniform per joint, degrees
+    np.testing.assert_array_equal(prob.source["postures_rad"], np.deg2rad(q))
+    as_list = planar(tmp_path, f"postures_deg = {[[repr(float(v)) for v in row] for row in q]}".replace("'", ""), name="list.toml")
+    np.testing.assert_array_equal(prob.Mm, as_list.Mm)
+    other = planar(tmp_path, f"postures_deg = {{ count = 40, seed = 10, ranges = {ranges} }}", name="other.toml")
+    assert not np.allclose(other.Mm, prob.Mm)
+
+
 def test_postures_table(tmp_path):
     prob = planar(tmp_path, f"postures_deg = {Q_DEG}",
                   '[postures]\nnames = ["a", "b", "c"]\nweights = [1.0, 2.0, 3.0]\n')
@@ -103,6 +114,18 @@ def _err(tmp_path, posture, extra="", files=None):
         ('postures_deg = "t.csv"', "", {"t.csv": "# nothing\n"}, "t.csv: no postures"),
         ('postures_deg = "t.csv"', "", {"t.csv": "joint1,joint2,joint3\n"}, "t.csv: no postures after the header"),
         ("posture_deg = [0, 10, 20]", '[postures]\nobjective = "worst"\n', None, "postures: only with several postures"),
+        ("postures_deg = { count = 5 }", "", None,
+         "mechanism.planar.postures_deg.ranges: missing: [low, high] per joint (no limits known for joint1, joint2, joint3)"),
+        ("postures_deg = { seed = 1, ranges = [[0, 1], [0, 1], [0, 1]] }", "", None,
+         "mechanism.planar.postures_deg.count: expected an integer from 1 to 100000"),
+        ("postures_deg = { count = 0, ranges = [[0, 1], [0, 1], [0, 1]] }", "", None, "postures_deg.count: expected an integer"),
+        ("postures_deg = { count = true, ranges = [[0, 1], [0, 1], [0, 1]] }", "", None, "postures_deg.count: expected an integer"),
+        ("postures_deg = { count = 5, seed = -1, ranges = [[0, 1], [0, 1], [0, 1]] }", "", None,
+         "postures_deg.seed: expected a non-negative integer; got the number -1"),
+        ("postures_deg = { count = 5, ranges = [[0, 1], [0, 1]] }", "", None, "postures_deg.ranges: expected shape (3, 2); got (2, 2)"),
+        ("postures_deg = { count = 5, ranges = [[0, 1], [5, 5], [0, 1]] }", "", None,
+         "postures_deg.ranges: expected low < high for every joint; joint2 has [5.0, 5.0]"),
+        ("postures_deg = { count = 5, ranges = [[0, 1], [0, 1], [0, 1]], how = 1 }", "", None, "postures_deg.how: unknown key"),
         (f"postures_deg = {Q_DEG}", '[postures]\nnames = ["a", "b"]\n', None, "postures.names: expected 3 names; got 2"),
         (f"postures_deg = {Q_DEG}", '[postures]\nweights = [1, 0, 1]\n', None, "postures.weights: expected values > 0; entry 1 is 0"),
         (f"postures_deg = {Q_DEG}", '[postures]\nobjective = "worst"\nweights = [1, 2, 1]\n', None,
@@ -162,7 +185,9 @@ _junk = st.recursive(_leaf, lambda inner: st.lists(inner, max_size=4), max_leave
 
 
 @settings(max_examples=150, deadline=None)
-@given(value=_junk, key=st.sampled_from(["postures_deg", "postures_rad"]),
+@given(value=st.one_of(_junk, st.dictionaries(st.sampled_from(["count", "seed", "ranges", "other"]),
+                                               st.one_of(_junk, st.integers(-3, 50)), max_size=3)),
+       key=st.sampled_from(["postures_deg", "postures_rad"]),
        table=st.dictionaries(st.sampled_from(["names", "weights", "objective", "other"]), _junk, max_size=3))
 def test_any_postures_value_is_parsed_or_named(value, key, table):
     """Whatever a user writes for the postures: they parse, or a ConfigError names the key, never another error."""

@@ -363,3 +363,24 @@ def test_joints_outside_the_chain_follow_the_postures_file(tmp_path, urdf_file):
     (tmp_path / "robot.toml").write_text(text.replace('end_effector = "tool"', 'end_effector = "tool"\nother_joints_deg = { j2 = 5.0 }'))
     with pytest.raises(ConfigError, match=r"mechanism.urdf.other_joints_deg: joint 'j2' is also a column of the postures file"):
         load_config(tmp_path / "robot.toml")
+
+
+def test_sampled_postures_use_the_urdf_joint_limits(tmp_path, urdf_file):
+    pytest.importorskip("pinocchio")
+    base = _config(tmp_path, urdf_file).read_text()
+    # j3 is continuous: no limits, so the sample needs ranges for it...
+    (tmp_path / "robot.toml").write_text(base.replace("posture_deg = [20.0, -35.0, 60.0]", "postures_rad = { count = 50, seed = 4 }"))
+    with pytest.raises(ConfigError, match=r"mechanism.urdf.postures_rad.ranges: missing: \[low, high\] per joint \(no limits known for j3\)"):
+        load_config(tmp_path / "robot.toml")
+    # ...and without j3 the URDF's limits (-3, 3) rad of j1 and j2 are the ranges
+    text = base.replace('joints = ["j1", "j2", "j3"]', 'joints = ["j1", "j2"]').replace(
+        "posture_deg = [20.0, -35.0, 60.0]", "postures_rad = { count = 50, seed = 4 }\ntransmissions = false")
+    (tmp_path / "robot.toml").write_text(text + "[motors]\nrotor_inertia = [1e-5, 1e-5]\n")
+    prob = load_config(tmp_path / "robot.toml")
+    q = np.asarray(prob.source["postures_rad"])
+    assert q.shape == (50, 2) and np.all(np.abs(q) <= 3.0) and np.ptp(q, axis=0).min() > 3.0  # spread over the range
+    np.testing.assert_array_equal(q, np.random.default_rng(4).uniform([-3, -3], [3, 3], size=(50, 2)))
+    ref = NumpyURDF(urdf_file)
+    for k in (0, 17, 49):
+        qd = {"j1": q[k, 0], "j2": q[k, 1], "j3": 0.0}
+        np.testing.assert_allclose(prob.Mm[k], ref.mass_matrix(["j1", "j2"], qd), rtol=1e-9, atol=1e-12)

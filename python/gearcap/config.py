@@ -598,9 +598,12 @@ def _pattern_specs(spec) -> list:
     return [spec]
 
 
-def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir: Path,
+             limits: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Joint angles in radians: (n,) from posture_deg / posture_rad, or (K, n) from postures_deg /
-    postures_rad (a list of K postures or a CSV file of them). The key states the unit.
+    postures_rad (a list of K postures, a CSV file of them, or a table that samples them: see
+    `_sampled_postures`; ``limits`` (n, 2) radians, NaN where unknown, are its default ranges). The
+    key states the unit.
 
     Also returns the CSV's other numeric columns by name, (K,) each and converted alike (a URDF's
     joints outside the chain follow them), or {}.
@@ -617,14 +620,50 @@ def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir:
         q = ctx.vector(t, key, kp, n, what=" (one per joint)")
     elif isinstance(t[key], str):
         q, columns = _postures_csv(ctx, kp, base_dir / t[key] if not Path(t[key]).is_absolute() else Path(t[key]), n, joints)
+    elif isinstance(t[key], dict):
+        unit_limits = None if limits is None else (np.rad2deg(limits) if key.endswith("_deg") else limits)
+        q = _sampled_postures(ctx, kp, t[key], n, joints, unit_limits)
     else:
         v = t[key]
         if not isinstance(v, list) or not v:
-            raise ctx.err(kp, f"expected a list of postures (each a list of {n} joint angles) or a CSV file name; got {_tname(v)}")
+            raise ctx.err(kp, f"expected a list of postures (each a list of {n} joint angles), a CSV file name or a table "
+                          f"{{ count, seed, ranges }} that samples them; got {_tname(v)}")
         q = np.stack([ctx.vector({"q": row}, "q", f"{kp}[{k}]", n, what=" (one per joint)") for k, row in enumerate(v)])
     if key.endswith("_deg"):
         return np.deg2rad(q), {c: np.deg2rad(a) for c, a in columns.items()}
     return q, columns
+
+
+SAMPLE_KEYS = {"count", "seed", "ranges"}
+#: the most postures a sample draws (each is a mechanism evaluation; a trajectory file has no limit)
+MAX_SAMPLED_POSTURES = 100_000
+
+
+def _sampled_postures(ctx: _Ctx, key: str, spec: dict, n: int, joints: list[str], limits: np.ndarray | None) -> np.ndarray:
+    """``{ count = K, seed = S, ranges = [[lo, hi], ...] }``: K postures drawn uniformly and independently
+    per joint from the ranges (in the key's unit; default: a URDF's joint limits), reproducible by seed.
+
+    Why uniform per joint: it weighs the joint space evenly, what a design for the whole workspace
+    (rather than for a trajectory) asks for; the sampled angles are recorded in the result's source.
+    """
+    ctx.no_unknown(spec, key, SAMPLE_KEYS)
+    count, seed = spec.get("count"), spec.get("seed", 0)
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_SAMPLED_POSTURES:
+        raise ctx.err(f"{key}.count", f"expected an integer from 1 to {MAX_SAMPLED_POSTURES} (how many postures to sample); "
+                      f"got {_tname(count) if count is not None else 'none'}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ctx.err(f"{key}.seed", f"expected a non-negative integer; got {_tname(seed)}")
+    if "ranges" in spec:
+        r = ctx.matrix(spec, "ranges", f"{key}.ranges", (n, 2))
+    elif limits is not None and np.all(np.isfinite(limits)):
+        r = limits
+    else:
+        unknown = [joints[i] for i in range(n)] if limits is None else [joints[i] for i in np.flatnonzero(~np.isfinite(limits[:, 0]))]
+        raise ctx.err(f"{key}.ranges", f"missing: [low, high] per joint (no limits known for {', '.join(unknown)})")
+    bad = np.flatnonzero(~(r[:, 0] < r[:, 1]))
+    if bad.size:
+        raise ctx.err(f"{key}.ranges", f"expected low < high for every joint; {joints[bad[0]]} has {r[bad[0]].tolist()}")
+    return np.random.default_rng(seed).uniform(r[:, 0], r[:, 1], size=(count, n))
 
 
 def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -767,7 +806,7 @@ def _urdf(ctx: _Ctx, ut: dict, base_dir: Path) -> dict:
     if joints is None:
         joints = urdf_mod.actuated_joints(model)
     n = len(joints)
-    q, columns = _posture(ctx, ut, path, n, joints, base_dir)
+    q, columns = _posture(ctx, ut, path, n, joints, base_dir, limits=urdf_mod.joint_limits(model, joints))
     # a trajectory CSV (e.g. a joint-state log) may hold joints outside the chain: they follow it
     outside = set(urdf_mod.actuated_joints(model)) - set(joints)
     follow = {c: a for c, a in columns.items() if c in outside}

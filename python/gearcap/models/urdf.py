@@ -78,6 +78,21 @@ def actuated_joints(model) -> list[str]:
     return [model.names[i] for i in range(1, model.njoints) if model.joints[i].nv == 1]
 
 
+def joint_limits(model, joints) -> np.ndarray:
+    """(n, 2) position limits in radians of the named one-DOF joints; NaN where the URDF gives none
+    (a continuous joint, or an unbounded one)."""
+    names = list(model.names)
+    out = np.full((len(joints), 2), np.nan)
+    for i, name in enumerate(joints):
+        if name not in names:  # reported by mechanism_matrices, which names the key
+            continue
+        j = model.joints[names.index(name)]
+        lo, hi = float(model.lowerPositionLimit[j.idx_q]), float(model.upperPositionLimit[j.idx_q])
+        if j.nq == 1 and np.isfinite(lo) and np.isfinite(hi) and lo < hi and max(abs(lo), abs(hi)) < 1e6:
+            out[i] = lo, hi
+    return out
+
+
 def _set_joint(pin, model, q: np.ndarray, jid: int, angle: float) -> None:
     j = model.joints[jid]
     if j.nq == 1:
