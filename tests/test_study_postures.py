@@ -62,7 +62,7 @@ def test_designs_against_numpy_and_scipy(tmp_path, objective):
     assert [d["label"] for d in res["designs"]] == ["diagonal", "upper", "custom"]
     for d, P in zip(res["designs"], PATTERNS):
         A = np.asarray(d["A"])
-        assert np.array_equal(A != 0, P) or np.all((A != 0) <= P)
+        assert np.all((A != 0) <= P)  # only free entries are non-zero
         lac = log_ac_np(Mm, J, rot, A)  # eq. (14) of the reported A at each posture
         np.testing.assert_allclose(d["log_ac"], lac, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(d["ratio"], np.exp(lac - lb), rtol=1e-11)
