@@ -226,6 +226,59 @@ def test_worst_never_below_mean_log_design_and_vice_versa():
         assert m.objective >= np.mean(w.log_ac) - 1e-10 * max(1, abs(m.objective))
 
 
+# ---- worst_ratio: the max-min of A.C./bound ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("n,p,K", [(2, "diagonal", 3), (3, "diagonal", 4), (3, "upper_zeros", 3), (3, "cyclic", 4),
+                                   (4, "upper", 3), (4, "cyclic", 3)])
+def test_worst_ratio_against_scipy(n, p, K):
+    # unbalanced postures: their bounds differ, so the max-min of A.C. and of A.C./bound differ too
+    Mm, J, rotor, P = case(n, p, K, False)
+    res = optimize_over_postures(Mm, J, rotor, P, objective="worst_ratio")
+    lb = log_bound_np(Mm, J, rotor)
+    lr = log_ac_np(Mm, J, rotor, res.A) - lb
+    np.testing.assert_allclose(np.log(res.ratio), lr, rtol=0, atol=1e-10)
+    assert np.isclose(res.objective, np.exp(lr.min()), rtol=1e-12)
+    # independently: log A.C._k - log bound_k = (with J^T W J_k := M_m,k) log A.C._k + a constant of k,
+    # so scipy's max-min of A.C. with J_k = M_m,k is the max-min of the ratio
+    ref = Reference(Mm, Mm, rotor, P)
+    _, vm = ref.mean_log(seed=_seed(n, p, K))
+    _, vx = ref.worst(seed=_seed(n, p, K), starts=3, extra=[vm])
+    best = np.min(log_ac_np(Mm, J, rotor, ref.A(vx)) - lb)
+    assert lr.min() >= best - 1e-9 * max(1.0, abs(best)), (lr.min(), best)
+    # and it is not the "worst" design in general: that one lets the smallest bound decide
+    worst = optimize_over_postures(Mm, J, rotor, P, objective="worst")
+    assert lr.min() >= np.min(np.log(worst.ratio)) - 1e-12
+
+
+def test_worst_ratio_ignores_how_each_posture_weighs_the_task():
+    # A.C./bound does not depend on J^T W_x J_k: rescaling it per posture changes no design
+    Mm, J, rotor, P = case(3, "upper_zeros", 4, False)
+    a = optimize_over_postures(Mm, J, rotor, P, objective="worst_ratio")
+    c = np.array([1e-6, 1.0, 3e3, 0.2])
+    b = optimize_over_postures(Mm, J * c[:, None, None], rotor, P, objective="worst_ratio")
+    np.testing.assert_allclose(b.A, a.A, rtol=1e-8, atol=1e-12 * np.abs(a.A).max())
+    np.testing.assert_allclose(b.ratio, a.ratio, rtol=1e-9)
+    np.testing.assert_allclose(b.log_ac - a.log_ac, 1.5 * np.log(c), rtol=0, atol=1e-9)
+    # with equal bounds it is the "worst" objective
+    Mb, Jb, rb, Pb = case(3, "upper_zeros", 4, True)
+    w = optimize_over_postures(Mb, Jb, rb, Pb, objective="worst")
+    r = optimize_over_postures(Mb, Jb, rb, Pb, objective="worst_ratio")
+    np.testing.assert_allclose(np.log(r.ratio).min(), np.log(w.ratio).min(), rtol=0, atol=1e-9)
+
+
+def test_worst_ratio_takes_no_weights_and_flags_bad_postures():
+    Mm, J, rotor = _good()
+    with pytest.raises(GearcapError, match="weights: only used by objective='mean_log'"):
+        optimize_over_postures(Mm, J, rotor, "upper", weights=np.ones(len(Mm)), objective="worst_ratio")
+    bad = Mm.copy()
+    bad[1] = -bad[1]
+    with pytest.raises(GearcapError, match="Mm"):
+        optimize_over_postures(bad, J, rotor, "upper", objective="worst_ratio")
+    res = optimize_over_postures(bad, J, rotor, "upper", objective="worst_ratio", errors="nan")
+    assert not res.converged and np.isnan(res.objective)
+
+
 CONVERGE_CASES = [
     pytest.param(n, p, id=f"n{n}-{p}")
     for n in (2, 3, 4) for p in PATTERNS if not (p == "upper_zeros" and n == 2)

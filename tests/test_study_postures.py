@@ -48,11 +48,12 @@ def _cli(*args):
 
 
 def _score(lac, objective, w=None):
+    """log of the score from per-posture log values (log A.C., or log A.C./bound for worst_ratio)."""
     w = np.ones(len(lac)) if w is None else np.asarray(w, float)
-    return np.min(lac) if objective == "worst" else float(w @ lac / w.sum())
+    return np.min(lac) if objective in ("worst", "worst_ratio") else float(w @ lac / w.sum())
 
 
-@pytest.mark.parametrize("objective", ["mean_log", "worst"])
+@pytest.mark.parametrize("objective", ["mean_log", "worst", "worst_ratio"])
 def test_designs_against_numpy_and_scipy(tmp_path, objective):
     prob = load_config(_write(tmp_path, extra=f'[postures]\nobjective = "{objective}"\n'))
     res = analyze(prob, "optimize")["results"]
@@ -67,11 +68,17 @@ def test_designs_against_numpy_and_scipy(tmp_path, objective):
         np.testing.assert_allclose(d["log_ac"], lac, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(d["ratio"], np.exp(lac - lb), rtol=1e-11)
         assert d["worst_posture"] == int(np.argmin(lac - lb))
-        assert np.isclose(np.log(d["score"]), _score(lac, objective), rtol=1e-13, atol=1e-13)
-        # the optimum over postures from scipy, found independently
-        ref = Reference(Mm, J, rot, P)
+        assert np.isclose(np.log(d["score"]), _score(lac - (lb if objective == "worst_ratio" else 0), objective),
+                          rtol=1e-13, atol=1e-13)
+        # the optimum over postures from scipy, found independently (for the ratio: with J_k := M_m,k,
+        # log A.C._k is log A.C._k / bound_k plus a constant of k)
+        ref = Reference(Mm, Mm if objective == "worst_ratio" else J, rot, P)
         best_mean, v = ref.mean_log(seed=3)
-        best = best_mean if objective == "mean_log" else ref.worst(seed=3, extra=[v])[0]
+        if objective == "mean_log":
+            best = best_mean
+        else:
+            vx = ref.worst(seed=3, extra=[v])[1]
+            best = np.min(log_ac_np(Mm, J, rot, ref.A(vx)) - (lb if objective == "worst_ratio" else 0))
         assert np.log(d["score"]) >= best - 1e-9 * max(1.0, abs(best)), (d["label"], np.log(d["score"]), best)
         assert d["converged"]
     # the full triangle is best by the score; the simplest of tied designs would be named
@@ -147,6 +154,10 @@ def test_objective_flag(tmp_path):
     assert r["postures"]["objective"] == "worst" and r["postures"]["weights"] is None
     assert any("ignores postures.weights" in n for n in doc["notes"])
     assert np.isclose(r["designs"][0]["score"], min(r["designs"][0]["ac"]), rtol=1e-12)
+    doc = json.loads(_cli("optimize", cfg, "--objective", "worst_ratio", "--pattern", "diagonal", "--json").stdout)
+    r = doc["results"]
+    assert r["postures"]["score"] == "smallest A.C./bound" and any("ignores postures.weights" in n for n in doc["notes"])
+    assert np.isclose(r["designs"][0]["score"], min(r["designs"][0]["ratio"]), rtol=1e-12)
     one = _cli("optimize", _write(tmp_path, f"posture_deg = {Q_DEG[0]}", name="one.toml"), "--objective", "worst")
     assert one.returncode == 2 and "--objective: needs a config with several postures" in one.stderr
 

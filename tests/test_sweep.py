@@ -278,9 +278,22 @@ def test_one_design_over_postures():
     sw = run_w.summary()
     assert sw.top[0]["score"] == pytest.approx(acw.min(axis=1).max(), rel=1e-12)
     assert sw.theory_ok is None
+    # "worst_ratio": ranked by the smallest A.C./bound (eq. 42 from numpy's slogdet), never below "worst"'s
+    run_r = sweep(Mm, JtJ, I, "upper", postures_objective="worst_ratio")
+    cr = concat(list(run_r))
+    _, ldj = np.linalg.slogdet(JtJ)
+    _, ldm = np.linalg.slogdet(Mm)
+    bound = np.exp(-3 * np.log(2) + 0.5 * (ldj - np.sum(np.log(I)) - ldm))
+    ratio = cr["ac"].reshape(8, 4) / bound
+    np.testing.assert_allclose(cr["ratio"].reshape(8, 4), ratio, rtol=1e-9)
+    assert np.all(ratio.min(axis=1) >= (acw / bound).min(axis=1) * (1 - 1e-9))
+    sr = run_r.summary()
+    assert sr.top[0]["score"] == pytest.approx(ratio.min(axis=1).max(), rel=1e-12)
+    with pytest.raises(gearcap.GearcapError, match="weights: only used by postures_objective='mean_log'"):
+        sweep(Mm, JtJ, I, "upper", postures_objective="worst_ratio", weights=w)
 
 
-@pytest.mark.parametrize("objective", ["mean_log", "worst"])
+@pytest.mark.parametrize("objective", ["mean_log", "worst", "worst_ratio"])
 def test_over_postures_sweep_passes_tol_and_max_iter(objective):
     # a sweep's tol and max_iter reach optimize_over_postures: a cap of 2 iterations leaves designs
     # unconverged, as the same call made directly does, and a loose tol stops them earlier

@@ -28,6 +28,7 @@ import numpy as np
 from ._core import GearcapError
 from .patterns import PATTERN_NAMES as _PATTERNS
 from .patterns import named_pattern
+from .postures import OBJECTIVES  # what [postures] objective accepts
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -72,7 +73,7 @@ class Problem:
     notes: list[str] = field(default_factory=list)
     plot: dict[str, Any] = field(default_factory=dict)
     path: str | None = None
-    objective: str | None = None  # None: one posture; "mean_log" | "worst": one design for K postures
+    objective: str | None = None  # None: one posture; else one design for K postures (postures.OBJECTIVES)
     posture_names: list[str] = field(default_factory=list)  # K names when objective is set
     posture_weights: np.ndarray | None = None  # (K,) for "mean_log", None: equal
 
@@ -351,8 +352,6 @@ TASK_KEYS = {"w_x"}
 GEARING_KEYS = {"pattern", "as_built"}
 PLOT_KEYS = {"format", "slice", "span"}
 POSTURES_KEYS = {"names", "weights", "objective"}
-#: what [postures] objective accepts (gearcap.optimize_over_postures)
-OBJECTIVES = ("mean_log", "worst")
 
 
 def load_config(path: str | Path) -> Problem:
@@ -587,7 +586,7 @@ def _postures_table(ctx: _Ctx, data: dict, Mm: np.ndarray) -> tuple[str | None, 
     names = ctx.strings(t, "names", "postures.names", K) or [f"posture {k + 1}" for k in range(K)]
     weights = ctx.vector(t, "weights", "postures.weights", K, positive=True, what=" (one per posture)")
     if weights is not None and objective != "mean_log":
-        raise ctx.err("postures.weights", f"only used by objective = 'mean_log' ({objective!r} maximizes the smallest A.C.)")
+        raise ctx.err("postures.weights", f"only used by objective = 'mean_log' ({objective!r} maximizes the smallest value)")
     return objective, names, weights
 
 

@@ -191,15 +191,17 @@ def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_n
 
 
 def posture_score(problem):
-    """``A (..., n, n) -> (...)``: a design's score over ``problem``'s postures (the weighted geometric-mean
-    A.C. for "mean_log", the smallest A.C. for "worst"), from eq. (14) in log space."""
-    from .capacity import log_acceleration_capacity
+    """``A (..., n, n) -> (...)``: a design's score over ``problem``'s postures (`report_postures.score`),
+    from eq. (14) in log space."""
+    from .capacity import log_acceleration_capacity, log_capacity_bound
     from .report_postures import score
+
+    log_bound = np.asarray(log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi))
 
     def value(A):
         A = np.asarray(A, float)
         lac = log_acceleration_capacity(problem.Mm, problem.JtWJ, problem.rotor_inertia, A[..., None, :, :], problem.w_phi)
-        return score(lac, problem.objective, problem.posture_weights)
+        return score(lac, problem.objective, problem.posture_weights, log_bound)
 
     return value
 

@@ -14,14 +14,17 @@ from .patterns import pattern_array
 
 __all__ = ["PostureResult", "optimize_over_postures"]
 
-OBJECTIVES = ("mean_log", "worst")
+#: "mean_log": the weighted geometric-mean A.C.; "worst": the smallest A.C.; "worst_ratio": the smallest
+#: A.C. over its own bound (eq. 42), i.e. how close to inertia-matched the design is at its worst posture
+OBJECTIVES = ("mean_log", "worst", "worst_ratio")
 
 
 @dataclass(frozen=True)
 class PostureResult:
     """One design per batch element, evaluated at each of its K postures.
 
-    ``objective`` is the weighted mean of log A.C. ("mean_log") or the smallest A.C. ("worst");
+    ``objective`` is the weighted mean of log A.C. ("mean_log"), the smallest A.C. ("worst") or the
+    smallest A.C./bound ("worst_ratio");
     ``ac``, ``log_ac``, ``bound`` and ``ratio`` (each posture's A.C. over its own bound, eq. 42)
     have a trailing posture axis K; ``worst_posture`` is the index of the posture with the least A.C.
     """
@@ -58,7 +61,10 @@ def optimize_over_postures(
     Mm and JtWJ are (K, n, n) or (..., K, n, n) (JtWJ may also be one (n, n) for all postures);
     rotor_inertia (..., n), pattern a name or (..., n, n), weights (K,) positive (default equal; mean_log only).
     ``objective="mean_log"`` maximises sum_k w_k log A.C._k (the geometric-mean capacity);
-    ``objective="worst"`` maximises min_k A.C._k exactly (a log-barrier path to the max-min optimum).
+    ``objective="worst"`` maximises min_k A.C._k exactly (a log-barrier path to the max-min optimum);
+    ``objective="worst_ratio"`` maximises min_k A.C._k / bound_k (eq. 42), so that a posture near a
+    singularity (small A.C. whatever the gearing) does not decide the design; ``objective`` is then
+    that smallest ratio.
     ``thorough=True`` also starts from each posture's thorough single-posture optimum
     (`gearcap.optimize`'s ``thorough``), after the default ones: never below the default.
     """
@@ -73,9 +79,9 @@ def optimize_over_postures(
     r = as_float_array(rotor_inertia, "rotor_inertia", min_ndim=1, what="an (..., n) array")
     w = None if w_phi is None else as_float_array(w_phi, "w_phi", min_ndim=1, what="an (..., n) array")
     k = mm.shape[-3]
-    if weights is not None and objective == "worst":
+    if weights is not None and objective != "mean_log":
         # the max-min objective has no weights; ignoring them would answer another question than asked
-        raise GearcapError("weights: only used by objective='mean_log' ('worst' maximizes the smallest A.C.)")
+        raise GearcapError(f"weights: only used by objective='mean_log' ({objective!r} maximizes the smallest value)")
     if weights is None:
         wts = np.ones(k)
     else:
@@ -85,15 +91,23 @@ def optimize_over_postures(
         if not np.all(np.isfinite(wts)) or not np.all(wts > 0):
             raise GearcapError("weights: expected finite values > 0")
     p = pattern_array(pattern, mm.shape[-1])
+    shift = None
+    if objective == "worst_ratio":
+        j, shift = _equal_bounds(mm, j)
     d = _core.optimize_postures(
-        mm, j, r, p, [float(v) for v in wts], objective, w, tol=tol, max_iter=max_iter, raise_errors=(errors == "raise"),
-        thorough=thorough,
+        mm, j, r, p, [float(v) for v in wts], "worst" if objective == "worst_ratio" else objective, w, tol=tol,
+        max_iter=max_iter, raise_errors=(errors == "raise"), thorough=thorough,
     )
     log_ac, log_bound = d["log_ac"], d["log_bound"]
+    objective_value = d["objective"]
+    if shift is not None:  # back to the user's J^T W_x J: A.C. and bound move together
+        log_ac, log_bound = log_ac - shift, log_bound - shift
+        with np.errstate(invalid="ignore"):
+            objective_value = np.exp(np.min(log_ac - log_bound, axis=-1))
     status = d["status"].astype(np.int64)
     return PostureResult(
         A=d["A"],
-        objective=_scalar(d["objective"]),
+        objective=_scalar(objective_value),
         ac=np.exp(log_ac),
         log_ac=log_ac,
         bound=np.exp(log_bound),
@@ -104,3 +118,26 @@ def optimize_over_postures(
         grad_norm=_scalar(d["grad_norm"]),
         status=_scalar(status),
     )
+
+
+def _equal_bounds(mm: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """J^T W_x J scaled per posture so that every posture of a batch element has the same bound (eq. 42),
+    and the shift of log A.C. (and log bound) that the scaling causes, (..., K).
+
+    A.C._k and its bound both scale with sqrt(det J^T W_x J_k), so their ratio does not depend on it:
+    with equal bounds, the max-min of A.C. is the max-min of the ratio, which the "worst" solver finds.
+    The bound's other factors (W_phi, the rotor inertias) are the same at every posture. Invalid postures
+    keep a shift of 0 (the solver reports them as it would).
+    """
+    n = mm.shape[-1]
+    jb = np.broadcast_to(j, np.broadcast_shapes(j.shape, mm.shape))
+    with np.errstate(all="ignore"):
+        sj, lj = np.linalg.slogdet(jb)
+        sm, lm = np.linalg.slogdet(mm)
+        half = 0.5 * (lj - lm)
+        ok = (sj > 0) & (sm > 0) & np.isfinite(half)
+        half = np.where(ok, half, 0.0)
+        mean = half.sum(axis=-1, keepdims=True) / np.maximum(ok.sum(axis=-1, keepdims=True), 1)
+        shift = np.where(ok, mean - half, 0.0)  # log bound_k + shift_k is the same for every valid k
+    scaled = jb * np.exp(2.0 * shift / n)[..., None, None]
+    return np.ascontiguousarray(scaled), shift

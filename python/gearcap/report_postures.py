@@ -2,10 +2,11 @@
 
 `posture_results` optimizes each pattern with `gearcap.optimize_over_postures` (the config's
 objective and weights) and reports, per design, its score (the weighted geometric-mean A.C. for
-"mean_log", the smallest A.C. for "worst"), its A.C. and ratio to the bound (eq. 42) at every
-posture, and what the compromise costs: each posture's A.C. against the best design of the same
-pattern for that posture alone. `render_postures` prints it. Every A.C. is re-evaluated from the
-reported A with eq. (14), in log space (SI robots' determinants under- and overflow).
+"mean_log", the smallest A.C. for "worst", the smallest A.C./bound for "worst_ratio"), its A.C.
+and ratio to the bound (eq. 42) at every posture, and what the compromise costs: each posture's
+A.C. against the best design of the same pattern for that posture alone. `render_postures` prints
+it. Every A.C. is re-evaluated from the reported A with eq. (14), in log space (SI robots'
+determinants under- and overflow).
 """
 
 from __future__ import annotations
@@ -21,17 +22,20 @@ from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, _footer, _motor
 __all__ = ["posture_results", "render_postures", "score", "SCORE_NAMES", "MAX_POSTURE_ROWS"]
 
 #: what the score of each objective is
-SCORE_NAMES = {"mean_log": "geometric-mean A.C.", "worst": "smallest A.C."}
+SCORE_NAMES = {"mean_log": "geometric-mean A.C.", "worst": "smallest A.C.", "worst_ratio": "smallest A.C./bound"}
 #: rows of the per-posture table on a terminal (all postures are in --json / --out)
 MAX_POSTURE_ROWS = 20
 
 
-def score(log_ac, objective: str, weights=None):
-    """The objective of a design from its log A.C. at each posture (last axis), as an A.C.:
-    exp(weighted mean of log A.C.) for "mean_log", the smallest A.C. for "worst"."""
+def score(log_ac, objective: str, weights=None, log_bound=None):
+    """The objective of a design from its log A.C. at each posture (last axis): exp(weighted mean of
+    log A.C.) for "mean_log", the smallest A.C. for "worst", the smallest A.C./bound for "worst_ratio"
+    (``log_bound``: each posture's log of eq. 42)."""
     log_ac = np.asarray(log_ac, float)
     if objective == "worst":
         return np.exp(np.min(log_ac, axis=-1))
+    if objective == "worst_ratio":
+        return np.exp(np.min(log_ac - np.asarray(log_bound, float), axis=-1))
     w = np.ones(log_ac.shape[-1]) if weights is None else np.asarray(weights, float)
     return np.exp(log_ac @ (w / w.sum()))
 
@@ -47,7 +51,7 @@ def _evaluated(problem: Problem, A: np.ndarray, log_bound: np.ndarray) -> dict[s
         "A": A.tolist(),
         "pattern": (A != 0).astype(int).tolist(),
         "M_r": np.asarray(reflected_inertia(A, problem.rotor_inertia)).tolist(),
-        "score": float(score(lac, problem.objective, problem.posture_weights)),
+        "score": float(score(lac, problem.objective, problem.posture_weights, log_bound)),
         "ac": np.exp(lac).tolist(),
         "log_ac": lac.tolist(),
         "ratio": np.exp(lac - log_bound).tolist(),

@@ -41,6 +41,7 @@ from .enumerate import (
     pattern_id,
     patterns_from_ids,
 )
+from .postures import OBJECTIVES  # re-exported: what postures_objective accepts
 
 __all__ = [
     "OBJECTIVES",
@@ -52,7 +53,6 @@ __all__ = [
     "sweep",
 ]
 
-OBJECTIVES = ("mean_log", "worst")
 #: Rows (patterns x postures) per chunk when ``chunk`` is not given.
 ROWS_PER_CHUNK = 1 << 16
 FORMAT_VERSION = 1
@@ -356,7 +356,8 @@ def _solve_chunk(problem: _Problem, index: int, ids: np.ndarray, mult: np.ndarra
 @dataclass
 class RankingSummary:
     """What a sweep found. Patterns are scored by their geometric-mean A.C. over the postures
-    (``postures_objective`` None or "mean_log", weighted) or their worst A.C. ("worst"); ties go to
+    (``postures_objective`` None or "mean_log", weighted), their worst A.C. ("worst") or their worst
+    A.C./bound ("worst_ratio", then the score is that ratio); ties go to
     the smaller id. ``top`` lists the best; ``theory_ok`` says whether every pattern containing a full
     triangle after reordering attained the bound (None when not checked: one design over several
     postures need not attain it at each)."""
@@ -394,7 +395,8 @@ class RankingSummary:
         """A plain-text report: the ranking table and the theory check."""
         lines = []
         what = {None: "geometric-mean A.C." if self.postures > 1 else "A.C.",
-                "mean_log": "weighted geometric-mean A.C. (one design)", "worst": "worst A.C. (one design)"}[
+                "mean_log": "weighted geometric-mean A.C. (one design)", "worst": "worst A.C. (one design)",
+                "worst_ratio": "worst A.C./bound (one design)"}[
             self.postures_objective]
         lines.append(f"{self.patterns} patterns ({self.weighted_patterns} before merging), n = {self.n}, "
                      f"{self.postures} posture(s); ranked by {what}")
@@ -463,6 +465,8 @@ class _Ranker:
         with np.errstate(divide="ignore", invalid="ignore"):
             if self.s.postures_objective == "worst":
                 score, pr = ac.min(axis=1), ratio.min(axis=1)
+            elif self.s.postures_objective == "worst_ratio":
+                score = pr = ratio.min(axis=1)
             else:
                 w = np.full(P, 1.0 / P) if self.w is None else self.w
                 score, pr = np.exp(np.log(ac) @ w), np.exp(np.log(ratio) @ w)
@@ -565,8 +569,8 @@ def _mechanism(Mm, JtWJ, rotor_inertia, w_phi, weights, objective, tol, max_iter
     if objective is not None and objective not in OBJECTIVES:
         raise GearcapError(f"postures_objective: expected None or one of {list(OBJECTIVES)}; got {objective!r}")
     wt = None
-    if weights is not None and objective == "worst":
-        raise GearcapError("weights: only used by postures_objective='mean_log' or None ('worst' maximizes the smallest A.C.)")
+    if weights is not None and objective in ("worst", "worst_ratio"):
+        raise GearcapError(f"weights: only used by postures_objective='mean_log' or None ({objective!r} maximizes the smallest value)")
     if weights is not None:
         wt = np.ascontiguousarray(weights, dtype=np.float64)
         if wt.shape != (P,) or not np.all(wt >= 0) or not wt.sum() > 0:
@@ -722,8 +726,8 @@ def sweep(Mm, JtWJ, rotor_inertia, patterns, w_phi=None, *, postures_objective=N
     ``Mm``, ``JtWJ``: (n, n) for one posture or (P, n, n) for P postures; ``rotor_inertia``,
     ``w_phi``: (n,). ``patterns``: a family name ("upper", "general"), a `PatternFamily`, a 1-D array
     of pattern ids, or a bool/0-1 array (K, n, n). With ``postures_objective=None`` every pattern is
-    optimized at every posture; with "mean_log" or "worst" one design per pattern is optimized over all
-    postures (`gearcap.optimize_over_postures`, ``weights`` per posture). ``merge_symmetric`` merges,
+    optimized at every posture; with "mean_log", "worst" or "worst_ratio" one design per pattern is
+    optimized over all postures (`gearcap.optimize_over_postures`, ``weights`` per posture). ``merge_symmetric`` merges,
     in a named family, patterns related by permuting columns whose rotor inertias (and W_phi) are
     equal. ``chunk``: patterns per chunk (default 65536 rows / postures).
 

@@ -24,12 +24,13 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 def add_objective(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objective", choices=OBJECTIVES, default=None,
-                   help="for a config with several postures: one design maximizing the geometric-mean A.C. (mean_log) "
-                        "or the smallest A.C. (worst) over them (overrides [postures] objective)")
+                   help="for a config with several postures: one design maximizing the geometric-mean A.C. (mean_log), "
+                        "the smallest A.C. (worst) or the smallest A.C./bound (worst_ratio) over them "
+                        "(overrides [postures] objective)")
 
 
 def with_objective(problem, objective: str | None):
-    """``problem`` with ``--objective`` applied (it needs several postures; 'worst' drops the weights, with a note)."""
+    """``problem`` with ``--objective`` applied (it needs several postures; all but mean_log drop the weights, with a note)."""
     if objective is None:
         return problem
     if not problem.multi_posture:
@@ -37,8 +38,8 @@ def with_objective(problem, objective: str | None):
                            "mechanism.inertia as a list of matrices)")
     notes = list(problem.notes)
     weights = problem.posture_weights
-    if objective == "worst" and weights is not None:
-        notes.append("--objective worst ignores postures.weights (it maximizes the smallest A.C.)")
+    if objective != "mean_log" and weights is not None:
+        notes.append(f"--objective {objective} ignores postures.weights (it maximizes the smallest value)")
         weights = None
     return dataclasses.replace(problem, objective=objective, posture_weights=weights, notes=notes)
 
