@@ -53,7 +53,7 @@ def example_robot_data_dir() -> Path:
         if p.is_dir():
             return p
     try:  # older releases shipped a Python module
-        import example_robot_data  # type: ignore
+        import example_robot_data  # type: ignore  # noqa: F401  (present: the old layout)
 
         from example_robot_data.path import EXAMPLE_ROBOT_DATA_MODEL_DIR  # type: ignore
 
