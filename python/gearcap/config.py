@@ -26,9 +26,11 @@ from typing import Any
 import numpy as np
 
 from ._core import GearcapError
+from ._validate import ConfigError, _Ctx, _is_num, _tname
+from .config_postures import POSTURE_KEYS, joint_angles, per_posture, postures_table
 from .patterns import PATTERN_NAMES as _PATTERNS
 from .patterns import named_pattern
-from .postures import OBJECTIVES  # what [postures] objective accepts
+from .postures import OBJECTIVES  # noqa: F401  (re-exported: what [postures] objective accepts)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -41,10 +43,6 @@ __all__ = ["ConfigError", "Problem", "load_config", "parse_config", "parse_patte
 PATTERN_NAMES = tuple(_PATTERNS)
 #: the patterns studied when a config names none
 DEFAULT_PATTERNS = ("diagonal", "upper", "lower", "full")
-
-
-class ConfigError(GearcapError):
-    """Bad configuration input; the message names the file and key path."""
 
 
 @dataclass
@@ -129,155 +127,6 @@ class Problem:
 
 
 # ----------------------------------------------------------------------------------------------
-# small validators; each takes the key path for its message
-
-
-class _Ctx:
-    def __init__(self, origin: str):
-        self.origin = origin
-
-    def err(self, key: str, msg: str) -> ConfigError:
-        return ConfigError(f"{self.origin}: {key}: {msg}" if key else f"{self.origin}: {msg}")
-
-    def table(self, parent: dict, key: str, path: str, allowed: set[str], required: bool = False) -> dict | None:
-        if key not in parent:
-            if required:
-                raise self.err(path, "missing table")
-            return None
-        t = parent[key]
-        if not isinstance(t, dict):
-            raise self.err(path, f"expected a table; got {_tname(t)}")
-        self.no_unknown(t, path, allowed)
-        return t
-
-    def no_unknown(self, t: dict, path: str, allowed: set[str]) -> None:
-        for k in t:
-            if k not in allowed:
-                full = f"{path}.{k}" if path else k
-                raise self.err(full, f"unknown key (expected one of: {', '.join(sorted(allowed))})")
-
-    def string(self, t: dict, key: str, path: str, choices=None, default=None) -> str | None:
-        if key not in t:
-            return default
-        v = t[key]
-        if not isinstance(v, str):
-            raise self.err(path, f"expected a string; got {_tname(v)}")
-        if choices is not None and v not in choices:
-            raise self.err(path, f"expected one of {', '.join(map(repr, choices))}; got {v!r}")
-        return v
-
-    def boolean(self, t: dict, key: str, path: str, default: bool) -> bool:
-        if key not in t:
-            return default
-        v = t[key]
-        if not isinstance(v, bool):
-            raise self.err(path, f"expected true or false; got {_tname(v)}")
-        return v
-
-    def strings(self, t: dict, key: str, path: str, length: int | None = None) -> list[str] | None:
-        if key not in t:
-            return None
-        v = t[key]
-        if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
-            raise self.err(path, f"expected a list of strings; got {_tname(v)}")
-        if length is not None and len(v) != length:
-            raise self.err(path, f"expected {length} names; got {len(v)}")
-        if len(set(v)) != len(v):
-            raise self.err(path, "names must be distinct")
-        return list(v)
-
-    def vector(self, t: dict, key: str, path: str, length: int | None = None, positive=False, what="") -> np.ndarray | None:
-        if key not in t:
-            return None
-        v = t[key]
-        if not isinstance(v, list) or not all(_is_num(x) for x in v) or not v:
-            raise self.err(path, f"expected a non-empty list of numbers; got {_tname(v)}")
-        a = np.asarray(v, dtype=float)
-        if length is not None and a.shape[0] != length:
-            raise self.err(path, f"expected {length} numbers{what}; got {a.shape[0]}")
-        if not np.all(np.isfinite(a)):
-            raise self.err(path, "expected finite numbers")
-        if positive and not np.all(a > 0):
-            i = int(np.argmin(a > 0))
-            raise self.err(path, f"expected values > 0; entry {i} is {a[i]:g}")
-        return a
-
-    def matrix(self, t: dict, key: str, path: str, shape: tuple[int | None, int | None] = (None, None)) -> np.ndarray | None:
-        if key not in t:
-            return None
-        return self._matrix_value(t[key], path, shape)
-
-    def matrices(self, t: dict, key: str, path: str, shape: tuple[int | None, int | None] = (None, None)) -> np.ndarray | None:
-        """One matrix (2-D) or a list of K matrices, one per posture (3-D); entry k is reported as ``path[k]``."""
-        if key not in t:
-            return None
-        v = t[key]
-        if not (isinstance(v, list) and v and isinstance(v[0], list) and v[0] and isinstance(v[0][0], list)):
-            return self._matrix_value(v, path, shape)
-        mats = [self._matrix_value(m, f"{path}[{k}]", shape) for k, m in enumerate(v)]
-        if len({m.shape for m in mats}) != 1:
-            raise self.err(path, f"the matrices differ in shape ({', '.join(str(m.shape) for m in mats)})")
-        return np.stack(mats)
-
-    def _matrix_value(self, v, path: str, shape: tuple[int | None, int | None]) -> np.ndarray:
-        ok = isinstance(v, list) and v and all(isinstance(r, list) and r and all(_is_num(x) for x in r) for r in v)
-        if not ok:
-            raise self.err(path, f"expected a matrix (a list of rows of numbers); got {_tname(v)}")
-        if len({len(r) for r in v}) != 1:
-            raise self.err(path, f"rows have different lengths ({', '.join(str(len(r)) for r in v)})")
-        a = np.asarray(v, dtype=float)
-        rows, cols = shape
-        if (rows is not None and a.shape[0] != rows) or (cols is not None and a.shape[1] != cols):
-            want = f"({'m' if rows is None else rows}, {'n' if cols is None else cols})"
-            raise self.err(path, f"expected shape {want}; got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise self.err(path, "expected finite numbers")
-        return a
-
-    def spd(self, a: np.ndarray, path: str, what: str) -> np.ndarray:
-        n, m = a.shape
-        if n != m:
-            raise self.err(path, f"expected a square matrix; got shape {a.shape}")
-        scale = max(float(np.max(np.abs(a))), np.finfo(float).tiny)
-        if np.max(np.abs(a - a.T)) > 1e-9 * scale:
-            i, j = np.unravel_index(np.argmax(np.abs(a - a.T)), a.shape)
-            raise self.err(path, f"{what} must be symmetric; entry [{i}][{j}] = {a[i, j]:g} but [{j}][{i}] = {a[j, i]:g}")
-        a = 0.5 * (a + a.T)
-        try:
-            np.linalg.cholesky(a)
-        except np.linalg.LinAlgError:
-            w = np.linalg.eigvalsh(a)
-            raise self.err(path, f"{what} must be positive definite; smallest eigenvalue {w[0]:.3g}") from None
-        if np.linalg.cond(a) > 1e14:
-            raise self.err(path, f"{what} is numerically singular (condition number {np.linalg.cond(a):.2g})")
-        return a
-
-    def spd_stack(self, a: np.ndarray, path: str, what: str) -> np.ndarray:
-        """`spd` for one matrix or for each of a (K, n, n) stack (entry k reported as ``path[k]``)."""
-        if a.ndim == 2:
-            return self.spd(a, path, what)
-        return np.stack([self.spd(m, f"{path}[{k}]", what) for k, m in enumerate(a)])
-
-
-def _is_num(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _tname(v) -> str:
-    if isinstance(v, bool):
-        return "a boolean"
-    if isinstance(v, (int, float)):
-        return f"the number {v!r}"
-    if isinstance(v, str):
-        return f"the string {v!r}"
-    if isinstance(v, list):
-        return "a list" if v else "an empty list"
-    if isinstance(v, dict):
-        return "a table"
-    return type(v).__name__
-
-
-# ----------------------------------------------------------------------------------------------
 # patterns
 
 
@@ -343,7 +192,6 @@ def _pattern_matrix(v, n: int, ctx: _Ctx, where: str) -> np.ndarray:
 TOP_KEYS = {"name", "units", "mechanism", "motors", "task", "gearing", "plot", "postures"}
 UNIT_KEYS = {"inertia", "length", "angle", "note"}
 MECH_KEYS = {"inertia", "jacobian", "jtwj", "joints", "outputs", "planar", "urdf"}
-POSTURE_KEYS = ("posture_deg", "posture_rad", "postures_deg", "postures_rad")
 PLANAR_KEYS = {"lengths", "masses", "com", "inertias", *POSTURE_KEYS, "end_effector", "outputs", "joints"}
 URDF_KEYS = {"file", "example_robot_data", "joints", *POSTURE_KEYS, "other_joints_deg", "other_joints_rad",
              "end_effector", "outputs", "reference_frame", "transmissions"}
@@ -351,7 +199,6 @@ MOTOR_KEYS = {"rotor_inertia", "w_phi", "names"}
 TASK_KEYS = {"w_x"}
 GEARING_KEYS = {"pattern", "as_built"}
 PLOT_KEYS = {"format", "slice", "span"}
-POSTURES_KEYS = {"names", "weights", "objective"}
 
 
 def load_config(path: str | Path) -> Problem:
@@ -428,10 +275,10 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         if ("jacobian" in mech) == ("jtwj" in mech):
             raise ctx.err("mechanism", "give exactly one of 'jacobian' (J) and 'jtwj' (J^T W_x J)")
         if "jacobian" in mech:
-            J = _per_posture(ctx, ctx.matrices(mech, "jacobian", "mechanism.jacobian", (None, n)), K, "mechanism.jacobian")
+            J = per_posture(ctx, ctx.matrices(mech, "jacobian", "mechanism.jacobian", (None, n)), K, "mechanism.jacobian")
         else:
             jtwj_given = ctx.matrices(mech, "jtwj", "mechanism.jtwj", (n, n))
-            jtwj_given = _per_posture(ctx, ctx.spd_stack(jtwj_given, "mechanism.jtwj", "J^T W_x J"), K, "mechanism.jtwj")
+            jtwj_given = per_posture(ctx, ctx.spd_stack(jtwj_given, "mechanism.jtwj", "J^T W_x J"), K, "mechanism.jtwj")
         joint_names = ctx.strings(mech, "joints", "mechanism.joints", n) or []
         if J is not None:
             output_names = ctx.strings(mech, "outputs", "mechanism.outputs", J.shape[-2]) or []
@@ -549,7 +396,7 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
             raise ctx.err("plot.span", f"expected a number > 1 (the slice covers optimum/span .. optimum*span); got {_tname(sp)}")
         plot_opts["span"] = float(sp)
 
-    objective, posture_names, posture_weights = _postures_table(ctx, data, Mm)
+    objective, posture_names, posture_weights = postures_table(ctx, data, Mm)
 
     return Problem(
         name=name or (Path(origin).stem if origin not in ("config", "") else "mechanism"),
@@ -560,164 +407,11 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
     )
 
 
-def _per_posture(ctx: _Ctx, a: np.ndarray, K: int | None, path: str) -> np.ndarray:
-    """A Jacobian (or J^T W_x J) given once or per posture, as one per posture when there are K."""
-    if a.ndim == 3:
-        if K is None:
-            raise ctx.err(path, f"a list of {a.shape[0]} matrices (one per posture) needs one inertia matrix per posture too "
-                          "(mechanism.inertia as a list of matrices)")
-        if a.shape[0] != K:
-            raise ctx.err(path, f"expected {K} matrices, one per posture of mechanism.inertia; got {a.shape[0]}")
-        return a
-    return a if K is None else np.broadcast_to(a, (K, *a.shape)).copy()
-
-
-def _postures_table(ctx: _Ctx, data: dict, Mm: np.ndarray) -> tuple[str | None, list[str], np.ndarray | None]:
-    """[postures]: (objective, names, weights); objective None for a single-posture config."""
-    t = ctx.table(data, "postures", "postures", POSTURES_KEYS)
-    if Mm.ndim == 2:
-        if t is not None:
-            raise ctx.err("postures", "only with several postures: postures_deg / postures_rad in [mechanism.planar] or "
-                          "[mechanism.urdf], or mechanism.inertia as a list of matrices")
-        return None, [], None
-    K = Mm.shape[0]
-    t = t or {}
-    objective = ctx.string(t, "objective", "postures.objective", choices=OBJECTIVES, default="mean_log")
-    names = ctx.strings(t, "names", "postures.names", K) or [f"posture {k + 1}" for k in range(K)]
-    weights = ctx.vector(t, "weights", "postures.weights", K, positive=True, what=" (one per posture)")
-    if weights is not None and objective != "mean_log":
-        raise ctx.err("postures.weights", f"only used by objective = 'mean_log' ({objective!r} maximizes the smallest value)")
-    return objective, names, weights
-
-
 def _pattern_specs(spec) -> list:
     """``pattern`` holds one spec (a name/file or a matrix) or a list of them."""
     if isinstance(spec, list) and spec and all(isinstance(e, str) or (isinstance(e, list) and e and isinstance(e[0], list)) for e in spec):
         return list(spec)
     return [spec]
-
-
-def _posture(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_dir: Path,
-             limits: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Joint angles in radians: (n,) from posture_deg / posture_rad, or (K, n) from postures_deg /
-    postures_rad (a list of K postures, a CSV file of them, or a table that samples them: see
-    `_sampled_postures`; ``limits`` (n, 2) radians, NaN where unknown, are its default ranges). The
-    key states the unit.
-
-    Also returns the CSV's other numeric columns by name, (K,) each and converted alike (a URDF's
-    joints outside the chain follow them), or {}.
-    """
-    given = [k for k in POSTURE_KEYS if k in t]
-    if len(given) != 1:
-        raise ctx.err(path, "give exactly one of " + ", ".join(f"'{k}'" for k in POSTURE_KEYS)
-                      + " (joint angles, units stated by the key; postures_*: several postures, a list or a CSV file)"
-                      + (f"; got {', '.join(given)}" if given else ""))
-    key = given[0]
-    kp = f"{path}.{key}"
-    columns: dict[str, np.ndarray] = {}
-    if key.startswith("posture_"):
-        q = ctx.vector(t, key, kp, n, what=" (one per joint)")
-    elif isinstance(t[key], str):
-        q, columns = _postures_csv(ctx, kp, base_dir / t[key] if not Path(t[key]).is_absolute() else Path(t[key]), n, joints)
-    elif isinstance(t[key], dict):
-        unit_limits = None if limits is None else (np.rad2deg(limits) if key.endswith("_deg") else limits)
-        q = _sampled_postures(ctx, kp, t[key], n, joints, unit_limits)
-    else:
-        v = t[key]
-        if not isinstance(v, list) or not v:
-            raise ctx.err(kp, f"expected a list of postures (each a list of {n} joint angles), a CSV file name or a table "
-                          f"{{ count, seed, ranges }} that samples them; got {_tname(v)}")
-        q = np.stack([ctx.vector({"q": row}, "q", f"{kp}[{k}]", n, what=" (one per joint)") for k, row in enumerate(v)])
-    if key.endswith("_deg"):
-        return np.deg2rad(q), {c: np.deg2rad(a) for c, a in columns.items()}
-    return q, columns
-
-
-SAMPLE_KEYS = {"count", "seed", "ranges"}
-#: the most postures a sample draws (each is a mechanism evaluation; a trajectory file has no limit)
-MAX_SAMPLED_POSTURES = 100_000
-
-
-def _sampled_postures(ctx: _Ctx, key: str, spec: dict, n: int, joints: list[str], limits: np.ndarray | None) -> np.ndarray:
-    """``{ count = K, seed = S, ranges = [[lo, hi], ...] }``: K postures drawn uniformly and independently
-    per joint from the ranges (in the key's unit; default: a URDF's joint limits), reproducible by seed.
-
-    Why uniform per joint: it weighs the joint space evenly, what a design for the whole workspace
-    (rather than for a trajectory) asks for; the sampled angles are recorded in the result's source.
-    """
-    ctx.no_unknown(spec, key, SAMPLE_KEYS)
-    count, seed = spec.get("count"), spec.get("seed", 0)
-    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_SAMPLED_POSTURES:
-        raise ctx.err(f"{key}.count", f"expected an integer from 1 to {MAX_SAMPLED_POSTURES} (how many postures to sample); "
-                      f"got {_tname(count) if count is not None else 'none'}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ctx.err(f"{key}.seed", f"expected a non-negative integer; got {_tname(seed)}")
-    if "ranges" in spec:
-        r = ctx.matrix(spec, "ranges", f"{key}.ranges", (n, 2))
-    elif limits is not None and np.all(np.isfinite(limits)):
-        r = limits
-    else:
-        unknown = [joints[i] for i in range(n)] if limits is None else [joints[i] for i in np.flatnonzero(~np.isfinite(limits[:, 0]))]
-        raise ctx.err(f"{key}.ranges", f"missing: [low, high] per joint (no limits known for {', '.join(unknown)})")
-    bad = np.flatnonzero(~(r[:, 0] < r[:, 1]))
-    if bad.size:
-        raise ctx.err(f"{key}.ranges", f"expected low < high for every joint; {joints[bad[0]]} has {r[bad[0]].tolist()}")
-    return np.random.default_rng(seed).uniform(r[:, 0], r[:, 1], size=(count, n))
-
-
-def _postures_csv(ctx: _Ctx, key: str, f: Path, n: int, joints: list[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """A (K, n) array of joint angles from a CSV file: one row per posture, ``#`` comments allowed.
-
-    With a header row of column names, the chain's joints are picked by name; the other columns
-    whose values are all finite numbers are returned by name (e.g. time, or joints outside the
-    chain), the rest ignored. Without a header, each row holds exactly n angles in joint order.
-    """
-    try:
-        lines = f.read_text().splitlines()
-    except OSError as exc:
-        raise ctx.err(key, f"cannot read {f}: {exc.strerror}") from None
-    rows = [(i + 1, [c.strip() for c in line.split(",")]) for i, line in enumerate(lines)
-            if line.strip() and not line.lstrip().startswith("#")]
-    if not rows:
-        raise ctx.err(key, f"{f.name}: no postures")
-
-    def number(c: str) -> float | None:
-        try:
-            return float(c)
-        except ValueError:
-            return None
-
-    cols = list(range(n))
-    if any(number(c) is None for c in rows[0][1]):
-        header = rows[0][1]
-        missing = [j for j in joints if j not in header]
-        if missing:
-            raise ctx.err(key, f"{f.name}: the header has no column for joint(s) {', '.join(missing)} "
-                          f"(columns: {', '.join(header)})")
-        twice = sorted({h for h in header if header.count(h) > 1})
-        if twice:
-            raise ctx.err(key, f"{f.name}: the header names column(s) {', '.join(twice)} more than once")
-        cols = [header.index(j) for j in joints]
-        width, rows = len(header), rows[1:]
-        if not rows:
-            raise ctx.err(key, f"{f.name}: no postures after the header")
-    else:
-        header, width = [], n
-    q = np.empty((len(rows), n))
-    for k, (line, cells) in enumerate(rows):
-        if len(cells) != width:
-            raise ctx.err(key, f"{f.name}, line {line}: expected {width} comma-separated values; got {len(cells)}")
-        for i, c in enumerate(cols):
-            v = number(cells[c])
-            if v is None or not math.isfinite(v):
-                raise ctx.err(key, f"{f.name}, line {line}: expected a finite number for {joints[i]}; got {cells[c]!r}")
-            q[k, i] = v
-    columns = {}
-    for c, name in enumerate(header):
-        vals = [number(cells[c]) for _, cells in rows]
-        if name not in joints and all(v is not None and math.isfinite(v) for v in vals):
-            columns[name] = np.asarray(vals, float)
-    return q, columns
 
 
 def _planar(ctx: _Ctx, pl: dict, base_dir: Path):
@@ -744,7 +438,7 @@ def _planar(ctx: _Ctx, pl: dict, base_dir: Path):
     else:
         com = np.stack([L / 2, np.zeros(n)], 1)
     joints = ctx.strings(pl, "joints", f"{path}.joints", n) or [f"joint{i + 1}" for i in range(n)]
-    q, _ = _posture(ctx, pl, path, n, joints, base_dir)  # a planar chain has no joints outside it
+    q, _ = joint_angles(ctx, pl, path, n, joints, base_dir)  # a planar chain has no joints outside it
     ee = ctx.vector(pl, "end_effector", f"{path}.end_effector", 2, what=" ([x, y] in the last link's frame)")
     outs = ctx.strings(pl, "outputs", f"{path}.outputs")
     if outs is not None:
@@ -805,7 +499,7 @@ def _urdf(ctx: _Ctx, ut: dict, base_dir: Path) -> dict:
     if joints is None:
         joints = urdf_mod.actuated_joints(model)
     n = len(joints)
-    q, columns = _posture(ctx, ut, path, n, joints, base_dir, limits=urdf_mod.joint_limits(model, joints))
+    q, columns = joint_angles(ctx, ut, path, n, joints, base_dir, limits=urdf_mod.joint_limits(model, joints))
     # a trajectory CSV (e.g. a joint-state log) may hold joints outside the chain: they follow it
     outside = set(urdf_mod.actuated_joints(model)) - set(joints)
     follow = {c: a for c, a in columns.items() if c in outside}
