@@ -94,6 +94,10 @@ def test_general_family_against_brute_force(n):
 
 def test_general_counts():
     assert [count_patterns(n, "general") for n in (1, 2, 3, 4)] == [1, 7, 247, 37823]
+    # counted without listing: the n = 5 and 6 families are OEIS A088672's (0/1 matrices with a
+    # positive permanent); at n = 6 listing them would take most of a day
+    assert count_patterns(5, "general") == 23191071
+    assert count_patterns(6, "general") == 54812742655
 
 
 def test_nonzero_limits():
@@ -172,6 +176,7 @@ def test_merging_keeps_one_per_orbit(groups):
     assert np.array_equal(ids, full[keep])
     assert np.array_equal(mult, sizes[keep])
     assert int(mult.sum()) == len(full)
+    assert fam.count() == len(ids)  # merged families are counted by listing
 
 
 def test_upper_family_is_never_merged():

@@ -271,9 +271,71 @@ impl FamilySpec {
         Cursor::new(self, start, end)
     }
 
-    /// The number of patterns in the family (after merging), counted in parallel over the values of
-    /// the first row. Deterministic; never materializes the family.
+    /// The number of patterns in the family (after merging). Without merging it is counted, not
+    /// listed: `Upper` in closed form, `General` by dynamic programming over the rows (why: listing
+    /// the 6 x 6 general family, about 5e10 patterns, took most of a day before a sweep could
+    /// start). With merged columns it is listed in parallel over the values of the first row.
+    /// Deterministic; never materializes the family.
     pub fn count(&self) -> u64 {
+        match self.family {
+            Family::Upper => return self.count_upper(),
+            Family::General if self.groups.is_empty() => return self.count_general(),
+            Family::General => {}
+        }
+        self.count_listed()
+    }
+
+    /// sum over k of C(f, k) for the f free strictly-upper entries, n + k non-zeros within the limits.
+    fn count_upper(&self) -> u64 {
+        let n = self.n as u32;
+        let f = n * (n - 1) / 2;
+        let mut binom = 1u64; // C(f, k)
+        let mut total = 0u64;
+        for k in 0..=f {
+            if n + k >= self.min_nz && n + k <= self.max_nz {
+                total += binom;
+            }
+            binom = binom * u64::from(f - k) / u64::from(k + 1);
+        }
+        total
+    }
+
+    /// Row by row, the number of row-mask prefixes reaching each (state, non-zeros so far), where
+    /// the state is the set of column subsets the rows so far can be matched onto (`step`): a pattern
+    /// is in the family iff its final state is non-empty (the full column set). Prefixes with an
+    /// empty state, or already over the non-zero limit, can never complete and are dropped.
+    fn count_general(&self) -> u64 {
+        use std::collections::HashMap;
+        let n = self.n;
+        let masks = 1u32 << n;
+        let track_nz = self.min_nz > 0 || self.max_nz < (n * n) as u32;
+        let mut cur: HashMap<(u64, u32), u64> = HashMap::from([((1u64, 0u32), 1u64)]);
+        for _ in 0..n {
+            let mut next: HashMap<(u64, u32), u64> = HashMap::with_capacity(cur.len() * 4);
+            for (&(state, nz), &ways) in &cur {
+                for row in 0..masks {
+                    let nz2 = nz + row.count_ones();
+                    if nz2 > self.max_nz {
+                        continue;
+                    }
+                    let s2 = step(state, row);
+                    if s2 != 0 {
+                        *next
+                            .entry((s2, if track_nz { nz2 } else { 0 }))
+                            .or_insert(0) += ways;
+                    }
+                }
+            }
+            cur = next;
+        }
+        cur.iter()
+            .filter(|(&(_, nz), _)| !track_nz || nz >= self.min_nz)
+            .map(|(_, &ways)| ways)
+            .sum()
+    }
+
+    /// The count by listing (parallel over the values of the first row).
+    fn count_listed(&self) -> u64 {
         let n = self.n;
         if n == 1 {
             return self.cursor(0, None).count() as u64;
@@ -680,6 +742,39 @@ mod tests {
             assert_eq!(spec.count(), expected[n - 1]);
             assert!(ids.iter().all(|&id| is_structurally_nonsingular(n, id)));
         }
+    }
+
+    #[test]
+    fn counting_equals_listing() {
+        // the closed form (upper) and the row DP (general) against the cursor, with and without limits
+        for fam in [Family::Upper, Family::General] {
+            for n in 1..=5 {
+                let nn = (n * n) as u32;
+                for (lo, hi) in [
+                    (None, None),
+                    (Some(n as u32 + 2), None),
+                    (None, Some(nn / 2)),
+                    (Some(nn / 3), Some(nn - 3)),
+                ] {
+                    let spec = FamilySpec::new(n, fam, lo, hi, &[]).unwrap();
+                    if fam == Family::General && n == 5 && lo.is_none() && hi.is_none() {
+                        assert_eq!(spec.count(), 23_191_071); // the README's count (listing it takes seconds)
+                        continue;
+                    }
+                    assert_eq!(
+                        spec.count(),
+                        spec.count_listed(),
+                        "{fam:?} n = {n} {lo:?} {hi:?}"
+                    );
+                }
+            }
+        }
+        // the 6 x 6 general family is too large to list in a test: cross-checked up to 9 non-zeros,
+        // and in full against OEIS A088672 (n x n 0/1 matrices with a positive permanent)
+        let spec = FamilySpec::new(6, Family::General, None, Some(9), &[]).unwrap();
+        assert_eq!(spec.count(), spec.count_listed());
+        let all6 = FamilySpec::new(6, Family::General, None, None, &[]).unwrap();
+        assert_eq!(all6.count(), 54_812_742_655);
     }
 
     #[test]
