@@ -204,3 +204,21 @@ def test_bad_arguments():
         PatternFamily(3, "general", interchangeable=[(0, 3)])
     with pytest.raises(gearcap.GearcapError):
         list(iter_pattern_chunks(3, chunk=0))
+
+
+def test_progress_lines_of_a_long_sweep(capsys, monkeypatch):
+    # without a terminal: a line every ~10 %, and at least every LOG_EVERY seconds with the time left
+    from gearcap.commands import enumerate as cmd
+
+    monkeypatch.setattr(cmd._Progress, "LOG_EVERY", 0.0)
+    p = cmd._Progress(54812742655, enabled=True)
+    p.advance(1000)
+    p.advance(1000)
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and err[1].startswith("  2000/54812742655 patterns (") and err[1].endswith(" left)")
+    monkeypatch.setattr(cmd._Progress, "LOG_EVERY", 3600.0)
+    q = cmd._Progress(100, enabled=True)
+    for _ in range(10):
+        q.advance(5)
+    assert len(capsys.readouterr().err.splitlines()) == 5  # 10 %, 20 %, ..., 50 %
+    assert cmd._duration(30 * 86400) == "30 days" and cmd._duration(90) == "90 s" and cmd._duration(float("nan")) == "?"

@@ -27,13 +27,16 @@ _DELAY_ENV = "GEARCAP_ENUMERATE_CHUNK_DELAY"
 
 
 class _Progress:
-    """A rich progress bar on stderr when it is a terminal; otherwise a line every ~10 %."""
+    """A rich progress bar on stderr when it is a terminal; otherwise a line every ~10 %, and at least
+    every `LOG_EVERY` seconds with an estimate of the time left (a log of a long sweep shows it is alive)."""
+
+    LOG_EVERY = 60.0
 
     def __init__(self, total: int, enabled: bool):
         self.total, self.done, self.enabled = total, 0, enabled
         self._bar = None
         self._next = 0.1
-        self._t0 = time.perf_counter()
+        self._t0 = self._last = time.perf_counter()
         if enabled and sys.stderr.isatty():
             try:
                 from rich.console import Console
@@ -51,10 +54,15 @@ class _Progress:
         self.done += k
         if self._bar is not None:
             self._bar.update(self._task, advance=k)
-        elif self.enabled and self.total and self.done >= self._next * self.total:
-            el = time.perf_counter() - self._t0
-            print(f"  {self.done}/{self.total} patterns ({100 * self.done / self.total:.0f} %, {el:.1f} s)",
-                  file=sys.stderr, flush=True)
+        elif self.enabled and self.total:
+            now = time.perf_counter()
+            if self.done < self._next * self.total and now - self._last < self.LOG_EVERY:
+                return
+            el = now - self._t0
+            left = el / self.done * (self.total - self.done) if self.done else float("nan")
+            print(f"  {self.done}/{self.total} patterns ({100 * self.done / self.total:.3g} %, {el:.1f} s, "
+                  f"about {_duration(left)} left)", file=sys.stderr, flush=True)
+            self._last = now
             while self._next * self.total <= self.done:
                 self._next += 0.1
 
@@ -62,6 +70,15 @@ class _Progress:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
+
+
+def _duration(seconds: float) -> str:
+    if not seconds == seconds:  # NaN: nothing done yet
+        return "?"
+    for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if seconds >= 2 * size:
+            return f"{seconds / size:.3g} {unit}"
+    return f"{seconds:.0f} s"
 
 
 def plot_ranking(summary, directory, fmt: str = "png"):
