@@ -66,7 +66,8 @@ def joint_angles(ctx: _Ctx, t: dict, path: str, n: int, joints: list[str], base_
     given = [k for k in POSTURE_KEYS if k in t]
     if len(given) != 1:
         raise ctx.err(path, "give exactly one of " + ", ".join(f"'{k}'" for k in POSTURE_KEYS)
-                      + " (joint angles, units stated by the key; postures_*: several postures, a list or a CSV file)"
+                      + " (joint angles, units stated by the key; postures_*: several postures, as a list, a CSV file "
+                      "or a table { count, seed, ranges } that samples them)"
                       + (f"; got {', '.join(given)}" if given else ""))
     key = given[0]
     kp = f"{path}.{key}"
@@ -113,7 +114,7 @@ def _sampled_postures(ctx: _Ctx, key: str, spec: dict, n: int, joints: list[str]
     elif limits is not None and np.all(np.isfinite(limits)):
         r = limits
     else:
-        unknown = [joints[i] for i in range(n)] if limits is None else [joints[i] for i in np.flatnonzero(~np.isfinite(limits[:, 0]))]
+        unknown = list(joints) if limits is None else [joints[i] for i in np.flatnonzero(~np.isfinite(limits[:, 0]))]
         raise ctx.err(f"{key}.ranges", f"missing: [low, high] per joint (no limits known for {', '.join(unknown)})")
     bad = np.flatnonzero(~(r[:, 0] < r[:, 1]))
     if bad.size:

@@ -119,10 +119,9 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         todo = list(problem.patterns or [(name, named_pattern(name, n)) for name in DEFAULT_PATTERNS])
     optimize = get_optimizer()
     if problem.multi_posture:
-        from .postures import optimize_over_postures
         from .report_postures import posture_results
 
-        results = posture_results(problem, command, todo, optimize, optimize_over_postures)
+        results = posture_results(problem, command, todo, optimize)
     else:
         results = _one_posture_results(problem, command, todo, optimize)
     return {

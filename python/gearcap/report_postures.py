@@ -17,6 +17,7 @@ import numpy as np
 
 from .capacity import log_acceleration_capacity, log_capacity_bound, reflected_inertia
 from .config import Problem
+from .postures import optimize_over_postures
 from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, _footer, _motor_rows, best_design
 
 __all__ = ["posture_results", "render_postures", "score", "SCORE_NAMES", "MAX_POSTURE_ROWS"]
@@ -59,7 +60,7 @@ def _evaluated(problem: Problem, A: np.ndarray, log_bound: np.ndarray) -> dict[s
     }
 
 
-def posture_results(problem: Problem, command: str, todo: list[tuple[str, np.ndarray]], optimize, optimize_postures) -> dict[str, Any]:
+def posture_results(problem: Problem, command: str, todo: list[tuple[str, np.ndarray]], optimize) -> dict[str, Any]:
     """The ``results`` section for a multi-posture problem (see the module docstring)."""
     mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     log_bound = np.asarray(log_capacity_bound(mm, jj, rot, wp), float)
@@ -68,7 +69,7 @@ def posture_results(problem: Problem, command: str, todo: list[tuple[str, np.nda
         as_built = _evaluated(problem, problem.as_built, log_bound)
     designs = []
     for lab, p in todo:
-        res = optimize_postures(mm, jj, rot, p, weights=problem.posture_weights, objective=problem.objective, w_phi=wp,
+        res = optimize_over_postures(mm, jj, rot, p, weights=problem.posture_weights, objective=problem.objective, w_phi=wp,
                                 thorough=True)
         d = {"label": lab, **_evaluated(problem, np.asarray(res.A, float), log_bound)}
         d["pattern"] = p.astype(int).tolist()
@@ -107,8 +108,10 @@ def _rows_shown(r: dict) -> list[int]:
     """Posture rows for the terminal: all of them, or the MAX_POSTURE_ROWS where the best design is
     lowest against the bound (in posture order)."""
     K = r["postures"]["count"]
-    if K <= MAX_POSTURE_ROWS or r["best"] is None:
-        return list(range(min(K, MAX_POSTURE_ROWS) if r["best"] is None else K))
+    if r["best"] is None:
+        return list(range(min(K, MAX_POSTURE_ROWS)))
+    if K <= MAX_POSTURE_ROWS:
+        return list(range(K))
     ratio = np.asarray(r["designs"][r["best"]]["ratio"], float)
     return sorted(np.argsort(ratio, kind="stable")[:MAX_POSTURE_ROWS].tolist())
 

@@ -117,6 +117,8 @@ def _render(summary, name: str, family: str, elapsed: float, out) -> None:
     except ImportError:
         print(summary.format())
         return
+    from ..report_postures import SCORE_NAMES
+
     con = Console()
     if not con.is_terminal:
         con = Console(width=max(con.width, 150))  # files and pipes: no truncated columns
@@ -124,7 +126,7 @@ def _render(summary, name: str, family: str, elapsed: float, out) -> None:
     t = Table(title=f"{name}: {family} family, n = {summary.n}, {summary.patterns} patterns"
                     f" ({summary.weighted_patterns} before merging), {summary.postures} posture(s)"
                     + (f", one design per pattern for all of them ({obj})" if obj else ""))
-    score = {"worst": "smallest A.C.", "mean_log": "geom.-mean A.C.", "worst_ratio": "smallest A.C./bound"}.get(obj, "best A.C.")
+    score = SCORE_NAMES.get(obj, "best A.C.")
     for col in ("rank", "pattern id", "bits", "nz", "mult", score, "A.C./bound", "bound", "triangle"):
         t.add_column(col, justify="left" if col == "bits" else "right")
     for r in summary.top:
