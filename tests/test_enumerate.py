@@ -176,7 +176,11 @@ def test_merging_keeps_one_per_orbit(groups):
     assert np.array_equal(ids, full[keep])
     assert np.array_equal(mult, sizes[keep])
     assert int(mult.sum()) == len(full)
-    assert fam.count() == len(ids)  # merged families are counted by listing
+    assert fam.count() == len(ids)  # Burnside's count against the listing
+    # resuming anywhere (a prefix the cursor prunes, or not) gives the members from there on
+    for start in (0, 1, 777, int(full[len(full) // 3]), int(full[-1]) + 1):
+        tail = np.concatenate([c.ids for c in fam.chunks(1000, start=start)] or [np.zeros(0, np.uint64)])
+        assert np.array_equal(tail, ids[ids >= start])
 
 
 def test_upper_family_is_never_merged():

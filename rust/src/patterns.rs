@@ -29,8 +29,6 @@
 //! column r is its diagonal entry, so only the identity keeps a pattern upper), so merging never
 //! changes it. Row permutations are never merged: rows are joints.
 
-use rayon::prelude::*;
-
 use crate::error::{Error, ErrorKind, Result};
 
 /// Largest n whose patterns have ids (n*n <= 64 bits).
@@ -145,6 +143,9 @@ pub struct FamilySpec {
     max_nz: u32,
     /// Disjoint groups (each sorted, >= 2 columns) of interchangeable columns.
     groups: Vec<Vec<usize>>,
+    /// Adjacent columns of every group as row-mask bits (left, right): a canonical pattern has
+    /// column left <= column right, which the cursor checks row by row (`tie_step`).
+    pairs: Vec<(u32, u32)>,
 }
 
 impl FamilySpec {
@@ -194,12 +195,18 @@ impl FamilySpec {
                 groups.push(cols);
             }
         }
+        let bit = |c: usize| 1u32 << (n - 1 - c);
+        let pairs = groups
+            .iter()
+            .flat_map(|g| g.windows(2).map(|w| (bit(w[0]), bit(w[1]))))
+            .collect();
         Ok(FamilySpec {
             n,
             family,
             min_nz,
             max_nz,
             groups,
+            pairs,
         })
     }
 
@@ -240,6 +247,30 @@ impl FamilySpec {
         })
     }
 
+    /// Every adjacent pair still equal (the state before any row).
+    fn all_tied(&self) -> u32 {
+        ((1u64 << self.pairs.len()) - 1) as u32
+    }
+
+    /// Column values compare top-down (row 0 most significant), so after a row with mask `row` a
+    /// pair that was tied (bit p of `ties`) breaks: left 0 / right 1 makes it strictly increasing
+    /// for good (untied), left 1 / right 0 makes every completion non-canonical (`None`).
+    #[inline]
+    fn tie_step(&self, mut ties: u32, row: u32) -> Option<u32> {
+        let mut t = ties;
+        while t != 0 {
+            let p = t.trailing_zeros();
+            t &= t - 1;
+            let (l, r) = self.pairs[p as usize];
+            match (row & l != 0, row & r != 0) {
+                (true, false) => return None,
+                (false, true) => ties &= !(1 << p),
+                _ => {}
+            }
+        }
+        Some(ties)
+    }
+
     /// How many family patterns `id` stands for (1 without merging, and always 1 for `Upper`).
     pub fn multiplicity(&self, id: u64) -> u64 {
         if self.family == Family::Upper {
@@ -271,18 +302,17 @@ impl FamilySpec {
         Cursor::new(self, start, end)
     }
 
-    /// The number of patterns in the family (after merging). Without merging it is counted, not
-    /// listed: `Upper` in closed form, `General` by dynamic programming over the rows (why: listing
-    /// the 6 x 6 general family, about 5e10 patterns, took most of a day before a sweep could
-    /// start). With merged columns it is listed in parallel over the values of the first row.
+    /// The number of patterns in the family (after merging), counted, not listed (why: listing the
+    /// 6 x 6 general family, about 5e10 patterns, took most of a day before a sweep could start):
+    /// `Upper` in closed form (merging never changes it), `General` by dynamic programming over the
+    /// rows, and a merged `General` family by Burnside's lemma over those counts (`count_merged`).
     /// Deterministic; never materializes the family.
     pub fn count(&self) -> u64 {
         match self.family {
-            Family::Upper => return self.count_upper(),
-            Family::General if self.groups.is_empty() => return self.count_general(),
-            Family::General => {}
+            Family::Upper => self.count_upper(),
+            Family::General if self.groups.is_empty() => self.count_general(),
+            Family::General => self.count_merged(),
         }
-        self.count_listed()
     }
 
     /// sum over k of C(f, k) for the f free strictly-upper entries, n + k non-zeros within the limits.
@@ -305,15 +335,20 @@ impl FamilySpec {
     /// is in the family iff its final state is non-empty (the full column set). Prefixes with an
     /// empty state, or already over the non-zero limit, can never complete and are dropped.
     fn count_general(&self) -> u64 {
+        let rows: Vec<u32> = (0..1u32 << self.n).collect();
+        self.count_rows(&rows)
+    }
+
+    /// The row DP of `count_general` with every row's mask drawn from `rows`.
+    fn count_rows(&self, rows: &[u32]) -> u64 {
         use std::collections::HashMap;
         let n = self.n;
-        let masks = 1u32 << n;
         let track_nz = self.min_nz > 0 || self.max_nz < (n * n) as u32;
         let mut cur: HashMap<(u64, u32), u64> = HashMap::from([((1u64, 0u32), 1u64)]);
         for _ in 0..n {
             let mut next: HashMap<(u64, u32), u64> = HashMap::with_capacity(cur.len() * 4);
             for (&(state, nz), &ways) in &cur {
-                for row in 0..masks {
+                for &row in rows {
                     let nz2 = nz + row.count_ones();
                     if nz2 > self.max_nz {
                         continue;
@@ -334,8 +369,55 @@ impl FamilySpec {
             .sum()
     }
 
-    /// The count by listing (parallel over the values of the first row).
+    /// The number of classes (orbits) of the general family under the permutations of columns
+    /// within each group, by Burnside's lemma: the mean over the group G of the number of family
+    /// patterns each permutation g fixes. g fixes a pattern iff the columns of each of its cycles
+    /// are equal, and since the family (matching, non-zero limits) is invariant under every column
+    /// permutation, that number depends only on g's cycle lengths: it is the row DP with each row
+    /// constant on consecutive blocks of those lengths. So a few DPs (at most one per partition of
+    /// n) replace listing: n = 6 with all columns interchangeable in milliseconds, not many minutes.
+    fn count_merged(&self) -> u64 {
+        use std::collections::HashMap;
+        let n = self.n;
+        let in_group: usize = self.groups.iter().map(Vec::len).sum();
+        // every combination of one cycle type per group: (class size product, cycle lengths)
+        let mut combos: Vec<(u128, Vec<usize>)> = vec![(1, vec![1; n - in_group])];
+        for g in &self.groups {
+            let m = g.len();
+            let mut next = Vec::new();
+            for (size, lengths) in &combos {
+                for part in partitions(m) {
+                    let mut l = lengths.clone();
+                    l.extend(&part);
+                    next.push((size * class_size(m, &part), l));
+                }
+            }
+            combos = next;
+        }
+        let mut fixed: HashMap<Vec<usize>, u64> = HashMap::new();
+        let mut total = 0u128;
+        for (size, mut lengths) in combos {
+            lengths.sort_unstable();
+            let f = *fixed.entry(lengths.clone()).or_insert_with(|| {
+                let rows = block_constant_rows(n, &lengths);
+                self.count_rows(&rows)
+            });
+            total += size * u128::from(f);
+        }
+        let order: u128 = self
+            .groups
+            .iter()
+            .map(|g| u128::from(factorial(g.len() as u64)))
+            .product();
+        debug_assert_eq!(total % order, 0);
+        (total / order) as u64
+    }
+
+    /// The count by listing (parallel over the values of the first row); tests check the counts
+    /// against it.
+    #[cfg(test)]
     fn count_listed(&self) -> u64 {
+        use rayon::prelude::*;
         let n = self.n;
         if n == 1 {
             return self.cursor(0, None).count() as u64;
@@ -360,6 +442,58 @@ fn factorial(k: u64) -> u64 {
     (1..=k).product::<u64>().max(1)
 }
 
+/// The partitions of m (parts non-increasing).
+fn partitions(m: usize) -> Vec<Vec<usize>> {
+    fn rec(left: usize, max: usize, cur: &mut Vec<usize>, out: &mut Vec<Vec<usize>>) {
+        if left == 0 {
+            out.push(cur.clone());
+            return;
+        }
+        for p in (1..=left.min(max)).rev() {
+            cur.push(p);
+            rec(left - p, p, cur, out);
+            cur.pop();
+        }
+    }
+    let mut out = Vec::new();
+    rec(m, m, &mut Vec::new(), &mut out);
+    out
+}
+
+/// How many permutations of m items have the cycle lengths `part`: m! / prod(l^c_l c_l!).
+fn class_size(m: usize, part: &[usize]) -> u128 {
+    let mut z = 1u128;
+    let mut k = 0;
+    while k < part.len() {
+        let run = part[k..].iter().take_while(|&&l| l == part[k]).count();
+        z *= (part[k] as u128).pow(run as u32) * u128::from(factorial(run as u64));
+        k += run;
+    }
+    u128::from(factorial(m as u64)) / z
+}
+
+/// The n-bit row masks (column j = bit n-1-j) that are constant on consecutive column blocks of the
+/// given lengths.
+fn block_constant_rows(n: usize, lengths: &[usize]) -> Vec<u32> {
+    let mut blocks = Vec::with_capacity(lengths.len());
+    let mut start = 0;
+    for &l in lengths {
+        let ones = (1u32 << l) - 1;
+        blocks.push(ones << (n - start - l));
+        start += l;
+    }
+    debug_assert_eq!(start, n);
+    (0..1u32 << blocks.len())
+        .map(|sel| {
+            blocks
+                .iter()
+                .enumerate()
+                .filter(|(b, _)| sel >> b & 1 == 1)
+                .fold(0, |acc, (_, &m)| acc | m)
+        })
+        .collect()
+}
+
 /// Streams a family in ascending id order. `position()` is the id to resume from after the last item
 /// returned (`None` once exhausted), so chunks can be fetched statelessly: `cursor(position, end)`.
 pub struct Cursor<'a> {
@@ -377,11 +511,14 @@ enum Inner {
         free_bits: Vec<u32>,
         diag: u64,
     },
-    /// An odometer over the rows' bit masks with per-prefix matching states.
+    /// An odometer over the rows' bit masks with per-prefix matching states, non-zero counts and
+    /// tied column pairs (so a merged family skips every non-canonical prefix instead of listing
+    /// the whole family and filtering it).
     General {
         digits: [u32; MAX_N],
         states: [u64; MAX_N + 1],
         pops: [u32; MAX_N + 1],
+        ties: [u32; MAX_N + 1],
         valid: usize,
     },
 }
@@ -449,10 +586,13 @@ impl<'a> Cursor<'a> {
                 }
                 let mut states = [0u64; MAX_N + 1];
                 states[0] = 1; // the empty subset
+                let mut ties = [0u32; MAX_N + 1];
+                ties[0] = spec.all_tied();
                 Inner::General {
                     digits,
                     states,
                     pops: [0; MAX_N + 1],
+                    ties,
                     valid: 0,
                 }
             }
@@ -549,6 +689,7 @@ impl Iterator for Cursor<'_> {
                     digits,
                     states,
                     pops,
+                    ties,
                     valid,
                 } => {
                     let full = (1u32 << n) - 1;
@@ -559,12 +700,15 @@ impl Iterator for Cursor<'_> {
                         let s = step(states[k], digits[k]);
                         let pop = pops[k] + digits[k].count_ones();
                         let rest = ((n - 1 - k) * n) as u32;
-                        if s == 0 || pop > spec.max_nz || pop + rest < spec.min_nz {
+                        let tied = spec.tie_step(ties[k], digits[k]);
+                        if s == 0 || pop > spec.max_nz || pop + rest < spec.min_nz || tied.is_none()
+                        {
                             pruned_at = Some(k);
                             break;
                         }
                         states[k + 1] = s;
                         pops[k + 1] = pop;
+                        ties[k + 1] = tied.unwrap_or(0);
                         k += 1;
                     }
                     let at = match pruned_at {
@@ -599,7 +743,8 @@ impl Iterator for Cursor<'_> {
                         }
                         r -= 1;
                     }
-                    if pruned_at.is_none() && spec.is_canonical(id) {
+                    if pruned_at.is_none() {
+                        debug_assert!(spec.is_canonical(id));
                         return Some(id);
                     }
                 }
@@ -894,6 +1039,81 @@ mod tests {
             assert_eq!(total, full.len() as u64);
             assert_eq!(spec.count(), kept.len() as u64);
         }
+    }
+
+    #[test]
+    fn merged_counts_equal_listing() {
+        // Burnside's count against the pruned cursor, and the pruned cursor against filtering the
+        // unmerged family by the canonical-form definition
+        type Case = (usize, Vec<Vec<usize>>, Option<u32>, Option<u32>); // n, groups, limits
+        let cases: Vec<Case> = vec![
+            (2, vec![vec![0, 1]], None, None),
+            (3, vec![vec![0, 1, 2]], None, None),
+            (3, vec![vec![0, 2]], Some(4), None),
+            (4, vec![vec![0, 1, 2, 3]], None, None),
+            (4, vec![vec![1, 2]], None, Some(9)),
+            (4, vec![vec![0, 3], vec![1, 2]], Some(6), Some(12)),
+            (5, vec![vec![0, 1, 2, 3, 4]], None, None),
+            (5, vec![vec![0, 4], vec![1, 2, 3]], None, None),
+            (5, vec![vec![1, 3]], Some(8), Some(14)),
+            (6, vec![vec![0, 1, 2, 3, 4, 5]], None, Some(10)),
+            (6, vec![vec![0, 1, 2], vec![3, 4, 5]], Some(7), Some(9)),
+        ];
+        for (n, groups, lo, hi) in cases {
+            let spec = FamilySpec::new(n, Family::General, lo, hi, &groups).unwrap();
+            let listed = spec.count_listed();
+            assert_eq!(spec.count(), listed, "n = {n} {groups:?} {lo:?} {hi:?}");
+            if n <= 4 {
+                let plain = FamilySpec::new(n, Family::General, lo, hi, &[]).unwrap();
+                let want: Vec<u64> = all(&plain)
+                    .into_iter()
+                    .filter(|&id| spec.is_canonical(id))
+                    .collect();
+                assert_eq!(all(&spec), want, "n = {n} {groups:?}");
+            }
+            // the multiplicities add up to the unmerged family
+            if n <= 5 {
+                let plain = FamilySpec::new(n, Family::General, lo, hi, &[]).unwrap();
+                let total: u64 = all(&spec).iter().map(|&id| spec.multiplicity(id)).sum();
+                assert_eq!(total, plain.count(), "n = {n} {groups:?}");
+            }
+        }
+        // n = 6, all columns interchangeable: 54 812 742 655 patterns in this many classes
+        // (the sum over classes of the multiplicities is checked above for n <= 5)
+        let all6 = FamilySpec::new(6, Family::General, None, None, &[(0..6).collect()]).unwrap();
+        assert_eq!(all6.count(), spec_orbits_of_six());
+    }
+
+    /// Independent of Burnside: the classes of the 6 x 6 general family under all column
+    /// permutations are its patterns with non-decreasing column values, i.e. multisets of 6 column
+    /// vectors (6-bit, non-zero not required) whose matrix has a perfect matching. Count them by
+    /// choosing the sorted columns directly (a multiset DP over column values with the matching
+    /// state taken over columns instead of rows).
+    fn spec_orbits_of_six() -> u64 {
+        use std::collections::HashMap;
+        // state: the set of row subsets the columns so far can be matched onto (as `step` over rows)
+        let mut cur: HashMap<u64, u64> = HashMap::from([(1u64, 1u64)]);
+        // non-decreasing sequences of 6 column values: process values in increasing order, each
+        // taken 0..=6 times in total
+        let mut by_len: Vec<HashMap<u64, u64>> = vec![HashMap::new(); 7];
+        by_len[0] = std::mem::take(&mut cur);
+        for v in 0u32..64 {
+            let mut next = by_len.clone();
+            for len in 0..6 {
+                for (&state, &ways) in &by_len[len] {
+                    let mut s = state;
+                    for extra in 1..=(6 - len) {
+                        s = step(s, v);
+                        if s == 0 {
+                            break;
+                        }
+                        *next[len + extra].entry(s).or_insert(0) += ways;
+                    }
+                }
+            }
+            by_len = next;
+        }
+        by_len[6].values().sum()
     }
 
     #[test]
