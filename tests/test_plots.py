@@ -73,6 +73,21 @@ def test_capacity_slice_values_and_markers():
     assert X.min() < 80.0 < X.max() and Y.min() < 40.0 < Y.max()
 
 
+def test_capacity_slice_marks_the_catalog_design_and_the_cli_draws_it(tmp_path):
+    A_opt = coupled_opt()
+    A_cat = np.array([[100.0, 10.0], [0.0, 30.0]])
+    fig = fig_capacity_slice(MM, J.T @ J, ROT, A_opt, A_catalog=A_cat, npts=21)
+    ax = fig.axes[0]
+    line = by_gid(ax, "catalog_ratios")
+    assert tuple(v[0] for v in line.get_data()) == (100.0, 30.0)
+    assert "its other entries differ" in line.get_label()  # A[0, 1] = 10, not 8.9878
+    assert f"A.C. = {ac_eq14(MM, J.T @ J, ROT, A_cat):.5g}" in line.get_label()
+    from gearcap.cli import main
+
+    assert main(["optimize", "--catalog", "10,20,30,50,80,100,120,160", "--plot", str(tmp_path)]) == 0
+    assert (tmp_path / "capacity_slice.png").stat().st_size > 0
+
+
 def _area(x, y):
     return 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
 

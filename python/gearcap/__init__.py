@@ -19,6 +19,7 @@ from .capacity import (
 from .optimize import STATUS, OptimizeResult, optimize
 from .patterns import PATTERN_NAMES, named_pattern
 from .postures import PostureResult, optimize_over_postures
+from .catalog import CatalogResult, catalog_design
 from .enumerate import (
     PatternChunk,
     PatternFamily,
@@ -36,6 +37,7 @@ from .enumerate import (
 from .sweep import RankingSummary, ResultStore, Sweep, SweepTable, contains_full_triangle, sweep
 
 __all__ = [
+    "CatalogResult",
     "GearcapError",
     "PatternChunk",
     "PatternFamily",
@@ -62,6 +64,7 @@ __all__ = [
     "__version__",
     "acceleration_capacity",
     "capacity_bound",
+    "catalog_design",
     "closed_form",
     "inertia_match_1dof",
     "jtwj",

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ._core import GearcapError
+from .catalog import parse_catalog
 from ._validate import ConfigError, _Ctx, _is_num, _tname
 from .config_postures import POSTURE_KEYS, joint_angles, per_posture, postures_table
 from .patterns import PATTERN_NAMES as _PATTERNS
@@ -74,6 +75,8 @@ class Problem:
     objective: str | None = None  # None: one posture; else one design for K postures (postures.OBJECTIVES)
     posture_names: list[str] = field(default_factory=list)  # K names when objective is set
     posture_weights: np.ndarray | None = None  # (K,) for "mean_log", None: equal
+    catalog: list[np.ndarray] | None = None  # n sorted arrays of available gear ratios (row i: joint i), or None
+    catalog_neighbors: int | None = 2  # catalog ratios tried on each side of each optimal entry (None: all)
 
     @property
     def n(self) -> int:
@@ -114,6 +117,10 @@ class Problem:
             gearing["pattern"] = [lab if lab in PATTERN_NAMES else p.astype(int).tolist() for lab, p in self.patterns]
         if self.as_built is not None:
             gearing["as_built"] = self.as_built.tolist()
+        if self.catalog is not None:
+            same = all(np.array_equal(c, self.catalog[0]) for c in self.catalog)
+            gearing["catalog"] = self.catalog[0].tolist() if same else [c.tolist() for c in self.catalog]
+            gearing["catalog_neighbors"] = "all" if self.catalog_neighbors is None else self.catalog_neighbors
         if gearing:
             out["gearing"] = gearing
         if self.plot:
@@ -197,7 +204,7 @@ URDF_KEYS = {"file", "example_robot_data", "joints", *POSTURE_KEYS, "other_joint
              "end_effector", "outputs", "reference_frame", "transmissions"}
 MOTOR_KEYS = {"rotor_inertia", "w_phi", "names"}
 TASK_KEYS = {"w_x"}
-GEARING_KEYS = {"pattern", "as_built"}
+GEARING_KEYS = {"pattern", "as_built", "catalog", "catalog_neighbors"}
 PLOT_KEYS = {"format", "slice", "span"}
 
 
@@ -374,6 +381,8 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
     elif urdf_A is not None:
         as_built = urdf_A
 
+    catalog, neighbors = _catalog(ctx, gearing, n)
+
     # plot options
     fmt = ctx.string(plot, "format", "plot.format", choices=("png", "svg"))
     plot_opts: dict[str, Any] = {}
@@ -404,7 +413,33 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         joint_names=joint_names, actuator_names=actuator_names, output_names=output_names, units=units, kind=kind,
         source=source, notes=notes, plot=plot_opts, path=origin,
         objective=objective, posture_names=posture_names, posture_weights=posture_weights,
+        catalog=catalog, catalog_neighbors=neighbors,
     )
+
+
+def _catalog(ctx: _Ctx, gearing: dict, n: int) -> tuple[list[np.ndarray] | None, int | None]:
+    """gearing.catalog (ratios for every entry, or one list per joint) and gearing.catalog_neighbors."""
+    if "catalog" not in gearing:
+        if "catalog_neighbors" in gearing:
+            raise ctx.err("gearing.catalog_neighbors", "needs gearing.catalog (the available gear ratios)")
+        return None, 2
+    v = gearing["catalog"]
+    ok = isinstance(v, list) and v and (all(_is_num(x) for x in v) or all(
+        isinstance(r, list) and r and all(_is_num(x) for x in r) for r in v))
+    if not ok:
+        raise ctx.err("gearing.catalog", f"expected a list of gear ratios, e.g. [30, 50, 80, 100], or {n} such lists "
+                      f"(one per joint); got {_tname(v)}")
+    try:
+        catalog = parse_catalog(v, n, "gearing.catalog")
+    except GearcapError as exc:
+        raise ctx.err("", str(exc)) from None
+    nb = gearing.get("catalog_neighbors", 2)
+    if nb == "all":
+        return catalog, None
+    if not isinstance(nb, int) or isinstance(nb, bool) or nb < 1:
+        raise ctx.err("gearing.catalog_neighbors", f"expected a positive integer (catalog ratios tried on each side of "
+                      f"each optimal gear ratio) or \"all\"; got {_tname(nb)}")
+    return catalog, nb
 
 
 def _pattern_specs(spec) -> list:

@@ -91,8 +91,9 @@ def slice_entries(A_opt, requested=None) -> list[tuple[int, int]]:
 
 
 def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None, entries=None, span=3.0, npts=81,
-                       value=None, value_name="A.C."):
-    """A.C. over |A[e1]|, |A[e2]| in [opt/span, opt*span] (log), other entries of A_opt held; designs marked.
+                       value=None, value_name="A.C.", A_catalog=None):
+    """A.C. over |A[e1]|, |A[e2]| in [opt/span, opt*span] (log), other entries of A_opt held; designs marked
+    (the optimal one, and the as-built and the catalog design when given).
 
     ``value(A)`` (A of shape (..., n, n) -> (...)) replaces eq. (14) as the quantity drawn, e.g. the score
     of one design over several postures (`posture_score`); ``value_name`` names it.
@@ -109,9 +110,10 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     for e in (e1, e2):
         a = abs(A_opt[e])
         lo, hi = a / span, a * span
-        if A_built is not None and A_built[e] != 0:
-            b = abs(float(A_built[e]))
-            lo, hi = min(lo, b / 1.5), max(hi, b * 1.5)
+        for other in (A_built, A_catalog):
+            if other is not None and other[e] != 0:
+                b = abs(float(other[e]))
+                lo, hi = min(lo, b / 1.5), max(hi, b * 1.5)
         axes_vals.append(np.geomspace(lo, hi, npts))
     x, y = axes_vals
     X, Y = np.meshgrid(x, y)  # rows: y (entry e2), cols: x (entry e1)
@@ -131,14 +133,15 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     fig.colorbar(mesh, ax=ax, label="A.C. (eq. 14)" if value_name == "A.C." else value_name)
     lab = [f"|A[{e[0] + 1},{e[1] + 1}]|" for e in (e1, e2)]
     ax.plot([abs(A_opt[e1])], [abs(A_opt[e2])], "*", color="red", ms=14, gid="optimal", label=f"optimal ({value_name} = {ac_opt:.5g})")
-    if A_built is not None and A_built[e1] != 0 and A_built[e2] != 0:
-        ac_b = float(value(A_built))
-        others = np.ones_like(A_opt, bool)
-        others[e1] = others[e2] = False
-        same = np.allclose(A_built[others], A_opt[others], rtol=1e-9, atol=0)
+    others = np.ones_like(A_opt, bool)
+    others[e1] = others[e2] = False
+    for other, name, marker, color in ((A_built, "as built", "o", "orange"), (A_catalog, "catalog ratios", "D", "white")):
+        if other is None or other[e1] == 0 or other[e2] == 0:
+            continue
+        same = np.allclose(other[others], A_opt[others], rtol=1e-9, atol=0)
         note = "" if same else "; its other entries differ"
-        ax.plot([abs(A_built[e1])], [abs(A_built[e2])], "o", color="orange", ms=9, gid="as_built",
-                label=f"as built ({value_name} = {ac_b:.5g}{note})")
+        ax.plot([abs(other[e1])], [abs(other[e2])], marker, color=color, mec="black", ms=9, gid=name.replace(" ", "_"),
+                label=f"{name} ({value_name} = {float(value(other)):.5g}{note})")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel(f"gear ratio {lab[0]}")
@@ -246,17 +249,20 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
     A_built = None if r["as_built"] is None else np.asarray(r["as_built"]["A"])
     best = r["designs"][r["best"]] if r["designs"] else None
     A_opt = None if best is None else np.asarray(best["A"])
+    # the catalog version of the best design (same index), when there is one
+    cat = (r.get("catalog") or {}).get("designs") or []
+    A_cat = np.asarray(cat[r["best"]]["A"]) if best is not None and cat and "A" in cat[r["best"]] else None
     if "postures" in r:
         figs = {"posture_ratios": fig_posture_ratios(result)}
         if A_opt is not None:
             figs["capacity_slice"] = fig_capacity_slice(
                 problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built, problem.plot.get("slice"),
-                problem.plot.get("span", 3.0), value=posture_score(problem), value_name=r["postures"]["score"])
+                problem.plot.get("span", 3.0), value=posture_score(problem), value_name=r["postures"]["score"], A_catalog=A_cat)
         return _save(figs, out, fmt)
     figs = {"fig2b_inertia_match": fig_inertia_match(problem.Mm, problem.rotor_inertia, A_built, problem.joint_names or None)}
     if A_opt is not None:
         figs["capacity_slice"] = fig_capacity_slice(problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built,
-                                                    problem.plot.get("slice"), problem.plot.get("span", 3.0))
+                                                    problem.plot.get("slice"), problem.plot.get("span", 3.0), A_catalog=A_cat)
         J = problem.J
         names = problem.output_names or None
         if J is None:  # only J^T W_x J known: any J with J^T J = J^T W_x J shows the ellipse up to a rotation
@@ -264,7 +270,8 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
             names = [f"weighted task coordinate {i + 1} (up to rotation)" for i in range(problem.n)]
         ranked = sorted(range(len(r["designs"])), key=lambda k: -r["designs"][k]["ac"])[:3]
         designs = ([("as built", A_built)] if A_built is not None else []) + [
-            (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked]
+            (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked] + (
+            [(f"catalog, {best['label']}", A_cat)] if A_cat is not None else [])
         figs["acceleration_ellipse"] = fig_acceleration_ellipse(J, problem.Mm, problem.rotor_inertia, designs, problem.w_phi, names)
     return _save(figs, out, fmt)
 

@@ -12,11 +12,28 @@ from ._core import GearcapError
 from .optimize import _check_options, _check_thorough, _scalar
 from .patterns import pattern_array
 
-__all__ = ["PostureResult", "optimize_over_postures"]
+__all__ = ["PostureResult", "optimize_over_postures", "log_score", "OBJECTIVES"]
 
 #: "mean_log": the weighted geometric-mean A.C.; "worst": the smallest A.C.; "worst_ratio": the smallest
 #: A.C. over its own bound (eq. 42), i.e. how close to inertia-matched the design is at its worst posture
 OBJECTIVES = ("mean_log", "worst", "worst_ratio")
+
+
+def log_score(log_ac, objective: str, weights=None, log_bound=None):
+    """The log of a design's objective from its log A.C. at each posture (last axis): the weighted mean
+    of log A.C. for "mean_log", the smallest log A.C. for "worst", the smallest log(A.C./bound) for
+    "worst_ratio" (``log_bound``: each posture's log of eq. 42). In log space: SI robots' A.C. under-
+    and overflows."""
+    log_ac = np.asarray(log_ac, float)
+    if objective == "worst":
+        return np.min(log_ac, axis=-1)
+    if objective == "worst_ratio":
+        return np.min(log_ac - np.asarray(log_bound, float), axis=-1)
+    k = log_ac.shape[-1]
+    w = np.ones(k) if weights is None else as_float_array(weights, "weights", min_ndim=1, what=f"({k},) weights")
+    if w.shape != (k,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
+        raise GearcapError(f"weights: expected {k} finite non-negative weights, not all zero; got {w.tolist()}")
+    return log_ac @ (w / w.sum())
 
 
 @dataclass(frozen=True)

@@ -124,6 +124,10 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         results = posture_results(problem, command, todo, optimize)
     else:
         results = _one_posture_results(problem, command, todo, optimize)
+    if problem.catalog is not None:
+        from .report_catalog import catalog_results
+
+        results["catalog"] = catalog_results(problem, results["designs"], results["log_bound"])
     return {
         "gearcap_version": __version__,
         "format": 2 if problem.multi_posture else 1,
@@ -323,8 +327,13 @@ def _motor_rows(t, inp: dict) -> None:
 
 
 def _footer(result: dict, console, what: str) -> None:
-    """The gains of re-choosing (``what``: the quantity compared), the notes and the units note."""
+    """The catalog designs, the gains of re-choosing (``what``: the quantity compared), the notes and the
+    units note."""
     r = result["results"]
+    if r.get("catalog"):
+        from .report_catalog import render_catalog
+
+        render_catalog(result, console)
     if r.get("gain_own_pattern") is not None:
         console.print(f"re-choosing the gear ratios of the as-built pattern: {what} {100 * r['gain_own_pattern']:+.3f} %; "
                       f"best pattern ({r['designs'][r['best']]['label']}): {100 * r['gain_best_pattern']:+.3f} %")

@@ -17,7 +17,7 @@ import numpy as np
 
 from .capacity import log_acceleration_capacity, log_capacity_bound, reflected_inertia
 from .config import Problem
-from .postures import optimize_over_postures
+from .postures import log_score, optimize_over_postures
 from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, _footer, _motor_rows, best_design
 
 __all__ = ["posture_results", "render_postures", "score", "SCORE_NAMES", "MAX_POSTURE_ROWS"]
@@ -32,13 +32,7 @@ def score(log_ac, objective: str, weights=None, log_bound=None):
     """The objective of a design from its log A.C. at each posture (last axis): exp(weighted mean of
     log A.C.) for "mean_log", the smallest A.C. for "worst", the smallest A.C./bound for "worst_ratio"
     (``log_bound``: each posture's log of eq. 42)."""
-    log_ac = np.asarray(log_ac, float)
-    if objective == "worst":
-        return np.exp(np.min(log_ac, axis=-1))
-    if objective == "worst_ratio":
-        return np.exp(np.min(log_ac - np.asarray(log_bound, float), axis=-1))
-    w = np.ones(log_ac.shape[-1]) if weights is None else np.asarray(weights, float)
-    return np.exp(log_ac @ (w / w.sum()))
+    return np.exp(log_score(log_ac, objective, weights, log_bound))
 
 
 def _log_ac(problem: Problem, A: np.ndarray) -> np.ndarray:

@@ -15,6 +15,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help=f"gearing pattern to optimize: {', '.join(PATTERN_NAMES)}, or a file with a 0/1 matrix "
                         "(repeatable; overrides [gearing] pattern)")
     add_objective(p)
+    p.add_argument("--catalog", metavar="R1,R2,...",
+                   help="gear ratios one can buy, e.g. 30,50,80,100: also report, for each design, the best structure "
+                        "matrix with these ratios (overrides [gearing] catalog)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.add_argument("--out", metavar="FILE", help="write the result (inputs, units note, results, version) as JSON")
     p.add_argument("--plot", metavar="DIR", help="write the figures here (Fig. 2b, capacity slice, acceleration ellipse; with several "
@@ -44,6 +47,21 @@ def with_objective(problem, objective: str | None):
     return dataclasses.replace(problem, objective=objective, posture_weights=weights, notes=notes)
 
 
+def with_catalog(problem, text: str):
+    """``problem`` with ``--catalog R1,R2,...`` (comma- or space-separated positive ratios)."""
+    from ..catalog import parse_catalog
+
+    parts = [t for t in text.replace(",", " ").split() if t]
+    try:
+        values = [float(t) for t in parts]
+    except ValueError:
+        raise GearcapError(f"--catalog: expected positive gear ratios separated by commas, e.g. 30,50,80,100; got {text!r}") from None
+    if not values:
+        raise GearcapError("--catalog: expected positive gear ratios separated by commas, e.g. 30,50,80,100; got none")
+    catalog = parse_catalog(values, problem.n, "--catalog")
+    return dataclasses.replace(problem, catalog=catalog)
+
+
 def new_parser(sub, name: str, **kw) -> argparse.ArgumentParser:
     return sub.add_parser(name, parents=[debug_parent()], **kw)
 
@@ -53,6 +71,8 @@ def run(args, command: str) -> int:
     from ..report import analyze, render, to_json, write_result
 
     problem = with_objective(paper_problem() if args.config is None else load_config(args.config), args.objective)
+    if args.catalog is not None:
+        problem = with_catalog(problem, args.catalog)
     patterns = None
     if args.pattern:
         patterns = [parse_pattern(s, problem.n, "--pattern", "--pattern") for s in args.pattern]
@@ -76,4 +96,4 @@ def run(args, command: str) -> int:
     return 0
 
 
-__all__ = ["add_common", "add_objective", "with_objective", "new_parser", "run", "GearcapError"]
+__all__ = ["add_common", "add_objective", "with_objective", "with_catalog", "new_parser", "run", "GearcapError"]

@@ -149,6 +149,9 @@ def cmd_enumerate(args) -> int:
     problem = with_objective(load_config(args.config), args.objective)
     name, Mm, JtWJ, rotor, w_phi = problem.name, problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     n = problem.n
+    if problem.catalog is not None:
+        print("gearcap: note: gearing.catalog is not used by enumerate (it ranks patterns by their continuous optimum); "
+              "run gearcap optimize CONFIG --pattern FILE on the chosen pattern for its catalog ratios", file=sys.stderr)
     groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()

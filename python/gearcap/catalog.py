@@ -1,0 +1,236 @@
+"""Gear ratios from a catalog: the best structure matrix whose free entries are ratios one can buy.
+
+`gearcap.optimize` gives each free entry of A a real number; gearboxes come in discrete ratios (say
+30, 50, 80, 100, 120, 160). Rounding each entry to its nearest catalog ratio is not the best choice
+in general: the entries interact through det(M_m + A diag(I) A^T) in eq. (14), so rounding one entry
+up can call for rounding another down. `catalog_design` takes the continuous optimum and, for each
+free entry, the catalog ratios nearest its magnitude in log scale (ratios are multiplicative;
+``neighbors`` below and as many above, or the whole catalog), signed like the optimum's entry, and
+evaluates A.C. (eq. 14, in log space, on the Rust kernel in batches) for
+
+- every combination of those candidates when there are at most ``max_combinations`` of them
+  (``search == "exhaustive"``: the best design over the candidate set, exactly), else
+- a coordinate search from the nearest rounding: entry by entry, every candidate of that entry with
+  the others held, until no single entry's change improves (``search == "coordinate"``: a local
+  optimum over one-entry changes, never worse than the nearest rounding).
+
+With K postures (Mm and JtWJ of shape (K, n, n)) the design maximizes the objective of
+`gearcap.optimize_over_postures` (``"mean_log"``, ``"worst"`` or ``"worst_ratio"``) instead of A.C.
+Ties go to the earlier combination (candidates in ascending magnitude, the first free entry in
+row-major order varying slowest), so results are deterministic.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._arrays import as_float_array
+from ._core import GearcapError
+from .capacity import log_acceleration_capacity, log_capacity_bound
+from .postures import OBJECTIVES, log_score
+
+__all__ = ["CatalogResult", "catalog_design", "parse_catalog"]
+
+#: combinations evaluated per kernel call, at most (bounded memory: 2^16 6 x 6 matrices are 19 MB)
+_CHUNK = 1 << 16
+#: the coordinate search stops after this many passes over the entries even if it still improves
+_MAX_PASSES = 100
+
+
+@dataclass(frozen=True)
+class CatalogResult:
+    """The best catalog design found, the nearest rounding and the continuous optimum, compared.
+
+    ``log_score`` is log A.C. for one posture, else the log of the objective over the postures;
+    ``log_ac`` is log A.C. (one posture: a float; K postures: (K,)). ``*_nearest`` are the same for
+    the entry-by-entry nearest rounding, ``*_continuous`` for the ``A`` given. ``evaluated`` counts the
+    designs whose A.C. was computed.
+    """
+
+    A: np.ndarray
+    log_score: float
+    log_ac: np.ndarray | float
+    A_nearest: np.ndarray
+    log_score_nearest: float
+    log_score_continuous: float
+    search: str
+    candidates: tuple[int, ...]
+    evaluated: int
+
+    @property
+    def loss(self) -> float:
+        """How much of the continuous optimum's score the catalog design gives up (0.01 = 1 %)."""
+        return float(-np.expm1(self.log_score - self.log_score_continuous))
+
+    @property
+    def gain_over_nearest(self) -> float:
+        """The catalog design's score over the nearest rounding's, minus 1."""
+        return float(np.expm1(self.log_score - self.log_score_nearest))
+
+
+def parse_catalog(catalog, n: int, name: str = "catalog") -> list[np.ndarray]:
+    """One sorted array of distinct positive ratios per row of A (joint): ``catalog`` is one sequence
+    for every entry, or n sequences, one per row."""
+    per_row = (isinstance(catalog, (list, tuple)) and len(catalog) > 0
+               and all(isinstance(c, (list, tuple, np.ndarray)) for c in catalog))
+    if per_row and len(catalog) != n:
+        raise GearcapError(f"{name}: expected one sequence of ratios for every entry, or {n} sequences (one per "
+                           f"row of A); got {len(catalog)} sequences")
+    rows = list(catalog) if per_row else [catalog] * n
+    out = []
+    for i, c in enumerate(rows):
+        where = f"{name}[{i}]" if per_row else name
+        a = as_float_array(c, where, min_ndim=1, what="a sequence of positive gear ratios")
+        if a.ndim != 1 or a.size == 0:
+            raise GearcapError(f"{where}: expected a non-empty sequence of positive gear ratios; got shape {a.shape}")
+        bad = np.flatnonzero(~(np.isfinite(a) & (a > 0)))
+        if bad.size:
+            raise GearcapError(f"{where}: expected positive finite gear ratios (magnitudes: signs come from the "
+                               f"continuous optimum); entry {int(bad[0])} is {float(a[bad[0]])!r}")
+        out.append(np.unique(a))
+    return out
+
+
+def _candidates(cat: np.ndarray, value: float, neighbors: int | None) -> np.ndarray:
+    """The catalog ratios nearest |value| in log scale (``neighbors`` below it and as many at or above
+    it; all of them for None), ascending, with value's sign."""
+    if neighbors is None:
+        c = cat
+    else:
+        k = int(np.searchsorted(cat, abs(value)))
+        c = cat[max(0, k - neighbors):k + neighbors]
+    return np.copysign(c, value)
+
+
+def _nearest(cand: np.ndarray, value: float) -> int:
+    """Index of the candidate nearest ``value`` in log scale (the smaller one on a tie)."""
+    d = np.abs(np.log(np.abs(cand)) - np.log(abs(value)))
+    return int(np.argmin(d))
+
+
+def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective="mean_log", weights=None,
+                   neighbors: int | None = 2, max_combinations: int = 2_000_000) -> CatalogResult:
+    """The best structure matrix with A's pattern and signs whose non-zero entries are catalog ratios.
+
+    ``A`` (n, n) is the continuous optimum (e.g. ``gearcap.optimize(...).A``); its zeros stay zero.
+    ``catalog``: positive ratios for every entry, or n sequences (row i: the ratios available for
+    joint i). ``neighbors``: catalog ratios tried on each side of each entry's optimum (None: all).
+    Mm, JtWJ: (n, n) for one posture, or (K, n, n) with ``objective`` / ``weights`` as in
+    `gearcap.optimize_over_postures`. See the module docstring for the search.
+    """
+    a = as_float_array(A, "A", min_ndim=2, what="an (n, n) structure matrix")
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise GearcapError(f"A: expected one (n, n) structure matrix; got shape {a.shape}")
+    n = a.shape[0]
+    if not np.all(np.isfinite(a)):
+        raise GearcapError("A: expected finite entries")
+    mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    jj = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    for arr, nm in ((mm, "Mm"), (jj, "JtWJ")):
+        if arr.ndim not in (2, 3) or arr.shape[-2:] != (n, n):
+            raise GearcapError(f"{nm}: expected shape ({n}, {n}) or (K, {n}, {n}) to match A; got {arr.shape}")
+    multi = mm.ndim == 3 or jj.ndim == 3
+    if objective not in OBJECTIVES:
+        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
+    if neighbors is not None and (isinstance(neighbors, bool) or not isinstance(neighbors, (int, np.integer)) or neighbors < 1):
+        raise GearcapError(f"neighbors: expected a positive integer (catalog ratios per side) or None (all); got {neighbors!r}")
+    if isinstance(max_combinations, bool) or not isinstance(max_combinations, (int, np.integer)) or max_combinations < 1:
+        raise GearcapError(f"max_combinations: expected a positive integer; got {max_combinations!r}")
+    cats = parse_catalog(catalog, n)
+    free = [(i, j) for i in range(n) for j in range(n) if a[i, j] != 0]
+    if not free:
+        raise GearcapError("A: all entries are zero (A.C. = 0 for every catalog choice)")
+    cand = [_candidates(cats[i], a[i, j], neighbors) for i, j in free]
+    counts = tuple(len(c) for c in cand)
+
+    log_bound = None
+    if multi and objective == "worst_ratio":
+        log_bound = np.asarray(log_capacity_bound(mm, jj, rotor_inertia, w_phi), float)
+
+    def scores(batch: np.ndarray) -> np.ndarray:
+        """log score of each (m, n, n) design."""
+        lac = np.asarray(log_acceleration_capacity(mm, jj, rotor_inertia, batch[:, None] if multi else batch, w_phi), float)
+        return log_score(lac, objective, weights, log_bound) if multi else lac
+
+    def design(idx) -> np.ndarray:
+        d = a.copy()
+        for e, (i, j) in enumerate(free):
+            d[i, j] = cand[e][idx[e]]
+        return d
+
+    nearest = [_nearest(c, a[i, j]) for c, (i, j) in zip(cand, free)]
+    s_cont = float(scores(a[None])[0])
+    s_near = float(scores(design(nearest)[None])[0])
+    if not np.isfinite(s_cont):
+        raise GearcapError("A: the continuous design has no finite A.C. (a singular A): pass an optimum from gearcap.optimize")
+
+    total = int(np.prod(np.asarray(counts, dtype=object)))
+    if total <= max_combinations:
+        best_idx, best_s = _exhaustive(cand, free, a, counts, total, scores)
+        search, evaluated = "exhaustive", total
+    else:
+        best_idx, best_s, evaluated = _coordinate(cand, free, a, nearest, s_near, scores)
+        search = "coordinate"
+    if not np.isfinite(best_s):
+        raise GearcapError(f"catalog: no combination of the candidate ratios gives an invertible A ({search} search over "
+                           f"{evaluated} designs); widen the catalog or neighbors")
+    A_best = design(best_idx)
+    lac = np.asarray(log_acceleration_capacity(mm, jj, rotor_inertia, A_best, w_phi), float)
+    return CatalogResult(A=A_best, log_score=float(best_s), log_ac=lac if multi else float(lac), A_nearest=design(nearest),
+                         log_score_nearest=s_near, log_score_continuous=s_cont, search=search, candidates=counts,
+                         evaluated=int(evaluated) + 2)
+
+
+def _exhaustive(cand, free, a, counts, total, scores):
+    """Every combination, the first best wins. The last free entries whose combinations fit in a chunk
+    form an inner block built once; each chunk is that block with the outer entries set (a copy and a
+    few scalar writes, not a mixed-radix decode of every design)."""
+    m = len(free)
+    inner, size = m, 1
+    while inner > 0 and size * counts[inner - 1] <= max(_CHUNK, counts[-1]):
+        inner -= 1
+        size *= counts[inner]
+    rows = np.array([i for i, _ in free])
+    cols = np.array([j for _, j in free])
+    block = np.broadcast_to(a, (size, *a.shape)).copy()
+    digits = np.unravel_index(np.arange(size), counts[inner:])
+    block[:, rows[inner:], cols[inner:]] = np.stack([c[d] for c, d in zip(cand[inner:], digits)], axis=1)
+    best_s, best_k = -np.inf, 0
+    outer_counts = counts[:inner]
+    for o, outer in enumerate(itertools.product(*(range(c) for c in outer_counts))):
+        batch = block.copy()
+        for e, d in enumerate(outer):
+            batch[:, rows[e], cols[e]] = cand[e][d]
+        s = scores(batch)
+        s = np.where(np.isnan(s), -np.inf, s)
+        k = int(np.argmax(s))
+        if s[k] > best_s:
+            best_s, best_k = float(s[k]), o * size + k
+    return [int(d) for d in np.unravel_index(best_k, counts)], best_s
+
+
+def _coordinate(cand, free, a, start, s_start, scores):
+    """Best-candidate moves of one entry at a time, in row-major order, until a pass changes nothing."""
+    idx = list(start)
+    best_s, evaluated = s_start, 0
+    for _ in range(_MAX_PASSES):
+        moved = False
+        for e, (i, j) in enumerate(free):
+            batch = np.broadcast_to(a, (len(cand[e]), *a.shape)).copy()
+            for f, (p, q) in enumerate(free):
+                batch[:, p, q] = cand[f][idx[f]]
+            batch[:, i, j] = cand[e]
+            s = scores(batch)
+            evaluated += len(cand[e])
+            s = np.where(np.isnan(s), -np.inf, s)
+            m = int(np.argmax(s))
+            # a strict gain beyond rounding (the same design re-evaluated gives the same bits, but a
+            # pass must not chase 1-ulp differences between different designs forever)
+            if m != idx[e] and s[m] > best_s + 1e-14 * max(1.0, abs(best_s)):
+                idx[e], best_s, moved = m, float(s[m]), True
+        if not moved:
+            break
+    return idx, best_s, evaluated

@@ -1,0 +1,91 @@
+"""``gearcap optimize`` / ``evaluate`` with a gear-ratio catalog: each optimal design made buildable.
+
+`catalog_results` turns every optimal design of a result into the best design whose gear ratios are
+catalog values (`gearcap.catalog.catalog_design`, the same objective as the designs: A.C. for one
+posture, the config's objective for several) and compares it with the continuous optimum and with
+rounding each ratio to its nearest catalog value. `render_catalog` prints the table.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ._core import GearcapError
+from .catalog import catalog_design
+from .config import Problem
+from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
+
+__all__ = ["catalog_results", "render_catalog"]
+
+
+def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
+    """The catalog section of a result: one entry per design of ``designs`` (same order)."""
+    multi = problem.multi_posture
+    objective = problem.objective or "mean_log"
+    out = []
+    for des in designs:
+        A = np.asarray(des["A"], float)
+        try:
+            res = catalog_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, problem.catalog, problem.w_phi,
+                                 objective=objective, weights=problem.posture_weights, neighbors=problem.catalog_neighbors)
+        except GearcapError as exc:  # e.g. every candidate A singular: reported on its row, the rest stands
+            out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
+            continue
+        lac = np.asarray(res.log_ac, float)
+        ratio = np.exp(lac - np.asarray(log_bound, float))
+        out.append({
+            "label": des["label"],
+            "pattern": des["pattern"],
+            "A": res.A.tolist(),
+            "score": float(np.exp(res.log_score)),
+            "ac": np.exp(lac).tolist() if multi else float(np.exp(lac)),
+            "ratio": ratio.tolist() if multi else float(ratio),
+            "continuous_score": float(np.exp(res.log_score_continuous)),
+            "loss": res.loss,
+            "nearest": {"A": res.A_nearest.tolist(), "score": float(np.exp(res.log_score_nearest))},
+            "gain_over_nearest": res.gain_over_nearest,
+            "search": res.search,
+            "candidates": list(res.candidates),
+            "evaluated": res.evaluated,
+        })
+    cat = problem.catalog
+    same = all(np.array_equal(c, cat[0]) for c in cat)
+    return {
+        "ratios": cat[0].tolist() if same else [c.tolist() for c in cat],
+        "neighbors": problem.catalog_neighbors,
+        "designs": out,
+        "best": None if all(d["score"] is None for d in out) else best_design(
+            [np.nan if d["score"] is None else d["score"] for d in out], [np.asarray(d["pattern"]) for d in out]),
+    }
+
+
+def render_catalog(result: dict, console) -> None:
+    """The catalog designs against their continuous optima and the nearest rounding."""
+    from rich.table import Table
+
+    cat = result["results"].get("catalog")
+    if not cat:
+        return
+    multi = "postures" in result["results"]
+    what = result["results"]["postures"]["score"] if multi else "A.C."
+    ratios = cat["ratios"]
+    shown = ", ".join(_fmt_num(v) for v in ratios) if ratios and not isinstance(ratios[0], list) else "one list per joint"
+    per = "all" if cat["neighbors"] is None else f"{cat['neighbors']} on each side of the optimum"
+    t = Table(title=f"designs with catalog ratios ({shown}; tried: {per})", show_lines=True)
+    for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}),
+                    (what, {"justify": "right"}),
+                    ("vs continuous\n" + ("lowest A.C./bound" if multi else "A.C./bound"), {"justify": "right"}),
+                    ("nearest rounding", {"justify": "right"}), ("search", {}), ("", {})):
+        t.add_column(col, **kw)
+    for k, des in enumerate(cat["designs"]):
+        if des.get("error"):
+            t.add_row(f"catalog, {des['label']}", _fmt_pattern(des["pattern"]), "", "", "", "", "", f"[red]{des['error']}[/red]")
+            continue
+        near = des["nearest"]
+        t.add_row(f"catalog, {des['label']}", _fmt_pattern(des["pattern"]), _fmt_matrix(des["A"]), _fmt_num(des["score"]),
+                  f"{-100 * des['loss']:+.3f} %\n{np.min(des['ratio']):.6f}",
+                  f"{_fmt_num(near['score'])}\n({100 * des['gain_over_nearest']:+.3f} % by searching)",
+                  f"{des['search']}\n{des['evaluated']} designs", "[bold green]best[/bold green]" if k == cat["best"] else "")
+    console.print(t)
