@@ -164,6 +164,8 @@ def test_one_catalog_per_joint_and_scale_invariance():
     for i in range(2):
         assert set(np.abs(res.A[i][res.A[i] != 0]).tolist()) <= set(per_row[i])
     choices = [per_row[i] for i, j in zip(*np.nonzero(A))]
+    as_array = catalog_design(MM, JJ, ROT, A, np.array([[60.0, 90.0, 110.0], [5.0, 12.0, 25.0]]), neighbors=None)
+    assert set(np.abs(as_array.A[1][as_array.A[1] != 0]).tolist()) <= {5.0, 12.0, 25.0}
     assert res.log_score == pytest.approx(_brute(MM, JJ, ROT, A, choices), abs=1e-12)
     # SI units (kg m^2 = 1e-4 kg cm^2): the same ratios are best; A.C. scales, its log shifts
     si = catalog_design(MM * 1e-4, JJ * 1e-4, ROT * 1e-4, A, per_row, neighbors=None)

@@ -190,6 +190,52 @@ def test_plot_shows_each_designs_ratios(tmp_path):
     assert np.max(Z) <= best["score"] * (1 + 1e-9)
 
 
+def test_plots_with_a_catalog_and_the_ellipse_at_the_worst_posture(tmp_path):
+    """With several postures and a catalog: the ratios chart has the catalog design's line (its A.C./bound
+    per posture, numpy), and the ellipse of eq. (13) is drawn at the best design's worst posture."""
+    pytest.importorskip("matplotlib")
+    from gearcap.plots import write_plots
+
+    cfg = _write(tmp_path, extra="catalog = [10, 20, 30, 50, 70, 100, 150]\n")
+    prob = load_config(cfg)
+    result = analyze(prob, "optimize")
+    r = result["results"]
+    cat = r["catalog"]["designs"][r["best"]]
+    Mm, J, rot = _stack(tmp_path)
+    Ac = np.asarray(cat["A"])
+    np.testing.assert_allclose(cat["ratio"], np.exp(log_ac_np(Mm, J, rot, Ac) - log_bound_np(Mm, J, rot)), rtol=1e-10)
+    import matplotlib.pyplot as plt
+
+    orig = plt.Figure.savefig
+    figs = {}
+
+    def keep(self, path, *a, **kw):
+        figs[Path(path).stem] = self
+        return orig(self, path, *a, **kw)
+
+    plt.Figure.savefig = keep
+    try:
+        paths = write_plots(prob, result, tmp_path / "plots")
+    finally:
+        plt.Figure.savefig = orig
+    assert {p.stem for p in paths} == {"posture_ratios", "capacity_slice", "acceleration_ellipse"}
+    line = next(ln for ax in figs["posture_ratios"].axes for ln in ax.get_lines() if ln.get_gid() == "catalog")
+    np.testing.assert_allclose(line.get_ydata(), cat["ratio"])
+    best = r["designs"][r["best"]]
+    w = best["worst_posture"]
+    fig = figs["acceleration_ellipse"]
+    assert prob.posture_names[w] in fig._suptitle.get_text()
+    # the optimal design's ellipse in the (x, y) plane: its farthest point is the largest singular value of
+    # the xy rows of J_w (M_m,w + A D A^T)^-1 A, with J_w from the posture's own single config
+    Jw = load_config(_singles(tmp_path)[w]).J
+    A = np.asarray(best["A"])
+    E = Jw @ np.linalg.solve(Mm[w] + (A * rot) @ A.T, A)
+    ln = next(ln for ln in fig.axes[0].get_lines() if ln.get_gid() == f"optimal, {best['label']}")
+    radius = np.max(np.hypot(*ln.get_data()))
+    assert radius == pytest.approx(np.linalg.svd(E[[0, 1]], compute_uv=False)[0], rel=1e-4)
+    assert any(ln.get_gid() == f"catalog, {best['label']}" for ln in fig.axes[0].get_lines())
+
+
 def test_enumerate_ranks_one_design_for_all_postures(tmp_path):
     cfg = _write(tmp_path, extra="[postures]\nweights = [1.0, 1.0, 20.0]\n")
     a = _cli("enumerate", cfg, "--family", "upper", "--json", "--top", "8")

@@ -18,6 +18,9 @@ With K postures (Mm and JtWJ of shape (K, n, n)) the design maximizes the object
 `gearcap.optimize_over_postures` (``"mean_log"``, ``"worst"`` or ``"worst_ratio"``) instead of A.C.
 Ties go to the earlier combination (candidates in ascending magnitude, the first free entry in
 row-major order varying slowest), so results are deterministic.
+
+Where the pattern has a continuous family of optima (``unique == False``, e.g. "full"), the search
+runs around the member of the family it is given; other members can round differently.
 """
 
 from __future__ import annotations
@@ -74,8 +77,9 @@ class CatalogResult:
 def parse_catalog(catalog, n: int, name: str = "catalog") -> list[np.ndarray]:
     """One sorted array of distinct positive ratios per row of A (joint): ``catalog`` is one sequence
     for every entry, or n sequences, one per row."""
-    per_row = (isinstance(catalog, (list, tuple)) and len(catalog) > 0
-               and all(isinstance(c, (list, tuple, np.ndarray)) for c in catalog))
+    per_row = ((isinstance(catalog, np.ndarray) and catalog.ndim == 2)
+               or (isinstance(catalog, (list, tuple)) and len(catalog) > 0
+                   and all(isinstance(c, (list, tuple, np.ndarray)) for c in catalog)))
     if per_row and len(catalog) != n:
         raise GearcapError(f"{name}: expected one sequence of ratios for every entry, or {n} sequences (one per "
                            f"row of A); got {len(catalog)} sequences")

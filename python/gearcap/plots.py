@@ -160,9 +160,10 @@ def ellipse_matrix(J, Mm, rotor_inertia, A, w_phi=None) -> np.ndarray:
     return np.asarray(J, float) @ np.linalg.solve(M, A * np.sqrt(w))
 
 
-def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_names=None, npts=361):
+def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_names=None, npts=361, where=""):
     """Eq. (13) for each (label, A) in ``designs``: the ellipse (two task coordinates) or its projections
-    on the planes of the first three task coordinates."""
+    on the planes of the first three task coordinates. ``where`` is appended to the title (e.g. the
+    posture drawn)."""
     J = np.asarray(J, float)
     m = J.shape[0]
     if m < 2 or not designs:
@@ -189,7 +190,7 @@ def fig_acceleration_ellipse(J, Mm, rotor_inertia, designs, w_phi=None, output_n
         if len(planes) > 1:
             ax.set_title(f"projection on ({names[a]}, {names[b]})", fontsize=10)
         ax.legend(fontsize=8)
-    fig.suptitle("End-effector acceleration ellipse, eq. (13) (|xi| = 1)")
+    fig.suptitle("End-effector acceleration ellipse, eq. (13) (|xi| = 1)" + where)
     return fig
 
 
@@ -225,6 +226,10 @@ def fig_posture_ratios(result: dict):
         best = " (best)" if k == r["best"] else ""
         ax.plot(x, [np.nan if v is None else v for v in des["ratio"]], marker=marker, gid=f"design{k}",
                 lw=2.2 if best else 1.2, label=f"optimal, {des['label']}{best}")
+    cat = r.get("catalog")
+    if cat and r["best"] is not None and "ratio" in cat["designs"][r["best"]]:
+        des = cat["designs"][r["best"]]
+        ax.plot(x, des["ratio"], ls="-.", marker=marker, color="0.35", gid="catalog", label=f"catalog ratios, {des['label']}")
     ax.axhline(1.0, color="C3", lw=0.8, ls=":")
     if K <= 30:
         ax.set_xticks(x, names, rotation=30 if K > 6 else 0, ha="right" if K > 6 else "center", fontsize=8)
@@ -238,7 +243,8 @@ def fig_posture_ratios(result: dict):
 
 def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[Path]:
     """Write the figures for ``problem`` and its analysis ``result`` under ``outdir``: the three of one
-    posture, or for several postures the design's A.C./bound at each (`fig_posture_ratios`)."""
+    posture, or for several postures the designs' A.C./bound at each (`fig_posture_ratios`), the score's
+    capacity slice and the ellipse at the best design's worst posture."""
     fmt = fmt or problem.plot.get("format", "png")
     out = Path(outdir)
     try:
@@ -258,22 +264,34 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
             figs["capacity_slice"] = fig_capacity_slice(
                 problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built, problem.plot.get("slice"),
                 problem.plot.get("span", 3.0), value=posture_score(problem), value_name=r["postures"]["score"], A_catalog=A_cat)
+            # the ellipse where the compromise hurts most: the best design's lowest A.C./bound
+            w = best["worst_posture"]
+            J, names = _task_jacobian(None if problem.J is None else problem.J[w], problem.JtWJ[w], problem)
+            designs = ([("as built", A_built)] if A_built is not None else []) + [(f"optimal, {best['label']}", A_opt)] + (
+                [(f"catalog, {best['label']}", A_cat)] if A_cat is not None else [])
+            figs["acceleration_ellipse"] = fig_acceleration_ellipse(
+                J, problem.Mm[w], problem.rotor_inertia, designs, problem.w_phi, names,
+                where=f"\nat posture {r['postures']['names'][w]}, where the best design is lowest against the bound")
         return _save(figs, out, fmt)
     figs = {"fig2b_inertia_match": fig_inertia_match(problem.Mm, problem.rotor_inertia, A_built, problem.joint_names or None)}
     if A_opt is not None:
         figs["capacity_slice"] = fig_capacity_slice(problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built,
                                                     problem.plot.get("slice"), problem.plot.get("span", 3.0), A_catalog=A_cat)
-        J = problem.J
-        names = problem.output_names or None
-        if J is None:  # only J^T W_x J known: any J with J^T J = J^T W_x J shows the ellipse up to a rotation
-            J = np.linalg.cholesky(problem.JtWJ).T
-            names = [f"weighted task coordinate {i + 1} (up to rotation)" for i in range(problem.n)]
+        J, names = _task_jacobian(problem.J, problem.JtWJ, problem)
         ranked = sorted(range(len(r["designs"])), key=lambda k: -r["designs"][k]["ac"])[:3]
         designs = ([("as built", A_built)] if A_built is not None else []) + [
             (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked] + (
             [(f"catalog, {best['label']}", A_cat)] if A_cat is not None else [])
         figs["acceleration_ellipse"] = fig_acceleration_ellipse(J, problem.Mm, problem.rotor_inertia, designs, problem.w_phi, names)
     return _save(figs, out, fmt)
+
+
+def _task_jacobian(J, JtWJ, problem):
+    """The Jacobian to draw eq. (13) with, and its coordinates' names. With only J^T W_x J known, any J
+    with J^T J = J^T W_x J shows the ellipse up to a rotation."""
+    if J is not None:
+        return J, problem.output_names or None
+    return np.linalg.cholesky(JtWJ).T, [f"weighted task coordinate {i + 1} (up to rotation)" for i in range(problem.n)]
 
 
 def _save(figs: dict, out: Path, fmt: str) -> list[Path]:

@@ -21,7 +21,7 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.add_argument("--out", metavar="FILE", help="write the result (inputs, units note, results, version) as JSON")
     p.add_argument("--plot", metavar="DIR", help="write the figures here (Fig. 2b, capacity slice, acceleration ellipse; with several "
-                                                         "postures: A.C./bound per posture and the score's capacity slice)")
+                                                         "postures: A.C./bound per posture, the score's capacity slice and the ellipse at the worst posture)")
     p.add_argument("--format", choices=["png", "svg"], default=None, help="figure format (default: [plot] format or png)")
 
 
