@@ -333,8 +333,22 @@ def test_a_design_without_an_invertible_catalog_version_is_reported_on_its_row(c
     assert "no combination of the candidate ratios" in capsys.readouterr().out
 
 
-def test_enumerate_says_it_does_not_use_the_catalog(tmp_path, capsys):
+def test_enumerate_ranks_the_top_patterns_again_by_their_catalog_designs(tmp_path, capsys):
+    """n = 2 upper family (diagonal and upper): each top pattern's catalog design is the numpy brute force
+    over the whole catalog around its continuous optimum, and the catalog ranking sorts by it."""
+    cfg = {**CONFIG, "gearing": {"catalog": [10, 20, 30, 50, 80, 100, 120, 160], "catalog_neighbors": "all"}}
     src = tmp_path / "c.json"
-    src.write_text(json.dumps({"gearcap_version": gearcap.__version__, "inputs": CONFIG, "results": {}}))
+    src.write_text(json.dumps({"gearcap_version": gearcap.__version__, "inputs": cfg, "results": {}}))
     assert main(["enumerate", str(src), "--family", "upper", "--no-progress", "--json"]) == 0
-    assert "gearing.catalog is not used by enumerate" in capsys.readouterr().err
+    doc = json.loads(capsys.readouterr().out)
+    cat = doc["catalog"]
+    assert [d["pattern_id"] for d in cat["designs"]] == [r["pattern_id"] for r in doc["summary"]["top"]]
+    for d in cat["designs"]:
+        P = np.asarray(d["pattern"], bool)
+        A = gearcap.optimize(MM, JJ, ROT, P, thorough=True).A
+        want = _brute(MM, JJ, ROT, A, _signed_full(A, CATALOG))
+        assert np.log(d["score"]) == pytest.approx(want, abs=1e-12)
+    scores = [cat["designs"][k]["score"] for k in cat["order"]]
+    assert scores == sorted(scores, reverse=True)
+    assert main(["enumerate", str(src), "--family", "upper", "--no-progress"]) == 0
+    assert "the top patterns with catalog ratios" in capsys.readouterr().out

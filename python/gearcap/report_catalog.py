@@ -4,6 +4,9 @@
 catalog values (`gearcap.catalog.catalog_design`, the same objective as the designs: A.C. for one
 posture, the config's objective for several) and compares it with the continuous optimum and with
 rounding each ratio to its nearest catalog value. `render_catalog` prints the table.
+`catalog_top` / `render_catalog_top` do the same for the best patterns of ``gearcap enumerate`` and
+rank them again by their catalog designs (the best pattern with exact ratios need not be the best
+one with the ratios one can buy).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from .catalog import catalog_design
 from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
 
-__all__ = ["catalog_results", "render_catalog"]
+__all__ = ["catalog_results", "render_catalog", "catalog_top", "render_catalog_top"]
 
 
 def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
@@ -88,4 +91,56 @@ def render_catalog(result: dict, console) -> None:
                   f"{-100 * des['loss']:+.3f} %\n{np.min(des['ratio']):.6f}",
                   f"{_fmt_num(near['score'])}\n({100 * des['gain_over_nearest']:+.3f} % by searching)",
                   f"{des['search']}\n{des['evaluated']} designs", "[bold green]best[/bold green]" if k == cat["best"] else "")
+    console.print(t)
+
+
+def catalog_top(problem: Problem, top: list[dict[str, Any]]) -> dict[str, Any]:
+    """The catalog section for ``gearcap enumerate``: each ranked pattern of ``top`` (rows of
+    `RankingSummary.top`) optimized again with the thorough search (one design for all postures when
+    there are several), then made of catalog ratios; ``order`` ranks them by the catalog designs."""
+    from .capacity import log_capacity_bound
+    from .enumerate import pattern_from_id
+    from .optimize import optimize
+    from .postures import optimize_over_postures
+
+    mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
+    designs = []
+    for row in top:
+        P = pattern_from_id(row["pattern_id"], problem.n)
+        if problem.multi_posture:
+            res = optimize_over_postures(mm, jj, rot, P, weights=problem.posture_weights, objective=problem.objective,
+                                         w_phi=wp, thorough=True)
+        else:
+            res = optimize(mm, jj, rot, P, wp, thorough=True)
+        designs.append({"label": f"rank {row['rank']} (id {row['pattern_id']})", "pattern": P.astype(int).tolist(),
+                        "A": np.asarray(res.A, float).tolist()})
+    out = catalog_results(problem, designs, log_capacity_bound(mm, jj, rot, wp))
+    for des, row in zip(out["designs"], top):
+        des["rank"], des["pattern_id"], des["bits"] = row["rank"], row["pattern_id"], row["bits"]
+    scores = [-np.inf if d["score"] is None else d["score"] for d in out["designs"]]
+    # by catalog score; ties (1e-9) to fewer gear ratios, then the continuous rank
+    key = [(-round(float(np.log(v)) * 1e9) if v > 0 else np.inf, int(np.count_nonzero(d["pattern"])), d["rank"])
+           for v, d in zip(scores, out["designs"])]
+    out["order"] = sorted(range(len(key)), key=lambda k: key[k])
+    return out
+
+
+def render_catalog_top(cat: dict[str, Any], score_name: str, console) -> None:
+    """The ranked patterns again, by their catalog designs."""
+    from rich.table import Table
+
+    ratios = cat["ratios"]
+    shown = ", ".join(_fmt_num(v) for v in ratios) if ratios and not isinstance(ratios[0], list) else "one list per joint"
+    t = Table(title=f"the top patterns with catalog ratios ({shown}), ranked by their catalog designs", show_lines=True)
+    for col, kw in (("catalog rank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
+                    ("bits", {}), ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
+                    ("vs continuous", {"justify": "right"}), ("vs nearest rounding", {"justify": "right"}), ("search", {})):
+        t.add_column(col, **kw)
+    for pos, k in enumerate(cat["order"]):
+        d = cat["designs"][k]
+        if d.get("error"):
+            t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], "", "", "", "", f"[red]{d['error']}[/red]")
+            continue
+        t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], _fmt_matrix(d["A"]), _fmt_num(d["score"]),
+                  f"{-100 * d['loss']:+.3f} %", f"{100 * d['gain_over_nearest']:+.3f} %", d["search"])
     console.print(t)

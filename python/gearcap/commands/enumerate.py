@@ -110,7 +110,7 @@ def plot_ranking(summary, directory, fmt: str = "png"):
     return path, fig
 
 
-def _render(summary, name: str, family: str, elapsed: float, out) -> None:
+def _render(summary, name: str, family: str, elapsed: float, out, catalog=None) -> None:
     try:
         from rich.console import Console
         from rich.table import Table
@@ -134,6 +134,10 @@ def _render(summary, name: str, family: str, elapsed: float, out) -> None:
                   f"{r['score']:.6g}", f"{r['ratio']:.9f}", "yes" if r["attains_bound"] else "no",
                   "yes" if r["triangle"] else "no")
     con.print(t)
+    if catalog:
+        from ..report_catalog import render_catalog_top
+
+        render_catalog_top(catalog, SCORE_NAMES.get(obj, "A.C."), con)
     text = summary.format().splitlines()
     for line in text[2 + len(summary.top):]:
         con.print(line, highlight=False)
@@ -149,9 +153,6 @@ def cmd_enumerate(args) -> int:
     problem = with_objective(load_config(args.config), args.objective)
     name, Mm, JtWJ, rotor, w_phi = problem.name, problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     n = problem.n
-    if problem.catalog is not None:
-        print("gearcap: note: gearing.catalog is not used by enumerate (it ranks patterns by their continuous optimum); "
-              "run gearcap optimize CONFIG --pattern FILE on the chosen pattern for its catalog ratios", file=sys.stderr)
     groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()
@@ -199,6 +200,11 @@ def cmd_enumerate(args) -> int:
             bar.close()
         if executor is not None:
             executor.close()
+    catalog = None
+    if problem.catalog is not None and summary.top:
+        from ..report_catalog import catalog_top
+
+        catalog = catalog_top(problem, summary.top)
     elapsed = time.perf_counter() - t0
     if args.plot:
         path, _ = plot_ranking(summary, args.plot)
@@ -206,10 +212,11 @@ def cmd_enumerate(args) -> int:
             print(f"ranking chart: {path}")
     if args.json:
         print(json.dumps({"config": str(args.config), "name": name, "family": fam.describe(),
-                          "out": None if out is None else str(out), "seconds": elapsed, "summary": summary.to_dict()},
+                          "out": None if out is None else str(out), "seconds": elapsed, "summary": summary.to_dict(),
+                          "catalog": catalog},
                          indent=1))
     else:
-        _render(summary, name, args.family, elapsed, out)
+        _render(summary, name, args.family, elapsed, out, catalog)
     if summary.theory_ok is False:
         print(f"gearcap: the theory check failed for {summary.theory_violation_count} pattern(s)", file=sys.stderr)
         return 1
