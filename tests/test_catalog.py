@@ -126,22 +126,43 @@ def test_chunking_does_not_change_the_answer(monkeypatch, chunk):
     assert np.array_equal(catalog_design(Mm, J, rot, A, cat, neighbors=None).A, res.A)
 
 
-def test_coordinate_search_is_a_local_optimum_and_never_worse_than_rounding():
+def test_local_search_is_a_local_optimum_and_never_worse_than_rounding():
+    """Over one- and two-entry changes (checked by numpy over every entry, pair and catalog ratio)."""
     rng = np.random.default_rng(3)
     cat = [2.0, 4.0, 8.0, 16.0, 32.0, 64.0]
-    for _ in range(5):
+    for _ in range(4):
         Mm, J, rot = _mechanism(rng, 4)
         A = gearcap.optimize(Mm, J, rot, "upper", thorough=True).A
         res = catalog_design(Mm, J, rot, A, cat, neighbors=None, max_combinations=100)
-        assert res.search == "coordinate"
+        assert res.search == "local"
         assert res.log_score >= res.log_score_nearest - 1e-15
         assert res.log_score == pytest.approx(_score_np(Mm, J, rot, res.A), abs=1e-11)
-        # no single entry's change to another catalog ratio improves (numpy, every entry, every ratio)
-        for i, j in zip(*np.nonzero(A)):
-            for v in cat:
+        free = list(zip(*np.nonzero(A)))
+        for (i, j), (p, q) in itertools.combinations_with_replacement(free, 2):
+            for u, v in itertools.product(cat, cat):
                 B = res.A.copy()
-                B[i, j] = np.copysign(v, A[i, j])
+                B[i, j] = np.copysign(u, A[i, j])
+                B[p, q] = np.copysign(v, A[p, q])
                 assert _score_np(Mm, J, rot, B) <= res.log_score + 1e-11
+
+
+def test_local_search_against_the_exhaustive_one():
+    """Never above the exhaustive optimum over the same candidates, and equal to it on most designs."""
+    rng = np.random.default_rng(4)
+    cat = [5, 7, 10, 15, 20, 30, 50, 70, 100, 150, 200]
+    gaps = []
+    for _ in range(10):
+        Mm, J, rot = _mechanism(rng, 4)
+        rot = rot * 1e-2  # optimal ratios mostly 5-100, inside the catalog
+        for pat in ("upper", "cyclic"):
+            A = gearcap.optimize(Mm, J, rot, pat, thorough=True).A
+            ex = catalog_design(Mm, J, rot, A, cat)
+            lo = catalog_design(Mm, J, rot, A, cat, max_combinations=1)
+            assert ex.search == "exhaustive" and lo.search == "local"
+            gaps.append(ex.log_score - lo.log_score)
+    gaps = np.array(gaps)
+    assert np.all(gaps >= -1e-12)
+    assert np.mean(gaps < 1e-12) >= 0.8
 
 
 @pytest.mark.parametrize("objective", ["mean_log", "worst", "worst_ratio"])

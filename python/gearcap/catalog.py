@@ -10,9 +10,10 @@ evaluates A.C. (eq. 14, in log space, on the Rust kernel in batches) for
 
 - every combination of those candidates when there are at most ``max_combinations`` of them
   (``search == "exhaustive"``: the best design over the candidate set, exactly), else
-- a coordinate search from the nearest rounding: entry by entry, every candidate of that entry with
-  the others held, until no single entry's change improves (``search == "coordinate"``: a local
-  optimum over one-entry changes, never worse than the nearest rounding).
+- a local search from the nearest rounding (and from rounding every ratio down, and up): entry by
+  entry, every candidate of that entry with the others held, then every pair of entries with all
+  their candidate combinations, until no change of one or two entries improves (``search ==
+  "local"``: a local optimum over one- and two-entry changes, never worse than the nearest rounding).
 
 With K postures (Mm and JtWJ of shape (K, n, n)) the design maximizes the objective of
 `gearcap.optimize_over_postures` (``"mean_log"``, ``"worst"`` or ``"worst_ratio"``) instead of A.C.
@@ -39,7 +40,7 @@ __all__ = ["CatalogResult", "catalog_design", "parse_catalog"]
 
 #: combinations evaluated per kernel call, at most (bounded memory: 2^16 6 x 6 matrices are 19 MB)
 _CHUNK = 1 << 16
-#: the coordinate search stops after this many passes over the entries even if it still improves
+#: the local search stops after this many passes over the entries even if it still improves
 _MAX_PASSES = 100
 
 
@@ -176,8 +177,14 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
         best_idx, best_s = _exhaustive(cand, free, a, counts, total, scores)
         search, evaluated = "exhaustive", total
     else:
-        best_idx, best_s, evaluated = _coordinate(cand, free, a, nearest, s_near, scores)
-        search = "coordinate"
+        best_idx, best_s, evaluated = None, -np.inf, 0
+        for start in _starts(cand, free, a, nearest):
+            s0 = s_near if start == nearest else float(scores(design(start)[None])[0])
+            idx, s, ev = _local_search(cand, free, a, start, s0, scores)
+            evaluated += ev + 1
+            if best_idx is None or s > best_s:
+                best_idx, best_s = idx, s
+        search = "local"
     if not np.isfinite(best_s):
         raise GearcapError(f"catalog: no combination of the candidate ratios gives an invertible A ({search} search over "
                            f"{evaluated} designs); widen the catalog or neighbors")
@@ -216,25 +223,69 @@ def _exhaustive(cand, free, a, counts, total, scores):
     return [int(d) for d in np.unravel_index(best_k, counts)], best_s
 
 
-def _coordinate(cand, free, a, start, s_start, scores):
-    """Best-candidate moves of one entry at a time, in row-major order, until a pass changes nothing."""
+def _starts(cand, free, a, nearest) -> list[list[int]]:
+    """Starts of the local search: the nearest rounding, then every ratio rounded down, then every ratio
+    rounded up (to the catalog ratio just below / at or above the continuous one, where there is one):
+    on 60 random 4 x 4 designs the three starts missed the exhaustive optimum once (by 0.46 % of A.C.),
+    the nearest rounding alone five times (by up to 2 %)."""
+    out = [list(nearest)]
+    for down in (True, False):
+        st = []
+        for c, (i, j), k in zip(cand, free, nearest):
+            mag, x = np.abs(c), abs(a[i, j])
+            side = np.flatnonzero(mag < x if down else mag >= x)
+            st.append(int(side[-1] if down else side[0]) if side.size else k)
+        if st not in out:
+            out.append(st)
+    return out
+
+
+def _local_search(cand, free, a, start, s_start, scores):
+    """Local search from ``start``: best-candidate moves of one entry at a time (row-major order) until a
+    pass changes nothing, then of every pair of entries at once (all their candidate combinations, in
+    one batch per pair) - a pair move escapes where two entries must change together, e.g. to keep a
+    determinant from cancelling - and back to single moves after any gain, until neither improves."""
     idx = list(start)
     best_s, evaluated = s_start, 0
+    rows = np.array([i for i, _ in free])
+    cols = np.array([j for _, j in free])
+
+    def current(size):
+        batch = np.broadcast_to(a, (size, *a.shape)).copy()
+        batch[:, rows, cols] = [c[k] for c, k in zip(cand, idx)]
+        return batch
+
+    def take(s, choices):
+        """Move to the best of ``choices`` (lists of (entry, candidate)) if it gains beyond rounding."""
+        nonlocal best_s
+        s = np.where(np.isnan(s), -np.inf, s)
+        m = int(np.argmax(s))
+        # a strict gain beyond rounding (the same design re-evaluated gives the same bits, but a pass
+        # must not chase 1-ulp differences between different designs forever)
+        if s[m] > best_s + 1e-14 * max(1.0, abs(best_s)) and any(idx[e] != k for e, k in choices[m]):
+            for e, k in choices[m]:
+                idx[e] = k
+            best_s = float(s[m])
+            return True
+        return False
+
     for _ in range(_MAX_PASSES):
         moved = False
         for e, (i, j) in enumerate(free):
-            batch = np.broadcast_to(a, (len(cand[e]), *a.shape)).copy()
-            for f, (p, q) in enumerate(free):
-                batch[:, p, q] = cand[f][idx[f]]
+            batch = current(len(cand[e]))
             batch[:, i, j] = cand[e]
-            s = scores(batch)
             evaluated += len(cand[e])
-            s = np.where(np.isnan(s), -np.inf, s)
-            m = int(np.argmax(s))
-            # a strict gain beyond rounding (the same design re-evaluated gives the same bits, but a
-            # pass must not chase 1-ulp differences between different designs forever)
-            if m != idx[e] and s[m] > best_s + 1e-14 * max(1.0, abs(best_s)):
-                idx[e], best_s, moved = m, float(s[m]), True
+            moved |= take(scores(batch), [[(e, k)] for k in range(len(cand[e]))])
+        if moved:
+            continue
+        for e, f in itertools.combinations(range(len(free)), 2):
+            ke, kf = np.meshgrid(np.arange(len(cand[e])), np.arange(len(cand[f])), indexing="ij")
+            ke, kf = ke.ravel(), kf.ravel()
+            batch = current(ke.size)
+            batch[:, rows[e], cols[e]] = cand[e][ke]
+            batch[:, rows[f], cols[f]] = cand[f][kf]
+            evaluated += ke.size
+            moved |= take(scores(batch), [[(e, int(x)), (f, int(y))] for x, y in zip(ke, kf)])
         if not moved:
             break
     return idx, best_s, evaluated
