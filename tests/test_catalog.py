@@ -198,7 +198,10 @@ def test_one_catalog_per_joint_and_scale_invariance():
     ({"catalog": []}, "catalog: expected a non-empty sequence"),
     ({"catalog": [10.0, -5.0]}, "catalog: expected positive finite gear ratios"),
     ({"catalog": [10.0, float("nan")]}, "entry 1 is nan"),
-    ({"catalog": [[10.0], [20.0], [30.0]]}, "or 2 sequences (one per row of A); got 3"),
+    ({"catalog": [[10.0], [20.0], [30.0]]}, "or 2 sequences (one per row of A), or 2 x 2 (one per entry); got 3"),
+    ({"catalog": [[[10.0], [20.0]], [[30.0]]]}, "catalog[1]: expected 2 sequences (one per entry of row 1); got 1"),
+    ({"catalog": {"diagonal": [10.0], "lateral": [1.0]}}, "catalog: a table of catalogs takes the keys diagonal and off_diagonal"),
+    ({"catalog": {"off_diagonal": [1.0]}}, "catalog: no ratios for entry (0, 0), which is non-zero in A"),
     ({"catalog": [[10.0], []]}, "catalog[1]: expected a non-empty sequence"),
     ({"neighbors": 0}, "neighbors: expected a positive integer"),
     ({"max_combinations": 0}, "max_combinations: expected a positive integer"),
@@ -311,9 +314,37 @@ def test_config_errors(gearing, message):
 
 def test_config_per_joint_catalog_and_all_neighbors():
     p = parse_config({**CONFIG, "gearing": {"catalog": [[60, 90, 110], [5, 12, 25, 40]], "catalog_neighbors": "all"}})
-    assert p.catalog_neighbors is None and [c.tolist() for c in p.catalog] == [[60, 90, 110], [5, 12, 25, 40]]
+    assert p.catalog_neighbors is None
+    assert [[c.tolist() for c in row] for row in p.catalog] == [[[60, 90, 110]] * 2, [[5, 12, 25, 40]] * 2]
     assert p.inputs()["gearing"]["catalog"] == [[60.0, 90.0, 110.0], [5.0, 12.0, 25.0, 40.0]]
     assert p.inputs()["gearing"]["catalog_neighbors"] == "all"
+
+
+@pytest.mark.parametrize("spec", [
+    [10.0, 20.0],
+    {"diagonal": [50.0, 100.0], "off_diagonal": [2.0, 5.0]},
+    [[50.0, 100.0], [20.0, 30.0]],
+    [[[50.0, 100.0], [2.0, 5.0]], [[], [20.0, 30.0]]],
+])
+def test_catalog_forms_round_trip(spec):
+    """Each config form comes back from inputs() in the same form (so result files re-run)."""
+    p = parse_config({**CONFIG, "gearing": {"catalog": spec}})
+    assert p.inputs()["gearing"]["catalog"] == spec
+    assert parse_config(p.inputs()).catalog is not None
+
+
+def test_diagonal_and_coupling_catalogs():
+    """Reducers on the diagonal, coupling ratios off it: the upper design takes each from its own list
+    (the brute force over the product of the two)."""
+    A = gearcap.optimize(MM, JJ, ROT, "upper", thorough=True).A
+    spec = {"diagonal": [30.0, 50.0, 80.0, 100.0, 120.0, 160.0], "off_diagonal": [1.0, 2.0, 5.0, 10.0]}
+    res = catalog_design(MM, JJ, ROT, A, spec, neighbors=None)
+    assert res.A[0, 0] in spec["diagonal"] and res.A[1, 1] in spec["diagonal"] and abs(res.A[0, 1]) in spec["off_diagonal"]
+    choices = [spec["diagonal"], list(np.copysign(spec["off_diagonal"], A[0, 1])), spec["diagonal"]]
+    assert res.log_score == pytest.approx(_brute(MM, JJ, ROT, A, choices), abs=1e-12)
+    # with one list for everything, the coupling would have to be at least 30: a far worse design
+    one = catalog_design(MM, JJ, ROT, A, spec["diagonal"], neighbors=None)
+    assert res.log_score > one.log_score + 0.01
 
 
 def test_several_postures_from_a_config(capsys):

@@ -36,7 +36,7 @@ from ._core import GearcapError
 from .capacity import log_acceleration_capacity, log_capacity_bound
 from .postures import OBJECTIVES, log_score
 
-__all__ = ["CatalogResult", "catalog_design", "parse_catalog"]
+__all__ = ["CatalogResult", "catalog_design", "parse_catalog", "catalog_spec"]
 
 #: combinations evaluated per kernel call, at most (bounded memory: 2^16 6 x 6 matrices are 19 MB)
 _CHUNK = 1 << 16
@@ -75,28 +75,72 @@ class CatalogResult:
         return float(np.expm1(self.log_score - self.log_score_nearest))
 
 
-def parse_catalog(catalog, n: int, name: str = "catalog") -> list[np.ndarray]:
-    """One sorted array of distinct positive ratios per row of A (joint): ``catalog`` is one sequence
-    for every entry, or n sequences, one per row."""
-    per_row = ((isinstance(catalog, np.ndarray) and catalog.ndim == 2)
-               or (isinstance(catalog, (list, tuple)) and len(catalog) > 0
-                   and all(isinstance(c, (list, tuple, np.ndarray)) for c in catalog)))
-    if per_row and len(catalog) != n:
-        raise GearcapError(f"{name}: expected one sequence of ratios for every entry, or {n} sequences (one per "
-                           f"row of A); got {len(catalog)} sequences")
-    rows = list(catalog) if per_row else [catalog] * n
-    out = []
-    for i, c in enumerate(rows):
-        where = f"{name}[{i}]" if per_row else name
-        a = as_float_array(c, where, min_ndim=1, what="a sequence of positive gear ratios")
-        if a.ndim != 1 or a.size == 0:
-            raise GearcapError(f"{where}: expected a non-empty sequence of positive gear ratios; got shape {a.shape}")
-        bad = np.flatnonzero(~(np.isfinite(a) & (a > 0)))
-        if bad.size:
-            raise GearcapError(f"{where}: expected positive finite gear ratios (magnitudes: signs come from the "
-                               f"continuous optimum); entry {int(bad[0])} is {float(a[bad[0]])!r}")
-        out.append(np.unique(a))
-    return out
+def _is_seq(x) -> bool:
+    return isinstance(x, (list, tuple, np.ndarray))
+
+
+def _ratios(c, where: str, allow_empty: bool = False) -> np.ndarray:
+    """One catalog list: sorted distinct positive finite ratios."""
+    a = as_float_array(c, where, min_ndim=1, what="a sequence of positive gear ratios")
+    if a.ndim != 1 or (a.size == 0 and not allow_empty):
+        raise GearcapError(f"{where}: expected a non-empty sequence of positive gear ratios; got shape {a.shape}")
+    bad = np.flatnonzero(~(np.isfinite(a) & (a > 0)))
+    if bad.size:
+        raise GearcapError(f"{where}: expected positive finite gear ratios (magnitudes: signs come from the "
+                           f"continuous optimum); entry {int(bad[0])} is {float(a[bad[0]])!r}")
+    return np.unique(a)
+
+
+def parse_catalog(catalog, n: int, name: str = "catalog") -> list[list[np.ndarray]]:
+    """The ratios available for each entry of A, as an n x n grid of sorted arrays of distinct positive
+    ratios. ``catalog`` is one of:
+
+    - one sequence of ratios for every entry;
+    - ``{"diagonal": [...], "off_diagonal": [...]}``: reducers on the diagonal, coupling ratios off it
+      (a missing key: no ratios there);
+    - n sequences, one per row of A (joint);
+    - n sequences of n sequences, one per entry (an empty one where the pattern has a zero).
+    """
+    if isinstance(catalog, dict):
+        unknown = set(catalog) - {"diagonal", "off_diagonal"}
+        if unknown or not catalog:
+            raise GearcapError(f"{name}: a table of catalogs takes the keys diagonal and off_diagonal; got "
+                               f"{', '.join(map(str, catalog)) or 'none'}")
+        d = _ratios(catalog.get("diagonal", []), f"{name}.diagonal", allow_empty=True)
+        o = _ratios(catalog.get("off_diagonal", []), f"{name}.off_diagonal", allow_empty=True)
+        return [[d if i == j else o for j in range(n)] for i in range(n)]
+    nested = (isinstance(catalog, np.ndarray) and catalog.ndim >= 2) or (
+        isinstance(catalog, (list, tuple)) and len(catalog) > 0 and all(_is_seq(c) for c in catalog))
+    if not nested:
+        one = _ratios(catalog, name)
+        return [[one] * n for _ in range(n)]
+    if len(catalog) != n:
+        raise GearcapError(f"{name}: expected one sequence of ratios for every entry, or {n} sequences (one per row "
+                           f"of A), or {n} x {n} (one per entry); got {len(catalog)} sequences")
+    if all(len(r) > 0 and all(_is_seq(c) for c in r) for r in catalog):  # one per entry
+        grid = []
+        for i, r in enumerate(catalog):
+            if len(r) != n:
+                raise GearcapError(f"{name}[{i}]: expected {n} sequences (one per entry of row {i}); got {len(r)}")
+            grid.append([_ratios(c, f"{name}[{i}][{j}]", allow_empty=True) for j, c in enumerate(r)])
+        return grid
+    return [[_ratios(r, f"{name}[{i}]")] * n for i, r in enumerate(catalog)]
+
+
+def catalog_spec(grid: list[list[np.ndarray]]):
+    """The most compact of `parse_catalog`'s forms that gives ``grid`` (for result files and configs)."""
+    n = len(grid)
+    cells = [(i, j) for i in range(n) for j in range(n)]
+    same = lambda group: all(np.array_equal(grid[i][j], grid[group[0][0]][group[0][1]]) for i, j in group)  # noqa: E731
+    if same(cells):
+        return grid[0][0].tolist()
+    diag = [(i, i) for i in range(n)]
+    off = [c for c in cells if c[0] != c[1]]
+    if same(diag) and same(off):
+        return {"diagonal": grid[0][0].tolist(), "off_diagonal": grid[0][1].tolist()}
+    if all(same([(i, j) for j in range(n)]) for i in range(n)):
+        return [grid[i][0].tolist() for i in range(n)]
+    return [[grid[i][j].tolist() for j in range(n)] for i in range(n)]
 
 
 def _candidates(cat: np.ndarray, value: float, neighbors: int | None) -> np.ndarray:
@@ -121,8 +165,8 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
     """The best structure matrix with A's pattern and signs whose non-zero entries are catalog ratios.
 
     ``A`` (n, n) is the continuous optimum (e.g. ``gearcap.optimize(...).A``); its zeros stay zero.
-    ``catalog``: positive ratios for every entry, or n sequences (row i: the ratios available for
-    joint i). ``neighbors``: catalog ratios tried on each side of each entry's optimum (None: all).
+    ``catalog``: positive ratios for every entry; ``{"diagonal": [...], "off_diagonal": [...]}``; n
+    sequences (row i: the ratios available for joint i); or n x n sequences (`parse_catalog`). ``neighbors``: catalog ratios tried on each side of each entry's optimum (None: all).
     Mm, JtWJ: (n, n) for one posture, or (K, n, n) with ``objective`` / ``weights`` as in
     `gearcap.optimize_over_postures`. See the module docstring for the search.
     """
@@ -148,7 +192,10 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
     free = [(i, j) for i in range(n) for j in range(n) if a[i, j] != 0]
     if not free:
         raise GearcapError("A: all entries are zero (A.C. = 0 for every catalog choice)")
-    cand = [_candidates(cats[i], a[i, j], neighbors) for i, j in free]
+    for i, j in free:
+        if cats[i][j].size == 0:
+            raise GearcapError(f"catalog: no ratios for entry ({i}, {j}), which is non-zero in A")
+    cand = [_candidates(cats[i][j], a[i, j], neighbors) for i, j in free]
     counts = tuple(len(c) for c in cand)
 
     log_bound = None

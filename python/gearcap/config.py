@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ._core import GearcapError
-from .catalog import parse_catalog
+from .catalog import catalog_spec, parse_catalog
 from ._validate import ConfigError, _Ctx, _is_num, _tname
 from .config_postures import POSTURE_KEYS, joint_angles, per_posture, postures_table
 from .patterns import PATTERN_NAMES as _PATTERNS
@@ -75,7 +75,7 @@ class Problem:
     objective: str | None = None  # None: one posture; else one design for K postures (postures.OBJECTIVES)
     posture_names: list[str] = field(default_factory=list)  # K names when objective is set
     posture_weights: np.ndarray | None = None  # (K,) for "mean_log", None: equal
-    catalog: list[np.ndarray] | None = None  # n sorted arrays of available gear ratios (row i: joint i), or None
+    catalog: list[list[np.ndarray]] | None = None  # n x n sorted arrays of available gear ratios, or None
     catalog_neighbors: int | None = 2  # catalog ratios tried on each side of each optimal entry (None: all)
 
     @property
@@ -118,8 +118,7 @@ class Problem:
         if self.as_built is not None:
             gearing["as_built"] = self.as_built.tolist()
         if self.catalog is not None:
-            same = all(np.array_equal(c, self.catalog[0]) for c in self.catalog)
-            gearing["catalog"] = self.catalog[0].tolist() if same else [c.tolist() for c in self.catalog]
+            gearing["catalog"] = catalog_spec(self.catalog)
             gearing["catalog_neighbors"] = "all" if self.catalog_neighbors is None else self.catalog_neighbors
         if gearing:
             out["gearing"] = gearing
@@ -424,11 +423,17 @@ def _catalog(ctx: _Ctx, gearing: dict, n: int) -> tuple[list[np.ndarray] | None,
             raise ctx.err("gearing.catalog_neighbors", "needs gearing.catalog (the available gear ratios)")
         return None, 2
     v = gearing["catalog"]
-    ok = isinstance(v, list) and v and (all(_is_num(x) for x in v) or all(
-        isinstance(r, list) and r and all(_is_num(x) for x in r) for r in v))
+
+    def nums(x, empty_ok=False):
+        return isinstance(x, list) and (bool(x) or empty_ok) and all(_is_num(e) for e in x)
+
+    ok = (nums(v) or (isinstance(v, dict) and all(nums(x, True) for x in v.values()))
+          or (isinstance(v, list) and v and (all(nums(r) for r in v)
+                                             or all(isinstance(r, list) and r and all(nums(c, True) for c in r) for r in v))))
     if not ok:
-        raise ctx.err("gearing.catalog", f"expected a list of gear ratios, e.g. [30, 50, 80, 100], or {n} such lists "
-                      f"(one per joint); got {_tname(v)}")
+        raise ctx.err("gearing.catalog", f"expected a list of gear ratios, e.g. [30, 50, 80, 100]; a table "
+                      f"{{diagonal = [...], off_diagonal = [...]}}; {n} such lists (one per joint); or {n} x {n} "
+                      f"(one per entry); got {_tname(v)}")
     try:
         catalog = parse_catalog(v, n, "gearing.catalog")
     except GearcapError as exc:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ._core import GearcapError
-from .catalog import catalog_design
+from .catalog import catalog_design, catalog_spec
 from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
 
@@ -53,15 +53,25 @@ def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) 
             "candidates": list(res.candidates),
             "evaluated": res.evaluated,
         })
-    cat = problem.catalog
-    same = all(np.array_equal(c, cat[0]) for c in cat)
     return {
-        "ratios": cat[0].tolist() if same else [c.tolist() for c in cat],
+        "ratios": catalog_spec(problem.catalog),
         "neighbors": problem.catalog_neighbors,
         "designs": out,
         "best": None if all(d["score"] is None for d in out) else best_design(
             [np.nan if d["score"] is None else d["score"] for d in out], [np.asarray(d["pattern"]) for d in out]),
     }
+
+
+def _describe(spec) -> str:
+    """A catalog (`catalog_spec` form) in a table title."""
+    def nums(v):
+        return ", ".join(_fmt_num(x) for x in v) or "none"
+
+    if isinstance(spec, dict):
+        return f"diagonal {nums(spec.get('diagonal', []))}; off the diagonal {nums(spec.get('off_diagonal', []))}"
+    if spec and isinstance(spec[0], list):
+        return "one list per joint" if not (spec[0] and isinstance(spec[0][0], list)) else "one list per entry"
+    return nums(spec)
 
 
 def render_catalog(result: dict, console) -> None:
@@ -73,8 +83,7 @@ def render_catalog(result: dict, console) -> None:
         return
     multi = "postures" in result["results"]
     what = result["results"]["postures"]["score"] if multi else "A.C."
-    ratios = cat["ratios"]
-    shown = ", ".join(_fmt_num(v) for v in ratios) if ratios and not isinstance(ratios[0], list) else "one list per joint"
+    shown = _describe(cat["ratios"])
     per = "all" if cat["neighbors"] is None else f"{cat['neighbors']} on each side of the optimum"
     t = Table(title=f"designs with catalog ratios ({shown}; tried: {per})", show_lines=True)
     for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}),
@@ -129,8 +138,7 @@ def render_catalog_top(cat: dict[str, Any], score_name: str, console) -> None:
     """The ranked patterns again, by their catalog designs."""
     from rich.table import Table
 
-    ratios = cat["ratios"]
-    shown = ", ".join(_fmt_num(v) for v in ratios) if ratios and not isinstance(ratios[0], list) else "one list per joint"
+    shown = _describe(cat["ratios"])
     t = Table(title=f"the top patterns with catalog ratios ({shown}), ranked by their catalog designs", show_lines=True)
     for col, kw in (("catalog rank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
                     ("bits", {}), ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
