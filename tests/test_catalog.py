@@ -206,6 +206,8 @@ def test_one_catalog_per_joint_and_scale_invariance():
     ({"neighbors": 0}, "neighbors: expected a positive integer"),
     ({"max_combinations": 0}, "max_combinations: expected a positive integer"),
     ({"objective": "best"}, "objective: expected one of"),
+    ({"objective": "worst"}, "objective: needs several postures"),
+    ({"weights": [1.0]}, "weights: needs several postures"),
     ({"A": np.zeros((2, 2))}, "A: all entries are zero"),
     ({"A": np.ones((2, 2))}, "A: the continuous design has no finite A.C."),
     ({"A": np.eye(3)}, "Mm: expected shape (3, 3) or (K, 3, 3) to match A"),

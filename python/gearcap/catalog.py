@@ -166,7 +166,8 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
 
     ``A`` (n, n) is the continuous optimum (e.g. ``gearcap.optimize(...).A``); its zeros stay zero.
     ``catalog``: positive ratios for every entry; ``{"diagonal": [...], "off_diagonal": [...]}``; n
-    sequences (row i: the ratios available for joint i); or n x n sequences (`parse_catalog`). ``neighbors``: catalog ratios tried on each side of each entry's optimum (None: all).
+    sequences (row i: the ratios available for joint i); or n x n sequences (`parse_catalog`).
+    ``neighbors``: catalog ratios tried on each side of each entry's optimum (None: all).
     Mm, JtWJ: (n, n) for one posture, or (K, n, n) with ``objective`` / ``weights`` as in
     `gearcap.optimize_over_postures`. See the module docstring for the search.
     """
@@ -184,6 +185,10 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
     multi = mm.ndim == 3 or jj.ndim == 3
     if objective not in OBJECTIVES:
         raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
+    if not multi and (weights is not None or objective != "mean_log"):
+        given = "weights" if weights is not None else "objective"
+        raise GearcapError(f"{given}: needs several postures (Mm or JtWJ of shape (K, {n}, {n})); one posture "
+                           "maximizes its A.C.")
     if neighbors is not None and (isinstance(neighbors, bool) or not isinstance(neighbors, (int, np.integer)) or neighbors < 1):
         raise GearcapError(f"neighbors: expected a positive integer (catalog ratios per side) or None (all); got {neighbors!r}")
     if isinstance(max_combinations, bool) or not isinstance(max_combinations, (int, np.integer)) or max_combinations < 1:
