@@ -43,6 +43,7 @@ def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) 
             "pattern": des["pattern"],
             "A": res.A.tolist(),
             "score": float(np.exp(res.log_score)),
+            "log_score": res.log_score,
             "ac": np.exp(lac).tolist() if multi else float(np.exp(lac)),
             "ratio": ratio.tolist() if multi else float(ratio),
             "continuous_score": float(np.exp(res.log_score_continuous)),
@@ -126,10 +127,9 @@ def catalog_top(problem: Problem, top: list[dict[str, Any]]) -> dict[str, Any]:
     out = catalog_results(problem, designs, log_capacity_bound(mm, jj, rot, wp))
     for des, row in zip(out["designs"], top):
         des["rank"], des["pattern_id"], des["bits"] = row["rank"], row["pattern_id"], row["bits"]
-    scores = [-np.inf if d["score"] is None else d["score"] for d in out["designs"]]
-    # by catalog score; ties (1e-9) to fewer gear ratios, then the continuous rank
-    key = [(-round(float(np.log(v)) * 1e9) if v > 0 else np.inf, int(np.count_nonzero(d["pattern"])), d["rank"])
-           for v, d in zip(scores, out["designs"])]
+    # by catalog score (in log space); ties (1e-9) to fewer gear ratios, then the continuous rank
+    key = [(np.inf if d["score"] is None else -round(d["log_score"] * 1e9), int(np.count_nonzero(d["pattern"])), d["rank"])
+           for d in out["designs"]]
     out["order"] = sorted(range(len(key)), key=lambda k: key[k])
     return out
 
