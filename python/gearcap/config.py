@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from ._core import GearcapError
-from .catalog import catalog_spec, parse_catalog
 from ._validate import ConfigError, _Ctx, _is_num, _tname
+from .catalog import catalog_spec, parse_catalog
 from .config_postures import POSTURE_KEYS, joint_angles, per_posture, postures_table
 from .patterns import PATTERN_NAMES as _PATTERNS
 from .patterns import named_pattern
@@ -416,8 +416,8 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
     )
 
 
-def _catalog(ctx: _Ctx, gearing: dict, n: int) -> tuple[list[np.ndarray] | None, int | None]:
-    """gearing.catalog (ratios for every entry, or one list per joint) and gearing.catalog_neighbors."""
+def _catalog(ctx: _Ctx, gearing: dict, n: int) -> tuple[list[list[np.ndarray]] | None, int | None]:
+    """gearing.catalog (any form of `gearcap.catalog.parse_catalog`) and gearing.catalog_neighbors."""
     if "catalog" not in gearing:
         if "catalog_neighbors" in gearing:
             raise ctx.err("gearing.catalog_neighbors", "needs gearing.catalog (the available gear ratios)")
