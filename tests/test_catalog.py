@@ -255,6 +255,30 @@ def test_any_scale_gives_finite_catalog_designs(seed, log_scale, n, pattern):
     assert np.array_equal(res.A, ref.A) or abs(_score_np(Mm, J, rot, res.A) - ref.log_score) < 1e-9
 
 
+_leaf = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-5, 500), st.text(max_size=3), st.none(),
+                 st.booleans())
+
+
+@settings(max_examples=300, deadline=None)
+@given(spec=st.recursive(_leaf, lambda inner: st.one_of(
+    st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(["diagonal", "off_diagonal", "x"]), inner, max_size=2)),
+    max_leaves=12), n=st.integers(1, 3))
+def test_any_catalog_value_is_a_grid_or_a_named_error(spec, n):
+    """Whatever a user passes as a catalog: an n x n grid of sorted positive finite ratios, or a
+    GearcapError that names the argument (never another exception)."""
+    from gearcap.catalog import parse_catalog
+
+    try:
+        grid = parse_catalog(spec, n)
+    except gearcap.GearcapError as exc:
+        assert str(exc).startswith("catalog")
+        return
+    assert len(grid) == n and all(len(row) == n for row in grid)
+    for row in grid:
+        for c in row:
+            assert c.ndim == 1 and np.all(np.isfinite(c)) and np.all(c > 0) and np.all(np.diff(c) > 0)
+
+
 # ---- config and command line -----------------------------------------------------------------------
 
 CONFIG = {
