@@ -175,6 +175,14 @@ def test_several_postures_against_the_brute_force(objective):
     res = catalog_design(Mm, J, rot, A, cat, objective=objective, weights=weights, neighbors=None)
     assert res.log_score == pytest.approx(_brute(Mm, J, rot, A, _signed_full(A, cat), objective, weights), abs=1e-12)
     assert res.log_ac.shape == (3,)
+    # by default an exhaustive search takes at most 2e6 evaluations of eq. (14): 2e6 / 3 combinations here
+    import gearcap.catalog as gc
+
+    assert gc._EVALUATIONS == 2_000_000
+    wide = np.geomspace(1.0, 16.0, 300)  # 4 candidates per entry: 64 combinations
+    assert catalog_design(Mm, J, rot, A, wide, objective=objective, weights=weights).search == "exhaustive"
+    big = catalog_design(Mm, J, rot, A, wide, objective=objective, weights=weights, neighbors=60)
+    assert 2_000_000 // 3 < np.prod(big.candidates) <= 2_000_000 and big.search == "local"
     assert np.allclose(res.log_ac, log_ac_np(Mm, J, rot, res.A), atol=1e-12)
 
 

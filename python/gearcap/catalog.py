@@ -8,7 +8,8 @@ free entry, the catalog ratios nearest its magnitude in log scale (ratios are mu
 ``neighbors`` below and as many above, or the whole catalog), signed like the optimum's entry, and
 evaluates A.C. (eq. 14, in log space, on the Rust kernel in batches) for
 
-- every combination of those candidates when there are at most ``max_combinations`` of them
+- every combination of those candidates when there are at most ``max_combinations`` of them (by
+  default 2 x 10^6 / K for K postures: each combination costs K evaluations of eq. 14)
   (``search == "exhaustive"``: the best design over the candidate set, exactly), else
 - a local search from the nearest rounding (and from rounding every ratio down, and up): entry by
   entry, every candidate of that entry with the others held, then every pair of entries with all
@@ -40,6 +41,8 @@ __all__ = ["CatalogResult", "catalog_design", "parse_catalog", "catalog_spec"]
 
 #: combinations evaluated per kernel call, at most (bounded memory: 2^16 6 x 6 matrices are 19 MB)
 _CHUNK = 1 << 16
+#: evaluations of eq. (14) an exhaustive search may take by default (about 0.3 s at n = 6)
+_EVALUATIONS = 2_000_000
 #: the local search stops after this many passes over the entries even if it still improves
 _MAX_PASSES = 100
 
@@ -161,7 +164,7 @@ def _nearest(cand: np.ndarray, value: float) -> int:
 
 
 def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective="mean_log", weights=None,
-                   neighbors: int | None = 2, max_combinations: int = 2_000_000) -> CatalogResult:
+                   neighbors: int | None = 2, max_combinations: int | None = None) -> CatalogResult:
     """The best structure matrix with A's pattern and signs whose non-zero entries are catalog ratios.
 
     ``A`` (n, n) is the continuous optimum (e.g. ``gearcap.optimize(...).A``); its zeros stay zero.
@@ -191,8 +194,12 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
                            "maximizes its A.C.")
     if neighbors is not None and (isinstance(neighbors, bool) or not isinstance(neighbors, (int, np.integer)) or neighbors < 1):
         raise GearcapError(f"neighbors: expected a positive integer (catalog ratios per side) or None (all); got {neighbors!r}")
-    if isinstance(max_combinations, bool) or not isinstance(max_combinations, (int, np.integer)) or max_combinations < 1:
-        raise GearcapError(f"max_combinations: expected a positive integer; got {max_combinations!r}")
+    if max_combinations is None:
+        postures = max(mm.shape[0] if mm.ndim == 3 else 1, jj.shape[0] if jj.ndim == 3 else 1)
+        max_combinations = max(1, _EVALUATIONS // postures)
+    elif isinstance(max_combinations, bool) or not isinstance(max_combinations, (int, np.integer)) or max_combinations < 1:
+        raise GearcapError(f"max_combinations: expected a positive integer or None (2 x 10^6 / postures); "
+                           f"got {max_combinations!r}")
     cats = parse_catalog(catalog, n)
     free = [(i, j) for i in range(n) for j in range(n) if a[i, j] != 0]
     if not free:
