@@ -146,6 +146,23 @@ def test_local_search_is_a_local_optimum_and_never_worse_than_rounding():
                 assert _score_np(Mm, J, rot, B) <= res.log_score + 1e-11
 
 
+def test_local_search_leaves_a_singular_rounding():
+    """Every entry of A (all near 2) rounds to 1 (nearest in log scale), down to 1 and up to 5: three
+    singular starts; the local search still moves to an invertible design, one no change of one or two
+    entries improves (numpy), not above the brute force over the 16 combinations."""
+    A = np.array([[2.0, 2.0], [2.0, 2.01]])
+    cat = [1.0, 5.0]
+    res = catalog_design(MM, JJ, ROT, A, cat, neighbors=None, max_combinations=1)
+    assert res.search == "local" and res.log_score_nearest == -np.inf and np.isfinite(res.log_score)
+    assert res.log_score == pytest.approx(_score_np(MM, JJ, ROT, res.A), abs=1e-12)
+    assert res.log_score <= _brute(MM, JJ, ROT, A, _signed_full(A, cat)) + 1e-12
+    for (i, j), (p, q) in itertools.combinations_with_replacement(list(zip(*np.nonzero(A))), 2):
+        for u, v in itertools.product(cat, cat):
+            B = res.A.copy()
+            B[i, j], B[p, q] = u, v
+            assert _score_np(MM, JJ, ROT, B) <= res.log_score + 1e-12
+
+
 def test_local_search_against_the_exhaustive_one():
     """Never above the exhaustive optimum over the same candidates, and equal to it on most designs."""
     rng = np.random.default_rng(4)

@@ -321,7 +321,9 @@ def _local_search(cand, free, a, start, s_start, scores):
         m = int(np.argmax(s))
         # a strict gain beyond rounding (the same design re-evaluated gives the same bits, but a pass
         # must not chase 1-ulp differences between different designs forever)
-        if s[m] > best_s + 1e-14 * max(1.0, abs(best_s)) and any(idx[e] != k for e, k in choices[m]):
+        # (from a singular design, -inf, any finite value is a gain)
+        bar = best_s + 1e-14 * max(1.0, abs(best_s)) if np.isfinite(best_s) else best_s
+        if s[m] > bar and any(idx[e] != k for e, k in choices[m]):
             for e, k in choices[m]:
                 idx[e] = k
             best_s = float(s[m])
