@@ -201,14 +201,14 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
         raise GearcapError(f"max_combinations: expected a positive integer or None (2 x 10^6 / postures); "
                            f"got {max_combinations!r}")
     cats = parse_catalog(catalog, n)
-    free = [(i, j) for i in range(n) for j in range(n) if a[i, j] != 0]
-    if not free:
+    rows, cols = np.nonzero(a)  # the free entries, row-major
+    if rows.size == 0:
         raise GearcapError("A: all entries are zero (A.C. = 0 for every catalog choice)")
-    for i, j in free:
+    for i, j in zip(rows, cols):
         if cats[i][j].size == 0:
             raise GearcapError(f"catalog: no ratios for entry ({i}, {j}), which is non-zero in A")
-    cand = [_candidates(cats[i][j], a[i, j], neighbors) for i, j in free]
-    counts = tuple(len(c) for c in cand)
+    free = _Free(a, rows, cols, [_candidates(cats[i][j], a[i, j], neighbors) for i, j in zip(rows, cols)])
+    counts = tuple(len(c) for c in free.cand)
 
     log_bound = None
     if multi and objective == "worst_ratio":
@@ -219,27 +219,21 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
         lac = np.asarray(log_acceleration_capacity(mm, jj, rotor_inertia, batch[:, None] if multi else batch, w_phi), float)
         return log_score(lac, objective, weights, log_bound) if multi else lac
 
-    def design(idx) -> np.ndarray:
-        d = a.copy()
-        for e, (i, j) in enumerate(free):
-            d[i, j] = cand[e][idx[e]]
-        return d
-
-    nearest = [_nearest(c, a[i, j]) for c, (i, j) in zip(cand, free)]
+    nearest = [_nearest(c, v) for c, v in zip(free.cand, free.values)]
     s_cont = float(scores(a[None])[0])
-    s_near = float(scores(design(nearest)[None])[0])
+    s_near = float(scores(free.batch(nearest, 1))[0])
     if not np.isfinite(s_cont):
         raise GearcapError("A: the continuous design has no finite A.C. (a singular A): pass an optimum from gearcap.optimize")
 
     total = int(np.prod(np.asarray(counts, dtype=object)))
     if total <= max_combinations:
-        best_idx, best_s = _exhaustive(cand, free, a, counts, total, scores)
+        best_idx, best_s = _exhaustive(free, counts, scores)
         search, evaluated = "exhaustive", total
     else:
         best_idx, best_s, evaluated = None, -np.inf, 0
-        for start in _starts(cand, free, a, nearest):
-            s0 = s_near if start == nearest else float(scores(design(start)[None])[0])
-            idx, s, ev = _local_search(cand, free, a, start, s0, scores)
+        for start in _starts(free, nearest):
+            s0 = s_near if start == nearest else float(scores(free.batch(start, 1))[0])
+            idx, s, ev = _local_search(free, start, s0, scores)
             evaluated += ev + 1
             if best_idx is None or s > best_s:
                 best_idx, best_s = idx, s
@@ -247,30 +241,48 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
     if not np.isfinite(best_s):
         raise GearcapError(f"catalog: no combination of the candidate ratios gives an invertible A ({search} search over "
                            f"{evaluated} designs); widen the catalog or neighbors")
-    A_best = design(best_idx)
+    A_best = free.batch(best_idx, 1)[0]
     lac = np.asarray(log_acceleration_capacity(mm, jj, rotor_inertia, A_best, w_phi), float)
-    return CatalogResult(A=A_best, log_score=float(best_s), log_ac=lac if multi else float(lac), A_nearest=design(nearest),
+    return CatalogResult(A=A_best, log_score=float(best_s), log_ac=lac if multi else float(lac), A_nearest=free.batch(nearest, 1)[0],
                          log_score_nearest=s_near, log_score_continuous=s_cont, search=search, candidates=counts,
                          evaluated=int(evaluated) + 2)
 
 
-def _exhaustive(cand, free, a, counts, total, scores):
+@dataclass(frozen=True)
+class _Free:
+    """The free entries of the continuous design ``a`` (at ``rows``, ``cols``, row-major) and each one's
+    catalog candidates."""
+
+    a: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    cand: list[np.ndarray]
+
+    @property
+    def values(self) -> np.ndarray:
+        return self.a[self.rows, self.cols]
+
+    def batch(self, idx, size: int) -> np.ndarray:
+        """``size`` copies of the design with candidate ``idx[e]`` at free entry e."""
+        out = np.broadcast_to(self.a, (size, *self.a.shape)).copy()
+        out[:, self.rows, self.cols] = [c[k] for c, k in zip(self.cand, idx)]
+        return out
+
+
+def _exhaustive(free: _Free, counts, scores):
     """Every combination, the first best wins. The last free entries whose combinations fit in a chunk
     form an inner block built once; each chunk is that block with the outer entries set (a copy and a
     few scalar writes, not a mixed-radix decode of every design)."""
-    m = len(free)
-    inner, size = m, 1
+    cand, rows, cols = free.cand, free.rows, free.cols
+    inner, size = len(cand), 1
     while inner > 0 and size * counts[inner - 1] <= max(_CHUNK, counts[-1]):
         inner -= 1
         size *= counts[inner]
-    rows = np.array([i for i, _ in free])
-    cols = np.array([j for _, j in free])
-    block = np.broadcast_to(a, (size, *a.shape)).copy()
+    block = np.broadcast_to(free.a, (size, *free.a.shape)).copy()
     digits = np.unravel_index(np.arange(size), counts[inner:])
     block[:, rows[inner:], cols[inner:]] = np.stack([c[d] for c, d in zip(cand[inner:], digits)], axis=1)
     best_s, best_k = -np.inf, 0
-    outer_counts = counts[:inner]
-    for o, outer in enumerate(itertools.product(*(range(c) for c in outer_counts))):
+    for o, outer in enumerate(itertools.product(*(range(c) for c in counts[:inner]))):
         batch = block.copy()
         for e, d in enumerate(outer):
             batch[:, rows[e], cols[e]] = cand[e][d]
@@ -282,7 +294,7 @@ def _exhaustive(cand, free, a, counts, total, scores):
     return [int(d) for d in np.unravel_index(best_k, counts)], best_s
 
 
-def _starts(cand, free, a, nearest) -> list[list[int]]:
+def _starts(free: _Free, nearest) -> list[list[int]]:
     """Starts of the local search: the nearest rounding, then every ratio rounded down, then every ratio
     rounded up (to the catalog ratio just below / at or above the continuous one, where there is one):
     on 60 random 4 x 4 designs the three starts missed the exhaustive optimum once (by 0.46 % of A.C.),
@@ -290,8 +302,8 @@ def _starts(cand, free, a, nearest) -> list[list[int]]:
     out = [list(nearest)]
     for down in (True, False):
         st = []
-        for c, (i, j), k in zip(cand, free, nearest):
-            mag, x = np.abs(c), abs(a[i, j])
+        for c, v, k in zip(free.cand, free.values, nearest):
+            mag, x = np.abs(c), abs(v)
             side = np.flatnonzero(mag < x if down else mag >= x)
             st.append(int(side[-1] if down else side[0]) if side.size else k)
         if st not in out:
@@ -299,54 +311,46 @@ def _starts(cand, free, a, nearest) -> list[list[int]]:
     return out
 
 
-def _local_search(cand, free, a, start, s_start, scores):
+def _local_search(free: _Free, start, s_start, scores):
     """Local search from ``start``: best-candidate moves of one entry at a time (row-major order) until a
     pass changes nothing, then of every pair of entries at once (all their candidate combinations, in
     one batch per pair) - a pair move escapes where two entries must change together, e.g. to keep a
     determinant from cancelling - and back to single moves after any gain, until neither improves."""
+    cand, rows, cols = free.cand, free.rows, free.cols
     idx = list(start)
     best_s, evaluated = s_start, 0
-    rows = np.array([i for i, _ in free])
-    cols = np.array([j for _, j in free])
 
-    def current(size):
-        batch = np.broadcast_to(a, (size, *a.shape)).copy()
-        batch[:, rows, cols] = [c[k] for c, k in zip(cand, idx)]
-        return batch
-
-    def take(s, choices):
-        """Move to the best of ``choices`` (lists of (entry, candidate)) if it gains beyond rounding."""
-        nonlocal best_s
+    def move(entries, picks) -> bool:
+        """Score the designs with candidates ``picks[:, m]`` at ``entries`` (the others held) and move to
+        the best if it gains beyond rounding."""
+        nonlocal best_s, evaluated
+        batch = free.batch(idx, picks.shape[1])
+        for e, p in zip(entries, picks):
+            batch[:, rows[e], cols[e]] = cand[e][p]
+        evaluated += picks.shape[1]
+        s = scores(batch)
         s = np.where(np.isnan(s), -np.inf, s)
         m = int(np.argmax(s))
         # a strict gain beyond rounding (the same design re-evaluated gives the same bits, but a pass
-        # must not chase 1-ulp differences between different designs forever)
-        # (from a singular design, -inf, any finite value is a gain)
+        # must not chase 1-ulp differences between different designs forever); from a singular design
+        # (-inf) any finite value is a gain
         bar = best_s + 1e-14 * max(1.0, abs(best_s)) if np.isfinite(best_s) else best_s
-        if s[m] > bar and any(idx[e] != k for e, k in choices[m]):
-            for e, k in choices[m]:
-                idx[e] = k
+        if s[m] > bar and any(idx[e] != p[m] for e, p in zip(entries, picks)):
+            for e, p in zip(entries, picks):
+                idx[e] = int(p[m])
             best_s = float(s[m])
             return True
         return False
 
     for _ in range(_MAX_PASSES):
         moved = False
-        for e, (i, j) in enumerate(free):
-            batch = current(len(cand[e]))
-            batch[:, i, j] = cand[e]
-            evaluated += len(cand[e])
-            moved |= take(scores(batch), [[(e, k)] for k in range(len(cand[e]))])
+        for e in range(len(cand)):
+            moved |= move([e], np.arange(len(cand[e]))[None])
         if moved:
             continue
-        for e, f in itertools.combinations(range(len(free)), 2):
+        for e, f in itertools.combinations(range(len(cand)), 2):
             ke, kf = np.meshgrid(np.arange(len(cand[e])), np.arange(len(cand[f])), indexing="ij")
-            ke, kf = ke.ravel(), kf.ravel()
-            batch = current(ke.size)
-            batch[:, rows[e], cols[e]] = cand[e][ke]
-            batch[:, rows[f], cols[f]] = cand[f][kf]
-            evaluated += ke.size
-            moved |= take(scores(batch), [[(e, int(x)), (f, int(y))] for x, y in zip(ke, kf)])
+            moved |= move([e, f], np.stack([ke.ravel(), kf.ravel()]))
         if not moved:
             break
     return idx, best_s, evaluated

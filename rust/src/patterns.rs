@@ -1091,12 +1091,11 @@ mod tests {
     /// state taken over columns instead of rows).
     fn spec_orbits_of_six() -> u64 {
         use std::collections::HashMap;
-        // state: the set of row subsets the columns so far can be matched onto (as `step` over rows)
-        let mut cur: HashMap<u64, u64> = HashMap::from([(1u64, 1u64)]);
-        // non-decreasing sequences of 6 column values: process values in increasing order, each
-        // taken 0..=6 times in total
+        // by_len[l]: (the set of row subsets the l columns so far can be matched onto, as `step`
+        // over rows) -> ways. Non-decreasing sequences of 6 column values: values in increasing
+        // order, each taken 0..=6 times in total.
         let mut by_len: Vec<HashMap<u64, u64>> = vec![HashMap::new(); 7];
-        by_len[0] = std::mem::take(&mut cur);
+        by_len[0].insert(1, 1); // no columns: the empty subset, one way
         for v in 0u32..64 {
             let mut next = by_len.clone();
             for len in 0..6 {
