@@ -799,6 +799,50 @@ def test_invariances(n, kind):
     assert r.log_ac == pytest.approx(ref.log_ac(Mm, J2, rot, r.A, w), abs=1e-10)
 
 
+@pytest.mark.parametrize("n,kind", INV, ids=[f"n{n}-{k}" for n, k in INV])
+def test_each_lines_motor_scales_the_optimum_by_its_own_factor(n, kind):
+    """Another motor on line r (rotor inertia I_r -> I'_r, W_phi,r -> W'_r) maps every design A to
+    A diag(sqrt(I / I')), same pattern and same M_r, so the optimal A.C. changes by exactly
+    prod_r sqrt((W'_r / I'_r) / (W_r / I_r)) and column r of the optimum by sqrt(I_r / I'_r): the best
+    motor for each line is the largest W_phi / I (tau^2 / I), whatever the mechanism and pattern
+    (README, "Choosing motors"). Expected values from eq. (14) in numpy, not from the solver."""
+    Mm, J, rot = instance(n, 23)
+    P = pattern_of(kind, n, 23)
+    rng = np.random.default_rng(50 + n)
+    base = gearcap.optimize(Mm, J, rot, P, thorough=True)
+    rot2 = rot * np.exp(rng.uniform(-4, 4, n))
+    w2 = np.exp(rng.uniform(-3, 3, n))
+    mapped = base.A * np.sqrt(rot / rot2)[None, :]
+    expected = ref.log_ac(Mm, J, rot2, mapped, w2)
+    assert expected == pytest.approx(base.log_ac + 0.5 * np.sum(np.log(rot / rot2) + np.log(w2)), abs=1e-9)
+    r = gearcap.optimize(Mm, J, rot2, P, w2, thorough=True)
+    assert r.log_ac == pytest.approx(expected, abs=1e-9)
+    assert r.ratio == pytest.approx(base.ratio, rel=1e-9)
+    if kind in ("diagonal", "upper", "lower", "upper_zeros") or bool(base.unique):
+        np.testing.assert_allclose(((r.A * rot2) @ r.A.T), (base.A * rot) @ base.A.T, rtol=1e-7,
+                                   atol=1e-9 * np.abs(Mm).max())
+    if kind in ("diagonal", "upper", "lower"):
+        assert same_up_to_column_signs(r.A, mapped, 1e-8)
+
+
+@pytest.mark.parametrize("objective", ["mean_log", "worst", "worst_ratio"])
+def test_each_lines_motor_scales_the_posture_optimum_too(objective):
+    """The same map is posture-independent, so one design for K postures moves the same way."""
+    n, K = 3, 4
+    rng = np.random.default_rng(7)
+    Mm = np.stack([R.random_instance(rng, n)[0] for _ in range(K)])
+    J = np.stack([ref.random_spd(rng, n) for _ in range(K)])
+    rot = np.exp(rng.uniform(-3, 0, n))
+    rot2 = rot * np.exp(rng.uniform(-3, 3, n))
+    for P in ("diagonal", R.cyclic_band(n)):
+        base = gearcap.optimize_over_postures(Mm, J, rot, P, objective=objective, thorough=True)
+        r = gearcap.optimize_over_postures(Mm, J, rot2, P, objective=objective, thorough=True)
+        mapped = base.A * np.sqrt(rot / rot2)[None, :]
+        expected = np.array([ref.log_ac(Mm[k], J[k], rot2, mapped) for k in range(K)])
+        np.testing.assert_allclose(r.log_ac, expected, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(r.log_ac, base.log_ac + 0.5 * np.log(rot / rot2).sum(), rtol=0, atol=1e-8)
+
+
 # ---- batches --------------------------------------------------------------------------------------
 
 FIELDS = ["A", "M_r", "ac", "log_ac", "bound", "ratio", "attains_bound", "unique", "converged", "iterations",
