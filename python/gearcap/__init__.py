@@ -20,6 +20,7 @@ from .optimize import STATUS, OptimizeResult, optimize
 from .patterns import PATTERN_NAMES, named_pattern
 from .postures import PostureResult, optimize_over_postures
 from .catalog import CatalogResult, catalog_design
+from .bounded import BoundedResult, bounded_design
 from .enumerate import (
     PatternChunk,
     PatternFamily,
@@ -37,6 +38,7 @@ from .enumerate import (
 from .sweep import RankingSummary, ResultStore, Sweep, SweepTable, contains_full_triangle, sweep
 
 __all__ = [
+    "BoundedResult",
     "CatalogResult",
     "GearcapError",
     "PatternChunk",
@@ -63,6 +65,7 @@ __all__ = [
     "STATUS",
     "__version__",
     "acceleration_capacity",
+    "bounded_design",
     "capacity_bound",
     "catalog_design",
     "closed_form",

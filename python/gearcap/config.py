@@ -27,6 +27,7 @@ import numpy as np
 
 from ._core import GearcapError
 from ._validate import ConfigError, _Ctx, _is_num, _tname
+from .bounded import limits_spec, parse_limits
 from .catalog import catalog_spec, parse_catalog
 from .config_postures import POSTURE_KEYS, joint_angles, per_posture, postures_table
 from .patterns import PATTERN_NAMES as _PATTERNS
@@ -77,6 +78,8 @@ class Problem:
     posture_weights: np.ndarray | None = None  # (K,) for "mean_log", None: equal
     catalog: list[list[np.ndarray]] | None = None  # n x n sorted arrays of available gear ratios, or None
     catalog_neighbors: int | None = 2  # catalog ratios tried on each side of each optimal entry (None: all)
+    ratio_max: np.ndarray | None = None  # (n, n) largest gear-ratio magnitudes (inf: none), or None: no limits
+    ratio_min: np.ndarray | None = None  # (n, n) smallest gear-ratio magnitudes, or None
 
     @property
     def n(self) -> int:
@@ -120,6 +123,9 @@ class Problem:
         if self.catalog is not None:
             gearing["catalog"] = catalog_spec(self.catalog)
             gearing["catalog_neighbors"] = "all" if self.catalog_neighbors is None else self.catalog_neighbors
+        for key in ("ratio_max", "ratio_min"):
+            if getattr(self, key) is not None:
+                gearing[key] = limits_spec(getattr(self, key))
         if gearing:
             out["gearing"] = gearing
         if self.plot:
@@ -203,7 +209,7 @@ URDF_KEYS = {"file", "example_robot_data", "joints", *POSTURE_KEYS, "other_joint
              "end_effector", "outputs", "reference_frame", "transmissions"}
 MOTOR_KEYS = {"rotor_inertia", "w_phi", "names"}
 TASK_KEYS = {"w_x"}
-GEARING_KEYS = {"pattern", "as_built", "catalog", "catalog_neighbors"}
+GEARING_KEYS = {"pattern", "as_built", "catalog", "catalog_neighbors", "ratio_max", "ratio_min"}
 PLOT_KEYS = {"format", "slice", "span"}
 
 
@@ -381,6 +387,7 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         as_built = urdf_A
 
     catalog, neighbors = _catalog(ctx, gearing, n)
+    ratio_max, ratio_min = _limits(ctx, gearing, n)
 
     # plot options
     fmt = ctx.string(plot, "format", "plot.format", choices=("png", "svg"))
@@ -412,8 +419,33 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         joint_names=joint_names, actuator_names=actuator_names, output_names=output_names, units=units, kind=kind,
         source=source, notes=notes, plot=plot_opts, path=origin,
         objective=objective, posture_names=posture_names, posture_weights=posture_weights,
-        catalog=catalog, catalog_neighbors=neighbors,
+        catalog=catalog, catalog_neighbors=neighbors, ratio_max=ratio_max, ratio_min=ratio_min,
     )
+
+
+def _limits(ctx: _Ctx, gearing: dict, n: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """gearing.ratio_max / ratio_min (any form of `gearcap.bounded.parse_limits`), as (n, n) arrays or None."""
+    out = []
+    for key, default in (("ratio_max", np.inf), ("ratio_min", 0.0)):
+        if key not in gearing:
+            out.append(None)
+            continue
+        v = gearing[key]
+
+        def has_bool(x):
+            return isinstance(x, bool) or (isinstance(x, (list, dict)) and any(has_bool(e) for e in (x.values() if isinstance(x, dict) else x)))
+
+        if has_bool(v):  # numpy would read true as 1
+            raise ctx.err(f"gearing.{key}", f"expected gear-ratio limits (numbers >= 0, inf for none); got {_tname(v)}")
+        try:
+            out.append(parse_limits(v, n, f"gearing.{key}", default))
+        except GearcapError as exc:
+            raise ctx.err("", str(exc)) from None
+    hi, lo = out
+    if hi is not None and lo is not None and np.any(lo > hi):
+        i, j = (int(x) for x in np.argwhere(lo > hi)[0])
+        raise ctx.err("gearing.ratio_min", f"entry ({i}, {j}) is {lo[i, j]:g}, above gearing.ratio_max's {hi[i, j]:g}")
+    return hi, lo
 
 
 def _catalog(ctx: _Ctx, gearing: dict, n: int) -> tuple[list[list[np.ndarray]] | None, int | None]:

@@ -124,10 +124,17 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         results = posture_results(problem, command, todo, optimize)
     else:
         results = _one_posture_results(problem, command, todo, optimize)
+    limited = results["designs"]
+    if problem.ratio_max is not None or problem.ratio_min is not None:
+        from .report_limits import limit_results
+
+        results["limits"] = limit_results(problem, results["designs"], results["log_bound"])
+        # with limits, the catalog rounds the design within them (and offers only ratios within them)
+        limited = [des if d.get("error") else {**des, "A": d["A"]} for des, d in zip(results["designs"], results["limits"]["designs"])]
     if problem.catalog is not None:
         from .report_catalog import catalog_results
 
-        results["catalog"] = catalog_results(problem, results["designs"], results["log_bound"])
+        results["catalog"] = catalog_results(problem, limited, results["log_bound"])
     return {
         "gearcap_version": __version__,
         "format": 2 if problem.multi_posture else 1,
@@ -334,6 +341,10 @@ def _footer(result: dict, console, what: str) -> None:
         from .report_catalog import render_catalog
 
         render_catalog(result, console)
+    if r.get("limits"):
+        from .report_limits import render_limits
+
+        render_limits(result, console)
     if r.get("gain_own_pattern") is not None:
         console.print(f"re-choosing the gear ratios of the as-built pattern: {what} {100 * r['gain_own_pattern']:+.3f} %; "
                       f"best pattern ({r['designs'][r['best']]['label']}): {100 * r['gain_best_pattern']:+.3f} %")

@@ -27,11 +27,15 @@ def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) 
     """The catalog section of a result: one entry per design of ``designs`` (same order)."""
     multi = problem.multi_posture
     objective = problem.objective or "mean_log"
+    catalog = _within_limits(problem)
     out = []
     for des in designs:
         A = np.asarray(des["A"], float)
+        if des.get("error"):  # e.g. no design within the ratio limits
+            out.append({"label": des["label"], "pattern": des["pattern"], "error": des["error"], "score": None})
+            continue
         try:
-            res = catalog_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, problem.catalog, problem.w_phi,
+            res = catalog_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, catalog, problem.w_phi,
                                  objective=objective, weights=problem.posture_weights, neighbors=problem.catalog_neighbors)
         except GearcapError as exc:  # e.g. every candidate A singular: reported on its row, the rest stands
             out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
@@ -61,6 +65,16 @@ def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) 
         "best": None if all(d["score"] is None for d in out) else best_design(
             [np.nan if d["score"] is None else d["score"] for d in out], [np.asarray(d["pattern"]) for d in out]),
     }
+
+
+def _within_limits(problem: Problem):
+    """The catalog, without the ratios outside [ratio_min, ratio_max] (per entry) when the config has limits."""
+    if problem.ratio_max is None and problem.ratio_min is None:
+        return problem.catalog
+    n = problem.n
+    hi = np.full((n, n), np.inf) if problem.ratio_max is None else problem.ratio_max
+    lo = np.zeros((n, n)) if problem.ratio_min is None else problem.ratio_min
+    return [[c[(c >= lo[i, j]) & (c <= hi[i, j])] for j, c in enumerate(row)] for i, row in enumerate(problem.catalog)]
 
 
 def _describe(spec) -> str:

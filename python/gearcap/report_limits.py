@@ -1,0 +1,109 @@
+"""``gearcap optimize`` / ``evaluate`` with gear-ratio limits: each optimal design within [ratio_min, ratio_max].
+
+`limit_results` turns every optimal design of a result into the best design whose gear ratios lie
+within the config's limits (`gearcap.bounded_design`: A.C. for one posture, the weighted mean of
+log A.C. for several with objective mean_log) and says which entries sit at a limit and what the
+limits cost against the unlimited optimum. `render_limits` prints the table.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ._core import GearcapError
+from .bounded import bounded_design, limits_spec
+from .config import Problem
+from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
+
+__all__ = ["limit_results", "render_limits"]
+
+
+def limit_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
+    """The limits section of a result: one entry per design of ``designs`` (same order)."""
+    multi = problem.multi_posture
+    out = []
+    for des in designs:
+        A = np.asarray(des["A"], float)
+        try:
+            if multi and (problem.objective or "mean_log") != "mean_log":
+                raise GearcapError(f"ratio limits: supported with objective mean_log only (the max-min objective "
+                                   f"{problem.objective!r} is not smooth)")
+            res = bounded_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, ratio_max=problem.ratio_max,
+                                 ratio_min=problem.ratio_min, w_phi=problem.w_phi,
+                                 weights=problem.posture_weights if multi else None)
+        except GearcapError as exc:  # reported on its row; the rest stands
+            out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
+            continue
+        lac = np.asarray(res.log_ac, float)
+        ratio = np.exp(lac - np.asarray(log_bound, float))
+        out.append({
+            "label": des["label"],
+            "pattern": des["pattern"],
+            "A": res.A.tolist(),
+            "score": float(np.exp(res.log_score)),
+            "log_score": res.log_score,
+            "ac": np.exp(lac).tolist() if multi else float(np.exp(lac)),
+            "ratio": ratio.tolist() if multi else float(ratio),
+            "continuous_score": float(np.exp(res.log_score_continuous)),
+            "loss": res.loss,
+            "at_upper": res.at_upper.astype(int).tolist(),
+            "at_lower": res.at_lower.astype(int).tolist(),
+            "converged": res.converged,
+            "grad_norm": res.grad_norm,
+            "runs": res.runs,
+            "iterations": res.iterations,
+        })
+    return {
+        "ratio_max": None if problem.ratio_max is None else limits_spec(problem.ratio_max),
+        "ratio_min": None if problem.ratio_min is None else limits_spec(problem.ratio_min),
+        "designs": out,
+        "best": None if all(d["score"] is None for d in out) else best_design(
+            [np.nan if d["score"] is None else d["score"] for d in out], [np.asarray(d["pattern"]) for d in out]),
+    }
+
+
+def _describe(spec) -> str:
+    if spec is None:
+        return "none"
+    if isinstance(spec, dict):
+        return f"diagonal {_fmt_num(float(spec['diagonal']))}, off the diagonal {_fmt_num(float(spec['off_diagonal']))}"
+    if isinstance(spec, list):
+        return "per joint" if not isinstance(spec[0], list) else "per entry"
+    return _fmt_num(float(spec))
+
+
+def _held(d: dict) -> str:
+    up = [f"({i}, {j})" for i, j in zip(*np.nonzero(np.asarray(d["at_upper"])))]
+    lo = [f"({i}, {j})" for i, j in zip(*np.nonzero(np.asarray(d["at_lower"])))]
+    parts = ([f"max: {' '.join(up)}"] if up else []) + ([f"min: {' '.join(lo)}"] if lo else [])
+    return "\n".join(parts) or "none"
+
+
+def render_limits(result: dict, console) -> None:
+    """The designs within the ratio limits against their unlimited optima."""
+    from rich.table import Table
+
+    lim = result["results"].get("limits")
+    if not lim:
+        return
+    multi = "postures" in result["results"]
+    what = result["results"]["postures"]["score"] if multi else "A.C."
+    t = Table(title=f"gear ratios within limits (max {_describe(lim['ratio_max'])}; min {_describe(lim['ratio_min'])})",
+              show_lines=True)
+    for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}),
+                    (what, {"justify": "right"}),
+                    ("vs unlimited\n" + ("lowest A.C./bound" if multi else "A.C./bound"), {"justify": "right"}),
+                    ("entries at a limit", {}), ("", {})):
+        t.add_column(col, **kw)
+    for k, d in enumerate(lim["designs"]):
+        if d.get("error"):
+            t.add_row(f"limited, {d['label']}", _fmt_pattern(d["pattern"]), "", "", "", "", f"[red]{d['error']}[/red]")
+            continue
+        flag = "[bold green]best[/bold green]" if k == lim["best"] else ""
+        if not d["converged"]:
+            flag += "\n[yellow]not converged[/yellow]"
+        t.add_row(f"limited, {d['label']}", _fmt_pattern(d["pattern"]), _fmt_matrix(d["A"]), _fmt_num(d["score"]),
+                  f"{-100 * d['loss']:+.3f} %\n{np.min(d['ratio']):.6f}", _held(d), flag)
+    console.print(t)

@@ -1,0 +1,325 @@
+"""Gear ratios within limits (`gearcap.bounded_design`, `[gearing] ratio_max` / `ratio_min`).
+
+Expected values come from independent computations: the 1-DOF principle (eqs. 5-7) where M_m is
+diagonal (the diagonal pattern then separates joint by joint), scipy's L-BFGS-B from many random
+starts on the same box problem with eq. (14) in numpy (`posture_reference.log_ac_np`), and central
+finite differences of that numpy A.C. for the optimality conditions; never gearcap's own output.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from posture_reference import log_ac_np
+from scipy.optimize import minimize
+
+import gearcap
+from gearcap import GearcapError
+from gearcap.bounded import bounded_design, limits_spec, parse_limits
+from gearcap.cli import main
+from gearcap.config import parse_config
+
+MM = np.array([[958.0, 29.4], [29.4, 107.0]])
+J58 = np.array([[0.0, 16.38], [22.86, 6.91]])
+JJ = J58.T @ J58
+ROT = np.array([0.088, 0.1])
+
+
+def _mechanism(rng, n, K=None):
+    shape = (n, n) if K is None else (K, n, n)
+    X = rng.normal(size=shape)
+    Mm = X @ np.swapaxes(X, -1, -2) + 0.3 * np.eye(n)
+    Y = rng.normal(size=shape)
+    J = Y @ np.swapaxes(Y, -1, -2) + 0.1 * np.eye(n)
+    tr = np.trace(Mm if K is None else Mm[0])
+    rot = 10 ** rng.uniform(-4, -2, n) * tr
+    return Mm, J, rot
+
+
+def _score(Mm, J, rot, A, weights=None):
+    Mm = np.asarray(Mm, float)
+    lac = log_ac_np(Mm if Mm.ndim == 3 else Mm[None], J if np.ndim(J) == 3 else np.asarray(J)[None], rot, A)
+    w = np.ones(lac.size) if weights is None else np.asarray(weights, float)
+    return float(lac @ (w / w.sum()))
+
+
+def _scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1):
+    """max of eq. (14) over A's free entries with A's signs and |entry| in [lo, hi] (L-BFGS-B, random starts)."""
+    rows, cols = np.nonzero(A)
+    sg = np.sign(A[rows, cols])
+    l, h = lo[rows, cols], hi[rows, cols]
+    top = np.where(np.isfinite(h), h, np.maximum(l, np.abs(A[rows, cols])) * 30)
+    bottom = np.where(l > 0, l, np.minimum(top, np.abs(A[rows, cols])) / 30)
+    rng = np.random.default_rng(seed)
+
+    def f(m):
+        B = np.zeros_like(A)
+        B[rows, cols] = sg * m
+        v = _score(Mm, J, rot, B, weights)
+        return -v if np.isfinite(v) else 1e300
+
+    best = None
+    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
+    for x0 in x0s:
+        o = minimize(f, x0, method="L-BFGS-B", bounds=list(zip(l, np.where(np.isfinite(h), h, None))),
+                     options=dict(ftol=1e-15, gtol=1e-11, maxiter=20000))
+        if best is None or o.fun < best.fun:
+            best = o
+    return -best.fun
+
+
+# ---- closed forms ---------------------------------------------------------------------------------
+
+
+def test_uncorrelated_joints_follow_the_1dof_principle_clipped():
+    """Diagonal M_m, diagonal pattern: A.C. is a product of 1-DOF terms g / (I_L + I g^2) (eqs. 5-7),
+    each increasing up to g* = sqrt(I_L / I) and decreasing after it: the optimum is g* clipped."""
+    IL = np.array([4.0, 1.0, 0.25, 2.0])
+    Mm, J, I = np.diag(IL), np.eye(4), np.array([1e-4, 1e-4, 1e-4, 4e-4])
+    g_star = np.sqrt(IL / I)
+    np.testing.assert_allclose(np.diag(gearcap.optimize(Mm, J, I, "diagonal").A), g_star, rtol=1e-12)
+    hi = np.array([120.0, 150.0, 40.0, 1e3])
+    lo = np.array([0.0, 110.0, 0.0, 80.0])
+    res = bounded_design(Mm, J, I, np.diag(g_star), ratio_max=hi, ratio_min=lo)
+    expect = np.clip(g_star, lo, hi)
+    np.testing.assert_allclose(np.diag(res.A), expect, rtol=1e-9)
+    np.testing.assert_array_equal(res.at_upper.diagonal(), [True, False, True, False])
+    np.testing.assert_array_equal(res.at_lower.diagonal(), [False, True, False, True])
+    term = lambda g: np.log(g) - np.log(IL + I * g ** 2)  # noqa: E731
+    assert res.log_score - res.log_score_continuous == pytest.approx(np.sum(term(expect) - term(g_star)), abs=1e-12)
+    assert res.loss == pytest.approx(-np.expm1(np.sum(term(expect) - term(g_star))), rel=1e-9)
+    assert res.converged
+
+
+def test_a_design_inside_the_limits_is_returned_as_it_is():
+    A = gearcap.optimize(MM, JJ, ROT, "upper", thorough=True).A
+    res = bounded_design(MM, JJ, ROT, A, ratio_max=200, ratio_min=1)
+    np.testing.assert_array_equal(res.A, A)
+    assert res.loss == 0 and res.runs == 0 and not res.at_upper.any()
+
+
+def test_the_paper_arm_with_a_capped_reducer_against_scipy():
+    A = gearcap.optimize(MM, JJ, ROT, "upper", thorough=True).A  # a11 = 103.9
+    for hi in (100.0, 80.0, 50.0, {"diagonal": 200.0, "off_diagonal": 5.0}):
+        res = bounded_design(MM, JJ, ROT, A, ratio_max=hi)
+        ref = _scipy_box(MM, JJ, ROT, A, np.zeros((2, 2)), parse_limits(hi, 2, "hi", np.inf))
+        assert res.log_score == pytest.approx(ref, abs=1e-9)
+        assert res.log_score >= ref - 1e-10
+        assert res.log_score == pytest.approx(_score(MM, JJ, ROT, res.A), abs=1e-12)
+        assert np.all(np.abs(res.A) <= parse_limits(hi, 2, "hi", np.inf) * (1 + 1e-12))
+
+
+# ---- against scipy on random instances -----------------------------------------------------------
+
+CASES = [(n, p, seed) for n in (2, 3, 4) for p in ("diagonal", "upper", "cyclic") for seed in range(3)]
+
+
+@pytest.mark.parametrize("n,pattern,seed", CASES, ids=[f"n{n}-{p}-{s}" for n, p, s in CASES])
+def test_random_limits_against_scipy_multistart(n, pattern, seed):
+    rng = np.random.default_rng(100 * n + seed)
+    Mm, J, rot = _mechanism(rng, n)
+    A = gearcap.optimize(Mm, J, rot, pattern, thorough=True).A
+    mag = np.abs(A)
+    # limits that cut into the optimum: caps below some entries, floors above others
+    hi = np.where(rng.random((n, n)) < 0.5, mag * rng.uniform(0.3, 0.9, (n, n)), np.inf)
+    lo = np.where((rng.random((n, n)) < 0.3) & ~np.isfinite(hi), mag * rng.uniform(1.1, 2.0, (n, n)), 0.0)
+    res = bounded_design(Mm, J, rot, A, ratio_max=hi, ratio_min=lo)
+    ref = _scipy_box(Mm, J, rot, A, lo, hi)
+    assert res.converged
+    assert res.log_score >= ref - 1e-9, (res.log_score, ref)
+    assert res.log_score == pytest.approx(ref, abs=1e-7)
+    free = A != 0
+    m = np.abs(res.A)[free]
+    assert np.all(m <= hi[free] * (1 + 1e-12)) and np.all(m >= lo[free] * (1 - 1e-12))
+    assert np.all(np.sign(res.A)[free] * np.sign(A)[free] >= 0) and np.all(res.A[~free] == 0)  # A's signs (or 0)
+    assert res.log_score <= res.log_score_continuous + 1e-12
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kkt_conditions_by_finite_differences(seed):
+    """At the result, d log A.C. / d|a| is ~0 on entries strictly inside their limits, >= 0 at an upper
+    limit and <= 0 at a lower one (numpy A.C., central differences in log |a|)."""
+    rng = np.random.default_rng(seed)
+    n = 3
+    Mm, J, rot = _mechanism(rng, n)
+    A = gearcap.optimize(Mm, J, rot, "upper", thorough=True).A
+    hi = np.where(rng.random((n, n)) < 0.5, 0.6 * np.abs(A), np.inf)
+    res = bounded_design(Mm, J, rot, A, ratio_max=hi)
+    h = 1e-6
+    for i, j in zip(*np.nonzero(A)):
+        up, dn = res.A.copy(), res.A.copy()
+        up[i, j] *= np.exp(h)
+        dn[i, j] *= np.exp(-h)
+        d = (_score(Mm, J, rot, up) - _score(Mm, J, rot, dn)) / (2 * h)
+        if res.at_upper[i, j]:
+            assert d >= -1e-6
+        else:
+            assert abs(d) <= 1e-6, (i, j, d)
+
+
+def test_several_postures_maximize_the_weighted_mean_against_scipy():
+    rng = np.random.default_rng(3)
+    n, K = 3, 4
+    Mm, J, rot = _mechanism(rng, n, K)
+    w = np.array([1.0, 2.0, 1.0, 0.5])
+    A = gearcap.optimize_over_postures(Mm, J, rot, "upper", weights=w, thorough=True).A
+    hi = np.where(np.array([[1, 0, 1], [0, 1, 0], [0, 0, 0]]) == 1, np.abs(A) * np.array([[0.5, 1, 0.8], [1, 0.7, 1], [1, 1, 1]]), np.inf)
+    res = bounded_design(Mm, J, rot, A, ratio_max=hi, weights=w)
+    ref = _scipy_box(Mm, J, rot, A, np.zeros((n, n)), hi, weights=w)
+    assert res.log_score == pytest.approx(ref, abs=1e-8) and res.log_score >= ref - 1e-9
+    assert np.shape(res.log_ac) == (K,)
+    assert res.log_score == pytest.approx(float(np.dot(w / w.sum(), res.log_ac)), abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(scale=st.floats(-8, 6), rot_exp=st.floats(-8, 0), cut=st.floats(0.2, 0.95), seed=st.integers(0, 10**6))
+def test_scale_robustness(scale, rot_exp, cut, seed):
+    """SI-sized and kg cm^2-sized inputs: finite results, limits respected, never above the continuous
+    optimum, and the same relative loss whatever the unit (M_m and I scaled together)."""
+    rng = np.random.default_rng(seed)
+    Mm, J, rot = _mechanism(rng, 3)
+    rot = rot / rot.max() * 10.0 ** rot_exp * np.trace(Mm)
+    A = gearcap.optimize(Mm, J, rot, "cyclic", thorough=True).A
+    hi = np.abs(A).max() * cut
+    base = bounded_design(Mm, J, rot, A, ratio_max=hi)
+    s = 10.0 ** scale
+    res = bounded_design(Mm * s, J, rot * s, A, ratio_max=hi)
+    assert np.all(np.isfinite(res.A)) and np.isfinite(res.log_score)
+    assert np.all(np.abs(res.A) <= hi * (1 + 1e-12))
+    assert res.loss == pytest.approx(base.loss, abs=1e-8)
+
+
+# ---- input forms and errors ----------------------------------------------------------------------
+
+
+def test_limit_forms_round_trip():
+    n = 3
+    for v in (50.0, {"diagonal": 100.0, "off_diagonal": 5.0}, [100.0, 50.0, 20.0], np.arange(9.0).reshape(3, 3).tolist()):
+        lim = parse_limits(v, n, "x", np.inf)
+        np.testing.assert_array_equal(parse_limits(limits_spec(lim), n, "x", np.inf), lim)
+    lim = parse_limits({"diagonal": 100.0}, n, "x", np.inf)
+    assert limits_spec(lim) == {"diagonal": 100.0, "off_diagonal": "inf"}
+    np.testing.assert_array_equal(parse_limits(limits_spec(lim), n, "x", np.inf), lim)
+
+
+@pytest.mark.parametrize("kw,msg", [
+    ({}, "give at least one limit"),
+    ({"ratio_max": -1}, "ratio_max: expected a gear-ratio limit >= 0"),
+    ({"ratio_max": [1, 2, 3]}, "ratio_max: expected a number, 2 numbers"),
+    ({"ratio_max": {"diag": 3}}, "ratio_max: a table of limits takes the keys"),
+    ({"ratio_max": [[1, np.nan], [1, 1]]}, "entry (0, 1)"),
+    ({"ratio_max": 50, "ratio_min": 60}, "ratio_min: entry (0, 0) is 60, above its ratio_max 50"),
+    ({"ratio_max": 50, "starts": -1}, "starts: expected an integer >= 0"),
+    ({"ratio_max": 50, "tol": 0}, "tol: expected a number in (0, 1)"),
+    ({"ratio_max": 50, "weights": [1, 1]}, "weights: needs several postures"),
+    ({"ratio_max": "many"}, "ratio_max: expected a number"),
+])
+def test_bad_input_names_the_argument(kw, msg):
+    A = gearcap.optimize(MM, JJ, ROT, "upper").A
+    with pytest.raises(GearcapError) as e:
+        bounded_design(MM, JJ, ROT, A, **kw)
+    assert msg in str(e.value)
+
+
+def test_bad_mechanism_and_design():
+    A = gearcap.optimize(MM, JJ, ROT, "upper").A
+    with pytest.raises(GearcapError, match="Mm"):
+        bounded_design(np.ones((3, 3)), JJ, ROT, A, ratio_max=50)
+    with pytest.raises(GearcapError, match="singular A"):
+        bounded_design(MM, JJ, ROT, np.array([[1.0, 1.0], [1.0, 1.0]]), ratio_max=50)
+    with pytest.raises(GearcapError, match="rotor_inertia"):
+        bounded_design(MM, JJ, [0.1, -1], A, ratio_max=50)
+
+
+# ---- config and command line ---------------------------------------------------------------------
+
+CFG = {
+    "name": "arm",
+    "mechanism": {"inertia": MM.tolist(), "jacobian": J58.tolist()},
+    "motors": {"rotor_inertia": ROT.tolist()},
+    "gearing": {"pattern": ["diagonal", "upper"], "ratio_max": {"diagonal": 80, "off_diagonal": 5}},
+}
+
+
+def test_cli_json_has_the_limited_designs(tmp_path, capsys):
+    p = tmp_path / "arm.json"
+    p.write_text(json.dumps({"inputs": CFG}))
+    prob = parse_config(CFG)
+    np.testing.assert_array_equal(prob.ratio_max, parse_limits({"diagonal": 80, "off_diagonal": 5}, 2, "x", np.inf))
+    out = tmp_path / "res.json"
+    assert main(["optimize", str(p), "--json", "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    lim = res["results"]["limits"]
+    assert lim["ratio_max"] == {"diagonal": 80.0, "off_diagonal": 5.0}
+    for d, des in zip(lim["designs"], res["results"]["designs"]):
+        A = np.array(d["A"])
+        assert np.all(np.abs(A[np.eye(2, dtype=bool)]) <= 80 * (1 + 1e-12))
+        assert np.all(np.abs(A[~np.eye(2, dtype=bool)]) <= 5 * (1 + 1e-12))
+        assert d["score"] == pytest.approx(np.exp(_score(MM, JJ, ROT, A)), rel=1e-10)
+        assert d["score"] <= des["ac"] * (1 + 1e-12)
+        ref = _scipy_box(MM, JJ, ROT, np.array(des["A"]), np.zeros((2, 2)),
+                         parse_limits({"diagonal": 80, "off_diagonal": 5}, 2, "x", np.inf))
+        assert np.log(d["score"]) == pytest.approx(ref, abs=1e-8)
+    # the result file re-runs with the same limits
+    again = json.loads(out.read_text())
+    assert again["inputs"]["gearing"]["ratio_max"] == {"diagonal": 80.0, "off_diagonal": 5.0}
+    assert main(["optimize", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["results"]["limits"]["designs"][1]["A"] == lim["designs"][1]["A"]
+    # the table
+    assert main(["optimize", str(p), "--ratio-max", "60"]) == 0
+    text = capsys.readouterr().out
+    assert "gear ratios within limits" in text
+
+
+@pytest.mark.parametrize("gearing,msg", [
+    ({"ratio_max": -3}, "gearing.ratio_max"),
+    ({"ratio_max": [1, 2, 3]}, "gearing.ratio_max"),
+    ({"ratio_min": 50, "ratio_max": 20}, "gearing.ratio_min"),
+    ({"ratio_max": True}, "gearing.ratio_max"),
+])
+def test_config_errors(gearing, msg):
+    cfg = json.loads(json.dumps(CFG))
+    cfg["gearing"] = {"pattern": "upper", **gearing}
+    with pytest.raises(GearcapError) as e:
+        parse_config(cfg)
+    assert msg in str(e.value)
+
+
+def test_cli_bad_ratio_max(tmp_path, capsys):
+    assert main(["optimize", "--ratio-max", "lots"]) != 0
+    assert "--ratio-max" in capsys.readouterr().err
+
+
+def test_catalog_with_limits_offers_only_ratios_within_them(capsys, tmp_path):
+    """With both, the catalog design is the best over the catalog ratios within the limits (a brute force
+    over itertools.product with numpy eq. 14), not a rounding of the unlimited optimum past a limit."""
+    import itertools
+
+    cat = [5.0, 10.0, 20.0, 30.0, 50.0, 80.0, 100.0, 120.0]
+    cfg = json.loads(json.dumps(CFG))
+    cfg["gearing"] = {"pattern": ["upper"], "ratio_max": {"diagonal": 90, "off_diagonal": 20}, "catalog": cat,
+                      "catalog_neighbors": "all"}
+    p = tmp_path / "arm.json"
+    p.write_text(json.dumps({"inputs": cfg}))
+    assert main(["optimize", str(p), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    A = np.array(res["catalog"]["designs"][0]["A"])
+    assert np.abs(A[0, 0]) <= 90 and np.abs(A[1, 1]) <= 90 and np.abs(A[0, 1]) <= 20
+    signs = np.sign(np.array(res["limits"]["designs"][0]["A"]))
+    best = -np.inf
+    for a, b, c in itertools.product([x for x in cat if x <= 90], [x for x in cat if x <= 20], [x for x in cat if x <= 90]):
+        B = np.array([[a, b], [0.0, c]]) * signs
+        best = max(best, _score(MM, JJ, ROT, B))
+    assert np.log(res["catalog"]["designs"][0]["score"]) == pytest.approx(best, abs=1e-12)
+
+
+def test_booleans_and_limits_that_leave_no_invertible_design():
+    A = gearcap.optimize(MM, JJ, ROT, "diagonal").A
+    with pytest.raises(GearcapError, match="booleans"):
+        bounded_design(MM, JJ, ROT, A, ratio_max=True)
+    with pytest.raises(GearcapError, match="no start within the limits gives an invertible A"):
+        bounded_design(MM, JJ, ROT, A, ratio_max=[0.0, 50.0])  # joint 0's reducer forced to 0: det A = 0
