@@ -323,3 +323,27 @@ def test_booleans_and_limits_that_leave_no_invertible_design():
         bounded_design(MM, JJ, ROT, A, ratio_max=True)
     with pytest.raises(GearcapError, match="no start within the limits gives an invertible A"):
         bounded_design(MM, JJ, ROT, A, ratio_max=[0.0, 50.0])  # joint 0's reducer forced to 0: det A = 0
+
+
+def test_enumerate_ranks_the_top_patterns_again_within_the_limits(tmp_path, capsys):
+    """n = 2 upper family: each top pattern's limited design against scipy's box optimum from its own
+    unlimited optimum, the limited ranking sorted by it, and a catalog (if any) within the limits."""
+    hi = {"diagonal": 70, "off_diagonal": 20}
+    cfg = json.loads(json.dumps(CFG))
+    cfg["gearing"] = {"ratio_max": hi, "catalog": [10, 20, 30, 50, 80], "catalog_neighbors": "all"}
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    assert main(["enumerate", str(src), "--family", "upper", "--no-progress", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    lim = doc["limits"]
+    assert [d["pattern_id"] for d in lim["designs"]] == [r["pattern_id"] for r in doc["summary"]["top"]]
+    box = parse_limits(hi, 2, "x", np.inf)
+    for d in lim["designs"]:
+        A = gearcap.optimize(MM, JJ, ROT, np.asarray(d["pattern"], bool), thorough=True).A
+        assert np.log(d["score"]) == pytest.approx(_scipy_box(MM, JJ, ROT, A, np.zeros((2, 2)), box), abs=1e-8)
+    scores = [lim["designs"][k]["score"] for k in lim["order"]]
+    assert scores == sorted(scores, reverse=True)
+    for d in doc["catalog"]["designs"]:
+        assert np.all(np.abs(np.array(d["A"])) <= box)
+    assert main(["enumerate", str(src), "--family", "upper", "--no-progress"]) == 0
+    assert "the top patterns within the ratio limits" in capsys.readouterr().out

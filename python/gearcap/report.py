@@ -126,11 +126,11 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         results = _one_posture_results(problem, command, todo, optimize)
     limited = results["designs"]
     if problem.ratio_max is not None or problem.ratio_min is not None:
-        from .report_limits import limit_results
+        from .report_limits import limit_results, limited_designs
 
         results["limits"] = limit_results(problem, results["designs"], results["log_bound"])
         # with limits, the catalog rounds the design within them (and offers only ratios within them)
-        limited = [des if d.get("error") else {**des, "A": d["A"]} for des, d in zip(results["designs"], results["limits"]["designs"])]
+        limited = limited_designs(results["limits"], results["designs"])
     if problem.catalog is not None:
         from .report_catalog import catalog_results
 

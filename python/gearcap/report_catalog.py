@@ -20,7 +20,7 @@ from .catalog import catalog_design, catalog_spec
 from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
 
-__all__ = ["catalog_results", "render_catalog", "catalog_top", "render_catalog_top"]
+__all__ = ["catalog_results", "render_catalog", "catalog_top", "render_catalog_top", "top_designs", "rank_again"]
 
 
 def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
@@ -118,11 +118,9 @@ def render_catalog(result: dict, console) -> None:
     console.print(t)
 
 
-def catalog_top(problem: Problem, top: list[dict[str, Any]]) -> dict[str, Any]:
-    """The catalog section for ``gearcap enumerate``: each ranked pattern of ``top`` (rows of
-    `RankingSummary.top`) optimized again with the thorough search (one design for all postures when
-    there are several), then made of catalog ratios; ``order`` ranks them by the catalog designs."""
-    from .capacity import log_capacity_bound
+def top_designs(problem: Problem, top: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each ranked pattern of ``top`` (rows of `RankingSummary.top`) optimized again with the thorough
+    search (one design for all postures when there are several), as result designs (label, pattern, A)."""
     from .enumerate import pattern_from_id
     from .optimize import optimize
     from .postures import optimize_over_postures
@@ -138,14 +136,30 @@ def catalog_top(problem: Problem, top: list[dict[str, Any]]) -> dict[str, Any]:
             res = optimize(mm, jj, rot, P, wp, thorough=True)
         designs.append({"label": f"rank {row['rank']} (id {row['pattern_id']})", "pattern": P.astype(int).tolist(),
                         "A": np.asarray(res.A, float).tolist()})
-    out = catalog_results(problem, designs, log_capacity_bound(mm, jj, rot, wp))
-    for des, row in zip(out["designs"], top):
+    return designs
+
+
+def rank_again(section: dict[str, Any], top: list[dict[str, Any]]) -> dict[str, Any]:
+    """``section`` (a catalog or limits section over the ``top`` patterns) with each design's rank, id and
+    bits, and ``order``: by score (in log space); ties (1e-9) to fewer gear ratios, then the continuous rank."""
+    for des, row in zip(section["designs"], top):
         des["rank"], des["pattern_id"], des["bits"] = row["rank"], row["pattern_id"], row["bits"]
-    # by catalog score (in log space); ties (1e-9) to fewer gear ratios, then the continuous rank
     key = [(np.inf if d["score"] is None else -round(d["log_score"] * 1e9), int(np.count_nonzero(d["pattern"])), d["rank"])
-           for d in out["designs"]]
-    out["order"] = sorted(range(len(key)), key=lambda k: key[k])
-    return out
+           for d in section["designs"]]
+    section["order"] = sorted(range(len(key)), key=lambda k: key[k])
+    return section
+
+
+def catalog_top(problem: Problem, top: list[dict[str, Any]], designs: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The catalog section for ``gearcap enumerate``: each ranked pattern of ``top`` optimized again
+    (`top_designs`, or ``designs`` when given: e.g. the designs within the ratio limits), then made of
+    catalog ratios; ``order`` ranks them by the catalog designs."""
+    from .capacity import log_capacity_bound
+
+    if designs is None:
+        designs = top_designs(problem, top)
+    out = catalog_results(problem, designs, log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi))
+    return rank_again(out, top)
 
 
 def render_catalog_top(cat: dict[str, Any], score_name: str, console) -> None:

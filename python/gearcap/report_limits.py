@@ -17,7 +17,7 @@ from .bounded import bounded_design, limits_spec
 from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
 
-__all__ = ["limit_results", "render_limits"]
+__all__ = ["limit_results", "render_limits", "limits_top", "limited_designs", "render_limits_top"]
 
 
 def limit_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
@@ -106,4 +106,41 @@ def render_limits(result: dict, console) -> None:
             flag += "\n[yellow]not converged[/yellow]"
         t.add_row(f"limited, {d['label']}", _fmt_pattern(d["pattern"]), _fmt_matrix(d["A"]), _fmt_num(d["score"]),
                   f"{-100 * d['loss']:+.3f} %\n{np.min(d['ratio']):.6f}", _held(d), flag)
+    console.print(t)
+
+
+def limits_top(problem: Problem, top: list[dict[str, Any]], designs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The limits section for ``gearcap enumerate``: the ranked patterns of ``top``, optimized again
+    (``designs``, from `report_catalog.top_designs`), within the ratio limits; ``order`` ranks them by
+    the limited designs."""
+    from .capacity import log_capacity_bound
+    from .report_catalog import rank_again
+
+    out = limit_results(problem, designs,
+                        log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi))
+    return rank_again(out, top)
+
+
+def limited_designs(section: dict[str, Any], designs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``designs`` with each A replaced by its design within the limits (kept where that failed)."""
+    return [des if d.get("error") else {**des, "A": d["A"]} for des, d in zip(designs, section["designs"])]
+
+
+def render_limits_top(lim: dict[str, Any], score_name: str, console) -> None:
+    """The ranked patterns again, by their designs within the ratio limits."""
+    from rich.table import Table
+
+    t = Table(title=f"the top patterns within the ratio limits (max {_describe(lim['ratio_max'])}; min "
+                    f"{_describe(lim['ratio_min'])}), ranked by their limited designs", show_lines=True)
+    for col, kw in (("limited rank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
+                    ("bits", {}), ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
+                    ("vs unlimited", {"justify": "right"}), ("entries at a limit", {})):
+        t.add_column(col, **kw)
+    for pos, k in enumerate(lim["order"]):
+        d = lim["designs"][k]
+        if d.get("error"):
+            t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], "", "", "", f"[red]{d['error']}[/red]")
+            continue
+        t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], _fmt_matrix(d["A"]), _fmt_num(d["score"]),
+                  f"{-100 * d['loss']:+.3f} %", _held(d))
     console.print(t)

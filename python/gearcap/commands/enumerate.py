@@ -110,7 +110,7 @@ def plot_ranking(summary, directory, fmt: str = "png"):
     return path, fig
 
 
-def _render(summary, name: str, family: str, elapsed: float, out, catalog=None) -> None:
+def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, limits=None) -> None:
     try:
         from rich.console import Console
         from rich.table import Table
@@ -134,6 +134,10 @@ def _render(summary, name: str, family: str, elapsed: float, out, catalog=None) 
                   f"{r['score']:.6g}", f"{r['ratio']:.9f}", "yes" if r["attains_bound"] else "no",
                   "yes" if r["triangle"] else "no")
     con.print(t)
+    if limits:
+        from ..report_limits import render_limits_top
+
+        render_limits_top(limits, SCORE_NAMES.get(obj, "A.C."), con)
     if catalog:
         from ..report_catalog import render_catalog_top
 
@@ -200,11 +204,18 @@ def cmd_enumerate(args) -> int:
             bar.close()
         if executor is not None:
             executor.close()
-    catalog = None
-    if problem.catalog is not None and summary.top:
-        from ..report_catalog import catalog_top
+    catalog = limits = None
+    limited = problem.ratio_max is not None or problem.ratio_min is not None
+    if (limited or problem.catalog is not None) and summary.top:
+        from ..report_catalog import catalog_top, top_designs
+        from ..report_limits import limited_designs, limits_top
 
-        catalog = catalog_top(problem, summary.top)
+        designs = top_designs(problem, summary.top)  # the top patterns again, with the thorough search
+        if limited:
+            limits = limits_top(problem, summary.top, designs)
+            designs = limited_designs(limits, designs)
+        if problem.catalog is not None:
+            catalog = catalog_top(problem, summary.top, designs)
     elapsed = time.perf_counter() - t0
     if args.plot:
         path, _ = plot_ranking(summary, args.plot)
@@ -213,10 +224,10 @@ def cmd_enumerate(args) -> int:
     if args.json:
         print(json.dumps({"config": str(args.config), "name": name, "family": fam.describe(),
                           "out": None if out is None else str(out), "seconds": elapsed, "summary": summary.to_dict(),
-                          "catalog": catalog},
+                          "catalog": catalog, "limits": limits},
                          indent=1))
     else:
-        _render(summary, name, args.family, elapsed, out, catalog)
+        _render(summary, name, args.family, elapsed, out, catalog, limits)
     if summary.theory_ok is False:
         print(f"gearcap: the theory check failed for {summary.theory_violation_count} pattern(s)", file=sys.stderr)
         return 1
