@@ -347,3 +347,11 @@ def test_enumerate_ranks_the_top_patterns_again_within_the_limits(tmp_path, caps
         assert np.all(np.abs(np.array(d["A"])) <= box)
     assert main(["enumerate", str(src), "--family", "upper", "--no-progress"]) == 0
     assert "the top patterns within the ratio limits" in capsys.readouterr().out
+
+
+def test_a_design_inside_the_limits_that_is_not_an_optimum_is_improved():
+    A = gearcap.optimize(MM, JJ, ROT, "upper", thorough=True).A
+    off = A * np.array([[0.9, 1.2], [1.0, 1.1]])  # inside the limits, not stationary
+    res = bounded_design(MM, JJ, ROT, off, ratio_max=200)
+    assert res.runs > 0 and res.converged
+    assert res.log_score == pytest.approx(_score(MM, JJ, ROT, A), abs=1e-10)  # the bound: upper attains it

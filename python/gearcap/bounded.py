@@ -14,7 +14,8 @@ Karush-Kuhn-Tucker point of the box problem.
 The problem is not concave, so it runs from several starts and keeps the best: A clipped into the
 box, every entry at the geometric middle of its interval, and ``starts`` log-uniform random points
 in the box (seeded: the result is deterministic). Where A already lies inside the box it is the
-answer (the continuous optimum is the best over a larger set). With K postures (Mm, JtWJ of shape
+answer (the continuous optimum is the best over a larger set), once its gradient is checked to
+vanish there; any other A is a start like the others. With K postures (Mm, JtWJ of shape
 (K, n, n)) it maximizes the weighted mean of log A.C. (``objective="mean_log"``); the max-min
 objectives are not smooth and are not supported here.
 
@@ -193,13 +194,13 @@ def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None
     L = np.where(sign > 0, m_lo, -m_hi)
     U = np.where(sign > 0, m_hi, -m_lo)
     y0 = a[rows, cols] * to_y
-    inside = np.all((y0 >= L) & (y0 <= U))
-    if inside:
+    prob = _Box(C, wts, rows, cols, L, U, n)
+    if np.all((y0 >= L) & (y0 <= U)) and np.max(np.abs(prob.derivatives(y0)[0])) <= max(tol, 1e-7):
+        # a stationary point inside the box: the continuous optimum is the answer (the best over a larger set)
         lac = log_ac_of(a)
         return BoundedResult(A=a.copy(), log_score=s_cont, log_ac=lac if multi else float(lac), log_score_continuous=s_cont,
                              at_lower=np.zeros((n, n), bool), at_upper=np.zeros((n, n), bool), converged=True,
                              grad_norm=0.0, iterations=0, runs=0)
-    prob = _Box(C, wts, rows, cols, L, U, n)
     best = None
     for y in _start_points(y0, L, U, sign, starts, seed):
         run = prob.maximize(y, tol)
