@@ -18,6 +18,22 @@ from scipy import optimize as so
 LN2 = np.log(2.0)
 
 
+# ---- random mechanisms ----------------------------------------------------------------------------
+
+
+def random_mechanism(rng, n, K=None, rot_decades=(-3.0, -1.0)):
+    """M_m (n, n) or (K, n, n) Wishart plus 0.3 I, J^T W_x J likewise plus 0.1 I, and rotor inertias of
+    10^rot_decades times the trace of (the first) M_m."""
+    shape = (n, n) if K is None else (K, n, n)
+    X = rng.normal(size=shape)
+    Mm = X @ np.swapaxes(X, -1, -2) + 0.3 * np.eye(n)
+    Y = rng.normal(size=shape)
+    J = Y @ np.swapaxes(Y, -1, -2) + 0.1 * np.eye(n)
+    tr = np.trace(Mm if K is None else Mm[0])
+    rot = 10 ** rng.uniform(*rot_decades, n) * tr
+    return Mm, J, rot
+
+
 # ---- numpy reference: eq. (14), eq. (42) -----------------------------------------------------------
 
 

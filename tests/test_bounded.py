@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from posture_reference import log_ac_np
+from posture_reference import log_ac_np, random_mechanism
 from scipy.optimize import minimize
 
 import gearcap
@@ -30,14 +30,7 @@ ROT = np.array([0.088, 0.1])
 
 
 def _mechanism(rng, n, K=None):
-    shape = (n, n) if K is None else (K, n, n)
-    X = rng.normal(size=shape)
-    Mm = X @ np.swapaxes(X, -1, -2) + 0.3 * np.eye(n)
-    Y = rng.normal(size=shape)
-    J = Y @ np.swapaxes(Y, -1, -2) + 0.1 * np.eye(n)
-    tr = np.trace(Mm if K is None else Mm[0])
-    rot = 10 ** rng.uniform(-4, -2, n) * tr
-    return Mm, J, rot
+    return random_mechanism(rng, n, K, rot_decades=(-4.0, -2.0))
 
 
 def _score(Mm, J, rot, A, weights=None):

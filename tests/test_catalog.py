@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from posture_reference import log_ac_np, log_bound_np
+from posture_reference import log_ac_np, log_bound_np, random_mechanism
 
 import gearcap
 from gearcap.catalog import catalog_design
@@ -28,14 +28,7 @@ CATALOG = [10.0, 20.0, 30.0, 50.0, 80.0, 100.0, 120.0, 160.0]
 
 
 def _mechanism(rng, n, K=None):
-    shape = (n, n) if K is None else (K, n, n)
-    X = rng.normal(size=shape)
-    Mm = X @ np.swapaxes(X, -1, -2) + 0.3 * np.eye(n)
-    Y = rng.normal(size=shape)
-    J = Y @ np.swapaxes(Y, -1, -2) + 0.1 * np.eye(n)
-    tr = np.trace(Mm if K is None else Mm[0])
-    rot = 10 ** rng.uniform(-3, -1, n) * tr
-    return Mm, J, rot
+    return random_mechanism(rng, n, K)
 
 
 def _score_np(Mm, J, rot, A, objective="mean_log", weights=None):

@@ -20,7 +20,7 @@ from .catalog import catalog_design, catalog_spec
 from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
 
-__all__ = ["catalog_results", "render_catalog", "catalog_top", "render_catalog_top", "top_designs", "rank_again"]
+__all__ = ["catalog_results", "render_catalog", "catalog_top", "render_catalog_top", "top_designs", "rank_again", "scored_design", "best_scored"]
 
 
 def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
@@ -40,31 +40,42 @@ def catalog_results(problem: Problem, designs: list[dict[str, Any]], log_bound) 
         except GearcapError as exc:  # e.g. every candidate A singular: reported on its row, the rest stands
             out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
             continue
-        lac = np.asarray(res.log_ac, float)
-        ratio = np.exp(lac - np.asarray(log_bound, float))
         out.append({
-            "label": des["label"],
-            "pattern": des["pattern"],
-            "A": res.A.tolist(),
-            "score": float(np.exp(res.log_score)),
-            "log_score": res.log_score,
-            "ac": np.exp(lac).tolist() if multi else float(np.exp(lac)),
-            "ratio": ratio.tolist() if multi else float(ratio),
-            "continuous_score": float(np.exp(res.log_score_continuous)),
-            "loss": res.loss,
+            **scored_design(des, res, log_bound, multi),
             "nearest": {"A": res.A_nearest.tolist(), "score": float(np.exp(res.log_score_nearest))},
             "gain_over_nearest": res.gain_over_nearest,
             "search": res.search,
             "candidates": list(res.candidates),
             "evaluated": res.evaluated,
         })
+    return {"ratios": catalog_spec(problem.catalog), "neighbors": problem.catalog_neighbors, "designs": out,
+            "best": best_scored(out)}
+
+
+def scored_design(des: dict[str, Any], res, log_bound, multi: bool) -> dict[str, Any]:
+    """The keys a derived design (a `CatalogResult` or `BoundedResult` ``res`` made from the result design
+    ``des``) shares in a result: label, pattern, A, score and log_score, ac and ratio (per posture with
+    several), continuous_score and loss."""
+    lac = np.asarray(res.log_ac, float)
+    ratio = np.exp(lac - np.asarray(log_bound, float))
     return {
-        "ratios": catalog_spec(problem.catalog),
-        "neighbors": problem.catalog_neighbors,
-        "designs": out,
-        "best": None if all(d["score"] is None for d in out) else best_design(
-            [np.nan if d["score"] is None else d["score"] for d in out], [np.asarray(d["pattern"]) for d in out]),
+        "label": des["label"],
+        "pattern": des["pattern"],
+        "A": res.A.tolist(),
+        "score": float(np.exp(res.log_score)),
+        "log_score": res.log_score,
+        "ac": np.exp(lac).tolist() if multi else float(np.exp(lac)),
+        "ratio": ratio.tolist() if multi else float(ratio),
+        "continuous_score": float(np.exp(res.log_score_continuous)),
+        "loss": res.loss,
     }
+
+
+def best_scored(designs: list[dict[str, Any]]) -> int | None:
+    """`best_design` over derived designs whose rows may be errors (score None)."""
+    if all(d["score"] is None for d in designs):
+        return None
+    return best_design([np.nan if d["score"] is None else d["score"] for d in designs], [np.asarray(d["pattern"]) for d in designs])
 
 
 def _within_limits(problem: Problem):

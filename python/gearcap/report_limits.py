@@ -15,7 +15,8 @@ import numpy as np
 from ._core import GearcapError
 from .bounded import bounded_design, limits_spec
 from .config import Problem
-from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
+from .report import _fmt_matrix, _fmt_num, _fmt_pattern
+from .report_catalog import best_scored, rank_again, scored_design
 
 __all__ = ["limit_results", "render_limits", "limits_top", "limited_designs", "render_limits_top"]
 
@@ -36,18 +37,8 @@ def limit_results(problem: Problem, designs: list[dict[str, Any]], log_bound) ->
         except GearcapError as exc:  # reported on its row; the rest stands
             out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
             continue
-        lac = np.asarray(res.log_ac, float)
-        ratio = np.exp(lac - np.asarray(log_bound, float))
         out.append({
-            "label": des["label"],
-            "pattern": des["pattern"],
-            "A": res.A.tolist(),
-            "score": float(np.exp(res.log_score)),
-            "log_score": res.log_score,
-            "ac": np.exp(lac).tolist() if multi else float(np.exp(lac)),
-            "ratio": ratio.tolist() if multi else float(ratio),
-            "continuous_score": float(np.exp(res.log_score_continuous)),
-            "loss": res.loss,
+            **scored_design(des, res, log_bound, multi),
             "at_upper": res.at_upper.astype(int).tolist(),
             "at_lower": res.at_lower.astype(int).tolist(),
             "converged": res.converged,
@@ -59,8 +50,7 @@ def limit_results(problem: Problem, designs: list[dict[str, Any]], log_bound) ->
         "ratio_max": None if problem.ratio_max is None else limits_spec(problem.ratio_max),
         "ratio_min": None if problem.ratio_min is None else limits_spec(problem.ratio_min),
         "designs": out,
-        "best": None if all(d["score"] is None for d in out) else best_design(
-            [np.nan if d["score"] is None else d["score"] for d in out], [np.asarray(d["pattern"]) for d in out]),
+        "best": best_scored(out),
     }
 
 
@@ -114,7 +104,6 @@ def limits_top(problem: Problem, top: list[dict[str, Any]], designs: list[dict[s
     (``designs``, from `report_catalog.top_designs`), within the ratio limits; ``order`` ranks them by
     the limited designs."""
     from .capacity import log_capacity_bound
-    from .report_catalog import rank_again
 
     out = limit_results(problem, designs,
                         log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi))
