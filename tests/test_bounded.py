@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from posture_reference import log_ac_np, random_mechanism
-from scipy.optimize import minimize
+from box_reference import scipy_box as _scipy_box
+from box_reference import score as _score
+from posture_reference import random_mechanism
 
 import gearcap
 from gearcap import GearcapError
@@ -31,38 +32,6 @@ ROT = np.array([0.088, 0.1])
 
 def _mechanism(rng, n, K=None):
     return random_mechanism(rng, n, K, rot_decades=(-4.0, -2.0))
-
-
-def _score(Mm, J, rot, A, weights=None):
-    Mm = np.asarray(Mm, float)
-    lac = log_ac_np(Mm if Mm.ndim == 3 else Mm[None], J if np.ndim(J) == 3 else np.asarray(J)[None], rot, A)
-    w = np.ones(lac.size) if weights is None else np.asarray(weights, float)
-    return float(lac @ (w / w.sum()))
-
-
-def _scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1):
-    """max of eq. (14) over A's free entries with A's signs and |entry| in [lo, hi] (L-BFGS-B, random starts)."""
-    rows, cols = np.nonzero(A)
-    sg = np.sign(A[rows, cols])
-    l, h = lo[rows, cols], hi[rows, cols]
-    top = np.where(np.isfinite(h), h, np.maximum(l, np.abs(A[rows, cols])) * 30)
-    bottom = np.where(l > 0, l, np.minimum(top, np.abs(A[rows, cols])) / 30)
-    rng = np.random.default_rng(seed)
-
-    def f(m):
-        B = np.zeros_like(A)
-        B[rows, cols] = sg * m
-        v = _score(Mm, J, rot, B, weights)
-        return -v if np.isfinite(v) else 1e300
-
-    best = None
-    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
-    for x0 in x0s:
-        o = minimize(f, x0, method="L-BFGS-B", bounds=list(zip(l, np.where(np.isfinite(h), h, None))),
-                     options=dict(ftol=1e-15, gtol=1e-11, maxiter=20000))
-        if best is None or o.fun < best.fun:
-            best = o
-    return -best.fun
 
 
 # ---- closed forms ---------------------------------------------------------------------------------

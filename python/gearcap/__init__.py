@@ -21,6 +21,7 @@ from .patterns import PATTERN_NAMES, named_pattern
 from .postures import PostureResult, optimize_over_postures
 from .catalog import CatalogResult, catalog_design
 from .bounded import BoundedResult, bounded_design
+from .motors import Motor, MotorSelection, select_motors
 from .enumerate import (
     PatternChunk,
     PatternFamily,
@@ -41,6 +42,8 @@ __all__ = [
     "BoundedResult",
     "CatalogResult",
     "GearcapError",
+    "Motor",
+    "MotorSelection",
     "PatternChunk",
     "PatternFamily",
     "RankingSummary",
@@ -77,4 +80,5 @@ __all__ = [
     "optimize",
     "optimize_over_postures",
     "reflected_inertia",
+    "select_motors",
 ]

@@ -80,6 +80,8 @@ class Problem:
     catalog_neighbors: int | None = 2  # catalog ratios tried on each side of each optimal entry (None: all)
     ratio_max: np.ndarray | None = None  # (n, n) largest gear-ratio magnitudes (inf: none), or None: no limits
     ratio_min: np.ndarray | None = None  # (n, n) smallest gear-ratio magnitudes, or None
+    motor_candidates: tuple | None = None  # candidate motors (`gearcap.motors.Motor`) to choose from, or None
+    motor_allowed: list[list[str]] | None = None  # per transmission line, the candidates' names allowed (None: all)
 
     @property
     def n(self) -> int:
@@ -110,6 +112,10 @@ class Problem:
             motors["w_phi"] = self.w_phi.tolist()
         if self.actuator_names:
             motors["names"] = list(self.actuator_names)
+        if self.motor_candidates is not None:
+            motors["candidates"] = [m.spec() for m in self.motor_candidates]
+            if self.motor_allowed is not None:
+                motors["allowed"] = [list(a) for a in self.motor_allowed]
         out: dict[str, Any] = {"name": self.name, "mechanism": mech, "motors": motors}
         if self.units:
             out["units"] = dict(self.units)
@@ -207,7 +213,7 @@ MECH_KEYS = {"inertia", "jacobian", "jtwj", "joints", "outputs", "planar", "urdf
 PLANAR_KEYS = {"lengths", "masses", "com", "inertias", *POSTURE_KEYS, "end_effector", "outputs", "joints"}
 URDF_KEYS = {"file", "example_robot_data", "joints", *POSTURE_KEYS, "other_joints_deg", "other_joints_rad",
              "end_effector", "outputs", "reference_frame", "transmissions"}
-MOTOR_KEYS = {"rotor_inertia", "w_phi", "names"}
+MOTOR_KEYS = {"rotor_inertia", "w_phi", "names", "candidates", "allowed"}
 TASK_KEYS = {"w_x"}
 GEARING_KEYS = {"pattern", "as_built", "catalog", "catalog_neighbors", "ratio_max", "ratio_min"}
 PLOT_KEYS = {"format", "slice", "span"}
@@ -366,6 +372,10 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
     names = ctx.strings(motors, "names", "motors.names", n)
     if names:
         actuator_names = names
+    candidates, allowed = _motor_candidates(ctx, motors, n)
+    if candidates is not None and w_phi is None and any(m.w_phi != 1.0 for m in candidates):
+        notes.append("motors.w_phi is not given: the configured motors are compared with the candidates at W_phi = 1 "
+                     "(give w_phi = torque^2 there to compare like with like)")
 
     # gearing
     patterns: list[tuple[str, np.ndarray]] = []
@@ -420,7 +430,29 @@ def parse_config(data: dict, origin: str = "config", base_dir: str | Path = ".")
         source=source, notes=notes, plot=plot_opts, path=origin,
         objective=objective, posture_names=posture_names, posture_weights=posture_weights,
         catalog=catalog, catalog_neighbors=neighbors, ratio_max=ratio_max, ratio_min=ratio_min,
+        motor_candidates=candidates, motor_allowed=allowed,
     )
+
+
+def _motor_candidates(ctx: _Ctx, motors: dict, n: int):
+    """motors.candidates (motors to choose from: name, rotor_inertia, w_phi or torque) and motors.allowed (per
+    line, the names allowed), checked by `gearcap.motors`."""
+    from .motors import _candidates, parse_motors
+
+    if "candidates" not in motors:
+        if "allowed" in motors:
+            raise ctx.err("motors.allowed", "needs motors.candidates (the motors to choose from)")
+        return None, None
+    try:
+        cands = parse_motors(motors["candidates"], "motors.candidates")
+        allowed = motors.get("allowed")
+        if allowed is not None:
+            _candidates(allowed, cands, n, "motors.allowed")
+            if not all(isinstance(e, str) for line in allowed for e in line):
+                raise GearcapError("motors.allowed: expected motor names (strings)")
+    except GearcapError as exc:
+        raise ctx.err("", str(exc)) from None
+    return cands, None if allowed is None else [list(line) for line in allowed]
 
 
 def _limits(ctx: _Ctx, gearing: dict, n: int) -> tuple[np.ndarray | None, np.ndarray | None]:

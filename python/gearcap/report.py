@@ -135,6 +135,10 @@ def analyze(problem: Problem, command: str = "optimize", patterns: list[tuple[st
         from .report_catalog import catalog_results
 
         results["catalog"] = catalog_results(problem, limited, results["log_bound"])
+    if problem.motor_candidates is not None:
+        from .report_motors import motor_results
+
+        results["motors"] = motor_results(problem, results["designs"], results.get("limits"))
     return {
         "gearcap_version": __version__,
         "format": 2 if problem.multi_posture else 1,
@@ -345,6 +349,10 @@ def _footer(result: dict, console, what: str) -> None:
         from .report_limits import render_limits
 
         render_limits(result, console)
+    if r.get("motors"):
+        from .report_motors import render_motors
+
+        render_motors(result, console)
     if r.get("gain_own_pattern") is not None:
         console.print(f"re-choosing the gear ratios of the as-built pattern: {what} {100 * r['gain_own_pattern']:+.3f} %; "
                       f"best pattern ({r['designs'][r['best']]['label']}): {100 * r['gain_best_pattern']:+.3f} %")

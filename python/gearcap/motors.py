@@ -1,0 +1,287 @@
+"""Choosing the motors: which candidate motor on each transmission line, with its gear ratios.
+
+A motor enters eq. (14) through its rotor inertia I_r and its torque weight W_phi,r. With actuator
+torques measured against each motor's limit tau_r (W_xi = diag(tau^-2) in eq. 12), eq. (13) makes
+W_phi = diag(tau^2): ``torque=tau`` below is ``w_phi=tau**2``.
+
+Free gear ratios: another motor on line r maps every design A to A diag(sqrt(I_r / I'_r)) (same
+pattern, same M_r), so the optimum for any set of motors is the optimum for unit inertias with its
+columns scaled, and its log score is that optimum's plus sum_r 1/2 log(W_phi,r / I_r), for every
+objective (README, "Choosing motors"). The best set is then each line's largest W_phi / I (the
+"rule"), and every combination's score is known exactly from one solve.
+
+Ratio limits break that: a motor with a small rotor inertia wants a large ratio, and where the
+largest buildable ratio caps it, a heavier motor can do better. `select_motors` then solves each
+combination within the limits (`gearcap.bounded_design`, starting from its scaled optimum), in the
+order of their unlimited scores, which bound the limited ones from above: once the next
+combination's unlimited score is below the ``top``-th best limited score, no combination left can
+enter the ranking, and the search stops (``exhaustive``: every combination is ranked exactly). At most
+``max_solves`` limited solves are run; if that stops the search first, ``exhaustive`` is False and
+``gap`` says by how much (in log score) an unsolved combination could still beat the best found.
+
+Not modelled: the motors' own mass carried by the links (it changes M_m), price, speed limits other
+than through ``ratio_max``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._arrays import as_float_array
+from ._core import GearcapError
+from .bounded import bounded_design
+from .capacity import log_acceleration_capacity
+from .optimize import optimize
+from .patterns import pattern_array
+from .postures import OBJECTIVES, log_score, optimize_over_postures
+
+__all__ = ["Motor", "MotorSelection", "parse_motors", "select_motors"]
+
+_MOTOR_KEYS = {"name", "rotor_inertia", "w_phi", "torque"}
+
+
+@dataclass(frozen=True)
+class Motor:
+    """One candidate motor: its rotor inertia (the user's inertia unit) and its W_phi weight."""
+
+    name: str
+    rotor_inertia: float
+    w_phi: float = 1.0
+
+    def spec(self) -> dict:
+        """The config / result-file form (a ``torque`` is stored as the w_phi it implies)."""
+        return {"name": self.name, "rotor_inertia": self.rotor_inertia, "w_phi": self.w_phi}
+
+
+@dataclass(frozen=True)
+class MotorSelection:
+    """The best motor combinations, best first.
+
+    ``choice`` (top, n): indices into ``motors`` of each line's motor (``names``: the same as names);
+    ``A`` (top, n, n) its structure matrix (within the limits when there are any); ``log_score``
+    (top,) log A.C. (one posture) or the log of the posture objective; ``log_score_unlimited`` the
+    same with free ratios. ``rule``: each line's candidate with the largest W_phi / I, and
+    ``log_score_rule`` its score. ``solves``: limited solves run (0 without limits).
+    """
+
+    motors: tuple[Motor, ...]
+    candidates: tuple[tuple[int, ...], ...]
+    choice: np.ndarray
+    names: list[tuple[str, ...]]
+    A: np.ndarray
+    log_score: np.ndarray
+    log_score_unlimited: np.ndarray
+    rule: tuple[int, ...]
+    log_score_rule: float
+    combinations: int
+    solves: int
+    exhaustive: bool
+    gap: float
+    limited: bool
+
+    @property
+    def best(self) -> tuple[str, ...]:
+        """The best combination's motor names, line by line."""
+        return self.names[0]
+
+    @property
+    def gain_over_rule(self) -> float:
+        """How much more the best combination scores than the W_phi / I rule's (0.05: 5 %)."""
+        return math.expm1(float(self.log_score[0]) - self.log_score_rule)
+
+
+def _motor(m, k: int, where: str) -> Motor:
+    if not isinstance(m, Mapping):
+        raise GearcapError(f"{where}[{k}]: expected a motor as a table/dict with rotor_inertia and w_phi or torque, "
+                           f"e.g. {{name = \"M1\", rotor_inertia = 1.2e-4, torque = 0.5}}; got {type(m).__name__}")
+    unknown = sorted(set(map(str, m)) - _MOTOR_KEYS)
+    if unknown:
+        raise GearcapError(f"{where}[{k}]: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(sorted(_MOTOR_KEYS))})")
+
+    def pos(key):
+        v = m[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (math.isfinite(v) and v > 0):
+            raise GearcapError(f"{where}[{k}].{key}: expected a finite number > 0; got {v!r}")
+        return float(v)
+
+    if "rotor_inertia" not in m:
+        raise GearcapError(f"{where}[{k}]: missing rotor_inertia")
+    if "w_phi" in m and "torque" in m:
+        raise GearcapError(f"{where}[{k}]: give w_phi or torque (w_phi = torque^2), not both")
+    w = pos("w_phi") if "w_phi" in m else pos("torque") ** 2 if "torque" in m else 1.0
+    if not (math.isfinite(w) and w > 0):
+        raise GearcapError(f"{where}[{k}].torque: its square leaves the floating-point range; rescale the torque unit")
+    name = m.get("name", f"motor {k}")
+    if not isinstance(name, str) or not name:
+        raise GearcapError(f"{where}[{k}].name: expected a non-empty string; got {name!r}")
+    return Motor(name, pos("rotor_inertia"), w)
+
+
+def parse_motors(motors, where: str = "motors") -> tuple[Motor, ...]:
+    """Candidate motors: `Motor` objects or mappings with ``rotor_inertia`` and ``w_phi`` or ``torque``
+    (and an optional unique ``name``; default "motor k")."""
+    if isinstance(motors, (str, bytes, Mapping)) or not isinstance(motors, Sequence) or len(motors) == 0:
+        raise GearcapError(f"{where}: expected a non-empty list of motors, each with rotor_inertia and w_phi or torque")
+    out = []
+    for k, m in enumerate(motors):
+        m = _motor(m.spec(), k, where) if isinstance(m, Motor) else _motor(m, k, where)
+        out.append(m)
+    seen: dict[str, int] = {}
+    for k, m in enumerate(out):
+        if m.name in seen:
+            raise GearcapError(f"{where}[{k}].name: {m.name!r} is also motor {seen[m.name]}'s name (names must be unique)")
+        seen[m.name] = k
+    return tuple(out)
+
+
+def _candidates(allowed, motors: tuple[Motor, ...], n: int, where: str) -> tuple[tuple[int, ...], ...]:
+    """Each line's candidate motor indices (``allowed``: None for every motor on every line, or n lists of
+    motor names or indices)."""
+    if allowed is None:
+        return tuple(tuple(range(len(motors))) for _ in range(n))
+    if isinstance(allowed, (str, bytes)) or not isinstance(allowed, Sequence) or len(allowed) != n:
+        raise GearcapError(f"{where}: expected {n} lists (one per transmission line) of motor names or indices, or none")
+    index = {m.name: k for k, m in enumerate(motors)}
+    out = []
+    for r, line in enumerate(allowed):
+        if isinstance(line, (str, bytes)) or not isinstance(line, Sequence) or len(line) == 0:
+            raise GearcapError(f"{where}[{r}]: expected a non-empty list of motor names or indices; got {line!r}")
+        ids: list[int] = []
+        for e in line:
+            if isinstance(e, str):
+                if e not in index:
+                    raise GearcapError(f"{where}[{r}]: no motor named {e!r} (motors: {', '.join(index)})")
+                k = index[e]
+            elif isinstance(e, (int, np.integer)) and not isinstance(e, bool) and 0 <= e < len(motors):
+                k = int(e)
+            else:
+                raise GearcapError(f"{where}[{r}]: expected motor names or indices 0..{len(motors) - 1}; got {e!r}")
+            if k in ids:
+                raise GearcapError(f"{where}[{r}]: motor {motors[k].name!r} is listed twice")
+            ids.append(k)
+        out.append(tuple(ids))
+    return tuple(out)
+
+
+def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ratio_min=None, objective="mean_log",
+                  weights=None, top: int = 5, max_combinations: int = 10**6, max_solves: int = 2000) -> MotorSelection:
+    """The best candidate motor for each transmission line, with the gear ratios for ``pattern``.
+
+    ``Mm``, ``JtWJ``: (n, n) for one posture, or (K, n, n) for one design over K postures (``objective``,
+    ``weights`` as in `gearcap.optimize_over_postures`; with ratio limits only "mean_log").
+    ``motors``: candidate motors (`parse_motors`); ``allowed``: None (every motor on every line) or n
+    lists of the names or indices allowed on each line. ``ratio_max`` / ``ratio_min``: gear-ratio
+    limits as in `gearcap.bounded_design`. See the module docstring for the search.
+    """
+    mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    jj = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    n = mm.shape[-1]
+    for arr, nm in ((mm, "Mm"), (jj, "JtWJ")):
+        if arr.ndim not in (2, 3) or arr.shape[-2:] != (n, n):
+            raise GearcapError(f"{nm}: expected shape (n, n) or (K, n, n) with n = {n}; got {arr.shape}")
+    multi = mm.ndim == 3 or jj.ndim == 3
+    if objective not in OBJECTIVES:
+        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
+    if not multi and (weights is not None or objective != "mean_log"):
+        given = "weights" if weights is not None else "objective"
+        raise GearcapError(f"{given}: needs several postures (Mm or JtWJ of shape (K, {n}, {n}))")
+    limited = ratio_max is not None or ratio_min is not None
+    if limited and objective != "mean_log":
+        raise GearcapError(f"objective: with ratio limits only 'mean_log' is supported (got {objective!r}: not smooth)")
+    for v, nm, lo in ((top, "top", 1), (max_combinations, "max_combinations", 1), (max_solves, "max_solves", 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise GearcapError(f"{nm}: expected a positive integer; got {v!r}")
+    cat = parse_motors(motors)
+    cand = _candidates(allowed, cat, n, "allowed")
+    P = pattern_array(pattern, n)
+    if P.shape != (n, n):
+        raise GearcapError(f"pattern: expected one ({n}, {n}) pattern; got shape {P.shape}")
+    counts = tuple(len(c) for c in cand)
+    total = math.prod(counts)
+    if total > max_combinations:
+        raise GearcapError(f"motors: {' x '.join(map(str, counts))} = {total} combinations exceed max_combinations = "
+                           f"{max_combinations}; allow fewer motors per line (allowed=) or raise max_combinations")
+    inertia = np.array([m.rotor_inertia for m in cat])
+    wphi = np.array([m.w_phi for m in cat])
+
+    # one solve for unit rotor inertias and W_phi; every combination is its columns scaled
+    ones = np.ones(n)
+    if multi:
+        base = optimize_over_postures(mm, jj, ones, P, weights=weights, objective=objective, thorough=True)
+    else:
+        base = optimize(mm, jj, ones, P, thorough=True)
+    A1 = np.asarray(base.A, float)
+
+    def design(row) -> np.ndarray:
+        return A1 / np.sqrt(inertia[list(row)])[None, :]
+
+    def score_of(A, row) -> float:
+        lac = np.asarray(log_acceleration_capacity(mm, jj, inertia[list(row)], A, wphi[list(row)]), float)
+        if not multi:
+            return float(lac)
+        lb = None
+        if objective == "worst_ratio":
+            from .capacity import log_capacity_bound
+
+            lb = np.asarray(log_capacity_bound(mm, jj, inertia[list(row)], wphi[list(row)]), float)
+        return float(log_score(lac, objective, weights, lb))
+
+    first = tuple(c[0] for c in cand)
+    s0 = score_of(design(first), first)
+    # per-line terms 1/2 log(W_phi / I): the unlimited score of every combination, exactly
+    terms = [0.5 * (np.log(wphi[list(c)]) - np.log(inertia[list(c)])) for c in cand]
+    grid = terms[0]
+    for t in terms[1:]:
+        grid = np.add.outer(grid, t)
+    grid = np.asarray(grid).reshape(-1)
+    unlimited = s0 - grid[0] + grid  # the exact shift from the first combination (worst_ratio: no shift)
+    if multi and objective == "worst_ratio":
+        unlimited = np.full(total, s0)
+    order = np.argsort(-unlimited, kind="stable")  # ties in combination order
+    rows = lambda flat: tuple(int(cand[r][d]) for r, d in enumerate(np.unravel_index(flat, counts)))  # noqa: E731
+
+    rule = tuple(max(c, key=lambda k: (wphi[k] / inertia[k], -k)) for c in cand)
+    found: list[tuple[float, int, np.ndarray]] = []  # (log score, flat index, A)
+    solves, exhaustive, gap = 0, True, 0.0
+
+    def limited_design(row):
+        res = bounded_design(mm, jj, inertia[list(row)], design(row), ratio_max=ratio_max, ratio_min=ratio_min,
+                             w_phi=wphi[list(row)], weights=weights if multi else None)
+        return res.A, res.log_score
+
+    if not limited:
+        for flat in order[:top]:
+            row = rows(flat)
+            A = design(row)
+            found.append((score_of(A, row), int(flat), A))
+        s_rule = score_of(design(rule), rule)
+    else:
+        for pos, flat in enumerate(order):
+            kth = sorted((f[0] for f in found), reverse=True)[top - 1] if len(found) >= top else -math.inf
+            if unlimited[flat] < kth:  # no combination left can enter the ranking
+                break
+            if solves >= max_solves:
+                exhaustive = False
+                best = max(f[0] for f in found)
+                gap = max(0.0, float(unlimited[flat]) - best)
+                break
+            row = rows(flat)
+            A, s = limited_design(row)
+            solves += 1
+            found.append((s, int(flat), A))
+        s_rule = next((f[0] for f in found if rows(f[1]) == rule), None)
+        if s_rule is None:
+            s_rule = limited_design(rule)[1]
+    found.sort(key=lambda f: (-f[0], f[1]))
+    found = found[:top]
+    choice = np.array([rows(f[1]) for f in found], dtype=np.int64)
+    return MotorSelection(
+        motors=cat, candidates=cand, choice=choice, names=[tuple(cat[k].name for k in row) for row in choice],
+        A=np.stack([f[2] for f in found]), log_score=np.array([f[0] for f in found]),
+        log_score_unlimited=np.array([unlimited[f[1]] for f in found]), rule=rule, log_score_rule=float(s_rule),
+        combinations=total, solves=solves, exhaustive=exhaustive, gap=gap, limited=limited,
+    )

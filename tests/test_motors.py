@@ -1,0 +1,237 @@
+"""Choosing motors (`gearcap.select_motors`, `[motors] candidates`).
+
+Every ranking is checked against a brute force written here: every combination of the candidate
+motors, each optimized independently with scipy (`box_reference.scipy_box`: L-BFGS-B from many
+random starts on eq. (14) in numpy, within the ratio limits when there are any, or unbounded);
+never against gearcap's own output.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+from box_reference import scipy_box, score
+from posture_reference import random_mechanism
+
+import gearcap
+from gearcap import GearcapError
+from gearcap.bounded import parse_limits
+from gearcap.cli import main
+from gearcap.config import parse_config
+from gearcap.motors import Motor, parse_motors, select_motors
+
+MM = np.array([[958.0, 29.4], [29.4, 107.0]])
+J58 = np.array([[0.0, 16.38], [22.86, 6.91]])
+JJ = J58.T @ J58
+MOTORS = [dict(name="small", rotor_inertia=0.02, torque=0.5), dict(name="mid", rotor_inertia=0.088, torque=1.0),
+          dict(name="big", rotor_inertia=0.3, torque=1.7)]
+
+
+def _brute(Mm, J, pattern, motors, lo, hi, weights=None, starts=10):
+    """Every combination's best log score with scipy, from the optimum for that combination's motors."""
+    cat = parse_motors(motors)
+    n = Mm.shape[-1]
+    out = {}
+    for combo in itertools.product(range(len(cat)), repeat=n):
+        rot = np.array([cat[k].rotor_inertia for k in combo])
+        w = np.array([cat[k].w_phi for k in combo])
+        if Mm.ndim == 3:
+            A = gearcap.optimize_over_postures(Mm, J, rot, pattern, weights=weights, thorough=True).A
+        else:
+            A = gearcap.optimize(Mm, J, rot, pattern, thorough=True).A
+        out[combo] = scipy_box(Mm, J, rot, A, lo, hi, weights=weights, starts=starts, w_phi=w)
+    return out
+
+
+def _check_against(sel, brute, top):
+    ranked = sorted(brute.items(), key=lambda kv: -kv[1])
+    assert sel.log_score[0] == pytest.approx(ranked[0][1], abs=1e-8)
+    assert sel.log_score[0] >= ranked[0][1] - 1e-9
+    for row, s in zip(sel.choice, sel.log_score):
+        assert s == pytest.approx(brute[tuple(int(k) for k in row)], abs=1e-8)  # each reported score is right
+    # the reported ones are the top ones (up to ties within 1e-8)
+    assert sel.log_score[min(top, len(ranked)) - 1] >= ranked[min(top, len(ranked)) - 1][1] - 1e-8
+
+
+@pytest.mark.parametrize("pattern", ["diagonal", "upper"])
+def test_free_ratios_pick_the_largest_torque_squared_over_inertia(pattern):
+    sel = select_motors(MM, JJ, pattern, MOTORS)
+    # w_phi / I: small 12.5, mid 11.4, big 9.6 -> small everywhere
+    assert sel.best == ("small", "small") and sel.rule == (0, 0) and sel.solves == 0
+    assert sel.gain_over_rule == pytest.approx(0.0, abs=1e-12)
+    brute = _brute(MM, JJ, pattern, MOTORS, np.zeros((2, 2)), np.full((2, 2), np.inf))
+    _check_against(sel, brute, 5)
+    np.testing.assert_allclose(sel.log_score, sel.log_score_unlimited, atol=1e-10)
+
+
+@pytest.mark.parametrize("pattern,hi", [("upper", 80.0), ("upper", 40.0), ("diagonal", 60.0),
+                                        ("upper", {"diagonal": 200.0, "off_diagonal": 5.0})])
+def test_ratio_limits_change_the_best_motors_against_a_brute_force(pattern, hi):
+    sel = select_motors(MM, JJ, pattern, MOTORS, ratio_max=hi, top=4)
+    brute = _brute(MM, JJ, pattern, MOTORS, np.zeros((2, 2)), parse_limits(hi, 2, "hi", np.inf))
+    _check_against(sel, brute, 4)
+    assert sel.exhaustive and sel.limited
+    lim = parse_limits(hi, 2, "hi", np.inf)
+    cat = parse_motors(MOTORS)
+    for A, row, s in zip(sel.A, sel.choice, sel.log_score):
+        assert np.all(np.abs(A) <= lim * (1 + 1e-12))
+        rot, w = np.array([cat[k].rotor_inertia for k in row]), np.array([cat[k].w_phi for k in row])
+        assert score(MM, JJ, rot, A, w_phi=w) == pytest.approx(s, abs=1e-12)  # the reported A scores that
+    assert sel.log_score_rule == pytest.approx(brute[sel.rule], abs=1e-8)
+
+
+def test_a_tight_limit_prefers_the_heavier_motor():
+    """ratio_max 40 on the paper arm: the small motor (best tau^2 / I) would want 218:1; the big one wins,
+    by more than a factor of two over the rule."""
+    sel = select_motors(MM, JJ, "upper", MOTORS, ratio_max=40)
+    assert sel.best[0] == "big" and sel.rule == (0, 0)
+    assert sel.gain_over_rule > 1.0
+
+
+def test_three_joints_and_pruning_against_a_brute_force():
+    rng = np.random.default_rng(4)
+    Mm, J, _ = random_mechanism(rng, 3)
+    motors = [dict(name=f"m{k}", rotor_inertia=float(np.trace(Mm) * 10 ** rng.uniform(-4, -2)),
+                   w_phi=float(10 ** rng.uniform(-1, 1))) for k in range(3)]
+    A0 = gearcap.optimize(Mm, J, np.ones(3), "upper").A
+    hi = float(np.median(np.abs(A0[A0 != 0]))) / np.sqrt(np.trace(Mm) * 1e-3)
+    sel = select_motors(Mm, J, "upper", motors, ratio_max=hi, top=3)
+    brute = _brute(Mm, J, "upper", motors, np.zeros((3, 3)), np.full((3, 3), hi), starts=6)
+    _check_against(sel, brute, 3)
+    assert sel.exhaustive and sel.solves <= sel.combinations == 27
+
+
+def test_max_solves_stops_early_with_an_honest_gap():
+    sel = select_motors(MM, JJ, "upper", MOTORS, ratio_max=40, max_solves=2, top=1)
+    assert not sel.exhaustive and sel.solves == 2 and sel.gap >= 0
+    brute = _brute(MM, JJ, "upper", MOTORS, np.zeros((2, 2)), np.full((2, 2), 40.0))
+    best = max(brute.values())
+    assert sel.log_score[0] <= best + 1e-9
+    assert best <= sel.log_score[0] + sel.gap + 1e-9  # the gap bounds what an unsolved combination could add
+
+
+def test_several_postures_mean_log_with_limits_against_a_brute_force():
+    rng = np.random.default_rng(8)
+    Mm, J, _ = random_mechanism(rng, 2, K=3)
+    w = np.array([1.0, 2.0, 0.5])
+    motors = [dict(name="a", rotor_inertia=float(np.trace(Mm[0]) * 1e-4), torque=1.0),
+              dict(name="b", rotor_inertia=float(np.trace(Mm[0]) * 4e-4), torque=1.6)]
+    A0 = gearcap.optimize_over_postures(Mm, J, np.full(2, np.trace(Mm[0]) * 1e-4), "upper", weights=w).A
+    hi = 0.6 * float(np.abs(A0).max())
+    sel = select_motors(Mm, J, "upper", motors, ratio_max=hi, weights=w, top=4)
+    brute = _brute(Mm, J, "upper", motors, np.zeros((2, 2)), np.full((2, 2), hi), weights=w)
+    _check_against(sel, brute, 4)
+
+
+@pytest.mark.parametrize("objective", ["mean_log", "worst", "worst_ratio"])
+def test_several_postures_without_limits_follow_the_scaling(objective):
+    """Each combination's optimum equals a direct solve for its motors (an invariance check)."""
+    rng = np.random.default_rng(9)
+    Mm, J, _ = random_mechanism(rng, 2, K=3)
+    motors = [dict(name="a", rotor_inertia=0.01, torque=1.0), dict(name="b", rotor_inertia=0.05, torque=3.0)]
+    sel = select_motors(Mm, J, "diagonal", motors, objective=objective, top=4)
+    for row, s in zip(sel.choice, sel.log_score):
+        rot = np.array([motors[k]["rotor_inertia"] for k in row])
+        wp = np.array([motors[k]["torque"] ** 2 for k in row])
+        res = gearcap.optimize_over_postures(Mm, J, rot, "diagonal", objective=objective, w_phi=wp, thorough=True)
+        if objective == "worst_ratio":
+            direct = np.log(res.objective)
+        elif objective == "worst":
+            direct = np.min(res.log_ac)
+        else:
+            direct = np.mean(res.log_ac)
+        assert s == pytest.approx(direct, abs=1e-8)
+
+
+def test_allowed_motors_per_line():
+    sel = select_motors(MM, JJ, "upper", MOTORS, allowed=[["mid", "big"], [2]], ratio_max=80)
+    assert sel.combinations == 2 and all(n[1] == "big" and n[0] in ("mid", "big") for n in sel.names)
+    brute = {k: v for k, v in _brute(MM, JJ, "upper", MOTORS, np.zeros((2, 2)), np.full((2, 2), 80.0)).items()
+             if k[0] in (1, 2) and k[1] == 2}
+    _check_against(sel, brute, 2)
+
+
+def test_torque_is_w_phi_squared():
+    a = select_motors(MM, JJ, "diagonal", [dict(rotor_inertia=0.1, torque=2.0)])
+    b = select_motors(MM, JJ, "diagonal", [Motor("motor 0", 0.1, 4.0)])
+    assert a.log_score[0] == b.log_score[0]
+    assert a.names[0] == ("motor 0", "motor 0")
+
+
+@pytest.mark.parametrize("motors,kw,msg", [
+    ([], {}, "motors: expected a non-empty list"),
+    ([{"rotor_inertia": -1}], {}, "motors[0].rotor_inertia: expected a finite number > 0"),
+    ([{"rotor_inertia": 1, "torque": 1, "w_phi": 1}], {}, "give w_phi or torque"),
+    ([{"rotor_inertia": 1, "speed": 3}], {}, "unknown key(s) speed"),
+    ([{"torque": 1}], {}, "missing rotor_inertia"),
+    ([{"name": "a", "rotor_inertia": 1}, {"name": "a", "rotor_inertia": 2}], {}, "names must be unique"),
+    ([{"rotor_inertia": 1}], {"allowed": [["x"], [0]]}, "allowed[0]: no motor named 'x'"),
+    ([{"rotor_inertia": 1}], {"allowed": [[0]]}, "allowed: expected 2 lists"),
+    ([{"rotor_inertia": 1}], {"allowed": [[0, 0], [0]]}, "listed twice"),
+    ([{"rotor_inertia": 1}], {"top": 0}, "top: expected a positive integer"),
+    ([{"rotor_inertia": 1}] * 1, {"max_combinations": 0}, "max_combinations"),
+    ([{"rotor_inertia": 1}], {"objective": "worst"}, "needs several postures"),
+    ([{"name": f"m{k}", "rotor_inertia": 1} for k in range(3)], {"max_combinations": 8}, "9 combinations exceed"),
+])
+def test_bad_input_names_the_argument(motors, kw, msg):
+    with pytest.raises(GearcapError) as e:
+        select_motors(MM, JJ, "diagonal", motors, **kw)
+    assert msg in str(e.value)
+
+
+def test_limits_need_mean_log():
+    Mm = np.stack([MM, MM * 1.1])
+    with pytest.raises(GearcapError, match="only 'mean_log'"):
+        select_motors(Mm, JJ, "diagonal", MOTORS, objective="worst", ratio_max=50)
+
+
+# ---- config and command line ---------------------------------------------------------------------
+
+CFG = {
+    "name": "arm",
+    "mechanism": {"inertia": MM.tolist(), "jacobian": J58.tolist()},
+    "motors": {"rotor_inertia": [0.088, 0.1], "candidates": MOTORS},
+    "gearing": {"pattern": ["diagonal", "upper"], "ratio_max": 80},
+}
+
+
+def test_config_and_cli_report_the_motor_selection(tmp_path, capsys):
+    prob = parse_config(CFG)
+    assert [m.name for m in prob.motor_candidates] == ["small", "mid", "big"]
+    p = tmp_path / "arm.json"
+    p.write_text(json.dumps({"inputs": CFG}))
+    out = tmp_path / "res.json"
+    assert main(["optimize", str(p), "--json", "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    mot = res["motors"]
+    assert [m["name"] for m in mot["candidates"]] == ["small", "mid", "big"]
+    for d, des in zip(mot["designs"], res["designs"]):
+        brute = _brute(MM, JJ, np.asarray(des["pattern"], bool), MOTORS, np.zeros((2, 2)), np.full((2, 2), 80.0), starts=6)
+        assert np.log(d["score"]) == pytest.approx(max(brute.values()), abs=1e-8)
+        assert brute[tuple(["small", "mid", "big"].index(m) for m in d["motors"])] == pytest.approx(np.log(d["score"]), abs=1e-8)
+        # the configured motors' design within the limits, for comparison
+        assert d["configured_score"] == pytest.approx(res["limits"]["designs"][res["designs"].index(des)]["score"], rel=1e-12)
+    again = json.loads(out.read_text())
+    assert again["inputs"]["motors"]["candidates"][0] == {"name": "small", "rotor_inertia": 0.02, "w_phi": 0.25}
+    assert main(["optimize", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["results"]["motors"]["designs"][1]["A"] == mot["designs"][1]["A"]
+    assert main(["optimize", str(p)]) == 0
+    assert "motors from the candidates" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("motors,msg", [
+    ({"rotor_inertia": [0.1, 0.1], "candidates": "big"}, "motors.candidates: expected a non-empty list"),
+    ({"rotor_inertia": [0.1, 0.1], "candidates": [{"rotor_inertia": 0}]}, "motors.candidates[0].rotor_inertia"),
+    ({"rotor_inertia": [0.1, 0.1], "allowed": [["a"], ["a"]]}, "motors.allowed: needs motors.candidates"),
+    ({"rotor_inertia": [0.1, 0.1], "candidates": [{"name": "a", "rotor_inertia": 1}], "allowed": [["b"], ["a"]]},
+     "motors.allowed[0]: no motor named 'b'"),
+])
+def test_config_errors(motors, msg):
+    cfg = json.loads(json.dumps(CFG))
+    cfg["motors"] = motors
+    with pytest.raises(GearcapError) as e:
+        parse_config(cfg)
+    assert msg in str(e.value)
