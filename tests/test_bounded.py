@@ -317,3 +317,25 @@ def test_a_design_inside_the_limits_that_is_not_an_optimum_is_improved():
     res = bounded_design(MM, JJ, ROT, off, ratio_max=200)
     assert res.runs > 0 and res.converged
     assert res.log_score == pytest.approx(_score(MM, JJ, ROT, A), abs=1e-10)  # the bound: upper attains it
+
+
+def test_a_batch_of_designs_gives_each_designs_own_result():
+    """bounded_designs runs every start of every design in one lockstep batch: each result is the one
+    bounded_design gives for that design alone (same starts, same iteration)."""
+    from gearcap.bounded import bounded_designs
+
+    rng = np.random.default_rng(12)
+    Mm, J, _ = _mechanism(rng, 4)
+    A1 = gearcap.optimize(Mm, J, np.ones(4), "cyclic", thorough=True).A
+    rots = np.exp(rng.uniform(-8, -4, (5, 4)))
+    As = A1[None] / np.sqrt(rots)[:, None, :]
+    ws = np.exp(rng.uniform(-1, 1, (5, 4)))
+    hi = 0.7 * np.abs(As).max(axis=(1, 2)).min()
+    batch = bounded_designs(Mm, J, rots, As, ratio_max=hi, w_phi=ws)
+    for b in range(5):
+        one = bounded_design(Mm, J, rots[b], As[b], ratio_max=hi, w_phi=ws[b])
+        np.testing.assert_allclose(batch[b].A, one.A, rtol=1e-12, atol=0)
+        assert batch[b].log_score == pytest.approx(one.log_score, abs=1e-12)
+        assert batch[b].runs == one.runs and batch[b].converged == one.converged
+    with pytest.raises(GearcapError, match="same non-zero entries"):
+        bounded_designs(Mm, J, rots[:2], np.stack([As[0], np.diag(np.diag(As[1]))]), ratio_max=hi)

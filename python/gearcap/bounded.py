@@ -19,8 +19,9 @@ vanish there; any other A is a start like the others. With K postures (Mm, JtWJ 
 (K, n, n)) it maximizes the weighted mean of log A.C. (``objective="mean_log"``); the max-min
 objectives are not smooth and are not supported here.
 
-This is a per-design solver in numpy (n <= 8, a few milliseconds), for the design one builds; the
-batched Rust solver has no limits.
+It runs in numpy, every start of every design side by side (`_Boxes`: one stacked LAPACK call per
+step for all runs; `bounded_designs` takes B designs of one pattern at once), a few milliseconds
+per design at n <= 6; the batched Rust solver has no limits.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from ._arrays import as_float_array
 from ._core import GearcapError
 from .capacity import log_acceleration_capacity
 
-__all__ = ["BoundedResult", "bounded_design", "parse_limits", "limits_spec"]
+__all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "limits_spec"]
 
 _MAX_ITER = 200
 _ARMIJO = 1e-4
@@ -142,6 +143,26 @@ def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None
     if a.ndim != 2 or a.shape[0] != a.shape[1] or not np.all(np.isfinite(a)):
         raise GearcapError(f"A: expected one (n, n) structure matrix of finite entries; got shape {a.shape}")
     n = a.shape[0]
+    rot = as_float_array(rotor_inertia, "rotor_inertia", min_ndim=1, what="an (n,) array")
+    if rot.shape != (n,) or not np.all(np.isfinite(rot) & (rot > 0)):
+        raise GearcapError(f"rotor_inertia: expected {n} finite values > 0; got {rot.tolist()}")
+    w = None if w_phi is None else as_float_array(w_phi, "w_phi", min_ndim=1, what="an (n,) array")[None]
+    return bounded_designs(Mm, JtWJ, rot[None], a[None], ratio_max=ratio_max, ratio_min=ratio_min, w_phi=w,
+                           weights=weights, starts=starts, seed=seed, tol=tol)[0]
+
+
+def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, weights=None,
+                    starts: int = 8, seed: int = 0, tol: float = 1e-9) -> list[BoundedResult]:
+    """`bounded_design` for B designs of one mechanism and one pattern at once (``rotor_inertia`` (B, n),
+    ``A`` (B, n, n) with the same non-zero entries, ``w_phi`` (B, n) or None): every start of every
+    design runs in one lockstep batch. Each result is what `bounded_design` gives for that design."""
+    a = as_float_array(A, "A", min_ndim=3, what="a (B, n, n) stack of structure matrices")
+    B, n = a.shape[0], a.shape[-1]
+    if a.ndim != 3 or a.shape[1] != n or not np.all(np.isfinite(a)):
+        raise GearcapError(f"A: expected (B, n, n) structure matrices of finite entries; got shape {a.shape}")
+    free = a[0] != 0
+    if not np.all((a != 0) == free[None]):
+        raise GearcapError("A: expected the same non-zero entries in every design (one pattern)")
     mm, jj = _check_mech(Mm, JtWJ, n)
     multi = mm.ndim == 3 or jj.ndim == 3
     if weights is not None and not multi:
@@ -155,20 +176,22 @@ def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None
         raise GearcapError(f"tol: expected a number in (0, 1); got {tol!r}")
     hi = parse_limits(ratio_max, n, "ratio_max", math.inf)
     lo = parse_limits(ratio_min, n, "ratio_min", 0.0)
-    free = a != 0
     bad = np.argwhere(free & (lo > hi))
     if bad.size:
         i, j = (int(x) for x in bad[0])
         raise GearcapError(f"ratio_min: entry ({i}, {j}) is {lo[i, j]:g}, above its ratio_max {hi[i, j]:g}")
-    rot = as_float_array(rotor_inertia, "rotor_inertia", min_ndim=1, what="an (n,) array")
-    if rot.shape != (n,) or not np.all(np.isfinite(rot) & (rot > 0)):
-        raise GearcapError(f"rotor_inertia: expected {n} finite values > 0; got {rot.tolist()}")
+    rot = as_float_array(rotor_inertia, "rotor_inertia", min_ndim=2, what="a (B, n) array")
+    if rot.shape != (B, n) or not np.all(np.isfinite(rot) & (rot > 0)):
+        raise GearcapError(f"rotor_inertia: expected ({B}, {n}) finite values > 0; got shape {rot.shape}")
+    wp = None if w_phi is None else as_float_array(w_phi, "w_phi", min_ndim=2, what="a (B, n) array")
+    K = max(mm.shape[0] if mm.ndim == 3 else 1, jj.shape[0] if jj.ndim == 3 else 1)
 
     # validates Mm, JtWJ, w_phi as the kernels do (errors name the argument), and gives the scores
-    def log_ac_of(A_: np.ndarray):
-        return np.asarray(log_acceleration_capacity(mm, jj, rot, A_, w_phi), float)
+    def log_ac_of(A_: np.ndarray) -> np.ndarray:
+        if multi:
+            return np.asarray(log_acceleration_capacity(mm, jj, rot[:, None], A_[:, None], None if wp is None else wp[:, None]), float)
+        return np.asarray(log_acceleration_capacity(mm, jj, rot, A_, wp), float)
 
-    K = max(mm.shape[0] if mm.ndim == 3 else 1, jj.shape[0] if jj.ndim == 3 else 1)
     if weights is None:
         wts = np.full(K, 1.0 / K)
     else:
@@ -177,60 +200,84 @@ def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None
             raise GearcapError(f"weights: expected {K} finite values > 0 (one per posture); got {wts.tolist()}")
         wts = wts / wts.sum()
 
-    def score(lac) -> float:
-        return float(np.dot(wts, np.atleast_1d(lac))) if multi else float(lac)
+    def score(lac: np.ndarray) -> np.ndarray:
+        return lac @ wts if multi else lac
 
     s_cont = score(log_ac_of(a))
-    if not math.isfinite(s_cont):
-        raise GearcapError("A: the continuous design has no finite A.C. (a singular A): pass an optimum from gearcap.optimize")
+    if not np.all(np.isfinite(s_cont)):
+        b = int(np.flatnonzero(~np.isfinite(s_cont))[0])
+        raise GearcapError(f"A{[b] if B > 1 else ''}: the continuous design has no finite A.C. (a singular A): pass an "
+                           "optimum from gearcap.optimize")
     mmk = np.broadcast_to(mm, (K, n, n)) if multi else mm[None]
     s = np.sqrt(np.exp(np.mean(np.log(np.einsum("kii->ki", mmk)), axis=0)))  # one scaling for every posture
     C = mmk / s[None, :, None] / s[None, None, :]
     rows, cols = np.nonzero(free)
-    to_y = np.sqrt(rot)[cols] / s[rows]  # y = a * to_y, entry by entry
-    sign = np.where(a[rows, cols] < 0, -1.0, 1.0)
-    # the box in y, oriented by A's signs: lower <= y <= upper
+    to_y = np.sqrt(rot)[:, cols] / s[rows]  # (B, m): y = a * to_y, entry by entry
+    sign = np.where(a[:, rows, cols] < 0, -1.0, 1.0)
+    # each box in y, oriented by A's signs: lower <= y <= upper
     m_lo, m_hi = lo[rows, cols] * to_y, hi[rows, cols] * to_y
     L = np.where(sign > 0, m_lo, -m_hi)
     U = np.where(sign > 0, m_hi, -m_lo)
-    y0 = a[rows, cols] * to_y
-    prob = _Box(C, wts, rows, cols, L, U, n)
-    if np.all((y0 >= L) & (y0 <= U)) and np.max(np.abs(prob.derivatives(y0)[0])) <= max(tol, 1e-7):
-        # a stationary point inside the box: the continuous optimum is the answer (the best over a larger set)
-        lac = log_ac_of(a)
-        return BoundedResult(A=a.copy(), log_score=s_cont, log_ac=lac if multi else float(lac), log_score_continuous=s_cont,
-                             at_lower=np.zeros((n, n), bool), at_upper=np.zeros((n, n), bool), converged=True,
-                             grad_norm=0.0, iterations=0, runs=0)
-    best = None
-    for y in _start_points(y0, L, U, sign, starts, seed):
-        run = prob.maximize(y, tol)
-        # a converged run wins over one that is not within rounding of it (as the Rust solver's runs)
-        if best is None or _better(run, best):
-            best = run
-    assert best is not None
-    if not math.isfinite(best[1]):
-        raise GearcapError("ratio_max, ratio_min: no start within the limits gives an invertible A (A.C. > 0); "
-                           "widen the limits")
-    y, conv, gnorm = best[0], best[2], best[3]
-    A_best = np.zeros((n, n))
-    A_best[rows, cols] = y / to_y
+    y0 = a[:, rows, cols] * to_y
+    boxes = _Boxes(C, wts, rows, cols, n)
+    Cb = np.broadcast_to(C, (B,) + C.shape)
+    # a stationary point inside the box: the continuous optimum is the answer (the best over a larger set)
+    inside = np.all((y0 >= L) & (y0 <= U), axis=1)
+    if inside.any():
+        g0 = boxes.derivatives(y0[inside], Cb[inside])[0]
+        stationary = np.zeros(B, bool)
+        stationary[np.flatnonzero(inside)] = np.max(np.abs(g0), axis=1) <= max(tol, 1e-7)
+    else:
+        stationary = np.zeros(B, bool)
+    todo = np.flatnonzero(~stationary)
+    starts_of = [np.array(list(_start_points(y0[b], L[b], U[b], sign[b], starts, seed))) for b in todo]
+    R = starts + 2
+    results: list[BoundedResult | None] = [None] * B
+    A_best = a.copy()
+    conv = np.ones(B, bool)
+    gnorm = np.zeros(B)
+    iters = np.zeros(B, np.int64)
+    if todo.size:
+        Y0 = np.concatenate(starts_of)
+        owner = np.repeat(todo, R)
+        ys, fs, convs, pgs, its = boxes.maximize(Y0, np.broadcast_to(C, (owner.size,) + C.shape), L[owner], U[owner], tol)
+        for q, b in enumerate(todo):
+            sl = slice(q * R, (q + 1) * R)
+            k = _best_run(fs[sl], convs[sl])
+            if not math.isfinite(fs[sl][k]):
+                raise GearcapError(f"ratio_max, ratio_min: no start within the limits gives an invertible A (A.C. > 0)"
+                                   f"{f' for design {b}' if B > 1 else ''}; widen the limits")
+            A_best[b] = 0.0
+            A_best[b, rows, cols] = ys[sl][k] / to_y[b]
+            conv[b], gnorm[b], iters[b] = convs[sl][k], pgs[sl][k], its[sl].sum()
     lac = log_ac_of(A_best)
-    at_lo = np.zeros((n, n), bool)
-    at_hi = np.zeros((n, n), bool)
-    mag = np.abs(A_best[rows, cols])
-    at_lo[rows, cols] = (lo[rows, cols] > 0) & (mag <= lo[rows, cols] * (1 + 1e-12))
-    at_hi[rows, cols] = np.isfinite(hi[rows, cols]) & (mag >= hi[rows, cols] * (1 - 1e-12))
-    return BoundedResult(A=A_best, log_score=score(lac), log_ac=lac if multi else float(lac), log_score_continuous=s_cont,
-                         at_lower=at_lo, at_upper=at_hi, converged=bool(conv), grad_norm=float(gnorm),
-                         iterations=sum(r[4] for r in prob.runs), runs=len(prob.runs))
+    sc = score(lac)
+    for b in range(B):
+        at_lo = np.zeros((n, n), bool)
+        at_hi = np.zeros((n, n), bool)
+        if not stationary[b]:
+            mag = np.abs(A_best[b, rows, cols])
+            at_lo[rows, cols] = (lo[rows, cols] > 0) & (mag <= lo[rows, cols] * (1 + 1e-12))
+            at_hi[rows, cols] = np.isfinite(hi[rows, cols]) & (mag >= hi[rows, cols] * (1 - 1e-12))
+        results[b] = BoundedResult(A=A_best[b].copy(), log_score=float(s_cont[b] if stationary[b] else sc[b]),
+                                   log_ac=lac[b].copy() if multi else float(lac[b]), log_score_continuous=float(s_cont[b]),
+                                   at_lower=at_lo, at_upper=at_hi, converged=bool(conv[b]), grad_norm=float(gnorm[b]),
+                                   iterations=int(iters[b]), runs=0 if stationary[b] else R)
+    return results  # type: ignore[return-value]
 
 
-def _better(run, best) -> bool:
-    f, fb = run[1], best[1]
-    close = abs(f - fb) <= 1e-10 * (1 + abs(fb))
-    if close:
-        return run[2] and not best[2]
-    return f > fb
+def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
+    """The best of the runs, in start order: a higher F wins, except that a converged run wins over one that
+    is not within rounding of it (1e-10 relative; as among the Rust solver's runs)."""
+    best = 0
+    for k in range(1, f.size):
+        fb = f[best]
+        if math.isfinite(fb) and math.isfinite(f[k]) and abs(f[k] - fb) <= 1e-10 * (1 + abs(fb)):
+            if conv[k] and not conv[best]:
+                best = k
+        elif f[k] > fb:
+            best = k
+    return best
 
 
 def _start_points(y0, L, U, sign, starts: int, seed: int):
@@ -249,90 +296,122 @@ def _start_points(y0, L, U, sign, starts: int, seed: int):
         yield np.where(open_, sign * np.exp(rng.uniform(lb, lt)), 0.0)
 
 
-class _Box:
-    """F(y) = sum_k w_k [log|det Y| - log det(C_k + Y Y^T)] on the free entries, maximized over L <= y <= U."""
+class _Boxes:
+    """F(y) = sum_k w_k [log|det Y| - log det(C_k + Y Y^T)] on the free entries (rows, cols) of one
+    pattern, for N runs at once, each with its own C (K, n, n) and box L <= y <= U: the projected Newton
+    iteration runs in lockstep over the runs (numpy's stacked LAPACK calls), so that many starts and
+    many designs cost a few numpy calls per iteration instead of a few per run."""
 
-    def __init__(self, C, wts, rows, cols, L, U, n):
-        self.C, self.w, self.rows, self.cols, self.L, self.U, self.n = C, wts, rows, cols, L, U, n
-        self.runs: list = []
+    def __init__(self, C, wts, rows, cols, n):
+        self.C, self.w, self.rows, self.cols, self.n = C, wts, rows, cols, n
+        r, c = rows, cols
+        # index grids of the Hessian's terms (entry (a, b): free entries a = (i, j), b = (k, l))
+        self._cr, self._rr, self._cc, self._rc = (c[:, None], r[None, :]), (r[:, None], r[None, :]), \
+            (c[:, None], c[None, :]), (r[:, None], c[None, :])
+        self._eq = (c[:, None] == c[None, :]).astype(float)
 
     def _Y(self, y):
-        Y = np.zeros((self.n, self.n))
-        Y[self.rows, self.cols] = y
+        Y = np.zeros((y.shape[0], self.n, self.n))
+        Y[:, self.rows, self.cols] = y
         return Y
 
-    def value(self, y) -> float:
+    def values(self, y, C):
+        """F at the rows of y (-inf where Y is singular)."""
         Y = self._Y(y)
         sd, ld = np.linalg.slogdet(Y)
-        if sd == 0 or not np.isfinite(ld):
-            return -math.inf
-        M = self.C + (Y @ Y.T)[None]
-        sm, lm = np.linalg.slogdet(M)
-        if np.any(sm <= 0):
-            return -math.inf
-        return float(ld - np.dot(self.w, lm))
+        sm, lm = np.linalg.slogdet(C + (Y @ np.swapaxes(Y, -1, -2))[:, None])
+        ok = (sd != 0) & np.isfinite(ld) & np.all(sm > 0, axis=1)
+        with np.errstate(invalid="ignore"):
+            return np.where(ok, ld - lm @ self.w, -np.inf)
 
-    def derivatives(self, y):
-        """Gradient and Hessian of F in y (docs/solver.md, "Derivatives"), posture-weighted."""
+    def derivatives(self, y, C):
+        """Gradient and Hessian of F at the rows of y (docs/solver.md, "Derivatives"), posture-weighted."""
         Y = self._Y(y)
         Z = np.linalg.inv(Y)
-        r, c = self.rows, self.cols
-        g = Z[c, r].copy()
-        H = -(Z[np.ix_(c, r)] * Z[np.ix_(c, r)].T)  # -Z_jk Z_li with (i, j) = a, (k, l) = b
-        eq = (c[:, None] == c[None, :]).astype(float)
-        for wk, Ck in zip(self.w, self.C):
-            P = np.linalg.inv(Ck + Y @ Y.T)
-            P = 0.5 * (P + P.T)
-            R = P @ Y
-            S = Y.T @ R
-            g -= 2 * wk * R[r, c]
-            Prr = P[np.ix_(r, r)]
-            H -= 2 * wk * (Prr * (eq - S[np.ix_(c, c)].T) - R[np.ix_(r, c)] * R[np.ix_(r, c)].T)
-        return g, 0.5 * (H + H.T)
+        sl = (slice(None),)
+        zcr = Z[sl + self._cr]
+        H = -(zcr * np.swapaxes(zcr, -1, -2))  # -Z_jk Z_li
+        Yt = np.swapaxes(Y, -1, -2)
+        P = np.linalg.inv(C + (Y @ Yt)[:, None])  # (N, K, n, n)
+        P = 0.5 * (P + np.swapaxes(P, -1, -2))
+        R = P @ Y[:, None]
+        S = Yt[:, None] @ R
+        g = Z[:, self.cols, self.rows] - 2 * (R[:, :, self.rows, self.cols] * self.w[None, :, None]).sum(axis=1)
+        sl2 = (slice(None), slice(None))
+        Rrc = R[sl2 + self._rc]
+        terms = P[sl2 + self._rr] * (self._eq - np.swapaxes(S[sl2 + self._cc], -1, -2)) - Rrc * np.swapaxes(Rrc, -1, -2)
+        H -= 2 * (terms * self.w[None, :, None, None]).sum(axis=1)
+        return g, 0.5 * (H + np.swapaxes(H, -1, -2))
 
-    def maximize(self, y, tol: float):
-        """Projected Newton from y: (y, F, converged, projected-gradient norm, iterations)."""
-        L, U = self.L, self.U
-        f = self.value(y)
-        it, conv, pg = 0, False, math.inf
-        while it < _MAX_ITER and math.isfinite(f):
-            g, H = self.derivatives(y)
-            # projected gradient of the maximization: a step along g clipped into the box
-            pg = float(np.max(np.abs(np.clip(y + g, L, U) - y))) if y.size else 0.0
-            if pg <= tol:
-                conv = True
+    def maximize(self, y0, C, L, U, tol: float):
+        """Projected Newton from each row of y0 (runs with C (N, K, n, n), boxes L, U (N, m)).
+        Returns y, F, converged, projected-gradient norm and iterations, per run."""
+        y = y0.copy()
+        N = y.shape[0]
+        f = self.values(y, C)
+        active = np.isfinite(f)
+        conv = np.zeros(N, bool)
+        pg = np.full(N, np.inf)
+        its = np.zeros(N, np.int64)
+
+        def projected(yy, g, Li, Ui):
+            return np.max(np.abs(np.clip(yy + g, Li, Ui) - yy), axis=1) if yy.shape[1] else np.zeros(yy.shape[0])
+
+        for _ in range(_MAX_ITER):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
                 break
-            eps = min(1e-3, pg)
-            width = U - L
+            yi, fi, Ci, Li, Ui = y[idx], f[idx], C[idx], L[idx], U[idx]
+            g, H = self.derivatives(yi, Ci)
+            pgi = projected(yi, g, Li, Ui)
+            pg[idx] = pgi
+            done = pgi <= tol
+            conv[idx[done]] = True
+            active[idx[done]] = False
+            go = ~done
+            if not go.any():
+                break
+            idx, yi, fi, Ci, Li, Ui, g, H, pgi = idx[go], yi[go], fi[go], Ci[go], Li[go], Ui[go], g[go], H[go], pgi[go]
+            eps = np.minimum(1e-3, pgi)[:, None]
+            width = np.minimum(1.0, Ui - Li)
             # held: at a limit (within eps) with the gradient pointing out of the box
-            held = ((y <= L + eps * np.minimum(1, width)) & (g < 0)) | ((y >= U - eps * np.minimum(1, width)) & (g > 0))
-            fr = ~held
-            d = np.zeros_like(y)
-            if fr.any():
-                w, V = np.linalg.eigh(-H[np.ix_(fr, fr)])
-                w = np.maximum(np.abs(w), 1e-8 * max(1.0, float(np.max(np.abs(w)))))
-                d[fr] = V @ ((V.T @ g[fr]) / w)
-            d[held] = g[held]
-            t, accepted = 1.0, False
+            held = ((yi <= Li + eps * width) & (g < 0)) | ((yi >= Ui - eps * width) & (g > 0))
+            free = ~held
+            # Newton on the free entries: -H with the held rows and columns replaced by the identity (its
+            # eigenvalues made positive: the modified Hessian), the held entries moved along the gradient
+            Hm = -H * (free[:, :, None] & free[:, None, :])
+            m = Hm.shape[1]
+            Hm[:, np.arange(m), np.arange(m)] += held
+            ev, V = np.linalg.eigh(Hm)
+            ev = np.maximum(np.abs(ev), 1e-8 * np.maximum(1.0, np.max(np.abs(ev), axis=1, keepdims=True)))
+            gf = np.where(free, g, 0.0)
+            d = (V @ (((np.swapaxes(V, -1, -2) @ gf[:, :, None])[:, :, 0] / ev)[:, :, None]))[:, :, 0]
+            d = np.where(held, g, d)
+            # Armijo along the projection arc (Bertsekas), every run its own step
+            t = np.ones(idx.size)
+            acc = np.zeros(idx.size, bool)
+            yt = yi.copy()
+            ft = np.full(idx.size, -np.inf)
+            slope = np.sum(np.where(free, g * d, 0.0), axis=1)
             for _ in range(60):
-                yt = np.clip(y + t * d, L, U)
-                ft = self.value(yt)
-                # Bertsekas' Armijo rule along the projection arc
-                gain = t * float(g[fr] @ d[fr]) + float(g[held] @ (yt[held] - y[held]))
-                if ft >= f + _ARMIJO * gain and ft > -math.inf:
-                    accepted = True
+                todo = np.flatnonzero(~acc)
+                if todo.size == 0:
                     break
-                t *= 0.5
-            it += 1
-            if not accepted or np.max(np.abs(yt - y)) <= 1e-15 * (1 + np.max(np.abs(y))):
+                yt[todo] = np.clip(yi[todo] + t[todo, None] * d[todo], Li[todo], Ui[todo])
+                ft[todo] = self.values(yt[todo], Ci[todo])
+                gain = t[todo] * slope[todo] + np.sum(np.where(held[todo], g[todo] * (yt[todo] - yi[todo]), 0.0), axis=1)
+                ok = (ft[todo] >= fi[todo] + _ARMIJO * gain) & (ft[todo] > -np.inf)
+                acc[todo[ok]] = True
+                t[todo[~ok]] *= 0.5
+            its[idx] += 1
+            tiny = np.max(np.abs(yt - yi), axis=1) <= 1e-15 * (1 + np.max(np.abs(yi), axis=1)) if yi.shape[1] else np.ones(idx.size, bool)
+            y[idx[acc]], f[idx[acc]] = yt[acc], ft[acc]
+            stall = ~acc | tiny
+            if stall.any():
                 # no measurable step: converged if the projected gradient is at rounding level
-                if accepted:
-                    y, f = yt, ft
-                g, _ = self.derivatives(y)
-                pg = float(np.max(np.abs(np.clip(y + g, L, U) - y)))
-                conv = pg <= max(tol, 1e-7)
-                break
-            y, f = yt, ft
-        run = (y, f, conv, pg, it)
-        self.runs.append(run)
-        return run
+                sidx = idx[stall]
+                g2, _ = self.derivatives(y[sidx], C[sidx])
+                pg[sidx] = projected(y[sidx], g2, L[sidx], U[sidx])
+                conv[sidx] = pg[sidx] <= max(tol, 1e-7)
+                active[sidx] = False
+        return y, f, conv, pg, its

@@ -33,7 +33,7 @@ import numpy as np
 
 from ._arrays import as_float_array
 from ._core import GearcapError
-from .bounded import bounded_design
+from .bounded import bounded_designs
 from .capacity import log_acceleration_capacity
 from .optimize import optimize
 from .patterns import pattern_array
@@ -42,6 +42,8 @@ from .postures import OBJECTIVES, log_score, optimize_over_postures
 __all__ = ["Motor", "MotorSelection", "parse_motors", "select_motors"]
 
 _MOTOR_KEYS = {"name", "rotor_inertia", "w_phi", "torque"}
+#: combinations solved within the limits per lockstep batch (each runs `bounded_design`'s 10 starts)
+_BATCH = 64
 
 
 @dataclass(frozen=True)
@@ -248,10 +250,13 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
     found: list[tuple[float, int, np.ndarray]] = []  # (log score, flat index, A)
     solves, exhaustive, gap = 0, True, 0.0
 
-    def limited_design(row):
-        res = bounded_design(mm, jj, inertia[list(row)], design(row), ratio_max=ratio_max, ratio_min=ratio_min,
-                             w_phi=wphi[list(row)], weights=weights if multi else None)
-        return res.A, res.log_score
+    def limited_designs(flats) -> list[tuple[float, int, np.ndarray]]:
+        """The combinations ``flats`` solved within the limits, in one lockstep batch."""
+        rs = [rows(f) for f in flats]
+        res = bounded_designs(mm, jj, np.array([inertia[list(r)] for r in rs]), np.array([design(r) for r in rs]),
+                              ratio_max=ratio_max, ratio_min=ratio_min, w_phi=np.array([wphi[list(r)] for r in rs]),
+                              weights=weights if multi else None)
+        return [(x.log_score, int(f), x.A) for x, f in zip(res, flats)]
 
     if not limited:
         for flat in order[:top]:
@@ -260,22 +265,25 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
             found.append((score_of(A, row), int(flat), A))
         s_rule = score_of(design(rule), rule)
     else:
-        for pos, flat in enumerate(order):
+        pos = 0
+        while pos < total:
             kth = sorted((f[0] for f in found), reverse=True)[top - 1] if len(found) >= top else -math.inf
-            if unlimited[flat] < kth:  # no combination left can enter the ranking
+            if unlimited[order[pos]] < kth:  # no combination left can enter the ranking
                 break
             if solves >= max_solves:
                 exhaustive = False
-                best = max(f[0] for f in found)
-                gap = max(0.0, float(unlimited[flat]) - best)
+                gap = max(0.0, float(unlimited[order[pos]]) - max(f[0] for f in found))
                 break
-            row = rows(flat)
-            A, s = limited_design(row)
-            solves += 1
-            found.append((s, int(flat), A))
-        s_rule = next((f[0] for f in found if rows(f[1]) == rule), None)
+            # the next combinations that can still rank, a batch at a time (the first batch: enough to fill top)
+            size = min(max(top, _BATCH), max_solves - solves, total - pos)
+            chunk = [int(f) for f in order[pos:pos + size] if unlimited[f] >= kth]
+            found += limited_designs(chunk)
+            solves += len(chunk)
+            pos += size
+        rule_flat = int(np.ravel_multi_index(tuple(cand[r].index(k) for r, k in enumerate(rule)), counts))
+        s_rule = next((f[0] for f in found if f[1] == rule_flat), None)
         if s_rule is None:
-            s_rule = limited_design(rule)[1]
+            s_rule = limited_designs([rule_flat])[0][0]
     found.sort(key=lambda f: (-f[0], f[1]))
     found = found[:top]
     choice = np.array([rows(f[1]) for f in found], dtype=np.int64)
