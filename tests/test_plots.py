@@ -88,6 +88,27 @@ def test_capacity_slice_marks_the_catalog_design_and_the_cli_draws_it(tmp_path):
     assert (tmp_path / "capacity_slice.png").stat().st_size > 0
 
 
+def test_capacity_slice_draws_the_limits_and_the_design_within_them(tmp_path):
+    from gearcap.bounded import bounded_design
+    from gearcap.cli import main
+
+    A_opt = coupled_opt()  # a11 = 103.9, a22 = 32.7
+    res = bounded_design(MM, J.T @ J, ROT, A_opt, ratio_max=80)
+    hi = np.full((2, 2), np.inf)
+    hi[0, 0] = hi[1, 1] = 80.0
+    fig = fig_capacity_slice(MM, J.T @ J, ROT, A_opt, A_limited=res.A, limits=(None, hi), npts=21)
+    ax = fig.axes[0]
+    line = by_gid(ax, "within_limits")
+    assert tuple(v[0] for v in line.get_data()) == (abs(res.A[0, 0]), abs(res.A[1, 1]))
+    assert f"A.C. = {ac_eq14(MM, J.T @ J, ROT, res.A):.5g}" in line.get_label()
+    assert fig.gearcap_data["entries"] == ((0, 0), (1, 1))  # x: A[1,1] (103.9), y: A[2,2] (32.7)
+    assert by_gid(ax, "ratio_max_0").get_xdata()[0] == 80.0  # both caps lie inside the slice's ranges
+    assert by_gid(ax, "ratio_max_1").get_ydata()[0] == 80.0
+    assert not [ln for ln in ax.lines if str(ln.get_gid()).startswith("ratio_min")]  # no floor given
+    assert main(["optimize", "--ratio-max", "80", "--plot", str(tmp_path)]) == 0
+    assert (tmp_path / "capacity_slice.png").stat().st_size > 0
+
+
 def _area(x, y):
     return 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
 

@@ -91,9 +91,10 @@ def slice_entries(A_opt, requested=None) -> list[tuple[int, int]]:
 
 
 def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None, entries=None, span=3.0, npts=81,
-                       value=None, value_name="A.C.", A_catalog=None):
+                       value=None, value_name="A.C.", A_catalog=None, A_limited=None, limits=None):
     """A.C. over |A[e1]|, |A[e2]| in [opt/span, opt*span] (log), other entries of A_opt held; designs marked
-    (the optimal one, and the as-built and the catalog design when given).
+    (the optimal one, and the as-built, the catalog and the within-limits design when given). ``limits``:
+    (ratio_min, ratio_max) as (n, n) arrays (None for none): the two entries' limits drawn as lines.
 
     ``value(A)`` (A of shape (..., n, n) -> (...)) replaces eq. (14) as the quantity drawn, e.g. the score
     of one design over several postures (`posture_score`); ``value_name`` names it.
@@ -110,7 +111,7 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     for e in (e1, e2):
         a = abs(A_opt[e])
         lo, hi = a / span, a * span
-        for other in (A_built, A_catalog):
+        for other in (A_built, A_catalog, A_limited):
             if other is not None and other[e] != 0:
                 b = abs(float(other[e]))
                 lo, hi = min(lo, b / 1.5), max(hi, b * 1.5)
@@ -135,7 +136,15 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
     ax.plot([abs(A_opt[e1])], [abs(A_opt[e2])], "*", color="red", ms=14, gid="optimal", label=f"optimal ({value_name} = {ac_opt:.5g})")
     others = np.ones_like(A_opt, bool)
     others[e1] = others[e2] = False
-    for other, name, marker, color in ((A_built, "as built", "o", "orange"), (A_catalog, "catalog ratios", "D", "white")):
+    if limits is not None:
+        for k, (e, line) in enumerate(((e1, ax.axvline), (e2, ax.axhline))):
+            vals = axes_vals[k]
+            for arr, kind in zip(limits, ("ratio_min", "ratio_max")):
+                if arr is not None and np.isfinite(arr[e]) and vals[0] <= arr[e] <= vals[-1]:
+                    line(arr[e], color="red", ls="--", lw=1.2, gid=f"{kind}_{k}",
+                         label=f"{kind.replace('_', ' ')} of {lab[k]}: {arr[e]:.4g}")
+    for other, name, marker, color in ((A_built, "as built", "o", "orange"), (A_catalog, "catalog ratios", "D", "white"),
+                                       (A_limited, "within limits", "s", "cyan")):
         if other is None or other[e1] == 0 or other[e2] == 0:
             continue
         same = np.allclose(other[others], A_opt[others], rtol=1e-9, atol=0)
@@ -258,17 +267,23 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
     # the catalog version of the best design (same index), when there is one
     cat = (r.get("catalog") or {}).get("designs") or []
     A_cat = np.asarray(cat[r["best"]]["A"]) if best is not None and cat and "A" in cat[r["best"]] else None
+    # and its version within the ratio limits, with the limits themselves
+    lim = (r.get("limits") or {}).get("designs") or []
+    A_lim = np.asarray(lim[r["best"]]["A"]) if best is not None and lim and "A" in lim[r["best"]] else None
+    limits = (problem.ratio_min, problem.ratio_max) if A_lim is not None else None
+    extra = ([(f"catalog, {best['label']}", A_cat)] if A_cat is not None else []) + (
+        [(f"within limits, {best['label']}", A_lim)] if A_lim is not None else [])
     if "postures" in r:
         figs = {"posture_ratios": fig_posture_ratios(result)}
         if A_opt is not None:
             figs["capacity_slice"] = fig_capacity_slice(
                 problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built, problem.plot.get("slice"),
-                problem.plot.get("span", 3.0), value=posture_score(problem), value_name=r["postures"]["score"], A_catalog=A_cat)
+                problem.plot.get("span", 3.0), value=posture_score(problem), value_name=r["postures"]["score"], A_catalog=A_cat,
+                A_limited=A_lim, limits=limits)
             # the ellipse where the compromise hurts most: the best design's lowest A.C./bound
             w = best["worst_posture"]
             J, names = _task_jacobian(None if problem.J is None else problem.J[w], problem.JtWJ[w], problem)
-            designs = ([("as built", A_built)] if A_built is not None else []) + [(f"optimal, {best['label']}", A_opt)] + (
-                [(f"catalog, {best['label']}", A_cat)] if A_cat is not None else [])
+            designs = ([("as built", A_built)] if A_built is not None else []) + [(f"optimal, {best['label']}", A_opt)] + extra
             figs["acceleration_ellipse"] = fig_acceleration_ellipse(
                 J, problem.Mm[w], problem.rotor_inertia, designs, problem.w_phi, names,
                 where=f"\nat posture {r['postures']['names'][w]}, where the best design is lowest against the bound")
@@ -276,12 +291,12 @@ def write_plots(problem, result: dict, outdir, fmt: str | None = None) -> list[P
     figs = {"fig2b_inertia_match": fig_inertia_match(problem.Mm, problem.rotor_inertia, A_built, problem.joint_names or None)}
     if A_opt is not None:
         figs["capacity_slice"] = fig_capacity_slice(problem.Mm, problem.JtWJ, problem.rotor_inertia, A_opt, problem.w_phi, A_built,
-                                                    problem.plot.get("slice"), problem.plot.get("span", 3.0), A_catalog=A_cat)
+                                                    problem.plot.get("slice"), problem.plot.get("span", 3.0), A_catalog=A_cat,
+                                                    A_limited=A_lim, limits=limits)
         J, names = _task_jacobian(problem.J, problem.JtWJ, problem)
         ranked = sorted(range(len(r["designs"])), key=lambda k: -r["designs"][k]["ac"])[:3]
         designs = ([("as built", A_built)] if A_built is not None else []) + [
-            (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked] + (
-            [(f"catalog, {best['label']}", A_cat)] if A_cat is not None else [])
+            (f"optimal, {r['designs'][k]['label']}", np.asarray(r["designs"][k]["A"])) for k in ranked] + extra
         figs["acceleration_ellipse"] = fig_acceleration_ellipse(J, problem.Mm, problem.rotor_inertia, designs, problem.w_phi, names)
     return _save(figs, out, fmt)
 
