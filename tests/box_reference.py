@@ -40,3 +40,49 @@ def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None
         if best is None or o.fun < best.fun:
             best = o
     return -best.fun
+
+
+def scipy_box_maxmin(Mm, J, rot, A, lo, hi, ratio=False, starts=12, seed=1):
+    """max over the same box of min_k log A.C._k (or of min_k log(A.C._k / bound_k) with ``ratio``):
+    SLSQP on the epigraph form (max t s.t. log A.C._k >= t) from the clipped A and random starts, each
+    polished by Nelder-Mead on the min itself (in log-magnitudes, clipped into the box)."""
+    from posture_reference import log_bound_np
+
+    Mm = np.asarray(Mm, float)
+    J = np.broadcast_to(np.asarray(J, float), Mm.shape)
+    rows, cols = np.nonzero(A)
+    sg = np.sign(A[rows, cols])
+    l, h = lo[rows, cols], hi[rows, cols]
+    top = np.where(np.isfinite(h), h, np.maximum(l, np.abs(A[rows, cols])) * 30)
+    bottom = np.where(l > 0, l, np.minimum(top, np.abs(A[rows, cols])) / 30)
+    shift = log_bound_np(Mm, J, rot) if ratio else 0.0
+    rng = np.random.default_rng(seed)
+
+    def lac(m):
+        B = np.zeros_like(A)
+        B[rows, cols] = sg * m
+        return log_ac_np(Mm, J, rot, B) - shift
+
+    def worst(m):
+        v = lac(m)
+        return float(np.min(v)) if np.all(np.isfinite(v)) else -1e300
+
+    best_v = -np.inf
+    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
+    bounds = list(zip(l, np.where(np.isfinite(h), h, None))) + [(None, None)]
+    for x0 in x0s:
+        z0 = np.append(x0, worst(x0) - 1e-3)
+        cons = {"type": "ineq", "fun": lambda z: lac(z[:-1]) - z[-1]}
+        r = minimize(lambda z: -z[-1], z0, method="SLSQP", bounds=bounds, constraints=[cons],
+                     options={"ftol": 1e-15, "maxiter": 2000})
+        m = np.clip(r.x[:-1], l, np.where(np.isfinite(h), h, np.inf))
+        # polish the min directly (SLSQP stops at its tolerance on the epigraph)
+        u0 = np.log(np.maximum(m, 1e-300))
+        lo_u, hi_u = np.log(np.maximum(l, 1e-300)), np.log(np.where(np.isfinite(h), h, 1e300))
+        p = minimize(lambda u: -worst(np.exp(np.clip(u, lo_u, hi_u))), u0, method="Nelder-Mead",
+                     options={"xatol": 1e-12, "fatol": 1e-15, "maxiter": 20000, "maxfev": 40000})
+        for cand in (m, np.exp(np.clip(p.x, lo_u, hi_u))):
+            v = worst(cand)
+            if v > best_v:
+                best_v = v
+    return best_v

@@ -339,3 +339,49 @@ def test_a_batch_of_designs_gives_each_designs_own_result():
         assert batch[b].runs == one.runs and batch[b].converged == one.converged
     with pytest.raises(GearcapError, match="same non-zero entries"):
         bounded_designs(Mm, J, rots[:2], np.stack([As[0], np.diag(np.diag(As[1]))]), ratio_max=hi)
+
+
+@pytest.mark.parametrize("objective", ["worst", "worst_ratio"])
+@pytest.mark.parametrize("pattern", ["diagonal", "upper"])
+def test_max_min_objectives_within_limits_against_scipy(objective, pattern):
+    """One design for K postures maximizing the smallest A.C. (or A.C./bound) within the limits: the
+    barrier path ends at the max-min optimum (within 1e-8 in log), checked against SLSQP on the epigraph."""
+    from box_reference import scipy_box_maxmin
+
+    rng = np.random.default_rng(21 if pattern == "upper" else 22)
+    n, K = 3, 4
+    Mm, J, rot = _mechanism(rng, n, K)
+    A = gearcap.optimize_over_postures(Mm, J, rot, pattern, objective=objective, thorough=True).A
+    hi = np.where(rng.random((n, n)) < 0.5, 0.6 * np.abs(A), np.inf)
+    res = bounded_design(Mm, J, rot, A, ratio_max=hi, objective=objective)
+    ref = scipy_box_maxmin(Mm, J, rot, A, np.zeros((n, n)), hi, ratio=(objective == "worst_ratio"))
+    assert res.log_score >= ref - 1e-8, (res.log_score, ref)
+    assert res.log_score == pytest.approx(ref, abs=1e-6)
+    free = A != 0
+    assert np.all(np.abs(res.A)[free] <= hi[free] * (1 + 1e-12))
+    lb = np.array([np.log(gearcap.capacity_bound(Mm[k], J[k], rot)) for k in range(K)])
+    want = np.min(res.log_ac - (lb if objective == "worst_ratio" else 0.0))
+    assert res.log_score == pytest.approx(want, abs=1e-12)
+    assert res.log_score <= res.log_score_continuous + 1e-9
+
+
+def test_config_with_several_postures_and_the_worst_objective(tmp_path, capsys):
+    """[postures] objective = "worst" with ratio limits: the report's limited designs are SLSQP's max-min
+    within the box (the continuous design from the thorough optimize_over_postures)."""
+    from box_reference import scipy_box_maxmin
+
+    rng = np.random.default_rng(31)
+    Mm, _, _ = _mechanism(rng, 2, K=3)
+    cfg = {"name": "k3", "mechanism": {"inertia": Mm.tolist(), "jacobian": J58.tolist()},
+           "motors": {"rotor_inertia": (np.trace(Mm[0]) * np.array([2e-4, 5e-4])).tolist()},
+           "gearing": {"pattern": ["upper"], "ratio_max": 30}, "postures": {"objective": "worst"}}
+    p = tmp_path / "k3.json"
+    p.write_text(json.dumps({"inputs": cfg}))
+    assert main(["optimize", str(p), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]
+    d = res["limits"]["designs"][0]
+    rot = np.array(cfg["motors"]["rotor_inertia"])
+    A = np.array(res["designs"][0]["A"])
+    ref = scipy_box_maxmin(Mm, JJ, rot, A, np.zeros((2, 2)), np.full((2, 2), 30.0))
+    assert np.log(d["score"]) == pytest.approx(ref, abs=1e-7) and np.log(d["score"]) >= ref - 1e-8
+    assert np.log(d["score"]) == pytest.approx(np.min(np.log(d["ac"])), abs=1e-12)

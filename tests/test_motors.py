@@ -182,10 +182,26 @@ def test_bad_input_names_the_argument(motors, kw, msg):
     assert msg in str(e.value)
 
 
-def test_limits_need_mean_log():
-    Mm = np.stack([MM, MM * 1.1])
-    with pytest.raises(GearcapError, match="only 'mean_log'"):
-        select_motors(Mm, JJ, "diagonal", MOTORS, objective="worst", ratio_max=50)
+def test_several_postures_worst_with_limits_against_a_brute_force():
+    """The smallest A.C. over K postures within a cap: every combination solved by SLSQP on the epigraph."""
+    from box_reference import scipy_box_maxmin
+
+    rng = np.random.default_rng(10)
+    Mm, J, _ = random_mechanism(rng, 2, K=3)
+    tr = float(np.trace(Mm[0]))
+    motors = [dict(name="a", rotor_inertia=tr * 1e-4, torque=1.0), dict(name="b", rotor_inertia=tr * 5e-4, torque=1.8)]
+    A0 = gearcap.optimize_over_postures(Mm, J, np.full(2, tr * 1e-4), "upper", objective="worst").A
+    hi = 0.5 * float(np.abs(A0).max())
+    sel = select_motors(Mm, J, "upper", motors, ratio_max=hi, objective="worst", top=4)
+    cat = parse_motors(motors)
+    brute = {}
+    for combo in itertools.product(range(2), repeat=2):
+        rot = np.array([cat[k].rotor_inertia for k in combo])
+        A = gearcap.optimize_over_postures(Mm, J, rot, "upper", objective="worst", thorough=True).A
+        w = np.array([cat[k].w_phi for k in combo])
+        # w_phi shifts every posture's log A.C. by the same 1/2 sum log w_phi
+        brute[combo] = scipy_box_maxmin(Mm, J, rot, A, np.zeros((2, 2)), np.full((2, 2), hi)) + 0.5 * np.log(w).sum()
+    _check_against(sel, brute, 4)
 
 
 # ---- config and command line ---------------------------------------------------------------------

@@ -13,15 +13,24 @@ Karush-Kuhn-Tucker point of the box problem.
 
 The problem is not concave, so it runs from several starts and keeps the best: A clipped into the
 box, every entry at the geometric middle of its interval, and ``starts`` log-uniform random points
-in the box (seeded: the result is deterministic). Where A already lies inside the box it is the
-answer (the continuous optimum is the best over a larger set), once its gradient is checked to
-vanish there; any other A is a start like the others. With K postures (Mm, JtWJ of shape
-(K, n, n)) it maximizes the weighted mean of log A.C. (``objective="mean_log"``); the max-min
-objectives are not smooth and are not supported here.
+in the box (8 by default; every second one with entries that may be 0 switched off at random;
+seeded: the result is deterministic). Where A already lies inside the box it is the answer (the
+continuous optimum is the best over a larger set), once its gradient is checked to vanish there;
+any other A is a start like the others, and the result is never below it.
 
-It runs in numpy, every start of every design side by side (`_Boxes`: one stacked LAPACK call per
-step for all runs; `bounded_designs` takes B designs of one pattern at once), a few milliseconds
-per design at n <= 6; the batched Rust solver has no limits.
+With K postures (Mm, JtWJ of shape (K, n, n)) it maximizes the weighted mean of log A.C.
+(``objective="mean_log"``), or the smallest A.C. ("worst") or A.C./bound ("worst_ratio") over the
+postures: those max-min objectives are not smooth, and are maximized along a log-barrier path,
+t + mu sum_k log(log A.C._k - t) over (Y, t) for mu = 1e-2 .. 1e-10, each stage the same projected
+Newton iteration from the last (within K 1e-10 of the max-min), from 24 starts by default: the
+max-min within a box has more maxima (measured against SLSQP on the epigraph form, n = 3, K = 4,
+diagonal, upper and cyclic: with 8 starts 2 of 72 designs missed, by up to 0.33 in log A.C.; with 24,
+none of 120, nor of 240 on other seeds).
+
+It runs in numpy, every start of every design side by side (`_projected_newton`: one stacked LAPACK
+call per step for all runs; `bounded_designs` takes B designs of one pattern at once), a few
+milliseconds per design at n <= 6 for the mean and a few hundred for the max-min; the batched Rust
+solver has no limits.
 """
 
 from __future__ import annotations
@@ -33,7 +42,8 @@ import numpy as np
 
 from ._arrays import as_float_array
 from ._core import GearcapError
-from .capacity import log_acceleration_capacity
+from .capacity import log_acceleration_capacity, log_capacity_bound
+from .postures import OBJECTIVES
 
 __all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "limits_spec"]
 
@@ -45,7 +55,7 @@ _ARMIJO = 1e-4
 class BoundedResult:
     """The best design found within the ratio limits, against the continuous optimum it started from.
 
-    ``log_score``: log A.C. (one posture) or the weighted mean of log A.C. (K postures); ``log_ac``
+    ``log_score``: log A.C. (one posture) or the log of the posture objective (K postures); ``log_ac``
     a float or (K,). ``at_lower`` / ``at_upper``: (n, n) bool, the entries held at a limit.
     ``grad_norm``: the projected gradient's largest entry in the scaled variables (<= tol when
     ``converged``). ``runs``: starts run; ``iterations``: Newton iterations over all runs.
@@ -130,14 +140,15 @@ def _check_mech(Mm, JtWJ, n: int):
     return mm, jj
 
 
-def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, weights=None,
-                   starts: int = 8, seed: int = 0, tol: float = 1e-9) -> BoundedResult:
+def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
+                   weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> BoundedResult:
     """The best structure matrix with A's pattern and signs whose entries' magnitudes lie within the limits.
 
     ``ratio_max`` / ``ratio_min``: a number, ``{"diagonal": x, "off_diagonal": y}``, n numbers (one per
     joint) or an (n, n) matrix (`parse_limits`); magnitudes, inf / 0 for none. ``A``: the continuous
-    optimum (its zeros stay zero). Mm, JtWJ: (n, n), or (K, n, n) for the weighted mean of log A.C.
-    over K postures (``weights``). See the module docstring for the method.
+    optimum (its zeros stay zero). Mm, JtWJ: (n, n), or (K, n, n) for one design over K postures with
+    ``objective`` ("mean_log" with ``weights``, "worst", "worst_ratio") as in
+    `gearcap.optimize_over_postures`. See the module docstring for the method.
     """
     a = as_float_array(A, "A", min_ndim=2, what="an (n, n) structure matrix")
     if a.ndim != 2 or a.shape[0] != a.shape[1] or not np.all(np.isfinite(a)):
@@ -148,11 +159,11 @@ def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None
         raise GearcapError(f"rotor_inertia: expected {n} finite values > 0; got {rot.tolist()}")
     w = None if w_phi is None else as_float_array(w_phi, "w_phi", min_ndim=1, what="an (n,) array")[None]
     return bounded_designs(Mm, JtWJ, rot[None], a[None], ratio_max=ratio_max, ratio_min=ratio_min, w_phi=w,
-                           weights=weights, starts=starts, seed=seed, tol=tol)[0]
+                           objective=objective, weights=weights, starts=starts, seed=seed, tol=tol)[0]
 
 
-def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, weights=None,
-                    starts: int = 8, seed: int = 0, tol: float = 1e-9) -> list[BoundedResult]:
+def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
+                    weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> list[BoundedResult]:
     """`bounded_design` for B designs of one mechanism and one pattern at once (``rotor_inertia`` (B, n),
     ``A`` (B, n, n) with the same non-zero entries, ``w_phi`` (B, n) or None): every start of every
     design runs in one lockstep batch. Each result is what `bounded_design` gives for that design."""
@@ -167,6 +178,16 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     multi = mm.ndim == 3 or jj.ndim == 3
     if weights is not None and not multi:
         raise GearcapError(f"weights: needs several postures (Mm or JtWJ of shape (K, {n}, {n}))")
+    if objective not in OBJECTIVES:
+        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
+    if objective != "mean_log" and not multi:
+        raise GearcapError(f"objective: needs several postures (Mm or JtWJ of shape (K, {n}, {n})); one posture "
+                           "maximizes its A.C.")
+    if weights is not None and objective != "mean_log":
+        raise GearcapError(f"weights: only used by objective='mean_log' ({objective!r} maximizes the smallest value)")
+    maxmin = objective != "mean_log"
+    if starts is None:  # the max-min within a box has more maxima than the mean (see _maxmin)
+        starts = 24 if maxmin else 8
     if ratio_max is None and ratio_min is None:
         raise GearcapError("ratio_max, ratio_min: give at least one limit (without limits use gearcap.optimize)")
     for v, nm in ((starts, "starts"), (seed, "seed")):
@@ -200,7 +221,13 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             raise GearcapError(f"weights: expected {K} finite values > 0 (one per posture); got {wts.tolist()}")
         wts = wts / wts.sum()
 
+    log_bound = None
+    if objective == "worst_ratio":
+        log_bound = np.asarray(log_capacity_bound(mm, jj, rot[:, None], None if wp is None else wp[:, None]), float)
+
     def score(lac: np.ndarray) -> np.ndarray:
+        if maxmin:
+            return np.min(lac - (0.0 if log_bound is None else log_bound), axis=-1)
         return lac @ wts if multi else lac
 
     s_cont = score(log_ac_of(a))
@@ -219,16 +246,14 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     L = np.where(sign > 0, m_lo, -m_hi)
     U = np.where(sign > 0, m_hi, -m_lo)
     y0 = a[:, rows, cols] * to_y
-    boxes = _Boxes(C, wts, rows, cols, n)
+    post = _Postures(rows, cols, n)
     Cb = np.broadcast_to(C, (B,) + C.shape)
-    # a stationary point inside the box: the continuous optimum is the answer (the best over a larger set)
     inside = np.all((y0 >= L) & (y0 <= U), axis=1)
-    if inside.any():
-        g0 = boxes.derivatives(y0[inside], Cb[inside])[0]
-        stationary = np.zeros(B, bool)
+    stationary = np.zeros(B, bool)
+    if inside.any() and not maxmin:
+        # a stationary point inside the box: the continuous optimum is the answer (the best over a larger set)
+        g0 = _MeanLog(post, Cb, wts).derivatives(y0[inside], np.flatnonzero(inside))[0]
         stationary[np.flatnonzero(inside)] = np.max(np.abs(g0), axis=1) <= max(tol, 1e-7)
-    else:
-        stationary = np.zeros(B, bool)
     todo = np.flatnonzero(~stationary)
     starts_of = [np.array(list(_start_points(y0[b], L[b], U[b], sign[b], starts, seed))) for b in todo]
     R = starts + 2
@@ -240,7 +265,14 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     if todo.size:
         Y0 = np.concatenate(starts_of)
         owner = np.repeat(todo, R)
-        ys, fs, convs, pgs, its = boxes.maximize(Y0, np.broadcast_to(C, (owner.size,) + C.shape), L[owner], U[owner], tol)
+        Cr = np.broadcast_to(C, (owner.size,) + C.shape)
+        if maxmin:
+            # per-run offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
+            F0 = post.values(y0, Cb)
+            o = log_ac_of(a) - F0 - (0.0 if log_bound is None else log_bound)
+            ys, fs, convs, pgs, its = _maxmin(post, Cr, o[owner], Y0, L[owner], U[owner], tol)
+        else:
+            ys, fs, convs, pgs, its = _projected_newton(_MeanLog(post, Cr, wts), Y0, L[owner], U[owner], tol)
         for q, b in enumerate(todo):
             sl = slice(q * R, (q + 1) * R)
             k = _best_run(fs[sl], convs[sl])
@@ -250,6 +282,11 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             A_best[b] = 0.0
             A_best[b, rows, cols] = ys[sl][k] / to_y[b]
             conv[b], gnorm[b], iters[b] = convs[sl][k], pgs[sl][k], its[sl].sum()
+    lac = log_ac_of(A_best)
+    sc = score(lac)
+    # never below a given design that already lies within the limits (the barrier path ends within K mu of it)
+    keep = inside & ~stationary & (s_cont >= sc)
+    A_best[keep] = a[keep]
     lac = log_ac_of(A_best)
     sc = score(lac)
     for b in range(B):
@@ -281,7 +318,10 @@ def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
 
 
 def _start_points(y0, L, U, sign, starts: int, seed: int):
-    """A clipped into the box; every entry at the (geometric) middle of its interval; random log-uniform points."""
+    """A clipped into the box; every entry at the (geometric) middle of its interval; random log-uniform
+    points, where every second one also switches off (sets to 0) each entry that may be 0 (ratio_min 0)
+    with probability 1/2: a maximum with an entry at 0 is a sparser gearing, whose basin log-uniform
+    points never reach."""
     yield np.clip(y0, L, U)
     mag_lo = np.where(sign > 0, L, -U)
     mag_hi = np.where(sign > 0, U, -L)
@@ -292,18 +332,21 @@ def _start_points(y0, L, U, sign, starts: int, seed: int):
     rng = np.random.default_rng(seed)
     open_ = bottom > 0  # an entry limited to exactly 0 stays there
     lb, lt = np.log(np.where(open_, bottom, 1.0)), np.log(np.where(open_, top, 1.0))
-    for _ in range(starts):
-        yield np.where(open_, sign * np.exp(rng.uniform(lb, lt)), 0.0)
+    may_be_zero = mag_lo == 0
+    for k in range(starts):
+        y = np.where(open_, sign * np.exp(rng.uniform(lb, lt)), 0.0)
+        if k % 2 == 1:
+            y = np.where(may_be_zero & (rng.random(y.size) < 0.5), 0.0, y)
+        yield y
 
 
-class _Boxes:
-    """F(y) = sum_k w_k [log|det Y| - log det(C_k + Y Y^T)] on the free entries (rows, cols) of one
-    pattern, for N runs at once, each with its own C (K, n, n) and box L <= y <= U: the projected Newton
-    iteration runs in lockstep over the runs (numpy's stacked LAPACK calls), so that many starts and
-    many designs cost a few numpy calls per iteration instead of a few per run."""
+class _Postures:
+    """F_k(y) = log|det Y| - log det(C_k + Y Y^T) at each posture k, on the free entries (rows, cols) of
+    one pattern, for N points at once (each with its own C (K, n, n)); values, gradients and Hessians
+    (docs/solver.md, "Derivatives") from numpy's stacked LAPACK calls."""
 
-    def __init__(self, C, wts, rows, cols, n):
-        self.C, self.w, self.rows, self.cols, self.n = C, wts, rows, cols, n
+    def __init__(self, rows, cols, n):
+        self.rows, self.cols, self.n = rows, cols, n
         r, c = rows, cols
         # index grids of the Hessian's terms (entry (a, b): free entries a = (i, j), b = (k, l))
         self._cr, self._rr, self._cc, self._rc = (c[:, None], r[None, :]), (r[:, None], r[None, :]), \
@@ -316,102 +359,178 @@ class _Boxes:
         return Y
 
     def values(self, y, C):
-        """F at the rows of y (-inf where Y is singular)."""
+        """(N, K) F_k (-inf where Y is singular)."""
         Y = self._Y(y)
         sd, ld = np.linalg.slogdet(Y)
         sm, lm = np.linalg.slogdet(C + (Y @ np.swapaxes(Y, -1, -2))[:, None])
         ok = (sd != 0) & np.isfinite(ld) & np.all(sm > 0, axis=1)
         with np.errstate(invalid="ignore"):
-            return np.where(ok, ld - lm @ self.w, -np.inf)
+            return np.where(ok[:, None], ld[:, None] - lm, -np.inf)
 
     def derivatives(self, y, C):
-        """Gradient and Hessian of F at the rows of y (docs/solver.md, "Derivatives"), posture-weighted."""
+        """(N, K, m) gradients and (N, K, m, m) Hessians of F_k."""
         Y = self._Y(y)
         Z = np.linalg.inv(Y)
-        sl = (slice(None),)
-        zcr = Z[sl + self._cr]
-        H = -(zcr * np.swapaxes(zcr, -1, -2))  # -Z_jk Z_li
+        zcr = Z[(slice(None),) + self._cr]
         Yt = np.swapaxes(Y, -1, -2)
         P = np.linalg.inv(C + (Y @ Yt)[:, None])  # (N, K, n, n)
         P = 0.5 * (P + np.swapaxes(P, -1, -2))
         R = P @ Y[:, None]
         S = Yt[:, None] @ R
-        g = Z[:, self.cols, self.rows] - 2 * (R[:, :, self.rows, self.cols] * self.w[None, :, None]).sum(axis=1)
+        g = Z[:, self.cols, self.rows][:, None] - 2 * R[:, :, self.rows, self.cols]
         sl2 = (slice(None), slice(None))
         Rrc = R[sl2 + self._rc]
         terms = P[sl2 + self._rr] * (self._eq - np.swapaxes(S[sl2 + self._cc], -1, -2)) - Rrc * np.swapaxes(Rrc, -1, -2)
-        H -= 2 * (terms * self.w[None, :, None, None]).sum(axis=1)
+        H = -(zcr * np.swapaxes(zcr, -1, -2))[:, None] - 2 * terms  # -Z_jk Z_li - 2 (...)
         return g, 0.5 * (H + np.swapaxes(H, -1, -2))
 
-    def maximize(self, y0, C, L, U, tol: float):
-        """Projected Newton from each row of y0 (runs with C (N, K, n, n), boxes L, U (N, m)).
-        Returns y, F, converged, projected-gradient norm and iterations, per run."""
-        y = y0.copy()
-        N = y.shape[0]
-        f = self.values(y, C)
-        active = np.isfinite(f)
-        conv = np.zeros(N, bool)
-        pg = np.full(N, np.inf)
-        its = np.zeros(N, np.int64)
 
-        def projected(yy, g, Li, Ui):
-            return np.max(np.abs(np.clip(yy + g, Li, Ui) - yy), axis=1) if yy.shape[1] else np.zeros(yy.shape[0])
+class _MeanLog:
+    """sum_k w_k F_k over z = y (runs with C (N, K, n, n))."""
 
-        for _ in range(_MAX_ITER):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            yi, fi, Ci, Li, Ui = y[idx], f[idx], C[idx], L[idx], U[idx]
-            g, H = self.derivatives(yi, Ci)
-            pgi = projected(yi, g, Li, Ui)
-            pg[idx] = pgi
-            done = pgi <= tol
-            conv[idx[done]] = True
-            active[idx[done]] = False
-            go = ~done
-            if not go.any():
-                break
-            idx, yi, fi, Ci, Li, Ui, g, H, pgi = idx[go], yi[go], fi[go], Ci[go], Li[go], Ui[go], g[go], H[go], pgi[go]
-            eps = np.minimum(1e-3, pgi)[:, None]
+    def __init__(self, post: _Postures, C, wts):
+        self.post, self.C, self.w = post, C, wts
+
+    def values(self, z, idx):
+        with np.errstate(invalid="ignore"):
+            return self.post.values(z, self.C[idx]) @ self.w
+
+    def derivatives(self, z, idx):
+        g, H = self.post.derivatives(z, self.C[idx])
+        return (g * self.w[None, :, None]).sum(axis=1), (H * self.w[None, :, None, None]).sum(axis=1)
+
+
+class _MaxMinBarrier:
+    """The log-barrier form of max_y min_k (F_k(y) + o_k): over z = (y, t),
+    Phi = t + mu sum_k log(F_k(y) + o_k - t); its maximizer tends to the max-min optimum as mu -> 0
+    (within K mu in the objective). ``o`` (N, K): each run's per-posture offsets."""
+
+    def __init__(self, post: _Postures, C, o):
+        self.post, self.C, self.o = post, C, o
+        self.mu = 1.0
+
+    def values(self, z, idx):
+        F = self.post.values(z[:, :-1], self.C[idx]) + self.o[idx]
+        gap = F - z[:, -1:]
+        ok = np.all(gap > 0, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(ok, z[:, -1] + self.mu * np.sum(np.log(np.where(gap > 0, gap, 1.0)), axis=1), -np.inf)
+
+    def derivatives(self, z, idx):
+        y, t = z[:, :-1], z[:, -1]
+        C = self.C[idx]
+        F = self.post.values(y, C) + self.o[idx]
+        g, H = self.post.derivatives(y, C)
+        inv = 1.0 / (F - t[:, None])  # (N, K), positive on the feasible side
+        mu = self.mu
+        N, m = y.shape
+        G = np.empty((N, m + 1))
+        G[:, :m] = mu * np.einsum("nk,nkm->nm", inv, g)
+        G[:, m] = 1.0 - mu * inv.sum(axis=1)
+        HH = np.empty((N, m + 1, m + 1))
+        HH[:, :m, :m] = mu * (np.einsum("nk,nkab->nab", inv, H) - np.einsum("nk,nka,nkb->nab", inv ** 2, g, g))
+        HH[:, :m, m] = HH[:, m, :m] = mu * np.einsum("nk,nkm->nm", inv ** 2, g)
+        HH[:, m, m] = -mu * (inv ** 2).sum(axis=1)
+        return G, HH
+
+
+def _maxmin(post: _Postures, C, o, y0, L, U, tol: float):
+    """max_y min_k (F_k(y) + o_k) within the boxes, by the barrier path mu = 1e-2, 1e-3, .., 1e-10, each
+    stage a projected Newton run from the last: y, min_k (F_k + o_k), converged, projected gradient, iterations."""
+    N, m = y0.shape
+    obj = _MaxMinBarrier(post, C, o)
+    F0 = post.values(y0, C) + o
+    z = np.concatenate([y0, (np.min(F0, axis=1) - 1.0)[:, None]], axis=1)
+    Lz = np.concatenate([L, np.full((N, 1), -np.inf)], axis=1)
+    Uz = np.concatenate([U, np.full((N, 1), np.inf)], axis=1)
+    its = np.zeros(N, np.int64)
+    ok = np.all(np.isfinite(F0), axis=1)
+    conv = np.zeros(N, bool)
+    pg = np.full(N, np.inf)
+    # from 1e-2: a first stage at 1e-1 smooths the max-min so much that runs leave their starts' basins (on
+    # 120 test designs with 24 starts: 1 maximum missed against SLSQP from 1e-1, none from 1e-2); down to
+    # 1e-10: within K 1e-10 of the max-min
+    for mu in 10.0 ** -np.arange(2, 11):
+        obj.mu = mu
+        zi, _, conv_i, pg_i, it_i = _projected_newton(obj, z[ok], Lz[ok], Uz[ok], tol, np.flatnonzero(ok))
+        z[ok], its[ok] = zi, its[ok] + it_i
+        conv[ok], pg[ok] = conv_i, pg_i
+    f = np.where(ok, np.min(post.values(z[:, :-1], C) + o, axis=1), -np.inf)
+    return z[:, :-1], f, conv, pg, its
+
+
+def _projected_newton(obj, z0, L, U, tol: float, runs=None):
+    """Projected Newton (Bertsekas 1982) maximizing ``obj`` from each row of z0 within the boxes L, U, all
+    runs in lockstep (``runs``: the rows' indices in obj's per-run data, default 0..N-1). Returns z, the
+    objective, converged, projected-gradient norm and iterations, per run."""
+    z = z0.copy()
+    N = z.shape[0]
+    runs = np.arange(N) if runs is None else np.asarray(runs)
+    f = obj.values(z, runs)
+    active = np.isfinite(f)
+    conv = np.zeros(N, bool)
+    pg = np.full(N, np.inf)
+    its = np.zeros(N, np.int64)
+
+    def projected(zz, g, Li, Ui):
+        return np.max(np.abs(np.clip(zz + g, Li, Ui) - zz), axis=1) if zz.shape[1] else np.zeros(zz.shape[0])
+
+    for _ in range(_MAX_ITER):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        zi, fi, Li, Ui = z[idx], f[idx], L[idx], U[idx]
+        g, H = obj.derivatives(zi, runs[idx])
+        pgi = projected(zi, g, Li, Ui)
+        pg[idx] = pgi
+        done = pgi <= tol
+        conv[idx[done]] = True
+        active[idx[done]] = False
+        go = ~done
+        if not go.any():
+            break
+        idx, zi, fi, Li, Ui, g, H, pgi = idx[go], zi[go], fi[go], Li[go], Ui[go], g[go], H[go], pgi[go]
+        eps = np.minimum(1e-3, pgi)[:, None]
+        with np.errstate(invalid="ignore"):
             width = np.minimum(1.0, Ui - Li)
-            # held: at a limit (within eps) with the gradient pointing out of the box
-            held = ((yi <= Li + eps * width) & (g < 0)) | ((yi >= Ui - eps * width) & (g > 0))
-            free = ~held
-            # Newton on the free entries: -H with the held rows and columns replaced by the identity (its
-            # eigenvalues made positive: the modified Hessian), the held entries moved along the gradient
-            Hm = -H * (free[:, :, None] & free[:, None, :])
-            m = Hm.shape[1]
-            Hm[:, np.arange(m), np.arange(m)] += held
-            ev, V = np.linalg.eigh(Hm)
-            ev = np.maximum(np.abs(ev), 1e-8 * np.maximum(1.0, np.max(np.abs(ev), axis=1, keepdims=True)))
-            gf = np.where(free, g, 0.0)
-            d = (V @ (((np.swapaxes(V, -1, -2) @ gf[:, :, None])[:, :, 0] / ev)[:, :, None]))[:, :, 0]
-            d = np.where(held, g, d)
-            # Armijo along the projection arc (Bertsekas), every run its own step
-            t = np.ones(idx.size)
-            acc = np.zeros(idx.size, bool)
-            yt = yi.copy()
-            ft = np.full(idx.size, -np.inf)
-            slope = np.sum(np.where(free, g * d, 0.0), axis=1)
-            for _ in range(60):
-                todo = np.flatnonzero(~acc)
-                if todo.size == 0:
-                    break
-                yt[todo] = np.clip(yi[todo] + t[todo, None] * d[todo], Li[todo], Ui[todo])
-                ft[todo] = self.values(yt[todo], Ci[todo])
-                gain = t[todo] * slope[todo] + np.sum(np.where(held[todo], g[todo] * (yt[todo] - yi[todo]), 0.0), axis=1)
-                ok = (ft[todo] >= fi[todo] + _ARMIJO * gain) & (ft[todo] > -np.inf)
-                acc[todo[ok]] = True
-                t[todo[~ok]] *= 0.5
-            its[idx] += 1
-            tiny = np.max(np.abs(yt - yi), axis=1) <= 1e-15 * (1 + np.max(np.abs(yi), axis=1)) if yi.shape[1] else np.ones(idx.size, bool)
-            y[idx[acc]], f[idx[acc]] = yt[acc], ft[acc]
-            stall = ~acc | tiny
-            if stall.any():
-                # no measurable step: converged if the projected gradient is at rounding level
-                sidx = idx[stall]
-                g2, _ = self.derivatives(y[sidx], C[sidx])
-                pg[sidx] = projected(y[sidx], g2, L[sidx], U[sidx])
-                conv[sidx] = pg[sidx] <= max(tol, 1e-7)
-                active[sidx] = False
-        return y, f, conv, pg, its
+        # held: at a limit (within eps) with the gradient pointing out of the box
+        held = ((zi <= Li + eps * width) & (g < 0)) | ((zi >= Ui - eps * width) & (g > 0))
+        free = ~held
+        # Newton on the free entries: -H with the held rows and columns replaced by the identity (its
+        # eigenvalues made positive: the modified Hessian), the held entries moved along the gradient
+        Hm = -H * (free[:, :, None] & free[:, None, :])
+        m = Hm.shape[1]
+        Hm[:, np.arange(m), np.arange(m)] += held
+        ev, V = np.linalg.eigh(Hm)
+        ev = np.maximum(np.abs(ev), 1e-8 * np.maximum(1.0, np.max(np.abs(ev), axis=1, keepdims=True)))
+        gf = np.where(free, g, 0.0)
+        d = (V @ (((np.swapaxes(V, -1, -2) @ gf[:, :, None])[:, :, 0] / ev)[:, :, None]))[:, :, 0]
+        d = np.where(held, g, d)
+        # Armijo along the projection arc (Bertsekas), every run its own step
+        t = np.ones(idx.size)
+        acc = np.zeros(idx.size, bool)
+        zt = zi.copy()
+        ft = np.full(idx.size, -np.inf)
+        slope = np.sum(np.where(free, g * d, 0.0), axis=1)
+        for _ in range(60):
+            todo = np.flatnonzero(~acc)
+            if todo.size == 0:
+                break
+            zt[todo] = np.clip(zi[todo] + t[todo, None] * d[todo], Li[todo], Ui[todo])
+            ft[todo] = obj.values(zt[todo], runs[idx[todo]])
+            gain = t[todo] * slope[todo] + np.sum(np.where(held[todo], g[todo] * (zt[todo] - zi[todo]), 0.0), axis=1)
+            ok = (ft[todo] >= fi[todo] + _ARMIJO * gain) & (ft[todo] > -np.inf)
+            acc[todo[ok]] = True
+            t[todo[~ok]] *= 0.5
+        its[idx] += 1
+        tiny = np.max(np.abs(zt - zi), axis=1) <= 1e-15 * (1 + np.max(np.abs(zi), axis=1)) if zi.shape[1] else np.ones(idx.size, bool)
+        z[idx[acc]], f[idx[acc]] = zt[acc], ft[acc]
+        stall = ~acc | tiny
+        if stall.any():
+            # no measurable step: converged if the projected gradient is at rounding level
+            sidx = idx[stall]
+            g2, _ = obj.derivatives(z[sidx], runs[sidx])
+            pg[sidx] = projected(z[sidx], g2, L[sidx], U[sidx])
+            conv[sidx] = pg[sidx] <= max(tol, 1e-7)
+            active[sidx] = False
+    return z, f, conv, pg, its

@@ -174,7 +174,7 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
     """The best candidate motor for each transmission line, with the gear ratios for ``pattern``.
 
     ``Mm``, ``JtWJ``: (n, n) for one posture, or (K, n, n) for one design over K postures (``objective``,
-    ``weights`` as in `gearcap.optimize_over_postures`; with ratio limits only "mean_log").
+    ``weights`` as in `gearcap.optimize_over_postures`).
     ``motors``: candidate motors (`parse_motors`); ``allowed``: None (every motor on every line) or n
     lists of the names or indices allowed on each line. ``ratio_max`` / ``ratio_min``: gear-ratio
     limits as in `gearcap.bounded_design`. See the module docstring for the search.
@@ -192,8 +192,6 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
         given = "weights" if weights is not None else "objective"
         raise GearcapError(f"{given}: needs several postures (Mm or JtWJ of shape (K, {n}, {n}))")
     limited = ratio_max is not None or ratio_min is not None
-    if limited and objective != "mean_log":
-        raise GearcapError(f"objective: with ratio limits only 'mean_log' is supported (got {objective!r}: not smooth)")
     for v, nm, lo in ((top, "top", 1), (max_combinations, "max_combinations", 1), (max_solves, "max_solves", 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise GearcapError(f"{nm}: expected a positive integer; got {v!r}")
@@ -255,7 +253,7 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
         rs = [rows(f) for f in flats]
         res = bounded_designs(mm, jj, np.array([inertia[list(r)] for r in rs]), np.array([design(r) for r in rs]),
                               ratio_max=ratio_max, ratio_min=ratio_min, w_phi=np.array([wphi[list(r)] for r in rs]),
-                              weights=weights if multi else None)
+                              objective=objective if multi else "mean_log", weights=weights if multi else None)
         return [(x.log_score, int(f), x.A) for x, f in zip(res, flats)]
 
     if not limited:

@@ -1,8 +1,8 @@
 """``gearcap optimize`` / ``evaluate`` with gear-ratio limits: each optimal design within [ratio_min, ratio_max].
 
 `limit_results` turns every optimal design of a result into the best design whose gear ratios lie
-within the config's limits (`gearcap.bounded_design`: A.C. for one posture, the weighted mean of
-log A.C. for several with objective mean_log) and says which entries sit at a limit and what the
+within the config's limits (`gearcap.bounded_design`: A.C. for one posture, the config's posture
+objective for several) and says which entries sit at a limit and what the
 limits cost against the unlimited optimum. `render_limits` prints the table.
 """
 
@@ -28,12 +28,10 @@ def limit_results(problem: Problem, designs: list[dict[str, Any]], log_bound) ->
     for des in designs:
         A = np.asarray(des["A"], float)
         try:
-            if multi and (problem.objective or "mean_log") != "mean_log":
-                raise GearcapError(f"ratio limits: supported with objective mean_log only (the max-min objective "
-                                   f"{problem.objective!r} is not smooth)")
+            objective = (problem.objective or "mean_log") if multi else "mean_log"
             res = bounded_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, ratio_max=problem.ratio_max,
-                                 ratio_min=problem.ratio_min, w_phi=problem.w_phi,
-                                 weights=problem.posture_weights if multi else None)
+                                 ratio_min=problem.ratio_min, w_phi=problem.w_phi, objective=objective,
+                                 weights=problem.posture_weights if objective == "mean_log" else None)
         except GearcapError as exc:  # reported on its row; the rest stands
             out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
             continue
