@@ -13,10 +13,14 @@ objective (README, "Choosing motors"). The best set is then each line's largest 
 Ratio limits break that: a motor with a small rotor inertia wants a large ratio, and where the
 largest buildable ratio caps it, a heavier motor can do better. `select_motors` then solves each
 combination within the limits (`gearcap.bounded_design`, starting from its scaled optimum), in the
-order of their unlimited scores, which bound the limited ones from above: once the next
-combination's unlimited score is below the ``top``-th best limited score, no combination left can
-enter the ranking, and the search stops (``exhaustive``: every combination is ranked exactly). At most
-``max_solves`` limited solves are run; if that stops the search first, ``exhaustive`` is False and
+order of an upper bound on their limited scores (the smaller of the unlimited score and the score of
+the combination with each line's heaviest motor, which has the widest limits in the unit-inertia
+problem, and for each line the score with only that line's column limited, which depends on that
+line's motor alone, each shifted by the motors' 1/2 sum log(W_phi / I)): once the next
+combination's bound is below the ``top``-th best limited score, no combination left can enter the
+ranking, and the search stops (``exhaustive``: every combination is ranked exactly). At most
+``max_solves`` limited solves are run (the bounds' 1 + sum of candidates per line included, when there
+are more combinations than one batch); if that stops the search first, ``exhaustive`` is False and
 ``gap`` says by how much (in log score) an unsolved combination could still beat the best found.
 
 Not modelled: the motors' own mass carried by the links (it changes M_m), price, speed limits other
@@ -33,7 +37,7 @@ import numpy as np
 
 from ._arrays import as_float_array
 from ._core import GearcapError
-from .bounded import bounded_designs
+from .bounded import bounded_designs, parse_limits
 from .capacity import log_acceleration_capacity
 from .optimize import optimize
 from .patterns import pattern_array
@@ -238,11 +242,12 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
     for t in terms[1:]:
         grid = np.add.outer(grid, t)
     grid = np.asarray(grid).reshape(-1)
-    unlimited = s0 - grid[0] + grid  # the exact shift from the first combination (worst_ratio: no shift)
     if multi and objective == "worst_ratio":
-        unlimited = np.full(total, s0)
+        grid = np.zeros(total)  # A.C./bound does not depend on the motors with free ratios
+    unlimited = s0 - grid[0] + grid  # the exact shift from the first combination
     order = np.argsort(-unlimited, kind="stable")  # ties in combination order
     rows = lambda flat: tuple(int(cand[r][d]) for r, d in enumerate(np.unravel_index(flat, counts)))  # noqa: E731
+    flat_of = lambda row: int(np.ravel_multi_index(tuple(cand[r].index(k) for r, k in enumerate(row)), counts))  # noqa: E731
 
     rule = tuple(max(c, key=lambda k: (wphi[k] / inertia[k], -k)) for c in cand)
     found: list[tuple[float, int, np.ndarray]] = []  # (log score, flat index, A)
@@ -263,22 +268,55 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
             found.append((score_of(A, row), int(flat), A))
         s_rule = score_of(design(rule), rule)
     else:
+        # A bound on every combination's limited score. Another motor scales column r of the design by
+        # sqrt(I / I'), so in the unit-inertia problem the limits of column r scale by sqrt(I'_r): the
+        # combination with each line's largest rotor inertia has the largest box, and its limited score,
+        # shifted by each combination's 1/2 sum log(W_phi / I), bounds all of them (as the unlimited
+        # score does; the smaller of the two is used).
+        bound = unlimited.copy()
+        heavy = flat_of(tuple(max(c, key=lambda k: (inertia[k], -k)) for c in cand))
+        bounds_pay = total > max(top, _BATCH)  # else the first batch solves every combination anyway
+        if bounds_pay:
+            found += limited_designs([heavy])
+            solves = 1
+            bound = np.minimum(bound, found[0][0] - grid[heavy] + grid)
+        # and per line r: with the limits of column r alone (a wider box), the score depends on line r's
+        # motor only, up to the same shift; one solve per candidate of each line
+        hi_all = parse_limits(ratio_max, n, "ratio_max", math.inf)
+        lo_all = parse_limits(ratio_min, n, "ratio_min", 0.0)
+        digits = np.unravel_index(np.arange(total), counts)
+        base_row = tuple(c[0] for c in cand)
+        for r in range(n if bounds_pay else 0):
+            if not (np.any(np.isfinite(hi_all[:, r]) & (P[:, r] != 0)) or np.any((lo_all[:, r] > 0) & (P[:, r] != 0))):
+                continue  # column r has no limit on the pattern: the unlimited score already bounds it
+            hi_r = np.full((n, n), math.inf)
+            lo_r = np.zeros((n, n))
+            hi_r[:, r], lo_r[:, r] = hi_all[:, r], lo_all[:, r]
+            flats = [flat_of(base_row[:r] + (k,) + base_row[r + 1:]) for k in cand[r]]
+            rs = [rows(f) for f in flats]
+            res = bounded_designs(mm, jj, np.array([inertia[list(x)] for x in rs]), np.array([design(x) for x in rs]),
+                                  ratio_max=hi_r, ratio_min=lo_r, w_phi=np.array([wphi[list(x)] for x in rs]),
+                                  objective=objective if multi else "mean_log", weights=weights if multi else None)
+            solves += len(flats)
+            G = np.array([x.log_score for x in res]) - grid[flats]
+            bound = np.minimum(bound, G[digits[r]] + grid)
+        order = np.argsort(-bound, kind="stable")
         pos = 0
         while pos < total:
             kth = sorted((f[0] for f in found), reverse=True)[top - 1] if len(found) >= top else -math.inf
-            if unlimited[order[pos]] < kth:  # no combination left can enter the ranking
+            if bound[order[pos]] < kth:  # no combination left can enter the ranking
                 break
             if solves >= max_solves:
                 exhaustive = False
-                gap = max(0.0, float(unlimited[order[pos]]) - max(f[0] for f in found))
+                gap = max(0.0, float(bound[order[pos]]) - max(f[0] for f in found))
                 break
             # the next combinations that can still rank, a batch at a time (the first batch: enough to fill top)
             size = min(max(top, _BATCH), max_solves - solves, total - pos)
-            chunk = [int(f) for f in order[pos:pos + size] if unlimited[f] >= kth]
+            chunk = [int(f) for f in order[pos:pos + size] if bound[f] >= kth and not (bounds_pay and f == heavy)]
             found += limited_designs(chunk)
             solves += len(chunk)
             pos += size
-        rule_flat = int(np.ravel_multi_index(tuple(cand[r].index(k) for r, k in enumerate(rule)), counts))
+        rule_flat = flat_of(rule)
         s_rule = next((f[0] for f in found if f[1] == rule_flat), None)
         if s_rule is None:
             s_rule = limited_designs([rule_flat])[0][0]
