@@ -43,7 +43,7 @@ import numpy as np
 from ._arrays import as_float_array
 from ._core import GearcapError
 from .capacity import log_acceleration_capacity, log_capacity_bound
-from .postures import OBJECTIVES
+from .postures import design_inputs
 
 __all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "limits_spec"]
 
@@ -131,15 +131,6 @@ def limits_spec(lim: np.ndarray):
     return [[f(x) for x in row] for row in lim]
 
 
-def _check_mech(Mm, JtWJ, n: int):
-    mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (n, n) or (K, n, n) array")
-    jj = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (n, n) or (K, n, n) array")
-    for arr, nm in ((mm, "Mm"), (jj, "JtWJ")):
-        if arr.ndim not in (2, 3) or arr.shape[-2:] != (n, n):
-            raise GearcapError(f"{nm}: expected shape ({n}, {n}) or (K, {n}, {n}) to match A; got {arr.shape}")
-    return mm, jj
-
-
 def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
                    weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> BoundedResult:
     """The best structure matrix with A's pattern and signs whose entries' magnitudes lie within the limits.
@@ -174,17 +165,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     free = a[0] != 0
     if not np.all((a != 0) == free[None]):
         raise GearcapError("A: expected the same non-zero entries in every design (one pattern)")
-    mm, jj = _check_mech(Mm, JtWJ, n)
-    multi = mm.ndim == 3 or jj.ndim == 3
-    if weights is not None and not multi:
-        raise GearcapError(f"weights: needs several postures (Mm or JtWJ of shape (K, {n}, {n}))")
-    if objective not in OBJECTIVES:
-        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
-    if objective != "mean_log" and not multi:
-        raise GearcapError(f"objective: needs several postures (Mm or JtWJ of shape (K, {n}, {n})); one posture "
-                           "maximizes its A.C.")
-    if weights is not None and objective != "mean_log":
-        raise GearcapError(f"weights: only used by objective='mean_log' ({objective!r} maximizes the smallest value)")
+    mm, jj, multi = design_inputs(Mm, JtWJ, objective, weights, n, "A")
     maxmin = objective != "mean_log"
     if starts is None:  # the max-min within a box has more maxima than the mean (see _maxmin)
         starts = 24 if maxmin else 8

@@ -35,7 +35,7 @@ import numpy as np
 from ._arrays import as_float_array
 from ._core import GearcapError
 from .capacity import log_acceleration_capacity, log_capacity_bound
-from .postures import OBJECTIVES, log_score
+from .postures import design_inputs, log_score
 
 __all__ = ["CatalogResult", "catalog_design", "parse_catalog", "catalog_spec"]
 
@@ -180,18 +180,7 @@ def catalog_design(Mm, JtWJ, rotor_inertia, A, catalog, w_phi=None, *, objective
     n = a.shape[0]
     if not np.all(np.isfinite(a)):
         raise GearcapError("A: expected finite entries")
-    mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (n, n) or (K, n, n) array")
-    jj = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (n, n) or (K, n, n) array")
-    for arr, nm in ((mm, "Mm"), (jj, "JtWJ")):
-        if arr.ndim not in (2, 3) or arr.shape[-2:] != (n, n):
-            raise GearcapError(f"{nm}: expected shape ({n}, {n}) or (K, {n}, {n}) to match A; got {arr.shape}")
-    multi = mm.ndim == 3 or jj.ndim == 3
-    if objective not in OBJECTIVES:
-        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
-    if not multi and (weights is not None or objective != "mean_log"):
-        given = "weights" if weights is not None else "objective"
-        raise GearcapError(f"{given}: needs several postures (Mm or JtWJ of shape (K, {n}, {n})); one posture "
-                           "maximizes its A.C.")
+    mm, jj, multi = design_inputs(Mm, JtWJ, objective, weights, n, "A")
     if neighbors is not None and (isinstance(neighbors, bool) or not isinstance(neighbors, (int, np.integer)) or neighbors < 1):
         raise GearcapError(f"neighbors: expected a positive integer (catalog ratios per side) or None (all); got {neighbors!r}")
     if max_combinations is None:

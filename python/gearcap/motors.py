@@ -35,13 +35,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._arrays import as_float_array
 from ._core import GearcapError
 from .bounded import bounded_designs, parse_limits
 from .capacity import log_acceleration_capacity
 from .optimize import optimize
 from .patterns import pattern_array
-from .postures import OBJECTIVES, log_score, optimize_over_postures
+from .postures import design_inputs, log_score, optimize_over_postures
 
 __all__ = ["Motor", "MotorSelection", "parse_motors", "select_motors"]
 
@@ -183,18 +182,8 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
     lists of the names or indices allowed on each line. ``ratio_max`` / ``ratio_min``: gear-ratio
     limits as in `gearcap.bounded_design`. See the module docstring for the search.
     """
-    mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (n, n) or (K, n, n) array")
-    jj = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    mm, jj, multi = design_inputs(Mm, JtWJ, objective, weights)
     n = mm.shape[-1]
-    for arr, nm in ((mm, "Mm"), (jj, "JtWJ")):
-        if arr.ndim not in (2, 3) or arr.shape[-2:] != (n, n):
-            raise GearcapError(f"{nm}: expected shape (n, n) or (K, n, n) with n = {n}; got {arr.shape}")
-    multi = mm.ndim == 3 or jj.ndim == 3
-    if objective not in OBJECTIVES:
-        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
-    if not multi and (weights is not None or objective != "mean_log"):
-        given = "weights" if weights is not None else "objective"
-        raise GearcapError(f"{given}: needs several postures (Mm or JtWJ of shape (K, {n}, {n}))")
     limited = ratio_max is not None or ratio_min is not None
     for v, nm, lo in ((top, "top", 1), (max_combinations, "max_combinations", 1), (max_solves, "max_solves", 1)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:

@@ -12,7 +12,7 @@ from ._core import GearcapError
 from .optimize import _check_options, _check_thorough, _scalar
 from .patterns import pattern_array
 
-__all__ = ["PostureResult", "optimize_over_postures", "log_score", "OBJECTIVES"]
+__all__ = ["PostureResult", "optimize_over_postures", "log_score", "design_inputs", "OBJECTIVES"]
 
 #: "mean_log": the weighted geometric-mean A.C.; "worst": the smallest A.C.; "worst_ratio": the smallest
 #: A.C. over its own bound (eq. 42), i.e. how close to inertia-matched the design is at its worst posture
@@ -34,6 +34,29 @@ def log_score(log_ac, objective: str, weights=None, log_bound=None):
     if w.shape != (k,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
         raise GearcapError(f"weights: expected {k} finite non-negative weights, not all zero; got {w.tolist()}")
     return log_ac @ (w / w.sum())
+
+
+def design_inputs(Mm, JtWJ, objective, weights, n: int | None = None, match: str = ""):
+    """Mm and JtWJ of a one-design question (catalog, limits, motors): (n, n) for one posture or (K, n, n)
+    for K, checked with ``objective`` / ``weights``; returns (Mm, JtWJ, several postures?). ``n``: the size
+    they must have (``match`` names what fixes it, e.g. "A"), else Mm's."""
+    mm = as_float_array(Mm, "Mm", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    jj = as_float_array(JtWJ, "JtWJ", min_ndim=2, what="an (n, n) or (K, n, n) array")
+    n = mm.shape[-1] if n is None else n
+    for arr, nm in ((mm, "Mm"), (jj, "JtWJ")):
+        if arr.ndim not in (2, 3) or arr.shape[-2:] != (n, n):
+            raise GearcapError(f"{nm}: expected shape ({n}, {n}) or (K, {n}, {n}){f' to match {match}' if match else ''}; "
+                               f"got {arr.shape}")
+    multi = mm.ndim == 3 or jj.ndim == 3
+    if objective not in OBJECTIVES:
+        raise GearcapError(f"objective: expected one of {', '.join(OBJECTIVES)}; got {objective!r}")
+    if not multi and (weights is not None or objective != "mean_log"):
+        given = "weights" if weights is not None else "objective"
+        raise GearcapError(f"{given}: needs several postures (Mm or JtWJ of shape (K, {n}, {n})); one posture "
+                           "maximizes its A.C.")
+    if weights is not None and objective != "mean_log":
+        raise GearcapError(f"weights: only used by objective='mean_log' ({objective!r} maximizes the smallest value)")
+    return mm, jj, multi
 
 
 @dataclass(frozen=True)
