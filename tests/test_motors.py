@@ -253,14 +253,17 @@ def test_config_errors(motors, msg):
     assert msg in str(e.value)
 
 
-@pytest.mark.parametrize("pattern", ["diagonal", "upper"])
-def test_the_bounds_prune_without_losing_the_ranking(pattern):
+@pytest.mark.parametrize("pattern,floor", [("diagonal", None), ("upper", None), ("upper", "cap and floor"),
+                                           ("diagonal", "floor only")])
+def test_the_bounds_prune_without_losing_the_ranking(pattern, floor, monkeypatch):
     """125 combinations (more than one batch, so the bounds run): the ranking equals every combination
     solved within the limits one by one (the pruning is what is tested here; the solver itself is
     checked against scipy above), with fewer solves than combinations."""
+    import gearcap.motors as motors_module
     from gearcap.bounded import bounded_design
 
-    rng = np.random.default_rng(40)
+    monkeypatch.setattr(motors_module, "_BATCH", 4)  # small batches: the bounds decide what is solved
+    rng = np.random.default_rng(42)
     n = 3
     Mm, J, _ = random_mechanism(rng, n)
     tr = float(np.trace(Mm))
@@ -268,14 +271,19 @@ def test_the_bounds_prune_without_losing_the_ranking(pattern):
               for k in range(5)]
     A1 = gearcap.optimize(Mm, J, np.ones(n), pattern).A
     cap = float(np.median(np.abs(A1[A1 != 0]))) / np.sqrt(tr * 1e-3)
-    sel = select_motors(Mm, J, pattern, motors, ratio_max=cap, top=5)
+    # a floor on the reducers: with it a heavier motor's box is no superset (the heaviest motors' bound
+    # does not hold; "floor only" fails when it is used)
+    lo = None if floor is None else np.where(np.eye(n, dtype=bool), (0.5 if floor == "cap and floor" else 4.0) * cap, 0.0)
+    if floor == "floor only":
+        cap = None
+    sel = select_motors(Mm, J, pattern, motors, ratio_max=cap, ratio_min=lo, top=5)
     cat = parse_motors(motors)
     every = {}
     for combo in itertools.product(range(5), repeat=n):
         rot = np.array([cat[k].rotor_inertia for k in combo])
         w = np.array([cat[k].w_phi for k in combo])
         A = gearcap.optimize(Mm, J, rot, pattern).A
-        every[combo] = bounded_design(Mm, J, rot, A, ratio_max=cap, w_phi=w).log_score
+        every[combo] = bounded_design(Mm, J, rot, A, ratio_max=cap, ratio_min=lo, w_phi=w).log_score
     ranked = sorted(every.values(), reverse=True)
     np.testing.assert_allclose(sel.log_score, ranked[:5], atol=1e-9)
     assert sel.exhaustive and sel.solves < sel.combinations == 125

@@ -262,17 +262,19 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
         # combination with each line's largest rotor inertia has the largest box, and its limited score,
         # shifted by each combination's 1/2 sum log(W_phi / I), bounds all of them (as the unlimited
         # score does; the smaller of the two is used).
+        # (Only without floors: a floor scales with sqrt(I'_r) too, so a heavier motor's box is no superset.)
         bound = unlimited.copy()
+        hi_all = parse_limits(ratio_max, n, "ratio_max", math.inf)
+        lo_all = parse_limits(ratio_min, n, "ratio_min", 0.0)
         heavy = flat_of(tuple(max(c, key=lambda k: (inertia[k], -k)) for c in cand))
         bounds_pay = total > max(top, _BATCH)  # else the first batch solves every combination anyway
-        if bounds_pay:
+        use_heavy = bounds_pay and not np.any((lo_all > 0) & (P != 0))
+        if use_heavy:
             found += limited_designs([heavy])
             solves = 1
             bound = np.minimum(bound, found[0][0] - grid[heavy] + grid)
         # and per line r: with the limits of column r alone (a wider box), the score depends on line r's
         # motor only, up to the same shift; one solve per candidate of each line
-        hi_all = parse_limits(ratio_max, n, "ratio_max", math.inf)
-        lo_all = parse_limits(ratio_min, n, "ratio_min", 0.0)
         digits = np.unravel_index(np.arange(total), counts)
         base_row = tuple(c[0] for c in cand)
         for r in range(n if bounds_pay else 0):
@@ -301,8 +303,9 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
                 break
             # the next combinations that can still rank, a batch at a time (the first batch: enough to fill top)
             size = min(max(top, _BATCH), max_solves - solves, total - pos)
-            chunk = [int(f) for f in order[pos:pos + size] if bound[f] >= kth and not (bounds_pay and f == heavy)]
-            found += limited_designs(chunk)
+            chunk = [int(f) for f in order[pos:pos + size] if bound[f] >= kth and not (use_heavy and f == heavy)]
+            if chunk:
+                found += limited_designs(chunk)
             solves += len(chunk)
             pos += size
         rule_flat = flat_of(rule)
