@@ -287,3 +287,22 @@ def test_the_bounds_prune_without_losing_the_ranking(pattern, floor, monkeypatch
     ranked = sorted(every.values(), reverse=True)
     np.testing.assert_allclose(sel.log_score, ranked[:5], atol=1e-9)
     assert sel.exhaustive and sel.solves < sel.combinations == 125
+
+
+def test_one_joint_against_the_1dof_principle():
+    """n = 1: A.C. = tau g / (I_L + I g^2) (eqs. 5-7 with W_phi = tau^2, J = 1), best at g* = sqrt(I_L / I)
+    and increasing below it, so with a cap the ratio is min(g*, cap); the ranking follows in closed form."""
+    IL, cap = 2.0, 20.0
+    motors = [dict(name=f"m{k}", rotor_inertia=I, torque=t) for k, (I, t) in
+              enumerate([(1e-3, 1.0), (1e-2, 2.0), (4e-3, 1.3), (2.5e-2, 2.9)])]
+    sel = select_motors([[IL]], [[1.0]], "diagonal", motors, ratio_max=cap, top=4)
+
+    def ac(I, t):
+        g = min(np.sqrt(IL / I), cap)
+        return t * g / (IL + I * g * g)
+
+    want = sorted(((np.log(ac(m["rotor_inertia"], m["torque"])), m["name"]) for m in motors), reverse=True)
+    np.testing.assert_allclose(sel.log_score, [w[0] for w in want], rtol=0, atol=1e-12)
+    assert [nm[0] for nm in sel.names] == [w[1] for w in want]
+    free = select_motors([[IL]], [[1.0]], "diagonal", motors, top=4)  # tau / (2 sqrt(I_L I)): largest tau^2 / I first
+    assert [nm[0] for nm in free.names] == [m["name"] for m in sorted(motors, key=lambda m: -m["torque"] ** 2 / m["rotor_inertia"])]

@@ -18,7 +18,8 @@ the combination with each line's heaviest motor, which has the widest limits in 
 problem, and for each line the score with only that line's column limited, which depends on that
 line's motor alone, each shifted by the motors' 1/2 sum log(W_phi / I)): once the next
 combination's bound is below the ``top``-th best limited score, no combination left can enter the
-ranking, and the search stops (``exhaustive``: every combination is ranked exactly). At most
+ranking, and the search stops (``exhaustive``: every combination is ranked exactly, as exactly as the
+limited solves themselves find each box's optimum). At most
 ``max_solves`` limited solves are run (the bounds' 1 + sum of candidates per line included, when there
 are more combinations than one batch); if that stops the search first, ``exhaustive`` is False and
 ``gap`` says by how much (in log score) an unsolved combination could still beat the best found.
