@@ -306,3 +306,19 @@ def test_one_joint_against_the_1dof_principle():
     assert [nm[0] for nm in sel.names] == [w[1] for w in want]
     free = select_motors([[IL]], [[1.0]], "diagonal", motors, top=4)  # tau / (2 sqrt(I_L I)): largest tau^2 / I first
     assert [nm[0] for nm in free.names] == [m["name"] for m in sorted(motors, key=lambda m: -m["torque"] ** 2 / m["rotor_inertia"])]
+
+
+def test_enumerate_chooses_motors_for_the_top_patterns(tmp_path, capsys):
+    p = tmp_path / "arm.json"
+    p.write_text(json.dumps({"inputs": CFG}))
+    assert main(["enumerate", str(p), "--family", "upper", "--no-progress", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    mot = doc["motors"]
+    assert [d["pattern_id"] for d in mot["designs"]] == [r["pattern_id"] for r in doc["summary"]["top"]]
+    for d in mot["designs"]:
+        brute = _brute(MM, JJ, np.asarray(d["pattern"], bool), MOTORS, np.zeros((2, 2)), np.full((2, 2), 80.0), starts=6)
+        assert np.log(d["score"]) == pytest.approx(max(brute.values()), abs=1e-8)
+    scores = [mot["designs"][k]["score"] for k in mot["order"]]
+    assert scores == sorted(scores, reverse=True)
+    assert main(["enumerate", str(p), "--family", "upper", "--no-progress"]) == 0
+    assert "motors from the candidates" in capsys.readouterr().out

@@ -110,7 +110,7 @@ def plot_ranking(summary, directory, fmt: str = "png"):
     return path, fig
 
 
-def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, limits=None) -> None:
+def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, limits=None, motors=None) -> None:
     try:
         from rich.console import Console
         from rich.table import Table
@@ -138,6 +138,11 @@ def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, 
         from ..report_limits import render_limits_top
 
         render_limits_top(limits, SCORE_NAMES.get(obj, "A.C."), con)
+    if motors:
+        from ..report_motors import render_motors
+
+        results = {"motors": motors, **({"postures": {"score": SCORE_NAMES.get(obj, "A.C.")}} if obj else {})}
+        render_motors({"results": results}, con)
     if catalog:
         from ..report_catalog import render_catalog_top
 
@@ -204,18 +209,26 @@ def cmd_enumerate(args) -> int:
             bar.close()
         if executor is not None:
             executor.close()
-    catalog = limits = None
+    catalog = limits = motors = None
     limited = problem.ratio_max is not None or problem.ratio_min is not None
-    if (limited or problem.catalog is not None) and summary.top:
-        from ..report_catalog import catalog_top, top_designs
+    if (limited or problem.catalog is not None or problem.motor_candidates is not None) and summary.top:
+        from ..report_catalog import catalog_top, rank_again, top_designs
         from ..report_limits import limited_designs, limits_top
 
         designs = top_designs(problem, summary.top)  # the top patterns again, with the thorough search
+        if problem.motor_candidates is not None:
+            from ..report_motors import motor_results
+
+            # configured motors' score: the ranking's (or, with limits, the limited design's)
+            scored = [{**d, "score": row["score"]} for d, row in zip(designs, summary.top)]
+            pending_motors = scored
         if limited:
             limits = limits_top(problem, summary.top, designs)
             designs = limited_designs(limits, designs)
         if problem.catalog is not None:
             catalog = catalog_top(problem, summary.top, designs)
+        if problem.motor_candidates is not None:
+            motors = rank_again(motor_results(problem, pending_motors, limits), summary.top)
     elapsed = time.perf_counter() - t0
     if args.plot:
         path, _ = plot_ranking(summary, args.plot)
@@ -224,10 +237,10 @@ def cmd_enumerate(args) -> int:
     if args.json:
         print(json.dumps({"config": str(args.config), "name": name, "family": fam.describe(),
                           "out": None if out is None else str(out), "seconds": elapsed, "summary": summary.to_dict(),
-                          "catalog": catalog, "limits": limits},
+                          "catalog": catalog, "limits": limits, "motors": motors},
                          indent=1))
     else:
-        _render(summary, name, args.family, elapsed, out, catalog, limits)
+        _render(summary, name, args.family, elapsed, out, catalog, limits, motors)
     if summary.theory_ok is False:
         print(f"gearcap: the theory check failed for {summary.theory_violation_count} pattern(s)", file=sys.stderr)
         return 1
