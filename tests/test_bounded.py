@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from box_reference import scipy_box as _scipy_box
+from cli_helpers import enumerate_json, enumerate_text
 from box_reference import score as _score
 from posture_reference import random_mechanism
 
@@ -293,10 +294,7 @@ def test_enumerate_ranks_the_top_patterns_again_within_the_limits(tmp_path, caps
     hi = {"diagonal": 70, "off_diagonal": 20}
     cfg = json.loads(json.dumps(CFG))
     cfg["gearing"] = {"ratio_max": hi, "catalog": [10, 20, 30, 50, 80], "catalog_neighbors": "all"}
-    src = tmp_path / "c.json"
-    src.write_text(json.dumps({"inputs": cfg}))
-    assert main(["enumerate", str(src), "--family", "upper", "--no-progress", "--json"]) == 0
-    doc = json.loads(capsys.readouterr().out)
+    doc = enumerate_json(tmp_path, capsys, cfg)
     lim = doc["limits"]
     assert [d["pattern_id"] for d in lim["designs"]] == [r["pattern_id"] for r in doc["summary"]["top"]]
     box = parse_limits(hi, 2, "x", np.inf)
@@ -307,8 +305,7 @@ def test_enumerate_ranks_the_top_patterns_again_within_the_limits(tmp_path, caps
     assert scores == sorted(scores, reverse=True)
     for d in doc["catalog"]["designs"]:
         assert np.all(np.abs(np.array(d["A"])) <= box)
-    assert main(["enumerate", str(src), "--family", "upper", "--no-progress"]) == 0
-    assert "the top patterns within the ratio limits" in capsys.readouterr().out
+    assert "the top patterns within the ratio limits" in enumerate_text(capsys, doc["_config_path"])
 
 
 def test_a_design_inside_the_limits_that_is_not_an_optimum_is_improved():

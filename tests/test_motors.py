@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 from box_reference import scipy_box, score
+from cli_helpers import enumerate_json, enumerate_text
 from posture_reference import random_mechanism
 
 import gearcap
@@ -309,10 +310,7 @@ def test_one_joint_against_the_1dof_principle():
 
 
 def test_enumerate_chooses_motors_for_the_top_patterns(tmp_path, capsys):
-    p = tmp_path / "arm.json"
-    p.write_text(json.dumps({"inputs": CFG}))
-    assert main(["enumerate", str(p), "--family", "upper", "--no-progress", "--json"]) == 0
-    doc = json.loads(capsys.readouterr().out)
+    doc = enumerate_json(tmp_path, capsys, CFG)
     mot = doc["motors"]
     assert [d["pattern_id"] for d in mot["designs"]] == [r["pattern_id"] for r in doc["summary"]["top"]]
     for d in mot["designs"]:
@@ -320,5 +318,4 @@ def test_enumerate_chooses_motors_for_the_top_patterns(tmp_path, capsys):
         assert np.log(d["score"]) == pytest.approx(max(brute.values()), abs=1e-8)
     scores = [mot["designs"][k]["score"] for k in mot["order"]]
     assert scores == sorted(scores, reverse=True)
-    assert main(["enumerate", str(p), "--family", "upper", "--no-progress"]) == 0
-    assert "motors from the candidates" in capsys.readouterr().out
+    assert "motors from the candidates" in enumerate_text(capsys, doc["_config_path"])
