@@ -351,6 +351,7 @@ def test_max_min_objectives_within_limits_against_scipy(objective, pattern):
     A = gearcap.optimize_over_postures(Mm, J, rot, pattern, objective=objective, thorough=True).A
     hi = np.where(rng.random((n, n)) < 0.5, 0.6 * np.abs(A), np.inf)
     res = bounded_design(Mm, J, rot, A, ratio_max=hi, objective=objective)
+    assert res.converged  # judged on the max-min's optimality condition (the multipliers' weighted gradient)
     ref = scipy_box_maxmin(Mm, J, rot, A, np.zeros((n, n)), hi, ratio=(objective == "worst_ratio"))
     assert res.log_score >= ref - 1e-8, (res.log_score, ref)
     assert res.log_score == pytest.approx(ref, abs=1e-6)

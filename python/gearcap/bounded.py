@@ -436,8 +436,24 @@ def _maxmin(post: _Postures, C, o, y0, L, U, tol: float):
         zi, _, conv_i, pg_i, it_i = _projected_newton(obj, z[ok], Lz[ok], Uz[ok], tol, np.flatnonzero(ok))
         z[ok], its[ok] = zi, its[ok] + it_i
         conv[ok], pg[ok] = conv_i, pg_i
-    f = np.where(ok, np.min(post.values(z[:, :-1], C) + o, axis=1), -np.inf)
-    return z[:, :-1], f, conv, pg, its
+    y, t = z[:, :-1], z[:, -1]
+    F = post.values(y, C) + o
+    f = np.where(ok, np.min(F, axis=1), -np.inf)
+    # Converged: judged on the max-min's own optimality condition, not the last barrier stage's gradient
+    # (at mu = 1e-10 that is rounding: s_k = F_k - t carries F's absolute error). The barrier's
+    # multipliers lambda_k = mu / s_k, normalised to sum 1, weight the postures' gradients; at a max-min
+    # optimum their weighted gradient is stationary within the box. Tolerance 1e-5 (scaled variables):
+    # on 120 test designs that matched SLSQP's max-min to 1e-8 in log, the residual was at most 1.7e-6
+    # (median 2e-8); a residual r costs about r^2 / curvature in log A.C.
+    if ok.any():
+        g, _ = post.derivatives(y[ok], C[ok])
+        lam = 1.0 / np.maximum(F[ok] - t[ok, None], 1e-300)
+        lam /= lam.sum(axis=1, keepdims=True)
+        gl = np.einsum("nk,nkm->nm", lam, g)
+        yk = y[ok]
+        pg[ok] = np.max(np.abs(np.clip(yk + gl, L[ok], U[ok]) - yk), axis=1) if yk.shape[1] else 0.0
+        conv[ok] = pg[ok] <= max(tol, 1e-5)
+    return y, f, conv, pg, its
 
 
 def _projected_newton(obj, z0, L, U, tol: float, runs=None):
