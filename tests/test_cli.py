@@ -199,7 +199,7 @@ def _example_ready(name):
 
 
 @needs_optimizer
-@pytest.mark.parametrize("name", ["paper_2dof", "planar_3r", "pr2_arm"])
+@pytest.mark.parametrize("name", ["paper_2dof", "planar_3r", "planar_3r_motors", "pr2_arm"])
 def test_examples_run(name, capsys):
     _example_ready(name)
     doc = run_json(capsys, "evaluate", str(EXAMPLES / f"{name}.toml"))
@@ -209,6 +209,22 @@ def test_examples_run(name, capsys):
     assert r["designs"][r["best"]]["ratio"] == pytest.approx(1.0, abs=1e-6)  # full/upper patterns attain eq. (42)
     assert main(["evaluate", str(EXAMPLES / f"{name}.toml")]) == 0
     assert "bound of eq. (42)" in capsys.readouterr().out
+
+
+@needs_optimizer
+def test_motors_example_beats_the_torque_squared_over_inertia_rule(capsys):
+    """The example's 60:1 cap makes the light motors' ideal ratios unreachable: the chosen set beats each
+    line's largest tau^2 / I (read off the file here), and its designs respect the cap."""
+    from gearcap.config import tomllib  # tomllib, or tomli before Python 3.11
+
+    cfg = tomllib.loads((EXAMPLES / "planar_3r_motors.toml").read_text())
+    cands = {m["name"]: m for m in cfg["motors"]["candidates"]}
+    rule = [max(line, key=lambda k: cands[k]["torque"] ** 2 / cands[k]["rotor_inertia"]) for line in cfg["motors"]["allowed"]]
+    doc = run_json(capsys, "optimize", str(EXAMPLES / "planar_3r_motors.toml"))
+    for d in doc["results"]["motors"]["designs"]:
+        assert d["rule"] == rule
+        assert d["gain_over_rule"] > 0.05 and d["motors"] != rule
+        assert np.all(np.abs(np.array(d["A"])) <= 60 * (1 + 1e-12))
 
 
 def test_pr2_example_as_built_has_the_wrist_differential():
