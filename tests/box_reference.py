@@ -17,25 +17,37 @@ def score(Mm, J, rot, A, weights=None, w_phi=None):
     return float(lac @ (w / w.sum()))
 
 
-def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None):
-    """max of eq. (14) over A's free entries with A's signs and |entry| in [lo, hi] (L-BFGS-B, random starts)."""
+def _box(A, lo, hi, starts, seed):
+    """The free entries' magnitudes as variables: A from them (A's signs), their limits, the starts (A
+    clipped, then log-uniform within the limits; an open end 30 times beyond the other end or A's entry)
+    and the limits as scipy bounds."""
     rows, cols = np.nonzero(A)
     sg = np.sign(A[rows, cols])
     l, h = lo[rows, cols], hi[rows, cols]
     top = np.where(np.isfinite(h), h, np.maximum(l, np.abs(A[rows, cols])) * 30)
     bottom = np.where(l > 0, l, np.minimum(top, np.abs(A[rows, cols])) / 30)
     rng = np.random.default_rng(seed)
+    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
 
-    def f(m):
+    def design(m):
         B = np.zeros_like(A)
         B[rows, cols] = sg * m
-        v = score(Mm, J, rot, B, weights, w_phi)
+        return B
+
+    return design, l, h, x0s, list(zip(l, np.where(np.isfinite(h), h, None)))
+
+
+def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None):
+    """max of eq. (14) over A's free entries with A's signs and |entry| in [lo, hi] (L-BFGS-B, random starts)."""
+    design, _, _, x0s, bounds = _box(A, lo, hi, starts, seed)
+
+    def f(m):
+        v = score(Mm, J, rot, design(m), weights, w_phi)
         return -v if np.isfinite(v) else 1e300
 
     best = None
-    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
     for x0 in x0s:
-        o = minimize(f, x0, method="L-BFGS-B", bounds=list(zip(l, np.where(np.isfinite(h), h, None))),
+        o = minimize(f, x0, method="L-BFGS-B", bounds=bounds,
                      options=dict(ftol=1e-15, gtol=1e-11, maxiter=20000))
         if best is None or o.fun < best.fun:
             best = o
@@ -50,26 +62,18 @@ def scipy_box_maxmin(Mm, J, rot, A, lo, hi, ratio=False, starts=12, seed=1):
 
     Mm = np.asarray(Mm, float)
     J = np.broadcast_to(np.asarray(J, float), Mm.shape)
-    rows, cols = np.nonzero(A)
-    sg = np.sign(A[rows, cols])
-    l, h = lo[rows, cols], hi[rows, cols]
-    top = np.where(np.isfinite(h), h, np.maximum(l, np.abs(A[rows, cols])) * 30)
-    bottom = np.where(l > 0, l, np.minimum(top, np.abs(A[rows, cols])) / 30)
+    design, l, h, x0s, bounds = _box(A, lo, hi, starts, seed)
     shift = log_bound_np(Mm, J, rot) if ratio else 0.0
-    rng = np.random.default_rng(seed)
 
     def lac(m):
-        B = np.zeros_like(A)
-        B[rows, cols] = sg * m
-        return log_ac_np(Mm, J, rot, B) - shift
+        return log_ac_np(Mm, J, rot, design(m)) - shift
 
     def worst(m):
         v = lac(m)
         return float(np.min(v)) if np.all(np.isfinite(v)) else -1e300
 
     best_v = -np.inf
-    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
-    bounds = list(zip(l, np.where(np.isfinite(h), h, None))) + [(None, None)]
+    bounds = bounds + [(None, None)]  # and t
     for x0 in x0s:
         z0 = np.append(x0, worst(x0) - 1e-3)
         cons = {"type": "ineq", "fun": lambda z: lac(z[:-1]) - z[-1]}

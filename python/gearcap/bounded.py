@@ -43,7 +43,7 @@ import numpy as np
 from ._arrays import as_float_array
 from ._core import GearcapError
 from .capacity import log_acceleration_capacity, log_capacity_bound
-from .postures import design_inputs
+from .postures import design_inputs, posture_weights
 
 __all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "limits_spec"]
 
@@ -194,13 +194,8 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             return np.asarray(log_acceleration_capacity(mm, jj, rot[:, None], A_[:, None], None if wp is None else wp[:, None]), float)
         return np.asarray(log_acceleration_capacity(mm, jj, rot, A_, wp), float)
 
-    if weights is None:
-        wts = np.full(K, 1.0 / K)
-    else:
-        wts = as_float_array(weights, "weights", min_ndim=1, what=f"({K},) posture weights")
-        if wts.shape != (K,) or not np.all(np.isfinite(wts) & (wts > 0)):
-            raise GearcapError(f"weights: expected {K} finite values > 0 (one per posture); got {wts.tolist()}")
-        wts = wts / wts.sum()
+    wts = posture_weights(weights, K)
+    wts = wts / wts.sum()
 
     log_bound = None
     if objective == "worst_ratio":
@@ -238,7 +233,6 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     todo = np.flatnonzero(~stationary)
     starts_of = [np.array(list(_start_points(y0[b], L[b], U[b], sign[b], starts, seed))) for b in todo]
     R = starts + 2
-    results: list[BoundedResult | None] = [None] * B
     A_best = a.copy()
     conv = np.ones(B, bool)
     gnorm = np.zeros(B)
@@ -267,9 +261,11 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     sc = score(lac)
     # never below a given design that already lies within the limits (the barrier path ends within K mu of it)
     keep = inside & ~stationary & (s_cont >= sc)
-    A_best[keep] = a[keep]
-    lac = log_ac_of(A_best)
-    sc = score(lac)
+    if keep.any():
+        A_best[keep] = a[keep]
+        lac = log_ac_of(A_best)
+        sc = score(lac)
+    results = []
     for b in range(B):
         at_lo = np.zeros((n, n), bool)
         at_hi = np.zeros((n, n), bool)
@@ -277,11 +273,11 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             mag = np.abs(A_best[b, rows, cols])
             at_lo[rows, cols] = (lo[rows, cols] > 0) & (mag <= lo[rows, cols] * (1 + 1e-12))
             at_hi[rows, cols] = np.isfinite(hi[rows, cols]) & (mag >= hi[rows, cols] * (1 - 1e-12))
-        results[b] = BoundedResult(A=A_best[b].copy(), log_score=float(s_cont[b] if stationary[b] else sc[b]),
-                                   log_ac=lac[b].copy() if multi else float(lac[b]), log_score_continuous=float(s_cont[b]),
-                                   at_lower=at_lo, at_upper=at_hi, converged=bool(conv[b]), grad_norm=float(gnorm[b]),
-                                   iterations=int(iters[b]), runs=0 if stationary[b] else R)
-    return results  # type: ignore[return-value]
+        results.append(BoundedResult(A=A_best[b].copy(), log_score=float(sc[b]),
+                                     log_ac=lac[b].copy() if multi else float(lac[b]), log_score_continuous=float(s_cont[b]),
+                                     at_lower=at_lo, at_upper=at_hi, converged=bool(conv[b]), grad_norm=float(gnorm[b]),
+                                     iterations=int(iters[b]), runs=0 if stationary[b] else R))
+    return results
 
 
 def _best_run(f: np.ndarray, conv: np.ndarray) -> int:

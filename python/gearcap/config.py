@@ -455,6 +455,13 @@ def _motor_candidates(ctx: _Ctx, motors: dict, n: int):
     return cands, None if allowed is None else [list(line) for line in allowed]
 
 
+def _has_bool(x) -> bool:
+    """Whether a TOML value holds a boolean anywhere (in its lists and tables too)."""
+    if isinstance(x, dict):
+        x = list(x.values())
+    return isinstance(x, bool) or (isinstance(x, list) and any(_has_bool(e) for e in x))
+
+
 def _limits(ctx: _Ctx, gearing: dict, n: int) -> tuple[np.ndarray | None, np.ndarray | None]:
     """gearing.ratio_max / ratio_min (any form of `gearcap.bounded.parse_limits`), as (n, n) arrays or None."""
     out = []
@@ -463,11 +470,7 @@ def _limits(ctx: _Ctx, gearing: dict, n: int) -> tuple[np.ndarray | None, np.nda
             out.append(None)
             continue
         v = gearing[key]
-
-        def has_bool(x):
-            return isinstance(x, bool) or (isinstance(x, (list, dict)) and any(has_bool(e) for e in (x.values() if isinstance(x, dict) else x)))
-
-        if has_bool(v):  # numpy would read true as 1
+        if _has_bool(v):  # numpy would read true as 1
             raise ctx.err(f"gearing.{key}", f"expected gear-ratio limits (numbers >= 0, inf for none); got {_tname(v)}")
         try:
             out.append(parse_limits(v, n, f"gearing.{key}", default))

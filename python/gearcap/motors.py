@@ -38,7 +38,7 @@ import numpy as np
 
 from ._core import GearcapError
 from .bounded import bounded_designs, parse_limits
-from .capacity import log_acceleration_capacity
+from .capacity import log_acceleration_capacity, log_capacity_bound
 from .optimize import optimize
 from .patterns import pattern_array
 from .postures import design_inputs, log_score, optimize_over_postures
@@ -219,8 +219,6 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
             return float(lac)
         lb = None
         if objective == "worst_ratio":
-            from .capacity import log_capacity_bound
-
             lb = np.asarray(log_capacity_bound(mm, jj, inertia[list(row)], wphi[list(row)]), float)
         return float(log_score(lac, objective, weights, lb))
 
@@ -243,13 +241,15 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
     found: list[tuple[float, int, np.ndarray]] = []  # (log score, flat index, A)
     solves, exhaustive, gap = 0, True, 0.0
 
-    def limited_designs(flats) -> list[tuple[float, int, np.ndarray]]:
-        """The combinations ``flats`` solved within the limits, in one lockstep batch."""
+    def solve_within(flats, hi, lo):
+        """The combinations ``flats`` solved within the limits ``hi`` / ``lo``, in one lockstep batch."""
         rs = [rows(f) for f in flats]
-        res = bounded_designs(mm, jj, np.array([inertia[list(r)] for r in rs]), np.array([design(r) for r in rs]),
-                              ratio_max=ratio_max, ratio_min=ratio_min, w_phi=np.array([wphi[list(r)] for r in rs]),
-                              objective=objective if multi else "mean_log", weights=weights if multi else None)
-        return [(x.log_score, int(f), x.A) for x, f in zip(res, flats)]
+        return bounded_designs(mm, jj, np.array([inertia[list(r)] for r in rs]), np.array([design(r) for r in rs]),
+                               ratio_max=hi, ratio_min=lo, w_phi=np.array([wphi[list(r)] for r in rs]),
+                               objective=objective if multi else "mean_log", weights=weights if multi else None)
+
+    def limited_designs(flats) -> list[tuple[float, int, np.ndarray]]:
+        return [(x.log_score, int(f), x.A) for x, f in zip(solve_within(flats, ratio_max, ratio_min), flats)]
 
     if not limited:
         for flat in order[:top]:
@@ -285,12 +285,8 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
             lo_r = np.zeros((n, n))
             hi_r[:, r], lo_r[:, r] = hi_all[:, r], lo_all[:, r]
             flats = [flat_of(base_row[:r] + (k,) + base_row[r + 1:]) for k in cand[r]]
-            rs = [rows(f) for f in flats]
-            res = bounded_designs(mm, jj, np.array([inertia[list(x)] for x in rs]), np.array([design(x) for x in rs]),
-                                  ratio_max=hi_r, ratio_min=lo_r, w_phi=np.array([wphi[list(x)] for x in rs]),
-                                  objective=objective if multi else "mean_log", weights=weights if multi else None)
             solves += len(flats)
-            G = np.array([x.log_score for x in res]) - grid[flats]
+            G = np.array([x.log_score for x in solve_within(flats, hi_r, lo_r)]) - grid[flats]
             bound = np.minimum(bound, G[digits[r]] + grid)
         order = np.argsort(-bound, kind="stable")
         pos = 0

@@ -59,6 +59,18 @@ def design_inputs(Mm, JtWJ, objective, weights, n: int | None = None, match: str
     return mm, jj, multi
 
 
+def posture_weights(weights, k: int) -> np.ndarray:
+    """The (K,) posture weights of the mean_log objective (ones for None), each finite and > 0."""
+    if weights is None:
+        return np.ones(k)
+    wts = as_float_array(weights, "weights", what="a (K,) array of posture weights")
+    if wts.shape != (k,):
+        raise GearcapError(f"weights: expected shape ({k},) to match the K = {k} postures of Mm; got {wts.shape}")
+    if not np.all(np.isfinite(wts)) or not np.all(wts > 0):
+        raise GearcapError("weights: expected finite values > 0")
+    return wts
+
+
 @dataclass(frozen=True)
 class PostureResult:
     """One design per batch element, evaluated at each of its K postures.
@@ -122,14 +134,7 @@ def optimize_over_postures(
     if weights is not None and objective != "mean_log":
         # the max-min objective has no weights; ignoring them would answer another question than asked
         raise GearcapError(f"weights: only used by objective='mean_log' ({objective!r} maximizes the smallest value)")
-    if weights is None:
-        wts = np.ones(k)
-    else:
-        wts = as_float_array(weights, "weights", what="a (K,) array of posture weights")
-        if wts.shape != (k,):
-            raise GearcapError(f"weights: expected shape ({k},) to match the K = {k} postures of Mm; got {wts.shape}")
-        if not np.all(np.isfinite(wts)) or not np.all(wts > 0):
-            raise GearcapError("weights: expected finite values > 0")
+    wts = posture_weights(weights, k)
     p = pattern_array(pattern, mm.shape[-1])
     shift = None
     if objective == "worst_ratio":

@@ -215,20 +215,19 @@ def cmd_enumerate(args) -> int:
         from ..report_catalog import catalog_top, rank_again, top_designs
         from ..report_limits import limited_designs, limits_top
 
-        designs = top_designs(problem, summary.top)  # the top patterns again, with the thorough search
-        if problem.motor_candidates is not None:
-            from ..report_motors import motor_results
-
-            # configured motors' score: the ranking's (or, with limits, the limited design's)
-            scored = [{**d, "score": row["score"]} for d, row in zip(designs, summary.top)]
-            pending_motors = scored
+        top = top_designs(problem, summary.top)  # the top patterns again, with the thorough search
+        designs = top
         if limited:
-            limits = limits_top(problem, summary.top, designs)
-            designs = limited_designs(limits, designs)
+            limits = limits_top(problem, summary.top, top)
+            designs = limited_designs(limits, top)
         if problem.catalog is not None:
             catalog = catalog_top(problem, summary.top, designs)
         if problem.motor_candidates is not None:
-            motors = rank_again(motor_results(problem, pending_motors, limits), summary.top)
+            from ..report_motors import motor_results
+
+            # the configured motors' score: the ranking's (with limits, motor_results takes the limited design's)
+            scored = [{**d, "score": row["score"]} for d, row in zip(top, summary.top)]
+            motors = rank_again(motor_results(problem, scored, limits), summary.top)
     elapsed = time.perf_counter() - t0
     if args.plot:
         path, _ = plot_ranking(summary, args.plot)
