@@ -8,6 +8,9 @@
     in numpy) in the same run: time per design, and how often / by how much either is better.
 (b) `gearcap.select_motors` with 4-5 candidate motors per line and a ratio cap: combinations, limited
     solves, time, and how much the best set beats each line's largest W_phi / I.
+(c) a whole family ranked by its designs within the limits (`gearcap enumerate` with limits): patterns
+    solved within the limits until no other can enter the top 10, time per pattern against scipy's, and
+    how many of the top 10 within the limits are not in the unlimited top 10.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ def _limits(rng, A):
 
 
 def part_a(designs: int, seed: int) -> None:
-    print("(a) bounded_design against scipy L-BFGS-B (10 starts each), per design")
+    print("(a) bounded_design against scipy L-BFGS-B (18 starts each), per design")
     print(f"{'n':>2} {'pattern':>9} {'gearcap ms':>10} {'scipy ms':>9} {'ratio':>6} {'sp better':>9} {'max sp gain':>11} "
           f"{'gc better':>9} {'max gc gain':>11}")
     for n in (3, 6):
@@ -52,7 +55,7 @@ def part_a(designs: int, seed: int) -> None:
                 res = gearcap.bounded_design(Mm, J, rot, A, ratio_max=hi, ratio_min=lo)
                 t_gc += time.perf_counter() - t
                 t = time.perf_counter()
-                ref = scipy_box(Mm, J, rot, A, lo, hi, starts=9, seed=int(rng.integers(1 << 30)))
+                ref = scipy_box(Mm, J, rot, A, lo, hi, starts=17, seed=int(rng.integers(1 << 30)))
                 t_sp += time.perf_counter() - t
                 d = ref - res.log_score
                 if d > 1e-9:
@@ -87,6 +90,42 @@ def part_b(seed: int) -> None:
                       f"{100 * sel.gain_over_rule:>21.1f}%", flush=True)
 
 
+def part_c(seed: int) -> None:
+    """A whole family ranked by its designs within the limits (`gearcap enumerate` with limits)."""
+    from gearcap.config import parse_config
+    from gearcap.report_limits import POOL, limits_ranking
+    from gearcap.sweep import sweep
+
+    print("(c) a family ranked within the limits (coupling ratios >= a floor, reducers <= a cap), top 10")
+    print(f"{'n':>2} {'family':>7} {'floor':>5} {'patterns':>8} {'sweep s':>7} {'examined':>8} {'exhaustive':>10} "
+          f"{'gap %':>6} {'limits s':>8} {'ms/pattern':>10} {'new in top 10':>13} {'scipy ms/pattern':>16}")
+    rng = np.random.default_rng(seed + 5)
+    for n, family in ((4, "general"), (6, "upper")):
+        Mm, J, rot = random_mechanism(rng, n, rot_decades=(-4.0, -2.0))
+        A = gearcap.optimize(Mm, J, rot, "diagonal").A
+        cap = float(np.median(np.abs(np.diag(A))))
+        for floor in (1.0, 5.0):
+            prob = parse_config({"name": "bench", "mechanism": {"inertia": Mm.tolist(), "jtwj": J.tolist()},
+                                 "motors": {"rotor_inertia": rot.tolist()},
+                                 "gearing": {"ratio_max": {"diagonal": cap, "off_diagonal": "inf"},
+                                             "ratio_min": {"diagonal": 0.0, "off_diagonal": floor}}})
+            t = time.perf_counter()
+            summ = sweep(prob.Mm, prob.JtWJ, prob.rotor_inertia, family, prob.w_phi, top=POOL).summary()
+            t_sweep = time.perf_counter() - t
+            t = time.perf_counter()
+            lim, _, designs = limits_ranking(prob, summ.top, 10, summ.patterns)
+            t_lim = time.perf_counter() - t
+            new = len({d["pattern_id"] for d in lim["designs"]} - {r["pattern_id"] for r in summ.top[:10]})
+            # the baseline: scipy within the same limits for three of the patterns solved
+            t = time.perf_counter()
+            for des in designs[:3]:
+                scipy_box(Mm, J, rot, np.asarray(des["A"]), prob.ratio_min, prob.ratio_max, starts=17)
+            t_sp = (time.perf_counter() - t) / 3
+            print(f"{n:>2} {family:>7} {floor:>5g} {summ.patterns:>8} {t_sweep:>7.2f} {lim['examined']:>8} "
+                  f"{str(lim['exhaustive']):>10} {100 * np.expm1(lim['gap'] or 0.0):>6.2f} {t_lim:>8.2f} {1e3 * t_lim / lim['examined']:>10.2f} {new:>13} "
+                  f"{1e3 * t_sp:>16.0f}", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--designs", type=int, default=40)
@@ -95,6 +134,7 @@ def main() -> None:
     print(f"gearcap {gearcap.__version__}")
     part_a(args.designs, args.seed)
     part_b(args.seed)
+    part_c(args.seed)
 
 
 if __name__ == "__main__":

@@ -288,24 +288,88 @@ def test_booleans_and_limits_that_leave_no_invertible_design():
         bounded_design(MM, JJ, ROT, A, ratio_max=[0.0, 50.0])  # joint 0's reducer forced to 0: det A = 0
 
 
-def test_enumerate_ranks_the_top_patterns_again_within_the_limits(tmp_path, capsys):
-    """n = 2 upper family: each top pattern's limited design against scipy's box optimum from its own
-    unlimited optimum, the limited ranking sorted by it, and a catalog (if any) within the limits."""
+def _family_within_limits(Mm, J, rot, family, n, lo, hi):
+    """Every pattern of a family within the limits, by scipy from the pattern's own unlimited optimum:
+    {pattern id: log A.C.} (the brute-force reference of `gearcap enumerate`'s ranking within limits)."""
+    from gearcap.enumerate import enumerate_pattern_ids, pattern_from_id
+
+    out = {}
+    for pid in enumerate_pattern_ids(n, family):
+        A = gearcap.optimize(Mm, J, rot, pattern_from_id(pid, n), thorough=True).A
+        out[int(pid)] = _scipy_box(Mm, J, rot, A, lo, hi, starts=12)
+    return out
+
+
+def _cfg3():
+    rng = np.random.default_rng(31)
+    Mm, J, rot = _mechanism(rng, 3)
+    cfg = {"name": "3-DOF", "mechanism": {"inertia": Mm.tolist(), "jtwj": J.tolist()},
+           "motors": {"rotor_inertia": rot.tolist()}}
+    return cfg, Mm, J, rot
+
+
+@pytest.mark.parametrize("floor, batch, pool", [(10.0, 64, 2000), (10.0, 2, 3), (1.0, 1, 2000)])
+def test_enumerate_ranks_the_family_within_the_limits(tmp_path, capsys, monkeypatch, floor, batch, pool):
+    """n = 3 upper family (8 patterns), a floor on the coupling ratios: the ranking within the limits
+    is the brute force's (scipy within the limits for every pattern), whichever patterns the unlimited
+    ranking puts first; solved a pattern at a time, it stops once no pattern left can enter; with a pool
+    smaller than the family, it says so unless it could stop, and its gap bounds what it left out."""
+    import gearcap.report_limits as rl
+    from gearcap.enumerate import pattern_from_id
+
+    monkeypatch.setattr(rl, "POOL_BATCH", batch)
+    monkeypatch.setattr(rl, "POOL", pool)
+    cfg, Mm, J, rot = _cfg3()
+    # a coupling gear has a ratio of at least 10: couplings that want less now cost A.C. (the unlimited
+    # optima's off-diagonal ratios here are 0.9-3.7), and the ranking changes; at least 1: it costs little
+    cfg["gearing"] = {"ratio_min": {"diagonal": 0, "off_diagonal": floor}}
+    lo = parse_limits(cfg["gearing"]["ratio_min"], 3, "x", 0.0)
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    assert main(["enumerate", str(src), "--family", "upper", "--top", "3", "--no-progress", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    lim = doc["limits"]
+    ref = _family_within_limits(Mm, J, rot, "upper", 3, lo, np.full((3, 3), np.inf))
+    best = sorted(ref.values(), reverse=True)
+    got = [np.log(d["score"]) for d in lim["designs"]]
+    assert len(doc["summary"]["top"]) == 3 and lim["patterns"] == 8
+    if lim["exhaustive"]:
+        np.testing.assert_allclose(got, best[:3], atol=1e-8)
+        for d in lim["designs"]:
+            assert np.log(d["score"]) == pytest.approx(ref[d["pattern_id"]], abs=1e-8)
+    else:
+        assert lim["examined"] == pool < 8 and lim["gap"] >= 0
+        assert best[0] <= got[min(2, len(got) - 1)] + lim["gap"] + 1e-8
+    if floor == 1.0:  # stopped early: the patterns left cannot enter (their unlimited A.C. is below the 3rd's)
+        assert lim["exhaustive"] and lim["examined"] == 3
+        unl = sorted((gearcap.optimize(Mm, J, rot, pattern_from_id(p, 3), thorough=True).log_ac
+                      for p in ref), reverse=True)
+        assert unl[3] < got[2]
+    elif pool == 2000:  # the unlimited ranking's order differs from the limited one (else this shows nothing)
+        assert [d["pattern_id"] for d in lim["designs"]] != [r["pattern_id"] for r in doc["summary"]["top"]]
+    for d in lim["designs"]:
+        A = np.array(d["A"])
+        assert np.all((A == 0) | (np.abs(A) >= lo * (1 - 1e-12)))
+
+
+def test_enumerate_within_limits_with_a_catalog(tmp_path, capsys):
+    """n = 2 upper family: a catalog after the limits offers only ratios within them, and the tables print."""
     hi = {"diagonal": 70, "off_diagonal": 20}
     cfg = json.loads(json.dumps(CFG))
     cfg["gearing"] = {"ratio_max": hi, "catalog": [10, 20, 30, 50, 80], "catalog_neighbors": "all"}
     doc = enumerate_json(tmp_path, capsys, cfg)
     lim = doc["limits"]
-    assert [d["pattern_id"] for d in lim["designs"]] == [r["pattern_id"] for r in doc["summary"]["top"]]
     box = parse_limits(hi, 2, "x", np.inf)
     for d in lim["designs"]:
         A = gearcap.optimize(MM, JJ, ROT, np.asarray(d["pattern"], bool), thorough=True).A
         assert np.log(d["score"]) == pytest.approx(_scipy_box(MM, JJ, ROT, A, np.zeros((2, 2)), box), abs=1e-8)
-    scores = [lim["designs"][k]["score"] for k in lim["order"]]
-    assert scores == sorted(scores, reverse=True)
+    scores = [d["score"] for d in lim["designs"]]
+    assert scores == sorted(scores, reverse=True) and lim["exhaustive"]
+    assert [d["pattern_id"] for d in doc["catalog"]["designs"]] == [d["pattern_id"] for d in lim["designs"]]
     for d in doc["catalog"]["designs"]:
         assert np.all(np.abs(np.array(d["A"])) <= box)
-    assert "the top patterns within the ratio limits" in enumerate_text(capsys, doc["_config_path"])
+    text = enumerate_text(capsys, doc["_config_path"])
+    assert "the top patterns within the ratio limits" in text and "no other pattern can rank among them" in text
 
 
 def test_a_design_inside_the_limits_that_is_not_an_optimum_is_improved():
@@ -317,7 +381,7 @@ def test_a_design_inside_the_limits_that_is_not_an_optimum_is_improved():
 
 
 def test_a_batch_of_designs_gives_each_designs_own_result():
-    """bounded_designs runs every start of every design in one lockstep batch: each result is the one
+    """bounded_designs runs every start of every design in one batch: each result is the one
     bounded_design gives for that design alone (same starts, same iteration)."""
     from gearcap.bounded import bounded_designs
 
@@ -334,8 +398,17 @@ def test_a_batch_of_designs_gives_each_designs_own_result():
         np.testing.assert_allclose(batch[b].A, one.A, rtol=1e-12, atol=0)
         assert batch[b].log_score == pytest.approx(one.log_score, abs=1e-12)
         assert batch[b].runs == one.runs and batch[b].converged == one.converged
-    with pytest.raises(GearcapError, match="same non-zero entries"):
-        bounded_designs(Mm, J, rots[:2], np.stack([As[0], np.diag(np.diag(As[1]))]), ratio_max=hi)
+    # designs of different patterns in one batch (as `gearcap enumerate` passes a family): the same
+    # results as one by one, bit for bit (each run is on its own in the kernel; the starts' random
+    # draws depend only on the seed and n)
+    mixed = np.stack([As[0], np.diag(np.diag(As[1])), np.triu(As[2])])
+    for objective, kw in (("mean_log", {}), ("worst", {"starts": 4})):
+        mm_, jj_ = (Mm, J) if objective == "mean_log" else (np.stack([Mm, Mm * 1.5]), np.stack([J, 2 * J]))
+        batch = bounded_designs(mm_, jj_, rots[:3], mixed, ratio_max=hi, objective=objective, **kw)
+        for b in range(3):
+            one = bounded_design(mm_, jj_, rots[b], mixed[b], ratio_max=hi, objective=objective, **kw)
+            assert np.array_equal(batch[b].A, one.A) and batch[b].log_score == one.log_score
+            assert np.array_equal(batch[b].A != 0, mixed[b] != 0)
 
 
 @pytest.mark.parametrize("objective", ["worst", "worst_ratio"])
@@ -383,3 +456,52 @@ def test_config_with_several_postures_and_the_worst_objective(tmp_path, capsys):
     ref = scipy_box_maxmin(Mm, JJ, rot, A, np.zeros((2, 2)), np.full((2, 2), 30.0))
     assert np.log(d["score"]) == pytest.approx(ref, abs=1e-7) and np.log(d["score"]) >= ref - 1e-8
     assert np.log(d["score"]) == pytest.approx(np.min(np.log(d["ac"])), abs=1e-12)
+
+
+_THREADS_SCRIPT = """
+import sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from posture_reference import random_mechanism
+import gearcap
+from gearcap.bounded import bounded_designs
+rng = np.random.default_rng(4)
+Mm, J, rot = random_mechanism(rng, 4, rot_decades=(-4.0, -2.0))
+As = np.stack([gearcap.optimize(Mm, J, rot, p, thorough=True).A for p in ("diagonal", "upper", "cyclic", "full")] * 6)
+res = bounded_designs(Mm, J, np.broadcast_to(rot, (24, 4)), As, ratio_max=0.6 * np.abs(As).max(), ratio_min=2.0)
+np.save(sys.argv[1], np.stack([r.A for r in res]))
+"""
+
+
+def test_bit_identical_across_thread_counts(tmp_path):
+    """The limits kernel runs every start on its own over rayon's threads: 1 or 2 threads, the same bits."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "run.py"
+    script.write_text(_THREADS_SCRIPT.format(tests=os.path.dirname(os.path.abspath(__file__))))
+    outs = []
+    for t in ("1", "2"):
+        path = tmp_path / f"out{t}.npy"
+        subprocess.run([sys.executable, str(script), str(path)], check=True, env=dict(os.environ, RAYON_NUM_THREADS=t),
+                       timeout=120)
+        outs.append(np.load(path))
+    assert outs[0].tobytes() == outs[1].tobytes()
+
+
+def test_enumerate_takes_the_limits_and_the_pool_from_the_command_line(tmp_path, capsys):
+    """--ratio-min / --ratio-max on `gearcap enumerate` (no limits in the config), --limits-pool caps the
+    candidates: the n = 3 floor case needs all 8 patterns, so with 4 it is not exhaustive and says by how much."""
+    cfg, Mm, J, rot = _cfg3()
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    argv = ["enumerate", str(src), "--family", "upper", "--top", "2", "--no-progress", "--ratio-min", "0,10,10"]
+    assert main(argv + ["--json", "--limits-pool", "4"]) == 0
+    lim = json.loads(capsys.readouterr().out)["limits"]
+    assert lim["ratio_min"] == [0.0, 10.0, 10.0] and lim["examined"] == 4 and not lim["exhaustive"] and lim["gap"] > 0
+    assert main(argv + ["--limits-pool", "4"]) == 0
+    assert "not exhaustive: a pattern not examined could lie up to" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(argv + ["--limits-pool", "0"])  # a positive integer
+    assert "--limits-pool: expected a positive integer" in capsys.readouterr().err

@@ -47,6 +47,18 @@ def optimize_postures(
     raise_errors: bool = True,
     thorough: bool = False,
 ) -> dict[str, np.ndarray]: ...
+def bounded_newton(
+    c: npt.NDArray[np.float64],
+    weights: list[float],
+    pattern: npt.NDArray[np.float64],
+    y0: npt.NDArray[np.float64],
+    lo: npt.NDArray[np.float64],
+    hi: npt.NDArray[np.float64],
+    tol: float = 1e-9,
+    max_iter: int = 200,
+) -> dict[str, np.ndarray]: ...
+# c (B, K, n, n), pattern/lo/hi (B, n, n), y0 (B, R, n, n) -> "y" (B, R, n, n), "f", "grad_norm" float64,
+# "converged" bool, "iterations" int64 (B, R): gearcap.bounded's projected Newton runs (scaled variables)
 def pattern_family_chunk(
     n: int,
     family: str,

@@ -13,10 +13,12 @@ Karush-Kuhn-Tucker point of the box problem.
 
 The problem is not concave, so it runs from several starts and keeps the best: A clipped into the
 box, every entry at the geometric middle of its interval, and ``starts`` log-uniform random points
-in the box (8 by default; every second one with entries that may be 0 switched off at random;
+in the box (16 by default; every second one with entries that may be 0 switched off at random;
 seeded: the result is deterministic). Where A already lies inside the box it is the answer (the
 continuous optimum is the best over a larger set), once its gradient is checked to vanish there;
-any other A is a start like the others, and the result is never below it.
+any other A is a start like the others, and the result is never below it. (16, not 8: on 400 test
+designs, n = 3..6, limits cutting into the optimum, 8 random starts missed the best maximum found
+on 1 or 2 depending on the draws, by up to 0.17 in log A.C.; 16 and more missed none.)
 
 With K postures (Mm, JtWJ of shape (K, n, n)) it maximizes the weighted mean of log A.C.
 (``objective="mean_log"``), or the smallest A.C. ("worst") or A.C./bound ("worst_ratio") over the
@@ -27,10 +29,10 @@ max-min within a box has more maxima (measured against SLSQP on the epigraph for
 diagonal, upper and cyclic: with 8 starts 2 of 72 designs missed, by up to 0.33 in log A.C.; with 24,
 none of 120, nor of 240 on other seeds).
 
-It runs in numpy, every start of every design side by side (`_projected_newton`: one stacked LAPACK
-call per step for all runs; `bounded_designs` takes B designs of one pattern at once), a few
-milliseconds per design at n <= 6 for the mean and a few hundred for the max-min; the batched Rust
-solver has no limits.
+The mean runs in Rust (`_core.bounded_newton`, `rust/src/optimize/bounded.rs`: every start of every
+design on its own, in parallel; about a millisecond per design at n <= 6), the max-min in numpy
+(`_projected_newton`, every start of every design of one pattern side by side in stacked LAPACK
+calls; a few hundred milliseconds per design). `bounded_designs` takes B designs, of any patterns.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _core
 from ._arrays import as_float_array
 from ._core import GearcapError
 from .capacity import log_acceleration_capacity, log_capacity_bound
@@ -155,20 +158,18 @@ def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None
 
 def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
                     weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> list[BoundedResult]:
-    """`bounded_design` for B designs of one mechanism and one pattern at once (``rotor_inertia`` (B, n),
-    ``A`` (B, n, n) with the same non-zero entries, ``w_phi`` (B, n) or None): every start of every
-    design runs in one lockstep batch. Each result is what `bounded_design` gives for that design."""
+    """`bounded_design` for B designs of one mechanism at once (``rotor_inertia`` (B, n), ``A`` (B, n, n),
+    each with its own pattern, ``w_phi`` (B, n) or None): every start of every design runs in one batch.
+    Each result is what `bounded_design` gives for that design, bit for bit."""
     a = as_float_array(A, "A", min_ndim=3, what="a (B, n, n) stack of structure matrices")
     B, n = a.shape[0], a.shape[-1]
     if a.ndim != 3 or a.shape[1] != n or not np.all(np.isfinite(a)):
         raise GearcapError(f"A: expected (B, n, n) structure matrices of finite entries; got shape {a.shape}")
-    free = a[0] != 0
-    if not np.all((a != 0) == free[None]):
-        raise GearcapError("A: expected the same non-zero entries in every design (one pattern)")
+    free = a != 0  # (B, n, n): each design's pattern
     mm, jj, multi = design_inputs(Mm, JtWJ, objective, weights, n, "A")
     maxmin = objective != "mean_log"
     if starts is None:  # the max-min within a box has more maxima than the mean (see _maxmin)
-        starts = 24 if maxmin else 8
+        starts = 24 if maxmin else 16
     if ratio_max is None and ratio_min is None:
         raise GearcapError("ratio_max, ratio_min: give at least one limit (without limits use gearcap.optimize)")
     for v, nm in ((starts, "starts"), (seed, "seed")):
@@ -178,7 +179,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         raise GearcapError(f"tol: expected a number in (0, 1); got {tol!r}")
     hi = parse_limits(ratio_max, n, "ratio_max", math.inf)
     lo = parse_limits(ratio_min, n, "ratio_min", 0.0)
-    bad = np.argwhere(free & (lo > hi))
+    bad = np.argwhere(free.any(axis=0) & (lo > hi))
     if bad.size:
         i, j = (int(x) for x in bad[0])
         raise GearcapError(f"ratio_min: entry ({i}, {j}) is {lo[i, j]:g}, above its ratio_max {hi[i, j]:g}")
@@ -214,49 +215,45 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     mmk = np.broadcast_to(mm, (K, n, n)) if multi else mm[None]
     s = np.sqrt(np.exp(np.mean(np.log(np.einsum("kii->ki", mmk)), axis=0)))  # one scaling for every posture
     C = mmk / s[None, :, None] / s[None, None, :]
-    rows, cols = np.nonzero(free)
-    to_y = np.sqrt(rot)[:, cols] / s[rows]  # (B, m): y = a * to_y, entry by entry
-    sign = np.where(a[:, rows, cols] < 0, -1.0, 1.0)
-    # each box in y, oriented by A's signs: lower <= y <= upper
-    m_lo, m_hi = lo[rows, cols] * to_y, hi[rows, cols] * to_y
+    to_y = np.sqrt(rot)[:, None, :] / s[None, :, None]  # (B, n, n): y = a * to_y, entry by entry
+    sign = np.where(a < 0, -1.0, 1.0)
+    # each box in y, oriented by A's signs: lower <= y <= upper (0 off the pattern)
+    m_lo, m_hi = np.where(free, lo * to_y, 0.0), np.where(free, hi * to_y, 0.0)
     L = np.where(sign > 0, m_lo, -m_hi)
     U = np.where(sign > 0, m_hi, -m_lo)
-    y0 = a[:, rows, cols] * to_y
-    post = _Postures(rows, cols, n)
-    Cb = np.broadcast_to(C, (B,) + C.shape)
-    inside = np.all((y0 >= L) & (y0 <= U), axis=1)
+    y0 = a * to_y
+    inside = np.all((y0 >= L) & (y0 <= U), axis=(1, 2))
+    Cb = np.ascontiguousarray(np.broadcast_to(C, (B,) + C.shape))
+    pat = free.astype(float)
     stationary = np.zeros(B, bool)
     if inside.any() and not maxmin:
         # a stationary point inside the box: the continuous optimum is the answer (the best over a larger set)
-        g0 = _MeanLog(post, Cb, wts).derivatives(y0[inside], np.flatnonzero(inside))[0]
-        stationary[np.flatnonzero(inside)] = np.max(np.abs(g0), axis=1) <= max(tol, 1e-7)
+        ii = np.flatnonzero(inside)
+        # the plain gradient (an unbounded box: its projection is the gradient itself) vanishes at y0
+        free_box = np.full((ii.size, n, n), np.inf)
+        r0 = _core.bounded_newton(Cb[ii], list(wts), pat[ii], y0[ii, None], -free_box, free_box, max(tol, 1e-7), 1)
+        stationary[ii] = r0["converged"][:, 0] & (r0["iterations"][:, 0] == 0)
     todo = np.flatnonzero(~stationary)
-    starts_of = [np.array(list(_start_points(y0[b], L[b], U[b], sign[b], starts, seed))) for b in todo]
     R = starts + 2
     A_best = a.copy()
     conv = np.ones(B, bool)
     gnorm = np.zeros(B)
     iters = np.zeros(B, np.int64)
     if todo.size:
-        Y0 = np.concatenate(starts_of)
-        owner = np.repeat(todo, R)
-        Cr = np.broadcast_to(C, (owner.size,) + C.shape)
+        Y0 = _start_points(y0[todo], L[todo], U[todo], sign[todo], free[todo], starts, seed)
         if maxmin:
-            # per-run offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
-            F0 = post.values(y0, Cb)
-            o = log_ac_of(a) - F0 - (0.0 if log_bound is None else log_bound)
-            ys, fs, convs, pgs, its = _maxmin(post, Cr, o[owner], Y0, L[owner], U[owner], tol)
+            lac0 = (log_ac_of(a)[todo] - (0.0 if log_bound is None else log_bound[todo])).reshape(todo.size, -1)
+            ys, fs, convs, pgs, its = _maxmin_by_pattern(Cb[todo], lac0, free[todo], y0[todo], Y0, L[todo], U[todo], tol)
         else:
-            ys, fs, convs, pgs, its = _projected_newton(_MeanLog(post, Cr, wts), Y0, L[owner], U[owner], tol)
+            out = _core.bounded_newton(Cb[todo], list(wts), pat[todo], Y0, L[todo], U[todo], tol, _MAX_ITER)
+            ys, fs, convs, pgs, its = (out[k] for k in ("y", "f", "converged", "grad_norm", "iterations"))
         for q, b in enumerate(todo):
-            sl = slice(q * R, (q + 1) * R)
-            k = _best_run(fs[sl], convs[sl])
-            if not math.isfinite(fs[sl][k]):
+            k = _best_run(fs[q], convs[q])
+            if not math.isfinite(fs[q, k]):
                 raise GearcapError(f"ratio_max, ratio_min: no start within the limits gives an invertible A (A.C. > 0)"
                                    f"{f' for design {b}' if B > 1 else ''}; widen the limits")
-            A_best[b] = 0.0
-            A_best[b, rows, cols] = ys[sl][k] / to_y[b]
-            conv[b], gnorm[b], iters[b] = convs[sl][k], pgs[sl][k], its[sl].sum()
+            A_best[b] = np.where(free[b], ys[q, k] / to_y[b], 0.0)
+            conv[b], gnorm[b], iters[b] = convs[q, k], pgs[q, k], its[q].sum()
     lac = log_ac_of(A_best)
     sc = score(lac)
     # never below a given design that already lies within the limits (the barrier path ends within K mu of it)
@@ -270,9 +267,9 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         at_lo = np.zeros((n, n), bool)
         at_hi = np.zeros((n, n), bool)
         if not stationary[b]:
-            mag = np.abs(A_best[b, rows, cols])
-            at_lo[rows, cols] = (lo[rows, cols] > 0) & (mag <= lo[rows, cols] * (1 + 1e-12))
-            at_hi[rows, cols] = np.isfinite(hi[rows, cols]) & (mag >= hi[rows, cols] * (1 - 1e-12))
+            mag = np.abs(A_best[b])
+            at_lo = free[b] & (lo > 0) & (mag <= lo * (1 + 1e-12))
+            at_hi = free[b] & np.isfinite(hi) & (mag >= hi * (1 - 1e-12))
         results.append(BoundedResult(A=A_best[b].copy(), log_score=float(sc[b]),
                                      log_ac=lac[b].copy() if multi else float(lac[b]), log_score_continuous=float(s_cont[b]),
                                      at_lower=at_lo, at_upper=at_hi, converged=bool(conv[b]), grad_norm=float(gnorm[b]),
@@ -294,27 +291,53 @@ def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
     return best
 
 
-def _start_points(y0, L, U, sign, starts: int, seed: int):
-    """A clipped into the box; every entry at the (geometric) middle of its interval; random log-uniform
-    points, where every second one also switches off (sets to 0) each entry that may be 0 (ratio_min 0)
-    with probability 1/2: a maximum with an entry at 0 is a sparser gearing, whose basin log-uniform
-    points never reach."""
-    yield np.clip(y0, L, U)
+def _start_points(y0, L, U, sign, free, starts: int, seed: int) -> np.ndarray:
+    """(B, starts + 2, n, n) starts: A clipped into the box; every entry at the (geometric) middle of its
+    interval; random log-uniform points, where every second one also switches off (sets to 0) each entry
+    that may be 0 (ratio_min 0) with probability 1/2: a maximum with an entry at 0 is a sparser gearing,
+    whose basin log-uniform points never reach. The random draws depend only on ``seed`` and n (the same
+    for every design), so a design's starts do not depend on the batch it comes in."""
     mag_lo = np.where(sign > 0, L, -U)
     mag_hi = np.where(sign > 0, U, -L)
     # an open end: at most a factor e^3 beyond the other end (or beyond A's own entry)
     top = np.where(np.isfinite(mag_hi), mag_hi, np.maximum(mag_lo, np.abs(y0)) * math.e ** 3)
     bottom = np.where(mag_lo > 0, mag_lo, np.minimum(top, np.abs(y0)) * math.e ** -3)
-    yield sign * np.sqrt(bottom * top)
+    n = y0.shape[-1]
     rng = np.random.default_rng(seed)
-    open_ = bottom > 0  # an entry limited to exactly 0 stays there
+    u = rng.random((starts, n, n))
+    off = (rng.random((starts, n, n)) < 0.5) & (np.arange(starts) % 2 == 1)[:, None, None]
+    open_ = free & (bottom > 0)  # an entry limited to exactly 0 stays there
     lb, lt = np.log(np.where(open_, bottom, 1.0)), np.log(np.where(open_, top, 1.0))
-    may_be_zero = mag_lo == 0
-    for k in range(starts):
-        y = np.where(open_, sign * np.exp(rng.uniform(lb, lt)), 0.0)
-        if k % 2 == 1:
-            y = np.where(may_be_zero & (rng.random(y.size) < 0.5), 0.0, y)
-        yield y
+    rand = np.where(open_[:, None], sign[:, None] * np.exp(lb[:, None] + u[None] * (lt - lb)[:, None]), 0.0)
+    rand = np.where(off[None] & (mag_lo == 0)[:, None], 0.0, rand)
+    middle = np.where(free, sign * np.sqrt(bottom * top), 0.0)
+    return np.concatenate([np.clip(y0, L, U)[:, None], middle[:, None], rand], axis=1)
+
+
+def _maxmin_by_pattern(C, lac0, free, y0, Y0, L, U, tol: float):
+    """`_maxmin` for designs of several patterns (one numpy batch per pattern): C (T, K, n, n); lac0 (T, K)
+    the given designs' per-posture log A.C. (over the bound for "worst_ratio") at y0 (T, n, n); starts
+    Y0 (T, R, n, n); boxes L, U (T, n, n). Returns y (T, R, n, n) and f, converged, projected gradient,
+    iterations (T, R)."""
+    T, R, n = Y0.shape[0], Y0.shape[1], Y0.shape[-1]
+    ys = np.zeros_like(Y0)
+    fs, pgs = np.empty((T, R)), np.empty((T, R))
+    convs, its = np.empty((T, R), bool), np.empty((T, R), np.int64)
+    keys, group = np.unique(free.reshape(T, -1), axis=0, return_inverse=True)
+    for g in range(keys.shape[0]):
+        idx = np.flatnonzero(group.reshape(-1) == g)
+        rows, cols = np.nonzero(keys[g].reshape(n, n))
+        post = _Postures(rows, cols, n)
+        # per-run offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
+        o = lac0[idx] - post.values(y0[idx][:, rows, cols], C[idx])
+        owner = np.repeat(np.arange(idx.size), R)
+        y, f, cv, pg, it = _maxmin(post, C[idx][owner], o[owner], Y0[idx][:, :, rows, cols].reshape(-1, rows.size),
+                                   L[idx][:, rows, cols][owner], U[idx][:, rows, cols][owner], tol)
+        blk = np.zeros((idx.size * R, n, n))
+        blk[:, rows, cols] = y
+        ys[idx] = blk.reshape(idx.size, R, n, n)
+        fs[idx], convs[idx], pgs[idx], its[idx] = (v.reshape(idx.size, R) for v in (f, cv, pg, it))
+    return ys, fs, convs, pgs, its
 
 
 class _Postures:
@@ -360,21 +383,6 @@ class _Postures:
         terms = P[sl2 + self._rr] * (self._eq - np.swapaxes(S[sl2 + self._cc], -1, -2)) - Rrc * np.swapaxes(Rrc, -1, -2)
         H = -(zcr * np.swapaxes(zcr, -1, -2))[:, None] - 2 * terms  # -Z_jk Z_li - 2 (...)
         return g, 0.5 * (H + np.swapaxes(H, -1, -2))
-
-
-class _MeanLog:
-    """sum_k w_k F_k over z = y (runs with C (N, K, n, n))."""
-
-    def __init__(self, post: _Postures, C, wts):
-        self.post, self.C, self.w = post, C, wts
-
-    def values(self, z, idx):
-        with np.errstate(invalid="ignore"):
-            return self.post.values(z, self.C[idx]) @ self.w
-
-    def derivatives(self, z, idx):
-        g, H = self.post.derivatives(z, self.C[idx])
-        return (g * self.w[None, :, None]).sum(axis=1), (H * self.w[None, :, None, None]).sum(axis=1)
 
 
 class _MaxMinBarrier:

@@ -46,7 +46,7 @@ from .postures import design_inputs, log_score, optimize_over_postures
 __all__ = ["Motor", "MotorSelection", "parse_motors", "select_motors"]
 
 _MOTOR_KEYS = {"name", "rotor_inertia", "w_phi", "torque"}
-#: combinations solved within the limits per lockstep batch (each runs `bounded_design`'s 10 starts)
+#: combinations solved within the limits per batch (each runs `bounded_design`'s 18 starts)
 _BATCH = 64
 
 
@@ -242,7 +242,7 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
     solves, exhaustive, gap = 0, True, 0.0
 
     def solve_within(flats, hi, lo):
-        """The combinations ``flats`` solved within the limits ``hi`` / ``lo``, in one lockstep batch."""
+        """The combinations ``flats`` solved within the limits ``hi`` / ``lo``, in one batch."""
         rs = [rows(f) for f in flats]
         return bounded_designs(mm, jj, np.array([inertia[list(r)] for r in rs]), np.array([design(r) for r in rs]),
                                ratio_max=hi, ratio_min=lo, w_phi=np.array([wphi[list(r)] for r in rs]),

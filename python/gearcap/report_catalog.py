@@ -137,17 +137,18 @@ def top_designs(problem: Problem, top: list[dict[str, Any]]) -> list[dict[str, A
     from .postures import optimize_over_postures
 
     mm, jj, rot, wp = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
-    designs = []
-    for row in top:
-        P = pattern_from_id(row["pattern_id"], problem.n)
-        if problem.multi_posture:
-            res = optimize_over_postures(mm, jj, rot, P, weights=problem.posture_weights, objective=problem.objective,
-                                         w_phi=wp, thorough=True)
-        else:
-            res = optimize(mm, jj, rot, P, wp, thorough=True)
-        designs.append({"label": f"rank {row['rank']} (id {row['pattern_id']})", "pattern": P.astype(int).tolist(),
-                        "A": np.asarray(res.A, float).tolist()})
-    return designs
+    if not top:
+        return []
+    # one batch: the thorough search solves every instance on its own, so the results are those of one by one
+    Ps = np.stack([pattern_from_id(row["pattern_id"], problem.n) for row in top])
+    if problem.multi_posture:
+        res = optimize_over_postures(mm, jj, rot, Ps, weights=problem.posture_weights, objective=problem.objective,
+                                     w_phi=wp, thorough=True)
+    else:
+        res = optimize(mm, jj, rot, Ps, wp, thorough=True)
+    As = np.asarray(res.A, float).reshape(len(top), problem.n, problem.n)
+    return [{"label": f"rank {row['rank']} (id {row['pattern_id']})", "pattern": P.astype(int).tolist(), "A": A.tolist()}
+            for row, P, A in zip(top, Ps, As)]
 
 
 def rank_again(section: dict[str, Any], top: list[dict[str, Any]]) -> dict[str, Any]:

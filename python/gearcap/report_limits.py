@@ -8,30 +8,44 @@ limits cost against the unlimited optimum. `render_limits` prints the table.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
 from ._core import GearcapError
-from .bounded import bounded_design, limits_spec
+from .bounded import bounded_design, bounded_designs, limits_spec
 from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern
-from .report_catalog import best_scored, rank_again, scored_design
+from .report_catalog import best_scored, rank_again, scored_design, top_designs
 
-__all__ = ["limit_results", "render_limits", "limits_top", "limited_designs", "render_limits_top"]
+__all__ = ["limit_results", "render_limits", "limits_ranking", "limited_designs", "render_limits_top", "POOL", "POOL_BATCH"]
+
+#: how many of a family's best patterns (by unlimited score) `gearcap enumerate` keeps as candidates for
+#: its ranking within the limits, and how many it solves within the limits at a time
+POOL = 2000
+POOL_BATCH = 64
 
 
 def limit_results(problem: Problem, designs: list[dict[str, Any]], log_bound) -> dict[str, Any]:
     """The limits section of a result: one entry per design of ``designs`` (same order)."""
     multi = problem.multi_posture
+    objective = (problem.objective or "mean_log") if multi else "mean_log"
+    kw = dict(ratio_max=problem.ratio_max, ratio_min=problem.ratio_min, objective=objective,
+              weights=problem.posture_weights if objective == "mean_log" else None)
+    As = [np.asarray(des["A"], float) for des in designs]
+    try:  # all designs in one batch (each result as on its own); one that fails is retried alone to name it
+        B, n = len(As), problem.n
+        rot = np.broadcast_to(problem.rotor_inertia, (B, n))
+        wp = None if problem.w_phi is None else np.broadcast_to(problem.w_phi, (B, n))
+        found = bounded_designs(problem.Mm, problem.JtWJ, rot, np.stack(As), w_phi=wp, **kw) if As else []
+    except GearcapError:
+        found = [None] * len(As)
     out = []
-    for des in designs:
-        A = np.asarray(des["A"], float)
+    for des, A, res in zip(designs, As, found):
         try:
-            objective = (problem.objective or "mean_log") if multi else "mean_log"
-            res = bounded_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, ratio_max=problem.ratio_max,
-                                 ratio_min=problem.ratio_min, w_phi=problem.w_phi, objective=objective,
-                                 weights=problem.posture_weights if objective == "mean_log" else None)
+            if res is None:
+                res = bounded_design(problem.Mm, problem.JtWJ, problem.rotor_inertia, A, w_phi=problem.w_phi, **kw)
         except GearcapError as exc:  # reported on its row; the rest stands
             out.append({"label": des["label"], "pattern": des["pattern"], "error": str(exc), "score": None})
             continue
@@ -97,15 +111,53 @@ def render_limits(result: dict, console) -> None:
     console.print(t)
 
 
-def limits_top(problem: Problem, top: list[dict[str, Any]], designs: list[dict[str, Any]]) -> dict[str, Any]:
-    """The limits section for ``gearcap enumerate``: the ranked patterns of ``top``, optimized again
-    (``designs``, from `report_catalog.top_designs`), within the ratio limits; ``order`` ranks them by
-    the limited designs."""
+def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patterns: int):
+    """The limits section of ``gearcap enumerate``: the ``top`` best patterns of a family by their designs
+    within the ratio limits. ``pool``: the family's best rows by unlimited score (`RankingSummary.top`,
+    best first; ``patterns``: the family's size, so that a pool that holds every pattern is known to).
+
+    A pattern's limited score is at most its unlimited one (the limits only take designs away), so the
+    patterns are examined best-unlimited first, `POOL_BATCH` at a time (each optimized again with the
+    thorough search, then within the limits), until the ``top``-th best limited score is at least the
+    next pattern's unlimited score: no pattern not examined can enter the ranking, which is then
+    exhaustive (relative to the optima found). Otherwise (the pool ran out first) ``gap`` bounds, in log
+    A.C., what a pattern not examined could have above the ``top``-th. Returns the section (its designs
+    in limited order, at most ``top``), their ranking rows and their unlimited designs."""
     from .capacity import log_capacity_bound
 
-    out = limit_results(problem, designs,
-                        log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi))
-    return rank_again(out, top)
+    log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
+    rows, designs, limited = [], [], []
+    examined, exhaustive, nxt = 0, False, -np.inf
+    while True:
+        got = sorted((d["log_score"] for d in limited if d.get("score") is not None), reverse=True)
+        kth = got[top - 1] if len(got) >= top else -np.inf
+        if examined >= len(pool):
+            exhaustive = len(pool) >= patterns
+            break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nxt = float(np.log(pool[examined]["score"]))
+        if not nxt > kth:  # also where the rest failed (score 0 or NaN: no design at all)
+            exhaustive = True
+            break
+        batch = pool[examined:examined + POOL_BATCH]
+        found = top_designs(problem, batch)
+        limited += limit_results(problem, found, log_bound)["designs"]
+        rows += batch
+        designs += found
+        examined += len(batch)
+    section = rank_again({"designs": limited}, rows)
+    keep = section["order"][:top]
+    return ({
+        "ratio_max": None if problem.ratio_max is None else limits_spec(problem.ratio_max),
+        "ratio_min": None if problem.ratio_min is None else limits_spec(problem.ratio_min),
+        "designs": [limited[k] for k in keep],
+        "order": list(range(len(keep))),
+        "best": 0 if keep and limited[keep[0]].get("score") is not None else None,
+        "examined": examined,
+        "patterns": patterns,
+        "exhaustive": exhaustive,
+        "gap": None if exhaustive or not np.isfinite(kth) else max(0.0, nxt - kth),
+    }, [rows[k] for k in keep], [designs[k] for k in keep])
 
 
 def limited_designs(section: dict[str, Any], designs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -131,3 +183,10 @@ def render_limits_top(lim: dict[str, Any], score_name: str, console) -> None:
         t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], _fmt_matrix(d["A"]), _fmt_num(d["score"]),
                   f"{-100 * d['loss']:+.3f} %", _held(d))
     console.print(t)
+    if "examined" in lim:
+        how = (f"no other pattern can rank among them (each pattern's unlimited {score_name} bounds its limited one)"
+               if lim["exhaustive"] else
+               f"not exhaustive: a pattern not examined could lie up to {100 * math.expm1(lim['gap'] or math.inf):.3g} % "
+               f"above the last one shown (--limits-pool {lim['patterns']} examines every pattern)")
+        console.print(f"{lim['examined']} of {lim['patterns']} patterns solved within the limits, best unlimited first; {how}",
+                      highlight=False)

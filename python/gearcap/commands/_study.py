@@ -20,16 +20,20 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--catalog", metavar="R1,R2,...",
                    help="gear ratios one can buy, e.g. 30,50,80,100: also report, for each design, the best structure "
                         "matrix with these ratios (overrides [gearing] catalog)")
-    p.add_argument("--ratio-max", metavar="R[,R2,...]",
-                   help="largest gear ratio one can build (one number, or one per joint): also report, for each design, the "
-                        "best structure matrix within the limits (overrides [gearing] ratio_max)")
-    p.add_argument("--ratio-min", metavar="R[,R2,...]",
-                   help="smallest gear ratio (one number, or one per joint; overrides [gearing] ratio_min)")
+    add_limits(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.add_argument("--out", metavar="FILE", help="write the result (inputs, units note, results, version) as JSON")
     p.add_argument("--plot", metavar="DIR", help="write the figures here (Fig. 2b, capacity slice, acceleration ellipse; with several "
                                                          "postures: A.C./bound per posture, the score's capacity slice and the ellipse at the worst posture)")
     p.add_argument("--format", choices=["png", "svg"], default=None, help="figure format (default: [plot] format or png)")
+
+
+def add_limits(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ratio-max", metavar="R[,R2,...]",
+                   help="largest gear ratio one can build (one number, or one per joint): also report, for each design, the "
+                        "best structure matrix within the limits (overrides [gearing] ratio_max)")
+    p.add_argument("--ratio-min", metavar="R[,R2,...]",
+                   help="smallest gear ratio (one number, or one per joint; overrides [gearing] ratio_min)")
 
 
 def add_objective(p: argparse.ArgumentParser) -> None:
@@ -129,4 +133,4 @@ def run(args, command: str) -> int:
     return 0
 
 
-__all__ = ["add_common", "add_objective", "with_objective", "with_catalog", "with_limits", "new_parser", "run", "GearcapError"]
+__all__ = ["add_common", "add_limits", "add_objective", "with_objective", "with_catalog", "with_limits", "new_parser", "run", "GearcapError"]

@@ -11,6 +11,7 @@ Exit codes: 0 ok, 1 the theory check failed, 2 bad input, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -156,13 +157,19 @@ def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, 
 def cmd_enumerate(args) -> int:
     from ..config import load_config
     from ..enumerate import PatternFamily, interchangeable_columns
+    from ..report_limits import POOL
     from ..sweep import ResultStore, sweep
-    from ._study import with_objective
+    from ._study import with_limits, with_objective
 
     problem = with_objective(load_config(args.config), args.objective)
+    if args.ratio_max is not None or args.ratio_min is not None:
+        problem = with_limits(problem, args.ratio_max, args.ratio_min)
     name, Mm, JtWJ, rotor, w_phi = problem.name, problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     n = problem.n
     groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
+    limited = problem.ratio_max is not None or problem.ratio_min is not None
+    # rows the sweep keeps: with limits, the candidates of the ranking within them (see limits_ranking)
+    ranked = max(args.top, args.limits_pool or POOL) if limited else args.top
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()
     executor = None
@@ -176,7 +183,7 @@ def cmd_enumerate(args) -> int:
         bar = _Progress(total, not args.no_progress and not args.json)
         # several postures in the config: one design per pattern for all of them (its objective and weights)
         run = sweep(Mm, JtWJ, rotor, fam, w_phi, postures_objective=problem.objective, weights=problem.posture_weights,
-                    chunk=args.chunk, top=args.top, executor=executor, progress=bar.advance, thorough=args.thorough)
+                    chunk=args.chunk, top=ranked, executor=executor, progress=bar.advance, thorough=args.thorough)
         delay = float(os.environ.get(_DELAY_ENV, "0") or 0)
         if args.out:
             out = Path(args.out)
@@ -188,14 +195,14 @@ def cmd_enumerate(args) -> int:
                     print(f"gearcap: pyarrow is not installed; writing CSV to {out} instead", file=sys.stderr)
             store = ResultStore(out, run.manifest(), overwrite=args.overwrite)
             if store.complete:
-                summary = store.summary(top=args.top, weights=problem.posture_weights)
+                summary = store.summary(top=ranked, weights=problem.posture_weights)
             else:
                 run.skip = frozenset(store.done())
                 for table in run:
                     store.write(table)
                     if delay:
                         time.sleep(delay)
-                summary = store.finalize(run.chunks_total, top=args.top, weights=problem.posture_weights)
+                summary = store.finalize(run.chunks_total, top=ranked, weights=problem.posture_weights)
         else:
             out = None
             summary = run.summary()
@@ -210,24 +217,28 @@ def cmd_enumerate(args) -> int:
         if executor is not None:
             executor.close()
     catalog = limits = motors = None
-    limited = problem.ratio_max is not None or problem.ratio_min is not None
+    if limited:  # the candidates for the ranking within the limits: more than the unlimited ranking shows
+        pool, summary = summary.top, dataclasses.replace(summary, top=summary.top[:args.top])
     if (limited or problem.catalog is not None or problem.motor_candidates is not None) and summary.top:
         from ..report_catalog import catalog_top, rank_again, top_designs
-        from ..report_limits import limited_designs, limits_top
+        from ..report_limits import limited_designs, limits_ranking
 
-        top = top_designs(problem, summary.top)  # the top patterns again, with the thorough search
-        designs = top
+        rows = summary.top
         if limited:
-            limits = limits_top(problem, summary.top, top)
+            # the best patterns within the limits (not only the unlimited ranking's top ones); a catalog and
+            # the motors then start from their designs within the limits
+            limits, rows, top = limits_ranking(problem, pool, args.top, summary.patterns)
             designs = limited_designs(limits, top)
+        else:
+            top = designs = top_designs(problem, rows)  # the top patterns again, with the thorough search
         if problem.catalog is not None:
-            catalog = catalog_top(problem, summary.top, designs)
+            catalog = catalog_top(problem, rows, designs)
         if problem.motor_candidates is not None:
             from ..report_motors import motor_results
 
             # the configured motors' score: the ranking's (with limits, motor_results takes the limited design's)
-            scored = [{**d, "score": row["score"]} for d, row in zip(top, summary.top)]
-            motors = rank_again(motor_results(problem, scored, limits), summary.top)
+            scored = [{**d, "score": row["score"]} for d, row in zip(top, rows)]
+            motors = rank_again(motor_results(problem, scored, limits), rows)
     elapsed = time.perf_counter() - t0
     if args.plot:
         path, _ = plot_ranking(summary, args.plot)
@@ -267,7 +278,7 @@ _nonneg = _int_at_least(0, "a non-negative integer")
 
 def register(sub) -> None:
     from . import debug_parent
-    from ._study import add_objective
+    from ._study import add_limits, add_objective
 
     p = sub.add_parser("enumerate", parents=[debug_parent()],
                        help="optimize and rank every gearing pattern of a family",
@@ -289,6 +300,11 @@ def register(sub) -> None:
     p.add_argument("--merge-symmetric", action="store_true",
                    help="merge patterns related by permuting columns with equal rotor inertias (and W_phi)")
     add_objective(p)
+    add_limits(p)
+    p.add_argument("--limits-pool", type=_positive, default=None, metavar="N",
+                   help="with ratio limits: how many of the best patterns (by unlimited score) may be solved within the "
+                        "limits to rank the family by its limited designs (default 2000; the table says whether that "
+                        "sufficed)")
     p.add_argument("--thorough", action="store_true",
                    help="gearcap.optimize's thorough search for every pattern (several times slower; small families)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file or partial run")

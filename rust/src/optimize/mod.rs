@@ -4,6 +4,7 @@
 
 pub mod band;
 mod band_scaling;
+pub mod bounded;
 mod cycle3;
 pub mod diagonal;
 pub mod lockstep;

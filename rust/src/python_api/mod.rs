@@ -14,6 +14,7 @@ use pyo3::prelude::*;
 use crate::error::Error;
 use crate::pool;
 
+mod bounded;
 mod capacity;
 mod optimize;
 mod patterns;
@@ -115,6 +116,7 @@ pub(crate) fn out_array<'py, T: Pooled>(
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("GearcapError", m.py().get_type::<GearcapError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    bounded::register(m)?;
     capacity::register(m)?;
     optimize::register(m)?;
     patterns::register(m)?;

@@ -1,0 +1,622 @@
+//! Gear ratios within limits: a projected Newton method (Bertsekas 1982) on the box that the ratio
+//! limits make in the solver's scaled variables (`objective`; the method's choices are explained in
+//! `python/gearcap/bounded.py`'s module docstring).
+//!
+//! Each run maximizes sum_k w_k F_k(Y), F_k(Y) = log|det Y| - log det(C_k + Y Y^T), over the free
+//! entries of its design's pattern, each entry within [lo, hi]. Python (`gearcap.bounded`) sets up
+//! the scaling, the boxes (oriented by the continuous optimum's signs) and the starts, and keeps the
+//! best run of each design; this kernel runs the starts, every run on its own (so results depend
+//! neither on the batch nor on the thread count).
+//!
+//! An iteration: the entries at a limit whose gradient points out of the box are held (moved
+//! along the gradient, and so kept at the limit by the projection); the others take a Newton step
+//! with the Hessian of their block, its eigenvalues replaced by their magnitudes (floored at 1e-8
+//! of the largest) so that the step ascends; an Armijo search along the projection arc. A run stops
+//! at a Karush-Kuhn-Tucker point (projected gradient <= tol), or when no step is measurable (then
+//! converged if the projected gradient is at rounding level, 1e-7). It is the iteration of
+//! `_projected_newton` in `python/gearcap/bounded.py`, which keeps running the max-min objectives'
+//! barrier path in numpy; this kernel serves the weighted mean of log A.C. (one posture or several).
+//! The tests compare its results with scipy's L-BFGS-B on the same boxes (`tests/test_bounded.py`).
+
+use nalgebra::{allocator::Allocator, DMatrix, DefaultAllocator, SymmetricEigen};
+use rayon::prelude::*;
+
+use super::objective::{self, YWork};
+use crate::error::{Error, Result};
+use crate::linalg::{load_row_major, zeros, Mat, Size};
+
+/// Armijo's sufficient-increase constant and the line search's halvings, as in the numpy reference.
+const ARMIJO: f64 = 1e-4;
+const HALVINGS: usize = 60;
+/// Runs per rayon task: fixed, so that splitting (and nothing else) depends on the batch only.
+const RUNS_PER_TASK: usize = 4;
+
+/// B designs with R starts each; matrices row-major n x n.
+pub struct BoxArgs<'a> {
+    pub n: usize,
+    /// postures per design
+    pub k: usize,
+    /// starts per design
+    pub r: usize,
+    /// (B, K, n, n) scaled link inertias C_k of each design (symmetric positive definite)
+    pub c: &'a [f64],
+    /// (K) posture weights, summing to 1
+    pub weights: &'a [f64],
+    /// (B, n, n) each design's pattern (non-zero: free)
+    pub pattern: &'a [f64],
+    /// (B, R, n, n) the starts (entries off the pattern ignored)
+    pub y0: &'a [f64],
+    /// (B, n, n) each free entry's box
+    pub lo: &'a [f64],
+    pub hi: &'a [f64],
+    pub tol: f64,
+    pub max_iter: u32,
+}
+
+/// Per run (B * R of them, design-major): the end point (n x n, zero off the pattern), its
+/// objective (-inf where the start gave a singular Y), converged, projected gradient, iterations.
+#[derive(Debug, Default)]
+pub struct BoxOutput {
+    pub y: Vec<f64>,
+    pub f: Vec<f64>,
+    pub converged: Vec<bool>,
+    pub grad_norm: Vec<f64>,
+    pub iterations: Vec<i64>,
+}
+
+struct RunOut {
+    f: f64,
+    converged: bool,
+    grad_norm: f64,
+    iterations: i64,
+}
+
+pub fn projected_newton(a: &BoxArgs) -> Result<BoxOutput> {
+    check(a)?;
+    crate::dispatch_n!(a.n, run_all, a)
+}
+
+fn check(a: &BoxArgs) -> Result<()> {
+    let (n, k, r) = (a.n, a.k, a.r);
+    let nn = n * n;
+    if n == 0 || k == 0 {
+        return Err(Error::shape(
+            "Mm",
+            "expected n >= 1 joints and K >= 1 postures",
+        ));
+    }
+    let b = a.pattern.len() / nn;
+    let sizes = [
+        ("C", a.c.len(), b * k * nn),
+        ("weights", a.weights.len(), k),
+        ("pattern", a.pattern.len(), b * nn),
+        ("y0", a.y0.len(), b * r * nn),
+        ("lo", a.lo.len(), b * nn),
+        ("hi", a.hi.len(), b * nn),
+    ];
+    for (name, got, want) in sizes {
+        if got != want {
+            return Err(Error::shape(
+                name,
+                format!("expected {want} numbers for {b} designs, {k} postures, {r} starts, n = {n}; got {got}"),
+            ));
+        }
+    }
+    if !(a.tol > 0.0 && a.tol < 1.0) {
+        return Err(Error::value(
+            "tol",
+            format!("expected a number in (0, 1); got {}", a.tol),
+        ));
+    }
+    for d in 0..b {
+        for e in 0..nn {
+            let (l, h) = (a.lo[d * nn + e], a.hi[d * nn + e]);
+            if a.pattern[d * nn + e] != 0.0
+                && !(l <= h && l < f64::INFINITY && h > f64::NEG_INFINITY)
+            {
+                return Err(Error::value(
+                    "lo, hi",
+                    format!("expected lo <= hi, not both infinite on one side; got [{l}, {h}]"),
+                )
+                .at(vec![d, e / n, e % n]));
+            }
+        }
+        for q in 0..r {
+            let y = &a.y0[(d * r + q) * nn..(d * r + q + 1) * nn];
+            if let Some(e) = y.iter().position(|v| !v.is_finite()) {
+                return Err(Error::new(
+                    crate::error::ErrorKind::NonFinite,
+                    "y0",
+                    "expected finite starts",
+                )
+                .at(vec![d, q, e / n, e % n]));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Scratch of one thread: the matrices of `objective`, the postures' C_k, gradient, Hessian.
+struct Work<D: Size>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    yw: YWork<D>,
+    c: Vec<Mat<D>>,
+    g: Vec<f64>,
+    gk: Vec<f64>,
+    h: Vec<f64>,
+    hk: Vec<f64>,
+}
+
+fn run_all<D: Size>(d: D, a: &BoxArgs) -> Result<BoxOutput>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let (n, k, r) = (a.n, a.k, a.r);
+    let nn = n * n;
+    let b = a.pattern.len() / nn;
+    let runs = b * r;
+    let mut y = vec![0.0; runs * nn];
+    let mut outs: Vec<RunOut> = Vec::with_capacity(runs);
+    y.par_chunks_mut(RUNS_PER_TASK * nn)
+        .enumerate()
+        .map(|(task, ys)| {
+            let mut w = Work {
+                yw: YWork::new(d),
+                c: (0..k).map(|_| zeros(d)).collect(),
+                g: Vec::new(),
+                gk: Vec::new(),
+                h: Vec::new(),
+                hk: Vec::new(),
+            };
+            let mut free = Vec::with_capacity(nn);
+            let mut last_design = usize::MAX;
+            let mut res = Vec::with_capacity(RUNS_PER_TASK);
+            for (q, yq) in ys.chunks_mut(nn).enumerate() {
+                let run = task * RUNS_PER_TASK + q;
+                let des = run / r;
+                if des != last_design {
+                    last_design = des;
+                    free.clear();
+                    free.extend(
+                        (0..nn)
+                            .filter(|&e| a.pattern[des * nn + e] != 0.0)
+                            .map(|e| (e / n, e % n)),
+                    );
+                    for (kk, ck) in w.c.iter_mut().enumerate() {
+                        load_row_major(ck, &a.c[(des * k + kk) * nn..(des * k + kk + 1) * nn]);
+                    }
+                }
+                let idx: Vec<usize> = free.iter().map(|&(i, j)| i * n + j).collect();
+                let lo: Vec<f64> = idx.iter().map(|&e| a.lo[des * nn + e]).collect();
+                let hi: Vec<f64> = idx.iter().map(|&e| a.hi[des * nn + e]).collect();
+                let mut z: Vec<f64> = idx
+                    .iter()
+                    .zip(lo.iter().zip(&hi))
+                    .map(|(&e, (&l, &h))| a.y0[run * nn + e].clamp(l, h))
+                    .collect();
+                let out = one_run(
+                    &free, a.weights, &lo, &hi, &mut z, a.tol, a.max_iter, &mut w,
+                );
+                yq.fill(0.0);
+                for (&e, &v) in idx.iter().zip(&z) {
+                    yq[e] = v;
+                }
+                res.push(out);
+            }
+            res
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .for_each(|v| outs.extend(v));
+    Ok(BoxOutput {
+        y,
+        f: outs.iter().map(|o| o.f).collect(),
+        converged: outs.iter().map(|o| o.converged).collect(),
+        grad_norm: outs.iter().map(|o| o.grad_norm).collect(),
+        iterations: outs.iter().map(|o| o.iterations).collect(),
+    })
+}
+
+/// sum_k w_k F_k at z, or -inf where any Y Y^T + C_k or Y is singular.
+fn value<D: Size>(free: &[(usize, usize)], wts: &[f64], z: &[f64], w: &mut Work<D>) -> f64
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let mut f = 0.0;
+    for (ck, &wk) in w.c.iter().zip(wts) {
+        match objective::value(ck, free, None, z, &mut w.yw) {
+            Some(v) => f += wk * v,
+            None => return f64::NEG_INFINITY,
+        }
+    }
+    f
+}
+
+/// The weighted gradient (and Hessian, row-major) into w.g (w.h); false where a factorisation fails.
+fn derivatives<D: Size>(
+    free: &[(usize, usize)],
+    wts: &[f64],
+    z: &[f64],
+    hess: bool,
+    w: &mut Work<D>,
+) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let m = free.len();
+    w.g.clear();
+    w.g.resize(m, 0.0);
+    w.gk.resize(m, 0.0);
+    if hess {
+        w.h.clear();
+        w.h.resize(m * m, 0.0);
+        w.hk.resize(m * m, 0.0);
+    }
+    for (kk, &wk) in wts.iter().enumerate() {
+        let h = if hess { Some(&mut w.hk[..]) } else { None };
+        if objective::derivs(&w.c[kk], free, None, z, &mut w.yw, &mut w.gk, h).is_none() {
+            return false;
+        }
+        for (g, gk) in w.g.iter_mut().zip(&w.gk) {
+            *g += wk * gk;
+        }
+        if hess {
+            for (h, hk) in w.h.iter_mut().zip(&w.hk) {
+                *h += wk * hk;
+            }
+        }
+    }
+    true
+}
+
+/// max_a |clip(z_a + g_a) - z_a|: zero exactly at a KKT point of the box problem.
+fn projected_norm(z: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> f64 {
+    z.iter()
+        .zip(g)
+        .zip(lo.iter().zip(hi))
+        .map(|((&z, &g), (&l, &h))| ((z + g).clamp(l, h) - z).abs())
+        .fold(0.0, f64::max)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn one_run<D: Size>(
+    free: &[(usize, usize)],
+    wts: &[f64],
+    lo: &[f64],
+    hi: &[f64],
+    z: &mut [f64],
+    tol: f64,
+    max_iter: u32,
+    w: &mut Work<D>,
+) -> RunOut
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let m = free.len();
+    let mut f = value(free, wts, z, w);
+    let mut out = RunOut {
+        f,
+        converged: false,
+        grad_norm: f64::INFINITY,
+        iterations: 0,
+    };
+    if !f.is_finite() {
+        return out;
+    }
+    let mut held = vec![false; m];
+    let mut dir = vec![0.0; m];
+    let mut zt = vec![0.0; m];
+    let mut hm = DMatrix::<f64>::zeros(m, m);
+    for _ in 0..max_iter {
+        if !derivatives(free, wts, z, true, w) {
+            break;
+        }
+        let pg = projected_norm(z, &w.g, lo, hi);
+        out.grad_norm = pg;
+        if pg <= tol {
+            out.converged = true;
+            break;
+        }
+        let eps = pg.min(1e-3);
+        for a in 0..m {
+            let width = (hi[a] - lo[a]).min(1.0);
+            let g = w.g[a];
+            held[a] = (z[a] <= lo[a] + eps * width && g < 0.0)
+                || (z[a] >= hi[a] - eps * width && g > 0.0);
+        }
+        // -H on the free block, the identity on the held entries: its eigenvalues made positive
+        for a in 0..m {
+            for b in 0..m {
+                hm[(a, b)] = if held[a] || held[b] {
+                    if a == b {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                } else {
+                    -w.h[a * m + b]
+                };
+            }
+        }
+        let eig = SymmetricEigen::<f64, nalgebra::Dyn>::new(hm.clone());
+        let top = eig
+            .eigenvalues
+            .iter()
+            .fold(0.0f64, |s, v| s.max(v.abs()))
+            .max(1.0);
+        let floor = 1e-8 * top;
+        // dir = V |Lambda|^-1 V^T g_free
+        for a in 0..m {
+            dir[a] = 0.0;
+        }
+        for (q, &ev) in eig.eigenvalues.iter().enumerate() {
+            let v = eig.eigenvectors.column(q);
+            let mut p = 0.0;
+            for a in 0..m {
+                if !held[a] {
+                    p += v[a] * w.g[a];
+                }
+            }
+            let s = p / ev.abs().max(floor);
+            for a in 0..m {
+                dir[a] += s * v[a];
+            }
+        }
+        let mut slope = 0.0;
+        for a in 0..m {
+            if held[a] {
+                dir[a] = w.g[a];
+            } else {
+                slope += w.g[a] * dir[a];
+            }
+        }
+        // Armijo along the projection arc
+        let mut t = 1.0;
+        let mut accepted = false;
+        let mut ft = f64::NEG_INFINITY;
+        for _ in 0..HALVINGS {
+            let mut gain = t * slope;
+            for a in 0..m {
+                zt[a] = (z[a] + t * dir[a]).clamp(lo[a], hi[a]);
+                if held[a] {
+                    gain += w.g[a] * (zt[a] - z[a]);
+                }
+            }
+            ft = value(free, wts, &zt, w);
+            if ft > f64::NEG_INFINITY && ft >= f + ARMIJO * gain {
+                accepted = true;
+                break;
+            }
+            t *= 0.5;
+        }
+        out.iterations += 1;
+        let zmax = z.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+        let step = z
+            .iter()
+            .zip(&zt)
+            .fold(0.0f64, |s, (a, b)| s.max((a - b).abs()));
+        let tiny = step <= 1e-15 * (1.0 + zmax);
+        if accepted {
+            z.copy_from_slice(&zt);
+            f = ft;
+        }
+        if !accepted || tiny {
+            // no measurable step: converged if the projected gradient is at rounding level
+            if derivatives(free, wts, z, false, w) {
+                out.grad_norm = projected_norm(z, &w.g, lo, hi);
+                out.converged = out.grad_norm <= tol.max(1e-7);
+            }
+            break;
+        }
+    }
+    out.f = f;
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3 x 3 correlation matrix, row-major.
+    fn corr() -> Vec<f64> {
+        vec![1.0, 0.3, -0.2, 0.3, 1.0, 0.4, -0.2, 0.4, 1.0]
+    }
+
+    fn args<'a>(
+        c: &'a [f64],
+        pat: &'a [f64],
+        y0: &'a [f64],
+        lo: &'a [f64],
+        hi: &'a [f64],
+        r: usize,
+    ) -> BoxArgs<'a> {
+        BoxArgs {
+            n: 3,
+            k: 1,
+            r,
+            c,
+            weights: &[1.0],
+            pattern: pat,
+            y0,
+            lo,
+            hi,
+            tol: 1e-10,
+            max_iter: 200,
+        }
+    }
+
+    #[test]
+    fn an_unlimited_diagonal_run_reaches_the_closed_form_condition() {
+        // diagonal: optimum has x_i (M^-1)_ii = 1/2 (docs/solver.md), x_i = y_i^2
+        let c = corr();
+        let pat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let y0 = [0.5, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.7];
+        let lo = [0.0; 9];
+        let hi = [f64::INFINITY; 9];
+        let o = projected_newton(&args(&c, &pat, &y0, &lo, &hi, 1)).unwrap();
+        assert!(o.converged[0], "{:?}", o);
+        let cm = nalgebra::Matrix3::from_row_slice(&c);
+        let mut m = cm;
+        for i in 0..3 {
+            m[(i, i)] += o.y[i * 4] * o.y[i * 4];
+        }
+        let p = m.try_inverse().unwrap();
+        for i in 0..3 {
+            let x = o.y[i * 4] * o.y[i * 4];
+            assert!((x * p[(i, i)] - 0.5).abs() < 1e-9, "{i}: {}", x * p[(i, i)]);
+        }
+    }
+
+    #[test]
+    fn a_binding_cap_holds_and_the_rest_is_stationary() {
+        let c = corr();
+        let pat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let y0 = [0.5, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5];
+        let lo = [0.0; 9];
+        let mut hi = [f64::INFINITY; 9];
+        hi[0] = 0.3; // below the unlimited optimum's y_0 (about 0.7)
+        let o = projected_newton(&args(&c, &pat, &y0, &lo, &hi, 1)).unwrap();
+        assert!(o.converged[0]);
+        assert_eq!(o.y[0], 0.3);
+        // the free entries: zero gradient, by central differences of the value
+        let free = [(0, 0), (1, 1), (2, 2)];
+        let mut w = Work {
+            yw: YWork::new(nalgebra::Const::<3>),
+            c: vec![zeros(nalgebra::Const::<3>)],
+            g: vec![],
+            gk: vec![],
+            h: vec![],
+            hk: vec![],
+        };
+        load_row_major(&mut w.c[0], &c);
+        let z = [o.y[0], o.y[4], o.y[8]];
+        for a in 1..3 {
+            let (mut zp, mut zm) = (z, z);
+            zp[a] += 1e-6;
+            zm[a] -= 1e-6;
+            let fd = (value(&free, &[1.0], &zp, &mut w) - value(&free, &[1.0], &zm, &mut w)) / 2e-6;
+            assert!(fd.abs() < 1e-7, "{a}: {fd}");
+        }
+        // and the capped entry wants more
+        let (mut zp, zm) = (z, z);
+        zp[0] += 1e-6;
+        assert!(value(&free, &[1.0], &zp, &mut w) > value(&free, &[1.0], &zm, &mut w));
+    }
+
+    #[test]
+    fn runs_do_not_depend_on_the_batch() {
+        let c = corr();
+        let pat = [1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0];
+        let hi = [2.0; 9];
+        let lo = [0.0; 9];
+        let starts: Vec<f64> = (0..9 * 9)
+            .map(|e| 0.1 + 0.9 * (((e * 37) % 17) as f64 / 17.0))
+            .collect();
+        let all = projected_newton(&args(&c, &pat, &starts, &lo, &hi, 9)).unwrap();
+        for q in 0..9 {
+            let one = projected_newton(&args(&c, &pat, &starts[q * 9..(q + 1) * 9], &lo, &hi, 1))
+                .unwrap();
+            assert_eq!(one.y, all.y[q * 9..(q + 1) * 9].to_vec());
+            assert_eq!(one.f[0].to_bits(), all.f[q].to_bits());
+        }
+    }
+
+    #[test]
+    fn bad_boxes_and_shapes_are_named_errors() {
+        let c = corr();
+        let pat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let y0 = [0.5; 9];
+        let mut lo = [0.0; 9];
+        let hi = [1.0; 9];
+        lo[4] = 2.0;
+        let e = projected_newton(&args(&c, &pat, &y0, &lo, &hi, 1)).unwrap_err();
+        assert_eq!(e.index, Some(vec![0, 1, 1]));
+        let e = projected_newton(&args(&c, &pat, &y0[..8], &[0.0; 9], &hi, 1)).unwrap_err();
+        assert_eq!(e.arg, "y0");
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// Any SPD C, a pattern holding the diagonal plus random entries, a random box around a
+        /// random start: the run ends inside the box, never below its start, and at a KKT point
+        /// when it says it converged (the projected gradient, recomputed here, is small).
+        #[test]
+        fn runs_stay_in_the_box_and_ascend(
+            n in 2usize..5,
+            g in proptest::collection::vec(-1.0..1.0f64, 16),
+            extra in proptest::collection::vec(proptest::bool::ANY, 16),
+            y in proptest::collection::vec(0.2..2.0f64, 16),
+            width in proptest::collection::vec(0.0..3.0f64, 32),
+        ) {
+            let nn = n * n;
+            let gm = nalgebra::DMatrix::from_row_slice(n, n, &g[..nn]);
+            let cm = &gm * gm.transpose() + nalgebra::DMatrix::identity(n, n) * 0.2;
+            let c: Vec<f64> = cm.transpose().as_slice().to_vec();
+            let pat: Vec<f64> = (0..nn).map(|e| if e / n == e % n || extra[e] { 1.0 } else { 0.0 }).collect();
+            let y0: Vec<f64> = (0..nn).map(|e| pat[e] * y[e]).collect();
+            let lo: Vec<f64> = (0..nn).map(|e| (y0[e] - width[e]).max(0.0)).collect();
+            let hi: Vec<f64> = (0..nn).map(|e| y0[e] + width[16 + e]).collect();
+            let a = BoxArgs { n, k: 1, r: 1, c: &c, weights: &[1.0], pattern: &pat, y0: &y0, lo: &lo, hi: &hi,
+                              tol: 1e-9, max_iter: 200 };
+            let o = projected_newton(&a).unwrap();
+            for e in 0..nn {
+                proptest::prop_assert!(o.y[e] >= lo[e] && o.y[e] <= hi[e] || pat[e] == 0.0);
+            }
+            let free: Vec<(usize, usize)> = (0..nn).filter(|&e| pat[e] != 0.0).map(|e| (e / n, e % n)).collect();
+            let at = |v: &[f64]| -> Vec<f64> { free.iter().map(|&(i, j)| v[i * n + j]).collect() };
+            crate::dispatch_n!(n, check_run, &c, &free, &at(&y0), &at(&o.y), &at(&lo), &at(&hi), o.f[0], o.converged[0])?;
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn check_run<D: Size>(
+        d: D,
+        c: &[f64],
+        free: &[(usize, usize)],
+        z0: &[f64],
+        z: &[f64],
+        lo: &[f64],
+        hi: &[f64],
+        f: f64,
+        converged: bool,
+    ) -> std::result::Result<(), proptest::test_runner::TestCaseError>
+    where
+        DefaultAllocator: Allocator<D, D>,
+        <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+    {
+        let mut w = Work {
+            yw: YWork::new(d),
+            c: vec![zeros(d)],
+            g: vec![],
+            gk: vec![],
+            h: vec![],
+            hk: vec![],
+        };
+        load_row_major(&mut w.c[0], c);
+        let f0 = value(free, &[1.0], z0, &mut w);
+        proptest::prop_assert!(f >= f0 || !f0.is_finite(), "{f} below its start {f0}");
+        if converged {
+            // the projected gradient by central differences of the value (not the kernel's gradient)
+            let mut g = vec![0.0; z.len()];
+            for a in 0..z.len() {
+                let h = 1e-6 * (1.0 + z[a].abs());
+                let (mut zp, mut zm) = (z.to_vec(), z.to_vec());
+                zp[a] += h;
+                zm[a] -= h;
+                g[a] = (value(free, &[1.0], &zp, &mut w) - value(free, &[1.0], &zm, &mut w))
+                    / (2.0 * h);
+            }
+            let pg = projected_norm(z, &g, lo, hi);
+            proptest::prop_assert!(pg < 1e-5, "projected gradient {pg} at a converged run");
+        }
+        Ok(())
+    }
+}
