@@ -11,6 +11,8 @@
 (c) a whole family ranked by its designs within the limits (`gearcap enumerate` with limits): patterns
     solved within the limits until no other can enter the top 10, time per pattern against scipy's, and
     how many of the top 10 within the limits are not in the unlimited top 10.
+(d) the max-min objectives within limits (one design for 4 postures) against SLSQP on the epigraph
+    form: time per design, and how often scipy is better by more than 1e-8 in log.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-from box_reference import scipy_box  # noqa: E402
+from box_reference import scipy_box, scipy_box_maxmin  # noqa: E402
 from posture_reference import random_mechanism  # noqa: E402
 
 import gearcap  # noqa: E402
@@ -126,6 +128,33 @@ def part_c(seed: int) -> None:
                   f"{1e3 * t_sp:>16.0f}", flush=True)
 
 
+def part_d(designs: int, seed: int) -> None:
+    """The max-min objectives within limits against SLSQP on the epigraph form (n = 3, K = 4)."""
+    print("(d) max-min within limits (worst, worst_ratio; n = 3, K = 4 postures) against SLSQP (8 starts)")
+    print(f"{'objective':>11} {'pattern':>9} {'gearcap ms':>10} {'scipy ms':>9} {'ratio':>6} {'sp better':>9} {'max sp gain':>11}")
+    for obj in ("worst", "worst_ratio"):
+        for pat in ("diagonal", "upper", "cyclic"):
+            rng = np.random.default_rng(seed + 300)
+            t_gc = t_sp = 0.0
+            better, gain = 0, 0.0
+            for _ in range(designs):
+                Mm, J, rot = random_mechanism(rng, 3, 4)
+                A = gearcap.optimize_over_postures(Mm, J, rot, pat, objective=obj, thorough=True).A
+                hi = np.where(rng.random((3, 3)) < 0.5, rng.uniform(0.3, 0.9) * np.abs(A), np.inf)
+                t = time.perf_counter()
+                res = gearcap.bounded_design(Mm, J, rot, A, ratio_max=hi, objective=obj)
+                t_gc += time.perf_counter() - t
+                t = time.perf_counter()
+                ref = scipy_box_maxmin(Mm, J, rot, A, np.zeros((3, 3)), hi, ratio=(obj == "worst_ratio"), starts=8,
+                                       seed=int(rng.integers(1 << 30)))
+                t_sp += time.perf_counter() - t
+                if ref > res.log_score + 1e-8:
+                    better += 1
+                    gain = max(gain, ref - res.log_score)
+            print(f"{obj:>11} {pat:>9} {1e3 * t_gc / designs:>10.1f} {1e3 * t_sp / designs:>9.0f} {t_sp / t_gc:>5.1f}x "
+                  f"{better:>9} {gain:>11.2e}", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--designs", type=int, default=40)
@@ -135,6 +164,7 @@ def main() -> None:
     part_a(args.designs, args.seed)
     part_b(args.seed)
     part_c(args.seed)
+    part_d(max(1, args.designs // 4), args.seed)
 
 
 if __name__ == "__main__":

@@ -54,11 +54,13 @@ def bounded_newton(
     y0: npt.NDArray[np.float64],
     lo: npt.NDArray[np.float64],
     hi: npt.NDArray[np.float64],
+    offsets: npt.NDArray[np.float64] | None = None,
     tol: float = 1e-9,
     max_iter: int = 200,
 ) -> dict[str, np.ndarray]: ...
-# c (B, K, n, n), pattern/lo/hi (B, n, n), y0 (B, R, n, n) -> "y" (B, R, n, n), "f", "grad_norm" float64,
-# "converged" bool, "iterations" int64 (B, R): gearcap.bounded's projected Newton runs (scaled variables)
+# c (B, K, n, n), pattern/lo/hi (B, n, n), y0 (B, R, n, n), offsets (B, K) for the max-min (None: the
+# weighted mean) -> "y" (B, R, n, n), "f", "grad_norm" float64, "converged" bool, "iterations" int64
+# (B, R): gearcap.bounded's projected Newton runs (scaled variables)
 def pattern_family_chunk(
     n: int,
     family: str,

@@ -29,10 +29,9 @@ max-min within a box has more maxima (measured against SLSQP on the epigraph for
 diagonal, upper and cyclic: with 8 starts 2 of 72 designs missed, by up to 0.33 in log A.C.; with 24,
 none of 120, nor of 240 on other seeds).
 
-The mean runs in Rust (`_core.bounded_newton`, `rust/src/optimize/bounded.rs`: every start of every
-design on its own, in parallel; about a millisecond per design at n <= 6), the max-min in numpy
-(`_projected_newton`, every start of every design of one pattern side by side in stacked LAPACK
-calls; a few hundred milliseconds per design). `bounded_designs` takes B designs, of any patterns.
+Both run in Rust (`_core.bounded_newton`, `rust/src/optimize/bounded.rs`): every start of every
+design on its own, in parallel over rayon's threads (results depend neither on the batch nor on the
+thread count); `bounded_designs` takes B designs, of any patterns, in one call.
 """
 
 from __future__ import annotations
@@ -51,7 +50,6 @@ from .postures import design_inputs, posture_weights
 __all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "limits_spec"]
 
 _MAX_ITER = 200
-_ARMIJO = 1e-4
 
 
 @dataclass(frozen=True)
@@ -168,7 +166,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     free = a != 0  # (B, n, n): each design's pattern
     mm, jj, multi = design_inputs(Mm, JtWJ, objective, weights, n, "A")
     maxmin = objective != "mean_log"
-    if starts is None:  # the max-min within a box has more maxima than the mean (see _maxmin)
+    if starts is None:  # the max-min within a box has more maxima than the mean (module docstring)
         starts = 24 if maxmin else 16
     if ratio_max is None and ratio_min is None:
         raise GearcapError("ratio_max, ratio_min: give at least one limit (without limits use gearcap.optimize)")
@@ -231,7 +229,8 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         ii = np.flatnonzero(inside)
         # the plain gradient (an unbounded box: its projection is the gradient itself) vanishes at y0
         free_box = np.full((ii.size, n, n), np.inf)
-        r0 = _core.bounded_newton(Cb[ii], list(wts), pat[ii], y0[ii, None], -free_box, free_box, max(tol, 1e-7), 1)
+        r0 = _core.bounded_newton(Cb[ii], list(wts), pat[ii], y0[ii, None], -free_box, free_box, tol=max(tol, 1e-7),
+                                  max_iter=1)
         stationary[ii] = r0["converged"][:, 0] & (r0["iterations"][:, 0] == 0)
     todo = np.flatnonzero(~stationary)
     R = starts + 2
@@ -241,12 +240,15 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     iters = np.zeros(B, np.int64)
     if todo.size:
         Y0 = _start_points(y0[todo], L[todo], U[todo], sign[todo], free[todo], starts, seed)
+        offsets = None
         if maxmin:
+            # per-design offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
             lac0 = (log_ac_of(a)[todo] - (0.0 if log_bound is None else log_bound[todo])).reshape(todo.size, -1)
-            ys, fs, convs, pgs, its = _maxmin_by_pattern(Cb[todo], lac0, free[todo], y0[todo], Y0, L[todo], U[todo], tol)
-        else:
-            out = _core.bounded_newton(Cb[todo], list(wts), pat[todo], Y0, L[todo], U[todo], tol, _MAX_ITER)
-            ys, fs, convs, pgs, its = (out[k] for k in ("y", "f", "converged", "grad_norm", "iterations"))
+            Yg = y0[todo]
+            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[todo] + (Yg @ np.swapaxes(Yg, -1, -2))[:, None])[1]
+            offsets = np.ascontiguousarray(lac0 - F0)
+        out = _core.bounded_newton(Cb[todo], list(wts), pat[todo], Y0, L[todo], U[todo], offsets, tol=tol, max_iter=_MAX_ITER)
+        ys, fs, convs, pgs, its = (out[k] for k in ("y", "f", "converged", "grad_norm", "iterations"))
         for q, b in enumerate(todo):
             k = _best_run(fs[q], convs[q])
             if not math.isfinite(fs[q, k]):
@@ -312,226 +314,3 @@ def _start_points(y0, L, U, sign, free, starts: int, seed: int) -> np.ndarray:
     rand = np.where(off[None] & (mag_lo == 0)[:, None], 0.0, rand)
     middle = np.where(free, sign * np.sqrt(bottom * top), 0.0)
     return np.concatenate([np.clip(y0, L, U)[:, None], middle[:, None], rand], axis=1)
-
-
-def _maxmin_by_pattern(C, lac0, free, y0, Y0, L, U, tol: float):
-    """`_maxmin` for designs of several patterns (one numpy batch per pattern): C (T, K, n, n); lac0 (T, K)
-    the given designs' per-posture log A.C. (over the bound for "worst_ratio") at y0 (T, n, n); starts
-    Y0 (T, R, n, n); boxes L, U (T, n, n). Returns y (T, R, n, n) and f, converged, projected gradient,
-    iterations (T, R)."""
-    T, R, n = Y0.shape[0], Y0.shape[1], Y0.shape[-1]
-    ys = np.zeros_like(Y0)
-    fs, pgs = np.empty((T, R)), np.empty((T, R))
-    convs, its = np.empty((T, R), bool), np.empty((T, R), np.int64)
-    keys, group = np.unique(free.reshape(T, -1), axis=0, return_inverse=True)
-    for g in range(keys.shape[0]):
-        idx = np.flatnonzero(group.reshape(-1) == g)
-        rows, cols = np.nonzero(keys[g].reshape(n, n))
-        post = _Postures(rows, cols, n)
-        # per-run offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
-        o = lac0[idx] - post.values(y0[idx][:, rows, cols], C[idx])
-        owner = np.repeat(np.arange(idx.size), R)
-        y, f, cv, pg, it = _maxmin(post, C[idx][owner], o[owner], Y0[idx][:, :, rows, cols].reshape(-1, rows.size),
-                                   L[idx][:, rows, cols][owner], U[idx][:, rows, cols][owner], tol)
-        blk = np.zeros((idx.size * R, n, n))
-        blk[:, rows, cols] = y
-        ys[idx] = blk.reshape(idx.size, R, n, n)
-        fs[idx], convs[idx], pgs[idx], its[idx] = (v.reshape(idx.size, R) for v in (f, cv, pg, it))
-    return ys, fs, convs, pgs, its
-
-
-class _Postures:
-    """F_k(y) = log|det Y| - log det(C_k + Y Y^T) at each posture k, on the free entries (rows, cols) of
-    one pattern, for N points at once (each with its own C (K, n, n)); values, gradients and Hessians
-    (docs/solver.md, "Derivatives") from numpy's stacked LAPACK calls."""
-
-    def __init__(self, rows, cols, n):
-        self.rows, self.cols, self.n = rows, cols, n
-        r, c = rows, cols
-        # index grids of the Hessian's terms (entry (a, b): free entries a = (i, j), b = (k, l))
-        self._cr, self._rr, self._cc, self._rc = (c[:, None], r[None, :]), (r[:, None], r[None, :]), \
-            (c[:, None], c[None, :]), (r[:, None], c[None, :])
-        self._eq = (c[:, None] == c[None, :]).astype(float)
-
-    def _Y(self, y):
-        Y = np.zeros((y.shape[0], self.n, self.n))
-        Y[:, self.rows, self.cols] = y
-        return Y
-
-    def values(self, y, C):
-        """(N, K) F_k (-inf where Y is singular)."""
-        Y = self._Y(y)
-        sd, ld = np.linalg.slogdet(Y)
-        sm, lm = np.linalg.slogdet(C + (Y @ np.swapaxes(Y, -1, -2))[:, None])
-        ok = (sd != 0) & np.isfinite(ld) & np.all(sm > 0, axis=1)
-        with np.errstate(invalid="ignore"):
-            return np.where(ok[:, None], ld[:, None] - lm, -np.inf)
-
-    def derivatives(self, y, C):
-        """(N, K, m) gradients and (N, K, m, m) Hessians of F_k."""
-        Y = self._Y(y)
-        Z = np.linalg.inv(Y)
-        zcr = Z[(slice(None),) + self._cr]
-        Yt = np.swapaxes(Y, -1, -2)
-        P = np.linalg.inv(C + (Y @ Yt)[:, None])  # (N, K, n, n)
-        P = 0.5 * (P + np.swapaxes(P, -1, -2))
-        R = P @ Y[:, None]
-        S = Yt[:, None] @ R
-        g = Z[:, self.cols, self.rows][:, None] - 2 * R[:, :, self.rows, self.cols]
-        sl2 = (slice(None), slice(None))
-        Rrc = R[sl2 + self._rc]
-        terms = P[sl2 + self._rr] * (self._eq - np.swapaxes(S[sl2 + self._cc], -1, -2)) - Rrc * np.swapaxes(Rrc, -1, -2)
-        H = -(zcr * np.swapaxes(zcr, -1, -2))[:, None] - 2 * terms  # -Z_jk Z_li - 2 (...)
-        return g, 0.5 * (H + np.swapaxes(H, -1, -2))
-
-
-class _MaxMinBarrier:
-    """The log-barrier form of max_y min_k (F_k(y) + o_k): over z = (y, t),
-    Phi = t + mu sum_k log(F_k(y) + o_k - t); its maximizer tends to the max-min optimum as mu -> 0
-    (within K mu in the objective). ``o`` (N, K): each run's per-posture offsets."""
-
-    def __init__(self, post: _Postures, C, o):
-        self.post, self.C, self.o = post, C, o
-        self.mu = 1.0
-
-    def values(self, z, idx):
-        F = self.post.values(z[:, :-1], self.C[idx]) + self.o[idx]
-        gap = F - z[:, -1:]
-        ok = np.all(gap > 0, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(ok, z[:, -1] + self.mu * np.sum(np.log(np.where(gap > 0, gap, 1.0)), axis=1), -np.inf)
-
-    def derivatives(self, z, idx):
-        y, t = z[:, :-1], z[:, -1]
-        C = self.C[idx]
-        F = self.post.values(y, C) + self.o[idx]
-        g, H = self.post.derivatives(y, C)
-        inv = 1.0 / (F - t[:, None])  # (N, K), positive on the feasible side
-        mu = self.mu
-        N, m = y.shape
-        G = np.empty((N, m + 1))
-        G[:, :m] = mu * np.einsum("nk,nkm->nm", inv, g)
-        G[:, m] = 1.0 - mu * inv.sum(axis=1)
-        HH = np.empty((N, m + 1, m + 1))
-        HH[:, :m, :m] = mu * (np.einsum("nk,nkab->nab", inv, H) - np.einsum("nk,nka,nkb->nab", inv ** 2, g, g))
-        HH[:, :m, m] = HH[:, m, :m] = mu * np.einsum("nk,nkm->nm", inv ** 2, g)
-        HH[:, m, m] = -mu * (inv ** 2).sum(axis=1)
-        return G, HH
-
-
-def _maxmin(post: _Postures, C, o, y0, L, U, tol: float):
-    """max_y min_k (F_k(y) + o_k) within the boxes, by the barrier path mu = 1e-2, 1e-3, .., 1e-10, each
-    stage a projected Newton run from the last: y, min_k (F_k + o_k), converged, projected gradient, iterations."""
-    N, m = y0.shape
-    obj = _MaxMinBarrier(post, C, o)
-    F0 = post.values(y0, C) + o
-    z = np.concatenate([y0, (np.min(F0, axis=1) - 1.0)[:, None]], axis=1)
-    Lz = np.concatenate([L, np.full((N, 1), -np.inf)], axis=1)
-    Uz = np.concatenate([U, np.full((N, 1), np.inf)], axis=1)
-    its = np.zeros(N, np.int64)
-    ok = np.all(np.isfinite(F0), axis=1)
-    conv = np.zeros(N, bool)
-    pg = np.full(N, np.inf)
-    # from 1e-2: a first stage at 1e-1 smooths the max-min so much that runs leave their starts' basins (on
-    # 120 test designs with 24 starts: 1 maximum missed against SLSQP from 1e-1, none from 1e-2); down to
-    # 1e-10: within K 1e-10 of the max-min
-    for mu in 10.0 ** -np.arange(2, 11):
-        obj.mu = mu
-        zi, _, conv_i, pg_i, it_i = _projected_newton(obj, z[ok], Lz[ok], Uz[ok], tol, np.flatnonzero(ok))
-        z[ok], its[ok] = zi, its[ok] + it_i
-        conv[ok], pg[ok] = conv_i, pg_i
-    y, t = z[:, :-1], z[:, -1]
-    F = post.values(y, C) + o
-    f = np.where(ok, np.min(F, axis=1), -np.inf)
-    # Converged: judged on the max-min's own optimality condition, not the last barrier stage's gradient
-    # (at mu = 1e-10 that is rounding: s_k = F_k - t carries F's absolute error). The barrier's
-    # multipliers lambda_k = mu / s_k, normalised to sum 1, weight the postures' gradients; at a max-min
-    # optimum their weighted gradient is stationary within the box. Tolerance 1e-5 (scaled variables):
-    # on 120 test designs that matched SLSQP's max-min to 1e-8 in log, the residual was at most 1.7e-6
-    # (median 2e-8); a residual r costs about r^2 / curvature in log A.C.
-    if ok.any():
-        g, _ = post.derivatives(y[ok], C[ok])
-        lam = 1.0 / np.maximum(F[ok] - t[ok, None], 1e-300)
-        lam /= lam.sum(axis=1, keepdims=True)
-        gl = np.einsum("nk,nkm->nm", lam, g)
-        yk = y[ok]
-        pg[ok] = np.max(np.abs(np.clip(yk + gl, L[ok], U[ok]) - yk), axis=1) if yk.shape[1] else 0.0
-        conv[ok] = pg[ok] <= max(tol, 1e-5)
-    return y, f, conv, pg, its
-
-
-def _projected_newton(obj, z0, L, U, tol: float, runs=None):
-    """Projected Newton (Bertsekas 1982) maximizing ``obj`` from each row of z0 within the boxes L, U, all
-    runs in lockstep (``runs``: the rows' indices in obj's per-run data, default 0..N-1). Returns z, the
-    objective, converged, projected-gradient norm and iterations, per run."""
-    z = z0.copy()
-    N = z.shape[0]
-    runs = np.arange(N) if runs is None else np.asarray(runs)
-    f = obj.values(z, runs)
-    active = np.isfinite(f)
-    conv = np.zeros(N, bool)
-    pg = np.full(N, np.inf)
-    its = np.zeros(N, np.int64)
-
-    def projected(zz, g, Li, Ui):
-        return np.max(np.abs(np.clip(zz + g, Li, Ui) - zz), axis=1) if zz.shape[1] else np.zeros(zz.shape[0])
-
-    for _ in range(_MAX_ITER):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
-        zi, fi, Li, Ui = z[idx], f[idx], L[idx], U[idx]
-        g, H = obj.derivatives(zi, runs[idx])
-        pgi = projected(zi, g, Li, Ui)
-        pg[idx] = pgi
-        done = pgi <= tol
-        conv[idx[done]] = True
-        active[idx[done]] = False
-        go = ~done
-        if not go.any():
-            break
-        idx, zi, fi, Li, Ui, g, H, pgi = idx[go], zi[go], fi[go], Li[go], Ui[go], g[go], H[go], pgi[go]
-        eps = np.minimum(1e-3, pgi)[:, None]
-        with np.errstate(invalid="ignore"):
-            width = np.minimum(1.0, Ui - Li)
-        # held: at a limit (within eps) with the gradient pointing out of the box
-        held = ((zi <= Li + eps * width) & (g < 0)) | ((zi >= Ui - eps * width) & (g > 0))
-        free = ~held
-        # Newton on the free entries: -H with the held rows and columns replaced by the identity (its
-        # eigenvalues made positive: the modified Hessian), the held entries moved along the gradient
-        Hm = -H * (free[:, :, None] & free[:, None, :])
-        m = Hm.shape[1]
-        Hm[:, np.arange(m), np.arange(m)] += held
-        ev, V = np.linalg.eigh(Hm)
-        ev = np.maximum(np.abs(ev), 1e-8 * np.maximum(1.0, np.max(np.abs(ev), axis=1, keepdims=True)))
-        gf = np.where(free, g, 0.0)
-        d = (V @ (((np.swapaxes(V, -1, -2) @ gf[:, :, None])[:, :, 0] / ev)[:, :, None]))[:, :, 0]
-        d = np.where(held, g, d)
-        # Armijo along the projection arc (Bertsekas), every run its own step
-        t = np.ones(idx.size)
-        acc = np.zeros(idx.size, bool)
-        zt = zi.copy()
-        ft = np.full(idx.size, -np.inf)
-        slope = np.sum(np.where(free, g * d, 0.0), axis=1)
-        for _ in range(60):
-            todo = np.flatnonzero(~acc)
-            if todo.size == 0:
-                break
-            zt[todo] = np.clip(zi[todo] + t[todo, None] * d[todo], Li[todo], Ui[todo])
-            ft[todo] = obj.values(zt[todo], runs[idx[todo]])
-            gain = t[todo] * slope[todo] + np.sum(np.where(held[todo], g[todo] * (zt[todo] - zi[todo]), 0.0), axis=1)
-            ok = (ft[todo] >= fi[todo] + _ARMIJO * gain) & (ft[todo] > -np.inf)
-            acc[todo[ok]] = True
-            t[todo[~ok]] *= 0.5
-        its[idx] += 1
-        tiny = np.max(np.abs(zt - zi), axis=1) <= 1e-15 * (1 + np.max(np.abs(zi), axis=1)) if zi.shape[1] else np.ones(idx.size, bool)
-        z[idx[acc]], f[idx[acc]] = zt[acc], ft[acc]
-        stall = ~acc | tiny
-        if stall.any():
-            # no measurable step: converged if the projected gradient is at rounding level
-            sidx = idx[stall]
-            g2, _ = obj.derivatives(z[sidx], runs[sidx])
-            pg[sidx] = projected(z[sidx], g2, L[sidx], U[sidx])
-            conv[sidx] = pg[sidx] <= max(tol, 1e-7)
-            active[sidx] = False
-    return z, f, conv, pg, its

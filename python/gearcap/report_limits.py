@@ -19,11 +19,14 @@ from .config import Problem
 from .report import _fmt_matrix, _fmt_num, _fmt_pattern
 from .report_catalog import best_scored, rank_again, scored_design, top_designs
 
-__all__ = ["limit_results", "render_limits", "limits_ranking", "limited_designs", "render_limits_top", "POOL", "POOL_BATCH"]
+__all__ = ["limit_results", "render_limits", "limits_ranking", "limited_designs", "render_limits_top", "POOL", "POOL_MAXMIN",
+           "POOL_BATCH"]
 
 #: how many of a family's best patterns (by unlimited score) `gearcap enumerate` keeps as candidates for
-#: its ranking within the limits, and how many it solves within the limits at a time
+#: its ranking within the limits (the mean: about 1 ms per pattern at n = 6; the max-min objectives'
+#: barrier path: 0.01-0.2 s, so fewer), and how many it solves within the limits at a time
 POOL = 2000
+POOL_MAXMIN = 64
 POOL_BATCH = 64
 
 

@@ -157,7 +157,7 @@ def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, 
 def cmd_enumerate(args) -> int:
     from ..config import load_config
     from ..enumerate import PatternFamily, interchangeable_columns
-    from ..report_limits import POOL
+    from ..report_limits import POOL, POOL_MAXMIN
     from ..sweep import ResultStore, sweep
     from ._study import with_limits, with_objective
 
@@ -169,7 +169,9 @@ def cmd_enumerate(args) -> int:
     groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
     limited = problem.ratio_max is not None or problem.ratio_min is not None
     # rows the sweep keeps: with limits, the candidates of the ranking within them (see limits_ranking)
-    ranked = max(args.top, args.limits_pool or POOL) if limited else args.top
+    # (the max-min objectives' limited designs take 10-200 ms each: fewer candidates by default)
+    maxmin = problem.multi_posture and problem.objective not in (None, "mean_log")
+    ranked = max(args.top, args.limits_pool or (POOL_MAXMIN if maxmin else POOL)) if limited else args.top
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()
     executor = None
@@ -303,8 +305,8 @@ def register(sub) -> None:
     add_limits(p)
     p.add_argument("--limits-pool", type=_positive, default=None, metavar="N",
                    help="with ratio limits: how many of the best patterns (by unlimited score) may be solved within the "
-                        "limits to rank the family by its limited designs (default 2000; the table says whether that "
-                        "sufficed)")
+                        "limits to rank the family by its limited designs (default 2000; 64 for the max-min objectives; the table "
+                        "says whether that sufficed)")
     p.add_argument("--thorough", action="store_true",
                    help="gearcap.optimize's thorough search for every pattern (several times slower; small families)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file or partial run")

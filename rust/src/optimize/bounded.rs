@@ -2,7 +2,8 @@
 //! limits make in the solver's scaled variables (`objective`; the method's choices are explained in
 //! `python/gearcap/bounded.py`'s module docstring).
 //!
-//! Each run maximizes sum_k w_k F_k(Y), F_k(Y) = log|det Y| - log det(C_k + Y Y^T), over the free
+//! Each run maximizes sum_k w_k F_k(Y) (or min_k (F_k(Y) + o_k), below), F_k(Y) = log|det Y| -
+//! log det(C_k + Y Y^T), over the free
 //! entries of its design's pattern, each entry within [lo, hi]. Python (`gearcap.bounded`) sets up
 //! the scaling, the boxes (oriented by the continuous optimum's signs) and the starts, and keeps the
 //! best run of each design; this kernel runs the starts, every run on its own (so results depend
@@ -13,10 +14,13 @@
 //! with the Hessian of their block, its eigenvalues replaced by their magnitudes (floored at 1e-8
 //! of the largest) so that the step ascends; an Armijo search along the projection arc. A run stops
 //! at a Karush-Kuhn-Tucker point (projected gradient <= tol), or when no step is measurable (then
-//! converged if the projected gradient is at rounding level, 1e-7). It is the iteration of
-//! `_projected_newton` in `python/gearcap/bounded.py`, which keeps running the max-min objectives'
-//! barrier path in numpy; this kernel serves the weighted mean of log A.C. (one posture or several).
-//! The tests compare its results with scipy's L-BFGS-B on the same boxes (`tests/test_bounded.py`).
+//! converged if the projected gradient is at rounding level, 1e-7).
+//!
+//! The max-min objectives (the smallest A.C., or A.C./bound, over the postures: `offsets` given) run
+//! the same iteration on a log-barrier function of (Y, t) for mu = 1e-2 .. 1e-10 (`max_min_run`).
+//! It replaced session 39's numpy code (the same method), about 30 times faster. The tests compare
+//! the results with scipy: L-BFGS-B on the same boxes, and SLSQP on the max-min's epigraph form
+//! (`tests/test_bounded.py`).
 
 use nalgebra::{allocator::Allocator, DMatrix, DefaultAllocator, SymmetricEigen};
 use rayon::prelude::*;
@@ -49,8 +53,21 @@ pub struct BoxArgs<'a> {
     /// (B, n, n) each free entry's box
     pub lo: &'a [f64],
     pub hi: &'a [f64],
+    /// None: maximize sum_k w_k F_k. Some((B, K) offsets o_k): maximize min_k (F_k + o_k) (the max-min
+    /// objectives: o_k turns F_k into log A.C._k, or log A.C._k / bound_k), by the barrier path.
+    pub offsets: Option<&'a [f64]>,
     pub tol: f64,
     pub max_iter: u32,
+}
+
+/// The function one projected Newton run maximizes.
+#[derive(Clone, Copy)]
+enum Obj<'a> {
+    /// sum_k w_k F_k(y), over z = y
+    Mean(&'a [f64]),
+    /// t + mu sum_k log(F_k(y) + o_k - t), over z = (y, t): its maximizer tends to the max-min optimum
+    /// as mu -> 0, within K mu in the objective
+    Barrier { o: &'a [f64], mu: f64 },
 }
 
 /// Per run (B * R of them, design-major): the end point (n x n, zero off the pattern), its
@@ -93,6 +110,7 @@ fn check(a: &BoxArgs) -> Result<()> {
         ("y0", a.y0.len(), b * r * nn),
         ("lo", a.lo.len(), b * nn),
         ("hi", a.hi.len(), b * nn),
+        ("offsets", a.offsets.map_or(b * k, |o| o.len()), b * k),
     ];
     for (name, got, want) in sizes {
         if got != want {
@@ -101,6 +119,17 @@ fn check(a: &BoxArgs) -> Result<()> {
                 format!("expected {want} numbers for {b} designs, {k} postures, {r} starts, n = {n}; got {got}"),
             ));
         }
+    }
+    if let Some(e) = a
+        .offsets
+        .and_then(|o| o.iter().position(|v| !v.is_finite()))
+    {
+        return Err(Error::new(
+            crate::error::ErrorKind::NonFinite,
+            "offsets",
+            "expected finite offsets",
+        )
+        .at(vec![e / k, e % k]));
     }
     if !(a.tol > 0.0 && a.tol < 1.0) {
         return Err(Error::value(
@@ -144,6 +173,7 @@ where
 {
     yw: YWork<D>,
     c: Vec<Mat<D>>,
+    fk: Vec<f64>,
     g: Vec<f64>,
     gk: Vec<f64>,
     h: Vec<f64>,
@@ -167,6 +197,7 @@ where
             let mut w = Work {
                 yw: YWork::new(d),
                 c: (0..k).map(|_| zeros(d)).collect(),
+                fk: Vec::with_capacity(k),
                 g: Vec::new(),
                 gk: Vec::new(),
                 h: Vec::new(),
@@ -198,9 +229,28 @@ where
                     .zip(lo.iter().zip(&hi))
                     .map(|(&e, (&l, &h))| a.y0[run * nn + e].clamp(l, h))
                     .collect();
-                let out = one_run(
-                    &free, a.weights, &lo, &hi, &mut z, a.tol, a.max_iter, &mut w,
-                );
+                let out = match a.offsets {
+                    None => one_run(
+                        &free,
+                        Obj::Mean(a.weights),
+                        &lo,
+                        &hi,
+                        &mut z,
+                        a.tol,
+                        a.max_iter,
+                        &mut w,
+                    ),
+                    Some(o) => max_min_run(
+                        &free,
+                        &o[des * k..(des + 1) * k],
+                        &lo,
+                        &hi,
+                        &mut z,
+                        a.tol,
+                        a.max_iter,
+                        &mut w,
+                    ),
+                };
                 yq.fill(0.0);
                 for (&e, &v) in idx.iter().zip(&z) {
                     yq[e] = v;
@@ -221,26 +271,55 @@ where
     })
 }
 
-/// sum_k w_k F_k at z, or -inf where any Y Y^T + C_k or Y is singular.
-fn value<D: Size>(free: &[(usize, usize)], wts: &[f64], z: &[f64], w: &mut Work<D>) -> f64
+/// F_k(y) for every posture into w.fk; false where Y or some C_k + Y Y^T is singular.
+fn posture_values<D: Size>(free: &[(usize, usize)], y: &[f64], w: &mut Work<D>) -> bool
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let mut f = 0.0;
-    for (ck, &wk) in w.c.iter().zip(wts) {
-        match objective::value(ck, free, None, z, &mut w.yw) {
-            Some(v) => f += wk * v,
-            None => return f64::NEG_INFINITY,
+    w.fk.clear();
+    for ck in &w.c {
+        match objective::value(ck, free, None, y, &mut w.yw) {
+            Some(v) => w.fk.push(v),
+            None => return false,
         }
     }
-    f
+    true
 }
 
-/// The weighted gradient (and Hessian, row-major) into w.g (w.h); false where a factorisation fails.
+/// The objective at z, or -inf where Y or some C_k + Y Y^T is singular (or, for the barrier, where
+/// some F_k + o_k <= t).
+fn value<D: Size>(free: &[(usize, usize)], obj: Obj, z: &[f64], w: &mut Work<D>) -> f64
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let m = free.len();
+    if !posture_values(free, &z[..m], w) {
+        return f64::NEG_INFINITY;
+    }
+    match obj {
+        Obj::Mean(wts) => w.fk.iter().zip(wts).map(|(f, wk)| wk * f).sum(),
+        Obj::Barrier { o, mu } => {
+            let t = z[m];
+            let mut s = 0.0;
+            for (f, ok) in w.fk.iter().zip(o) {
+                let gap = f + ok - t;
+                if !(gap > 0.0) {
+                    return f64::NEG_INFINITY;
+                }
+                s += gap.ln();
+            }
+            t + mu * s
+        }
+    }
+}
+
+/// The objective's gradient (and Hessian, row-major) at z into w.g (w.h); false where a
+/// factorisation fails or a barrier gap is not positive.
 fn derivatives<D: Size>(
     free: &[(usize, usize)],
-    wts: &[f64],
+    obj: Obj,
     z: &[f64],
     hess: bool,
     w: &mut Work<D>,
@@ -250,29 +329,146 @@ where
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
     let m = free.len();
+    let nz = z.len();
     w.g.clear();
-    w.g.resize(m, 0.0);
+    w.g.resize(nz, 0.0);
     w.gk.resize(m, 0.0);
     if hess {
         w.h.clear();
-        w.h.resize(m * m, 0.0);
+        w.h.resize(nz * nz, 0.0);
         w.hk.resize(m * m, 0.0);
     }
-    for (kk, &wk) in wts.iter().enumerate() {
+    if let Obj::Barrier { .. } = obj {
+        w.g[m] = 1.0;
+    }
+    for kk in 0..w.c.len() {
         let h = if hess { Some(&mut w.hk[..]) } else { None };
-        if objective::derivs(&w.c[kk], free, None, z, &mut w.yw, &mut w.gk, h).is_none() {
+        let Some((fk, _)) =
+            objective::derivs(&w.c[kk], free, None, &z[..m], &mut w.yw, &mut w.gk, h)
+        else {
             return false;
-        }
+        };
+        // the weight of posture k's gradient, and of its outer product (the barrier's second term)
+        let (a1, a2) = match obj {
+            Obj::Mean(wts) => (wts[kk], 0.0),
+            Obj::Barrier { o, mu } => {
+                let gap = fk + o[kk] - z[m];
+                if !(gap > 0.0) {
+                    return false;
+                }
+                let inv = 1.0 / gap;
+                w.g[m] -= mu * inv;
+                if hess {
+                    for a in 0..m {
+                        w.h[a * nz + m] += mu * inv * inv * w.gk[a];
+                    }
+                    w.h[m * nz + m] -= mu * inv * inv;
+                }
+                (mu * inv, mu * inv * inv)
+            }
+        };
         for (g, gk) in w.g.iter_mut().zip(&w.gk) {
-            *g += wk * gk;
+            *g += a1 * gk;
         }
         if hess {
-            for (h, hk) in w.h.iter_mut().zip(&w.hk) {
-                *h += wk * hk;
+            for a in 0..m {
+                for b in 0..m {
+                    w.h[a * nz + b] += a1 * w.hk[a * m + b] - a2 * w.gk[a] * w.gk[b];
+                }
             }
         }
     }
+    if hess && nz > m {
+        for a in 0..m {
+            w.h[m * nz + a] = w.h[a * nz + m];
+        }
+    }
     true
+}
+
+/// max_y min_k (F_k + o_k) within the box, along the barrier path mu = 1e-2, 1e-3, .., 1e-10, each
+/// stage a projected Newton run from the last; `z` (y) in and out. The result's objective is
+/// min_k (F_k + o_k), and "converged" is judged on the max-min's own optimality condition: the
+/// barrier's multipliers lambda_k = mu / (F_k + o_k - t), normalised to sum 1, weight the postures'
+/// gradients; at a max-min optimum their weighted gradient is stationary within the box, here to
+/// max(tol, 1e-5) in scaled variables. (At mu = 1e-10 the stage's own gradient is rounding: the gaps
+/// carry F's absolute error.) A first stage at 1e-1 smooths the max-min so much that runs leave their
+/// starts' basins (on 120 test designs with 24 starts: 1 maximum missed against SLSQP from 1e-1, none
+/// from 1e-2, in the numpy version of this path).
+#[allow(clippy::too_many_arguments)]
+fn max_min_run<D: Size>(
+    free: &[(usize, usize)],
+    o: &[f64],
+    lo: &[f64],
+    hi: &[f64],
+    z: &mut [f64],
+    tol: f64,
+    max_iter: u32,
+    w: &mut Work<D>,
+) -> RunOut
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    let m = free.len();
+    let mut out = RunOut {
+        f: f64::NEG_INFINITY,
+        converged: false,
+        grad_norm: f64::INFINITY,
+        iterations: 0,
+    };
+    if !posture_values(free, z, w) {
+        return out;
+    }
+    let fmin =
+        w.fk.iter()
+            .zip(o)
+            .map(|(f, ok)| f + ok)
+            .fold(f64::INFINITY, f64::min);
+    let mut zt: Vec<f64> = z.iter().copied().chain([fmin - 1.0]).collect();
+    let lo_t: Vec<f64> = lo.iter().copied().chain([f64::NEG_INFINITY]).collect();
+    let hi_t: Vec<f64> = hi.iter().copied().chain([f64::INFINITY]).collect();
+    for stage in 2..=10 {
+        let mu = 10f64.powi(-stage);
+        out.iterations += one_run(
+            free,
+            Obj::Barrier { o, mu },
+            &lo_t,
+            &hi_t,
+            &mut zt,
+            tol,
+            max_iter,
+            w,
+        )
+        .iterations;
+    }
+    z.copy_from_slice(&zt[..m]);
+    let t = zt[m];
+    if !posture_values(free, z, w) {
+        return out;
+    }
+    let gaps: Vec<f64> = w.fk.iter().zip(o).map(|(f, ok)| f + ok - t).collect();
+    out.f =
+        w.fk.iter()
+            .zip(o)
+            .map(|(f, ok)| f + ok)
+            .fold(f64::INFINITY, f64::min);
+    // the multiplier-weighted gradient of the postures
+    let mut lam: Vec<f64> = gaps.iter().map(|g| 1.0 / g.max(1e-300)).collect();
+    let total: f64 = lam.iter().sum();
+    lam.iter_mut().for_each(|l| *l /= total);
+    let mut gl = vec![0.0; m];
+    for (kk, l) in lam.iter().enumerate() {
+        if objective::derivs(&w.c[kk], free, None, z, &mut w.yw, &mut w.gk, None).is_none() {
+            return out;
+        }
+        for (g, gk) in gl.iter_mut().zip(&w.gk) {
+            *g += l * gk;
+        }
+    }
+    out.grad_norm = projected_norm(z, &gl, lo, hi);
+    out.converged = out.grad_norm <= tol.max(1e-5);
+    out
 }
 
 /// max_a |clip(z_a + g_a) - z_a|: zero exactly at a KKT point of the box problem.
@@ -287,7 +483,7 @@ fn projected_norm(z: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> f64 {
 #[allow(clippy::too_many_arguments)]
 fn one_run<D: Size>(
     free: &[(usize, usize)],
-    wts: &[f64],
+    obj: Obj,
     lo: &[f64],
     hi: &[f64],
     z: &mut [f64],
@@ -299,8 +495,8 @@ where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
-    let m = free.len();
-    let mut f = value(free, wts, z, w);
+    let m = z.len();
+    let mut f = value(free, obj, z, w);
     let mut out = RunOut {
         f,
         converged: false,
@@ -315,7 +511,7 @@ where
     let mut zt = vec![0.0; m];
     let mut hm = DMatrix::<f64>::zeros(m, m);
     for _ in 0..max_iter {
-        if !derivatives(free, wts, z, true, w) {
+        if !derivatives(free, obj, z, true, w) {
             break;
         }
         let pg = projected_norm(z, &w.g, lo, hi);
@@ -389,7 +585,7 @@ where
                     gain += w.g[a] * (zt[a] - z[a]);
                 }
             }
-            ft = value(free, wts, &zt, w);
+            ft = value(free, obj, &zt, w);
             if ft > f64::NEG_INFINITY && ft >= f + ARMIJO * gain {
                 accepted = true;
                 break;
@@ -409,7 +605,7 @@ where
         }
         if !accepted || tiny {
             // no measurable step: converged if the projected gradient is at rounding level
-            if derivatives(free, wts, z, false, w) {
+            if derivatives(free, obj, z, false, w) {
                 out.grad_norm = projected_norm(z, &w.g, lo, hi);
                 out.converged = out.grad_norm <= tol.max(1e-7);
             }
@@ -447,6 +643,7 @@ mod tests {
             y0,
             lo,
             hi,
+            offsets: None,
             tol: 1e-10,
             max_iter: 200,
         }
@@ -490,6 +687,7 @@ mod tests {
         let mut w = Work {
             yw: YWork::new(nalgebra::Const::<3>),
             c: vec![zeros(nalgebra::Const::<3>)],
+            fk: vec![],
             g: vec![],
             gk: vec![],
             h: vec![],
@@ -501,13 +699,18 @@ mod tests {
             let (mut zp, mut zm) = (z, z);
             zp[a] += 1e-6;
             zm[a] -= 1e-6;
-            let fd = (value(&free, &[1.0], &zp, &mut w) - value(&free, &[1.0], &zm, &mut w)) / 2e-6;
+            let fd = (value(&free, Obj::Mean(&[1.0]), &zp, &mut w)
+                - value(&free, Obj::Mean(&[1.0]), &zm, &mut w))
+                / 2e-6;
             assert!(fd.abs() < 1e-7, "{a}: {fd}");
         }
         // and the capped entry wants more
         let (mut zp, zm) = (z, z);
         zp[0] += 1e-6;
-        assert!(value(&free, &[1.0], &zp, &mut w) > value(&free, &[1.0], &zm, &mut w));
+        assert!(
+            value(&free, Obj::Mean(&[1.0]), &zp, &mut w)
+                > value(&free, Obj::Mean(&[1.0]), &zm, &mut w)
+        );
     }
 
     #[test]
@@ -525,6 +728,30 @@ mod tests {
                 .unwrap();
             assert_eq!(one.y, all.y[q * 9..(q + 1) * 9].to_vec());
             assert_eq!(one.f[0].to_bits(), all.f[q].to_bits());
+        }
+    }
+
+    #[test]
+    fn the_max_min_of_one_posture_is_its_maximum() {
+        // min over one posture is that posture's F + o: the barrier path ends where the plain run does
+        let c = corr();
+        let pat = [1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 1.0];
+        let y0 = [0.6, 0.1, 0.0, 0.0, 0.5, 0.2, 0.1, 0.0, 0.7];
+        let lo = [0.0; 9];
+        let hi = [0.45; 9];
+        let plain = projected_newton(&args(&c, &pat, &y0, &lo, &hi, 1)).unwrap();
+        let mut a = args(&c, &pat, &y0, &lo, &hi, 1);
+        a.offsets = Some(&[2.5]);
+        let mm = projected_newton(&a).unwrap();
+        assert!(plain.converged[0] && mm.converged[0]);
+        assert!(
+            (mm.f[0] - 2.5 - plain.f[0]).abs() < 1e-9,
+            "{} vs {}",
+            mm.f[0] - 2.5,
+            plain.f[0]
+        );
+        for (p, q) in plain.y.iter().zip(&mm.y) {
+            assert!((p - q).abs() < 1e-4, "{p} vs {q}");
         }
     }
 
@@ -565,7 +792,7 @@ mod tests {
             let lo: Vec<f64> = (0..nn).map(|e| (y0[e] - width[e]).max(0.0)).collect();
             let hi: Vec<f64> = (0..nn).map(|e| y0[e] + width[16 + e]).collect();
             let a = BoxArgs { n, k: 1, r: 1, c: &c, weights: &[1.0], pattern: &pat, y0: &y0, lo: &lo, hi: &hi,
-                              tol: 1e-9, max_iter: 200 };
+                              offsets: None, tol: 1e-9, max_iter: 200 };
             let o = projected_newton(&a).unwrap();
             for e in 0..nn {
                 proptest::prop_assert!(o.y[e] >= lo[e] && o.y[e] <= hi[e] || pat[e] == 0.0);
@@ -595,13 +822,14 @@ mod tests {
         let mut w = Work {
             yw: YWork::new(d),
             c: vec![zeros(d)],
+            fk: vec![],
             g: vec![],
             gk: vec![],
             h: vec![],
             hk: vec![],
         };
         load_row_major(&mut w.c[0], c);
-        let f0 = value(free, &[1.0], z0, &mut w);
+        let f0 = value(free, Obj::Mean(&[1.0]), z0, &mut w);
         proptest::prop_assert!(f >= f0 || !f0.is_finite(), "{f} below its start {f0}");
         if converged {
             // the projected gradient by central differences of the value (not the kernel's gradient)
@@ -611,7 +839,8 @@ mod tests {
                 let (mut zp, mut zm) = (z.to_vec(), z.to_vec());
                 zp[a] += h;
                 zm[a] -= h;
-                g[a] = (value(free, &[1.0], &zp, &mut w) - value(free, &[1.0], &zm, &mut w))
+                g[a] = (value(free, Obj::Mean(&[1.0]), &zp, &mut w)
+                    - value(free, Obj::Mean(&[1.0]), &zm, &mut w))
                     / (2.0 * h);
             }
             let pg = projected_norm(z, &g, lo, hi);

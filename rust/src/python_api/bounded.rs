@@ -9,10 +9,11 @@ use super::{buf, out_array, to_py};
 use crate::error::Error;
 use crate::optimize::bounded::{projected_newton, BoxArgs};
 
-/// c (B, K, n, n), weights (K), pattern (B, n, n), y0 (B, R, n, n), lo and hi (B, n, n) -> a dict of
-/// y (B, R, n, n), f, converged, grad_norm, iterations (B, R).
+/// c (B, K, n, n), weights (K), pattern (B, n, n), y0 (B, R, n, n), lo and hi (B, n, n), offsets (B, K)
+/// for the max-min (None: the weighted mean) -> a dict of y (B, R, n, n), f, converged, grad_norm,
+/// iterations (B, R).
 #[pyfunction]
-#[pyo3(signature = (c, weights, pattern, y0, lo, hi, tol=1e-9, max_iter=200))]
+#[pyo3(signature = (c, weights, pattern, y0, lo, hi, offsets=None, tol=1e-9, max_iter=200))]
 #[allow(clippy::too_many_arguments)]
 fn bounded_newton<'py>(
     py: Python<'py>,
@@ -22,6 +23,7 @@ fn bounded_newton<'py>(
     y0: PyReadonlyArrayDyn<'py, f64>,
     lo: PyReadonlyArrayDyn<'py, f64>,
     hi: PyReadonlyArrayDyn<'py, f64>,
+    offsets: Option<PyReadonlyArrayDyn<'py, f64>>,
     tol: f64,
     max_iter: u32,
 ) -> PyResult<Bound<'py, PyDict>> {
@@ -30,6 +32,7 @@ fn bounded_newton<'py>(
     let (y_d, y_s) = buf(&y0);
     let (l_d, l_s) = buf(&lo);
     let (h_d, h_s) = buf(&hi);
+    let o = offsets.as_ref().map(buf);
     if c_s.len() != 4 || y_s.len() != 4 || c_s[2] != c_s[3] {
         return Err(to_py(Error::shape(
             "c, y0",
@@ -42,6 +45,11 @@ fn bounded_newton<'py>(
         ("y0", &y_s, vec![b, r, n, n]),
         ("lo", &l_s, vec![b, n, n]),
         ("hi", &h_s, vec![b, n, n]),
+        (
+            "offsets",
+            o.as_ref().map_or(&vec![b, k], |(_, s)| s),
+            vec![b, k],
+        ),
     ] {
         if *s != want {
             return Err(to_py(Error::shape(
@@ -62,6 +70,7 @@ fn bounded_newton<'py>(
                 y0: &y_d,
                 lo: &l_d,
                 hi: &h_d,
+                offsets: o.as_ref().map(|(d, _)| &d[..]),
                 tol,
                 max_iter,
             })
