@@ -60,6 +60,15 @@ pub struct BoxArgs<'a> {
     pub max_iter: u32,
 }
 
+/// What a run keeps fixed: its pattern's free entries, each one's box, and when to stop.
+struct Task<'a> {
+    free: &'a [(usize, usize)],
+    lo: &'a [f64],
+    hi: &'a [f64],
+    tol: f64,
+    max_iter: u32,
+}
+
 /// The function one projected Newton run maximizes.
 #[derive(Clone, Copy)]
 enum Obj<'a> {
@@ -229,27 +238,16 @@ where
                     .zip(lo.iter().zip(&hi))
                     .map(|(&e, (&l, &h))| a.y0[run * nn + e].clamp(l, h))
                     .collect();
+                let task = Task {
+                    free: &free,
+                    lo: &lo,
+                    hi: &hi,
+                    tol: a.tol,
+                    max_iter: a.max_iter,
+                };
                 let out = match a.offsets {
-                    None => one_run(
-                        &free,
-                        Obj::Mean(a.weights),
-                        &lo,
-                        &hi,
-                        &mut z,
-                        a.tol,
-                        a.max_iter,
-                        &mut w,
-                    ),
-                    Some(o) => max_min_run(
-                        &free,
-                        &o[des * k..(des + 1) * k],
-                        &lo,
-                        &hi,
-                        &mut z,
-                        a.tol,
-                        a.max_iter,
-                        &mut w,
-                    ),
+                    None => one_run(&task, Obj::Mean(a.weights), &mut z, &mut w),
+                    Some(o) => max_min_run(&task, &o[des * k..(des + 1) * k], &mut z, &mut w),
                 };
                 yq.fill(0.0);
                 for (&e, &v) in idx.iter().zip(&z) {
@@ -395,21 +393,12 @@ where
 /// carry F's absolute error.) A first stage at 1e-1 smooths the max-min so much that runs leave their
 /// starts' basins (on 120 test designs with 24 starts: 1 maximum missed against SLSQP from 1e-1, none
 /// from 1e-2, in the numpy version of this path).
-#[allow(clippy::too_many_arguments)]
-fn max_min_run<D: Size>(
-    free: &[(usize, usize)],
-    o: &[f64],
-    lo: &[f64],
-    hi: &[f64],
-    z: &mut [f64],
-    tol: f64,
-    max_iter: u32,
-    w: &mut Work<D>,
-) -> RunOut
+fn max_min_run<D: Size>(task: &Task, o: &[f64], z: &mut [f64], w: &mut Work<D>) -> RunOut
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    let (free, lo, hi) = (task.free, task.lo, task.hi);
     let m = free.len();
     let mut out = RunOut {
         f: f64::NEG_INFINITY,
@@ -430,17 +419,12 @@ where
     let hi_t: Vec<f64> = hi.iter().copied().chain([f64::INFINITY]).collect();
     for stage in 2..=10 {
         let mu = 10f64.powi(-stage);
-        out.iterations += one_run(
-            free,
-            Obj::Barrier { o, mu },
-            &lo_t,
-            &hi_t,
-            &mut zt,
-            tol,
-            max_iter,
-            w,
-        )
-        .iterations;
+        let stage_task = Task {
+            lo: &lo_t,
+            hi: &hi_t,
+            ..*task
+        };
+        out.iterations += one_run(&stage_task, Obj::Barrier { o, mu }, &mut zt, w).iterations;
     }
     z.copy_from_slice(&zt[..m]);
     let t = zt[m];
@@ -467,7 +451,7 @@ where
         }
     }
     out.grad_norm = projected_norm(z, &gl, lo, hi);
-    out.converged = out.grad_norm <= tol.max(1e-5);
+    out.converged = out.grad_norm <= task.tol.max(1e-5);
     out
 }
 
@@ -480,21 +464,12 @@ fn projected_norm(z: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn one_run<D: Size>(
-    free: &[(usize, usize)],
-    obj: Obj,
-    lo: &[f64],
-    hi: &[f64],
-    z: &mut [f64],
-    tol: f64,
-    max_iter: u32,
-    w: &mut Work<D>,
-) -> RunOut
+fn one_run<D: Size>(task: &Task, obj: Obj, z: &mut [f64], w: &mut Work<D>) -> RunOut
 where
     DefaultAllocator: Allocator<D, D>,
     <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
 {
+    let (free, lo, hi, tol) = (task.free, task.lo, task.hi, task.tol);
     let m = z.len();
     let mut f = value(free, obj, z, w);
     let mut out = RunOut {
@@ -510,7 +485,7 @@ where
     let mut dir = vec![0.0; m];
     let mut zt = vec![0.0; m];
     let mut hm = DMatrix::<f64>::zeros(m, m);
-    for _ in 0..max_iter {
+    for _ in 0..task.max_iter {
         if !derivatives(free, obj, z, true, w) {
             break;
         }
