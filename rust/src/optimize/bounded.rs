@@ -189,6 +189,24 @@ where
     hk: Vec<f64>,
 }
 
+impl<D: Size> Work<D>
+where
+    DefaultAllocator: Allocator<D, D>,
+    <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
+{
+    fn new(d: D, k: usize) -> Self {
+        Work {
+            yw: YWork::new(d),
+            c: (0..k).map(|_| zeros(d)).collect(),
+            fk: Vec::with_capacity(k),
+            g: Vec::new(),
+            gk: Vec::new(),
+            h: Vec::new(),
+            hk: Vec::new(),
+        }
+    }
+}
+
 fn run_all<D: Size>(d: D, a: &BoxArgs) -> Result<BoxOutput>
 where
     DefaultAllocator: Allocator<D, D>,
@@ -202,21 +220,15 @@ where
     let mut outs: Vec<RunOut> = Vec::with_capacity(runs);
     y.par_chunks_mut(RUNS_PER_TASK * nn)
         .enumerate()
-        .map(|(task, ys)| {
-            let mut w = Work {
-                yw: YWork::new(d),
-                c: (0..k).map(|_| zeros(d)).collect(),
-                fk: Vec::with_capacity(k),
-                g: Vec::new(),
-                gk: Vec::new(),
-                h: Vec::new(),
-                hk: Vec::new(),
-            };
+        .map(|(chunk, ys)| {
+            let mut w = Work::new(d, k);
             let mut free = Vec::with_capacity(nn);
+            // the current design's free entries (row-major indices) and their boxes, shared by its runs
+            let (mut idx, mut lo, mut hi) = (Vec::new(), Vec::new(), Vec::new());
             let mut last_design = usize::MAX;
             let mut res = Vec::with_capacity(RUNS_PER_TASK);
             for (q, yq) in ys.chunks_mut(nn).enumerate() {
-                let run = task * RUNS_PER_TASK + q;
+                let run = chunk * RUNS_PER_TASK + q;
                 let des = run / r;
                 if des != last_design {
                     last_design = des;
@@ -226,13 +238,13 @@ where
                             .filter(|&e| a.pattern[des * nn + e] != 0.0)
                             .map(|e| (e / n, e % n)),
                     );
+                    idx = free.iter().map(|&(i, j)| i * n + j).collect();
+                    lo = idx.iter().map(|&e| a.lo[des * nn + e]).collect();
+                    hi = idx.iter().map(|&e| a.hi[des * nn + e]).collect();
                     for (kk, ck) in w.c.iter_mut().enumerate() {
                         load_row_major(ck, &a.c[(des * k + kk) * nn..(des * k + kk + 1) * nn]);
                     }
                 }
-                let idx: Vec<usize> = free.iter().map(|&(i, j)| i * n + j).collect();
-                let lo: Vec<f64> = idx.iter().map(|&e| a.lo[des * nn + e]).collect();
-                let hi: Vec<f64> = idx.iter().map(|&e| a.hi[des * nn + e]).collect();
                 let mut z: Vec<f64> = idx
                     .iter()
                     .zip(lo.iter().zip(&hi))
@@ -659,15 +671,7 @@ mod tests {
         assert_eq!(o.y[0], 0.3);
         // the free entries: zero gradient, by central differences of the value
         let free = [(0, 0), (1, 1), (2, 2)];
-        let mut w = Work {
-            yw: YWork::new(nalgebra::Const::<3>),
-            c: vec![zeros(nalgebra::Const::<3>)],
-            fk: vec![],
-            g: vec![],
-            gk: vec![],
-            h: vec![],
-            hk: vec![],
-        };
+        let mut w = Work::new(nalgebra::Const::<3>, 1);
         load_row_major(&mut w.c[0], &c);
         let z = [o.y[0], o.y[4], o.y[8]];
         for a in 1..3 {
@@ -794,15 +798,7 @@ mod tests {
         DefaultAllocator: Allocator<D, D>,
         <DefaultAllocator as Allocator<D, D>>::Buffer<f64>: Send + Sync,
     {
-        let mut w = Work {
-            yw: YWork::new(d),
-            c: vec![zeros(d)],
-            fk: vec![],
-            g: vec![],
-            gk: vec![],
-            h: vec![],
-            hk: vec![],
-        };
+        let mut w = Work::new(d, 1);
         load_row_major(&mut w.c[0], c);
         let f0 = value(free, Obj::Mean(&[1.0]), z0, &mut w);
         proptest::prop_assert!(f >= f0 || !f0.is_finite(), "{f} below its start {f0}");
