@@ -505,3 +505,31 @@ def test_enumerate_takes_the_limits_and_the_pool_from_the_command_line(tmp_path,
     with pytest.raises(SystemExit):
         main(argv + ["--limits-pool", "0"])  # a positive integer
     assert "--limits-pool: expected a positive integer" in capsys.readouterr().err
+
+
+def test_enumerate_records_the_ranking_within_the_limits_in_the_results_file(tmp_path, capsys):
+    """With --out, the ranking within the limits (what the command printed) goes into FILE.meta.json
+    beside the unlimited sweep; a re-run with other limits reuses the finished file and records its
+    own ranking, and a run without limits records none (the meta says what the last run computed)."""
+    cfg, Mm, J, rot = _cfg3()
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    out = tmp_path / "r.csv"
+    meta = tmp_path / "r.csv.meta.json"
+    base = ["enumerate", str(src), "--family", "upper", "--top", "3", "--no-progress", "--json", "--out", str(out)]
+    assert main(base + ["--ratio-min", "0,10,10"]) == 0
+    printed = json.loads(capsys.readouterr().out)["limits"]
+    recorded = json.loads(meta.read_text())
+    assert recorded["complete"] and recorded["studies"]["limits"] == printed
+    assert printed["ratio_min"] == [0.0, 10.0, 10.0] and len(printed["designs"]) == 3
+    for d in printed["designs"]:  # the recorded designs are the limited ones: every coupling ratio 0 or >= 10
+        A = np.array(d["A"])
+        assert np.all((A == 0) | (np.abs(A) >= np.array([0.0, 10.0, 10.0])[:, None] * (1 - 1e-12)))
+    csv_before = out.read_bytes()
+    assert main(base + ["--ratio-max", "20"]) == 0  # the finished sweep is reused (same file), new limits recorded
+    printed = json.loads(capsys.readouterr().out)["limits"]
+    assert out.read_bytes() == csv_before
+    assert json.loads(meta.read_text())["studies"]["limits"] == printed and printed["ratio_max"] == 20.0
+    assert main(base) == 0
+    capsys.readouterr()
+    assert json.loads(meta.read_text())["studies"] == {}

@@ -446,5 +446,7 @@ def test_enumerate_ranks_the_top_patterns_again_by_their_catalog_designs(tmp_pat
         assert np.log(d["score"]) == pytest.approx(want, abs=1e-12)
     scores = [cat["designs"][k]["score"] for k in cat["order"]]
     assert scores == sorted(scores, reverse=True)
-    assert main(["enumerate", str(src), "--family", "upper", "--no-progress"]) == 0
+    assert main(["enumerate", str(src), "--family", "upper", "--no-progress", "--out", str(tmp_path / "r.csv")]) == 0
     assert "the top patterns with catalog ratios" in capsys.readouterr().out
+    # the results file's meta holds the catalog ranking the command printed (the --json run's)
+    assert json.loads((tmp_path / "r.csv.meta.json").read_text())["studies"] == {"catalog": cat}

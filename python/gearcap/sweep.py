@@ -957,6 +957,18 @@ class ResultStore:
         self.complete = True
         return summary
 
+    def record_studies(self, studies: dict[str, Any]) -> None:
+        """Write what was computed from the finished file after the sweep (``gearcap enumerate``'s ranking
+        within gear-ratio limits, its catalog and motor sections) into ``OUT.meta.json`` under "studies",
+        replacing an earlier run's: the file then holds the answer the command printed, not only the
+        unlimited sweep (those sections are not part of the sweep's identity, so a re-run with other limits
+        reuses the results file and records its own)."""
+        if not self.complete:
+            raise GearcapError(f"{self.out}: not complete yet")
+        meta = json.loads(self.meta.read_text())
+        meta["studies"] = json.loads(json.dumps(studies))
+        _fsync_write(self.meta, json.dumps(meta, indent=1).encode())
+
     def tables(self) -> Iterator[SweepTable]:
         """The finished file's tables, one chunk at a time (bounded memory)."""
         if not self.complete:

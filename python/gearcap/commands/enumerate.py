@@ -3,7 +3,8 @@
 Streams the family from Rust chunk by chunk (memory flat in the number of patterns), optimizes each
 chunk locally or on Dask (``--dask local`` starts a LocalCluster, ``--dask ADDRESS`` connects to a
 scheduler), shows a progress bar, prints the ranking table and the theory check, and with ``--out``
-writes every (pattern, posture) result to Parquet (pyarrow) or CSV. ``--out`` runs are resumable:
+writes every (pattern, posture) result to Parquet (pyarrow) or CSV, and to ``FILE.meta.json`` what was
+computed after the sweep (the ranking within gear-ratio limits, catalog, motors). ``--out`` runs are resumable:
 re-running the same command after an interruption computes only the chunks not yet written.
 Exit codes: 0 ok, 1 the theory check failed, 2 bad input, 130 interrupted.
 """
@@ -174,7 +175,7 @@ def cmd_enumerate(args) -> int:
     ranked = max(args.top, args.limits_pool or (POOL_MAXMIN if maxmin else POOL)) if limited else args.top
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()
-    executor = None
+    executor = store = None
     bar = None
     try:
         if args.dask:
@@ -241,6 +242,8 @@ def cmd_enumerate(args) -> int:
             # the configured motors' score: the ranking's (with limits, motor_results takes the limited design's)
             scored = [{**d, "score": row["score"]} for d, row in zip(top, rows)]
             motors = rank_again(motor_results(problem, scored, limits), rows)
+    if store is not None:  # the results file's meta then holds the ranking within the limits, the catalog, the motors
+        store.record_studies({k: v for k, v in (("limits", limits), ("catalog", catalog), ("motors", motors)) if v is not None})
     elapsed = time.perf_counter() - t0
     if args.plot:
         path, _ = plot_ranking(summary, args.plot)
