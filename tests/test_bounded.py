@@ -533,3 +533,45 @@ def test_enumerate_records_the_ranking_within_the_limits_in_the_results_file(tmp
     assert main(base) == 0
     capsys.readouterr()
     assert json.loads(meta.read_text())["studies"] == {}
+
+
+def test_tables_of_a_6dof_family_within_limits_print_every_number(tmp_path, capsys, monkeypatch):
+    """Printed to a pipe (capsys) on an 80-column setting, the n = 6 tables lose nothing: every limited
+    design's score and every entry of its matrix appear as the JSON has them (rich had cut the score
+    column to "1.2915e..." beside a 6 x 6 matrix), and the held entries are marked on the pattern grid."""
+    from gearcap.report import _fmt_num
+
+    monkeypatch.setenv("COLUMNS", "80")
+    Mm, J, rot = _mechanism(np.random.default_rng(5), 6)
+    cfg = {"name": "6-DOF", "mechanism": {"inertia": Mm.tolist(), "jtwj": J.tolist()},
+           "motors": {"rotor_inertia": rot.tolist()}}
+    A = gearcap.optimize(Mm, J, rot, "upper").A
+    cap = float(np.median(np.abs(np.diag(A))))  # the larger half of the diagonal ratios is cut
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    argv = ["enumerate", str(src), "--top", "3", "--no-progress", "--ratio-max", repr(cap), "--limits-pool", "8"]
+    assert main(argv + ["--json"]) == 0
+    lim = json.loads(capsys.readouterr().out)["limits"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "\u2026" not in text and len(lim["designs"]) == 3
+    for d in lim["designs"]:
+        assert _fmt_num(d["score"]) in text and str(d["pattern_id"]) in text
+        for v in np.asarray(d["A"]).ravel():
+            assert _fmt_num(v) in text
+        assert np.any(d["at_upper"])
+    rows = [line for line in text.splitlines() if "^" in line]
+    assert len(rows) >= 3  # a held entry at its ratio_max on at least one grid row per design
+    # a console narrower than the table (a file at 60 columns): still every number, none cut
+    import io
+
+    from rich.console import Console
+
+    from gearcap.report_limits import render_limits_top
+
+    buf = io.StringIO()
+    render_limits_top(lim, "A.C.", Console(file=buf, width=60))
+    narrow = buf.getvalue()
+    assert "\u2026" not in narrow
+    for d in lim["designs"]:
+        assert _fmt_num(d["score"]) in narrow and all(_fmt_num(v) in narrow for v in np.asarray(d["A"]).ravel())

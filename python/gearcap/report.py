@@ -260,6 +260,30 @@ def _fmt_matrix(M) -> str:
     return "\n".join("[ " + "  ".join(c.rjust(w) for c in row) + " ]" for row in cells)
 
 
+def print_table(console, table) -> None:
+    """Print a rich table without dropping a character: every column folds what does not fit onto
+    the next line instead of cutting it to "..." (a 6-DOF structure matrix beside the scores is wider
+    than a terminal, and rich cut the scores first), and a file or pipe gets the table's full width."""
+    from rich.measure import Measurement
+
+    wide = console.options.update(width=10_000)
+    for col in table.columns:
+        col.overflow = "fold"
+        if col.no_wrap:  # a matrix or a pattern grid keeps its lines whole: the column is at least that wide
+            col.min_width = max([col.min_width or 0] + [Measurement.get(console, wide, c).maximum for c in col.cells])
+    if console.is_terminal:
+        console.print(table)
+        return
+    # the narrowest width at which no word and no no_wrap cell is broken; other text wraps as before
+    need = Measurement.get(console, wide, table).minimum
+    width = console.width
+    console.width = max(width, need)  # (print's own width= cannot exceed the console's)
+    try:
+        console.print(table)
+    finally:
+        console.width = width
+
+
 def _fmt_pattern(P) -> str:
     return "\n".join(" ".join("x" if v else "." for v in row) for row in np.asarray(P))
 
@@ -308,7 +332,7 @@ def render(result: dict, console=None) -> None:
     else:
         t.add_row("J^T W_x J", _fmt_matrix(mech["jtwj"]))
     _motor_rows(t, inp)
-    console.print(t)
+    print_table(console, t)
 
     d = Table(title="designs", show_lines=True)
     for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}), ("A.C.", {"justify": "right"}),
@@ -321,7 +345,7 @@ def render(result: dict, console=None) -> None:
         name = f"optimal, {des['label']}"
         d.add_row(name, _fmt_pattern(des["pattern"]), _fmt_matrix(des["A"]), _fmt_num(des["ac"]), f"{des['ratio']:.6f}",
                   "\n".join(_flags(des, k == r["best"])))
-    console.print(d)
+    print_table(console, d)
     console.print(f"bound of eq. (42): [bold]{_fmt_num(r['bound'])}[/bold]")
     _footer(result, console, "A.C.")
 

@@ -18,7 +18,7 @@ import numpy as np
 from ._core import GearcapError
 from .catalog import catalog_design, catalog_spec
 from .config import Problem
-from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design
+from .report import _fmt_matrix, _fmt_num, _fmt_pattern, best_design, print_table
 
 __all__ = ["catalog_results", "render_catalog", "catalog_top", "render_catalog_top", "top_designs", "rank_again", "scored_design", "best_scored"]
 
@@ -126,7 +126,7 @@ def render_catalog(result: dict, console) -> None:
                   f"{-100 * des['loss']:+.3f} %\n{np.min(des['ratio']):.6f}",
                   f"{_fmt_num(near['score'])}\n({100 * des['gain_over_nearest']:+.3f} % by searching)",
                   f"{des['search']}\n{des['evaluated']} designs", "[bold green]best[/bold green]" if k == cat["best"] else "")
-    console.print(t)
+    print_table(console, t)
 
 
 def top_designs(problem: Problem, top: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -180,15 +180,17 @@ def render_catalog_top(cat: dict[str, Any], score_name: str, console) -> None:
 
     shown = _describe(cat["ratios"])
     t = Table(title=f"the top patterns with catalog ratios ({shown}), ranked by their catalog designs", show_lines=True)
-    for col, kw in (("catalog rank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
-                    ("bits", {}), ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
-                    ("vs continuous", {"justify": "right"}), ("vs nearest rounding", {"justify": "right"}), ("search", {})):
+    # (no bits column: the matrix shows the pattern; see render_limits_top)
+    for col, kw in (("catalog\nrank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
+                    ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
+                    ("vs continuous", {"justify": "right"}), ("vs nearest\nrounding", {"justify": "right"}), ("search", {})):
         t.add_column(col, **kw)
     for pos, k in enumerate(cat["order"]):
         d = cat["designs"][k]
         if d.get("error"):
-            t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], "", "", "", "", f"[red]{d['error']}[/red]")
+            t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), _fmt_pattern(d["pattern"]), "", "", "",
+                      f"[red]{d['error']}[/red]")
             continue
-        t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], _fmt_matrix(d["A"]), _fmt_num(d["score"]),
+        t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), _fmt_matrix(d["A"]), _fmt_num(d["score"]),
                   f"{-100 * d['loss']:+.3f} %", f"{100 * d['gain_over_nearest']:+.3f} %", d["search"])
-    console.print(t)
+    print_table(console, t)

@@ -16,7 +16,7 @@ import numpy as np
 from ._core import GearcapError
 from .bounded import bounded_design, bounded_designs, limits_spec
 from .config import Problem
-from .report import _fmt_matrix, _fmt_num, _fmt_pattern
+from .report import _fmt_matrix, _fmt_num, _fmt_pattern, print_table
 from .report_catalog import best_scored, rank_again, scored_design, top_designs
 
 __all__ = ["limit_results", "render_limits", "limits_ranking", "limited_designs", "render_limits_top", "POOL", "POOL_MAXMIN",
@@ -80,10 +80,16 @@ def _describe(spec) -> str:
 
 
 def _held(d: dict) -> str:
-    up = [f"({i}, {j})" for i, j in zip(*np.nonzero(np.asarray(d["at_upper"])))]
-    lo = [f"({i}, {j})" for i, j in zip(*np.nonzero(np.asarray(d["at_lower"])))]
-    parts = ([f"max: {' '.join(up)}"] if up else []) + ([f"min: {' '.join(lo)}"] if lo else [])
-    return "\n".join(parts) or "none"
+    """The pattern as a grid (as in the pattern column) with the entries held at a limit marked: ^ at
+    its ratio_max, v at its ratio_min, x inside, . not in the pattern (a list of (i, j) pairs wrapped
+    over several lines and was hard to read against the matrix beside it)."""
+    up, lo = np.asarray(d["at_upper"], bool), np.asarray(d["at_lower"], bool)
+    free = np.asarray(d["pattern"], bool)
+    grid = np.where(up, "^", np.where(lo, "v", np.where(free, "x", ".")))
+    return "\n".join(" ".join(row) for row in grid)
+
+
+_HELD = "at a limit\n(^ max, v min)"
 
 
 def render_limits(result: dict, console) -> None:
@@ -100,7 +106,7 @@ def render_limits(result: dict, console) -> None:
     for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}),
                     (what, {"justify": "right"}),
                     ("vs unlimited\n" + ("lowest A.C./bound" if multi else "A.C./bound"), {"justify": "right"}),
-                    ("entries at a limit", {}), ("", {})):
+                    (_HELD, {"no_wrap": True}), ("", {})):
         t.add_column(col, **kw)
     for k, d in enumerate(lim["designs"]):
         if d.get("error"):
@@ -111,7 +117,7 @@ def render_limits(result: dict, console) -> None:
             flag += "\n[yellow]not converged[/yellow]"
         t.add_row(f"limited, {d['label']}", _fmt_pattern(d["pattern"]), _fmt_matrix(d["A"]), _fmt_num(d["score"]),
                   f"{-100 * d['loss']:+.3f} %\n{np.min(d['ratio']):.6f}", _held(d), flag)
-    console.print(t)
+    print_table(console, t)
 
 
 def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patterns: int):
@@ -174,18 +180,20 @@ def render_limits_top(lim: dict[str, Any], score_name: str, console) -> None:
 
     t = Table(title=f"the top patterns within the ratio limits (max {_describe(lim['ratio_max'])}; min "
                     f"{_describe(lim['ratio_min'])}), ranked by their limited designs", show_lines=True)
-    for col, kw in (("limited rank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
-                    ("bits", {}), ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
-                    ("vs unlimited", {"justify": "right"}), ("entries at a limit", {})):
+    # (no bits column: the matrix shows the pattern, and 36 bits at n = 6 pushed the scores off the table)
+    for col, kw in (("limited\nrank", {"justify": "right"}), ("rank", {"justify": "right"}), ("pattern id", {"justify": "right"}),
+                    ("structure matrix A", {"no_wrap": True}), (score_name, {"justify": "right"}),
+                    ("vs unlimited", {"justify": "right"}), (_HELD, {"no_wrap": True})):
         t.add_column(col, **kw)
     for pos, k in enumerate(lim["order"]):
         d = lim["designs"][k]
         if d.get("error"):
-            t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], "", "", "", f"[red]{d['error']}[/red]")
+            t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), _fmt_pattern(d["pattern"]), "", "",
+                      f"[red]{d['error']}[/red]")
             continue
-        t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), d["bits"], _fmt_matrix(d["A"]), _fmt_num(d["score"]),
+        t.add_row(str(pos + 1), str(d["rank"]), str(d["pattern_id"]), _fmt_matrix(d["A"]), _fmt_num(d["score"]),
                   f"{-100 * d['loss']:+.3f} %", _held(d))
-    console.print(t)
+    print_table(console, t)
     if "examined" in lim:
         how = (f"no other pattern can rank among them (each pattern's unlimited {score_name} bounds its limited one)"
                if lim["exhaustive"] else

@@ -15,7 +15,7 @@ import numpy as np
 from ._core import GearcapError
 from .config import Problem
 from .motors import select_motors
-from .report import _fmt_matrix, _fmt_num, _fmt_pattern
+from .report import _fmt_matrix, _fmt_num, _fmt_pattern, print_table
 from .report_catalog import best_scored
 
 __all__ = ["motor_results", "render_motors"]
@@ -101,4 +101,4 @@ def render_motors(result: dict, console) -> None:
                   _fmt_num(d["score"]), vs, f"{', '.join(d['rule'])}\n{_fmt_num(d['rule_score'])}\n"
                   f"({100 * d['gain_over_rule']:+.3f} % by choosing)", search,
                   "[bold green]best[/bold green]" if k == mot["best"] else "")
-    console.print(t)
+    print_table(console, t)

@@ -18,7 +18,7 @@ import numpy as np
 from .capacity import log_acceleration_capacity, log_capacity_bound, reflected_inertia
 from .config import Problem
 from .postures import log_score, optimize_over_postures
-from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, _footer, _motor_rows, best_design
+from .report import _flags, _fmt_matrix, _fmt_num, _fmt_pattern, _footer, _motor_rows, best_design, print_table
 
 __all__ = ["posture_results", "render_postures", "score", "SCORE_NAMES", "MAX_POSTURE_ROWS"]
 
@@ -128,7 +128,7 @@ def render_postures(result: dict, console) -> None:
     if post.get("weights"):
         t.add_row("weights", "  ".join(_fmt_num(v) for v in post["weights"][:12]) + (" ..." if len(post["weights"]) > 12 else ""))
     _motor_rows(t, result["inputs"])
-    console.print(t)
+    print_table(console, t)
 
     d = Table(title="designs (one structure matrix for all postures)", show_lines=True)
     for col, kw in (("design", {}), ("pattern", {"no_wrap": True}), ("structure matrix A", {"no_wrap": True}),
@@ -142,7 +142,7 @@ def render_postures(result: dict, console) -> None:
         w = des["worst_posture"]
         d.add_row(f"optimal, {des['label']}", _fmt_pattern(des["pattern"]), _fmt_matrix(des["A"]), _fmt_num(des["score"]),
                   f"{des['ratio'][w]:.6f} ({names[w]})", "\n".join(_flags(des, k == r["best"], per_posture=True)))
-    console.print(d)
+    print_table(console, d)
 
     rows = _rows_shown(r)
     pt = Table(title="A.C./bound at each posture" + ("" if len(rows) == post["count"] else
@@ -163,5 +163,5 @@ def render_postures(result: dict, console) -> None:
         if r["best"] is not None:
             cells.append(f"{r['designs'][r['best']]['share_of_own_optimum'][k]:.6f}")
         pt.add_row(*cells)
-    console.print(pt)
+    print_table(console, pt)
     _footer(result, console, post["score"])

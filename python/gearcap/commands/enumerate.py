@@ -119,6 +119,7 @@ def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, 
     except ImportError:
         print(summary.format())
         return
+    from ..report import print_table
     from ..report_postures import SCORE_NAMES
 
     con = Console()
@@ -135,7 +136,7 @@ def _render(summary, name: str, family: str, elapsed: float, out, catalog=None, 
         t.add_row(str(r["rank"]), str(r["pattern_id"]), r["bits"], str(r["nonzeros"]), str(r["multiplicity"]),
                   f"{r['score']:.6g}", f"{r['ratio']:.9f}", "yes" if r["attains_bound"] else "no",
                   "yes" if r["triangle"] else "no")
-    con.print(t)
+    print_table(con, t)
     if limits:
         from ..report_limits import render_limits_top
 
