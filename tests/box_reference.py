@@ -1,6 +1,7 @@
 """Independent reference for gear ratios within limits: eq. (14) in numpy (`posture_reference.log_ac_np`)
-maximized by scipy's L-BFGS-B from many random starts over the free entries of A, with A's signs and
-each magnitude in [lo, hi] (tests of `gearcap.bounded_design` and `gearcap.select_motors`)."""
+maximized by scipy's L-BFGS-B from many random starts over the free entries of A, each magnitude in
+[lo, hi], with A's sign where lo > 0 and either sign where lo = 0 (tests of `gearcap.bounded_design` and
+`gearcap.select_motors`)."""
 
 from __future__ import annotations
 
@@ -18,27 +19,36 @@ def score(Mm, J, rot, A, weights=None, w_phi=None):
 
 
 def _box(A, lo, hi, starts, seed):
-    """The free entries' magnitudes as variables: A from them (A's signs), their limits, the starts (A
-    clipped, then log-uniform within the limits; an open end 30 times beyond the other end or A's entry)
-    and the limits as scipy bounds."""
+    """The free entries as variables x and A from them: an entry with a floor (lo > 0) keeps A's sign and
+    x is its magnitude, in [lo, hi]; one without (lo = 0) may take either sign and x is its signed value, in
+    [-hi, hi] (the limits are on magnitudes). Also the bounds on x, the starts (A clipped, then
+    log-uniform magnitudes within the limits, each entry without a floor with a random sign; an open end
+    30 times beyond the other end or A's entry) and the bounds for scipy."""
     rows, cols = np.nonzero(A)
     sg = np.sign(A[rows, cols])
     l, h = lo[rows, cols], hi[rows, cols]
+    either = l == 0
     top = np.where(np.isfinite(h), h, np.maximum(l, np.abs(A[rows, cols])) * 30)
     bottom = np.where(l > 0, l, np.minimum(top, np.abs(A[rows, cols])) / 30)
     rng = np.random.default_rng(seed)
-    x0s = [np.clip(np.abs(A[rows, cols]), bottom, top)] + [np.exp(rng.uniform(np.log(bottom), np.log(top))) for _ in range(starts)]
+    first = np.clip(np.abs(A[rows, cols]), bottom, top)
+    x0s = [np.where(either, sg * first, first)]
+    for _ in range(starts):
+        m = np.exp(rng.uniform(np.log(bottom), np.log(top)))
+        x0s.append(np.where(either, rng.choice([-1.0, 1.0], size=m.size) * m, m))
+    xl, xh = np.where(either, -h, l), h
 
-    def design(m):
+    def design(x):
         B = np.zeros_like(A)
-        B[rows, cols] = sg * m
+        B[rows, cols] = np.where(either, x, sg * x)
         return B
 
-    return design, l, h, x0s, list(zip(l, np.where(np.isfinite(h), h, None)))
+    return design, xl, xh, x0s, [(a, b if np.isfinite(b) else None) for a, b in zip(np.where(np.isfinite(xl), xl, -np.inf), xh)]
 
 
 def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None):
-    """max of eq. (14) over A's free entries with A's signs and |entry| in [lo, hi] (L-BFGS-B, random starts)."""
+    """max of eq. (14) over A's free entries with |entry| in [lo, hi] (A's signs where lo > 0, either sign
+    elsewhere; L-BFGS-B, random starts)."""
     design, _, _, x0s, bounds = _box(A, lo, hi, starts, seed)
 
     def f(m):
@@ -57,7 +67,7 @@ def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None
 def scipy_box_maxmin(Mm, J, rot, A, lo, hi, ratio=False, starts=12, seed=1):
     """max over the same box of min_k log A.C._k (or of min_k log(A.C._k / bound_k) with ``ratio``):
     SLSQP on the epigraph form (max t s.t. log A.C._k >= t) from the clipped A and random starts, each
-    polished by Nelder-Mead on the min itself (in log-magnitudes, clipped into the box)."""
+    polished by Nelder-Mead on the min itself (clipped into the box)."""
     from posture_reference import log_bound_np
 
     Mm = np.asarray(Mm, float)
@@ -79,13 +89,11 @@ def scipy_box_maxmin(Mm, J, rot, A, lo, hi, ratio=False, starts=12, seed=1):
         cons = {"type": "ineq", "fun": lambda z: lac(z[:-1]) - z[-1]}
         r = minimize(lambda z: -z[-1], z0, method="SLSQP", bounds=bounds, constraints=[cons],
                      options={"ftol": 1e-15, "maxiter": 2000})
-        m = np.clip(r.x[:-1], l, np.where(np.isfinite(h), h, np.inf))
-        # polish the min directly (SLSQP stops at its tolerance on the epigraph)
-        u0 = np.log(np.maximum(m, 1e-300))
-        lo_u, hi_u = np.log(np.maximum(l, 1e-300)), np.log(np.where(np.isfinite(h), h, 1e300))
-        p = minimize(lambda u: -worst(np.exp(np.clip(u, lo_u, hi_u))), u0, method="Nelder-Mead",
+        m = np.clip(r.x[:-1], l, h)
+        # polish the min directly (SLSQP stops at its tolerance on the epigraph), clipped into the box
+        p = minimize(lambda u: -worst(np.clip(u, l, h)), m, method="Nelder-Mead",
                      options={"xatol": 1e-12, "fatol": 1e-15, "maxiter": 20000, "maxfev": 40000})
-        for cand in (m, np.exp(np.clip(p.x, lo_u, hi_u))):
+        for cand in (m, np.clip(p.x, l, h)):
             v = worst(cand)
             if v > best_v:
                 best_v = v

@@ -98,7 +98,13 @@ def test_random_limits_against_scipy_multistart(n, pattern, seed):
     free = A != 0
     m = np.abs(res.A)[free]
     assert np.all(m <= hi[free] * (1 + 1e-12)) and np.all(m >= lo[free] * (1 - 1e-12))
-    assert np.all(np.sign(res.A)[free] * np.sign(A)[free] >= 0) and np.all(res.A[~free] == 0)  # A's signs (or 0)
+    assert np.all(res.A[~free] == 0)
+    # an entry with a floor keeps A's sign, up to its column's sign (a column may be flipped as a whole:
+    # A.C. does not change); the others may change theirs
+    floored = free & (lo > 0)
+    for j in range(n):
+        rel = np.sign(res.A[floored[:, j], j]) * np.sign(A[floored[:, j], j])
+        assert np.all(rel == rel[:1]), (j, res.A, A)
     assert res.log_score <= res.log_score_continuous + 1e-12
 
 

@@ -2,23 +2,27 @@
 
 The unconstrained optimum can ask for ratios nobody builds: a wrist motor with a tiny rotor inertia
 may want 400:1, and a motor's top speed caps the ratio at (motor speed) / (joint speed needed).
-`bounded_design` takes the continuous optimum A (e.g. ``gearcap.optimize(...).A``) and maximizes
-log A.C. over the free entries of A's pattern, each with A's sign and a magnitude within its limits
-(a box), by a projected Newton method (Bertsekas 1982) in the solver's well-scaled variables
-Y = diag(s)^-1 A diag(I)^1/2, s_i = sqrt(M_m,ii) (docs/solver.md): the entries at a limit whose
-gradient pushes outwards are held there, the others take a Newton step with the Hessian of
-docs/solver.md ("Derivatives"), its eigenvalues made negative where they are not, and an Armijo
-search along the projected path. It stops when the projected gradient is below ``tol``: a
-Karush-Kuhn-Tucker point of the box problem.
+`bounded_design` takes the continuous optimum A (e.g. ``gearcap.optimize(...).A``) and maximizes log
+A.C. over the free entries of A's pattern, each with a magnitude within its limits (a box: an entry
+whose ratio_min is 0 in [-ratio_max, ratio_max], since within limits the best signs need not be the
+continuous optimum's; one with a floor keeps A's sign), by a projected Newton method (Bertsekas 1982)
+in the solver's well-scaled variables Y = diag(s)^-1 A diag(I)^1/2, s_i = sqrt(M_m,ii)
+(docs/solver.md): the entries at a limit whose gradient pushes outwards are held there, the others take
+a Newton step with the Hessian of docs/solver.md ("Derivatives"), its eigenvalues made negative where
+they are not, and an Armijo search along the projected path. It stops when the projected gradient is
+below ``tol``: a Karush-Kuhn-Tucker point of the box problem.
 
-The problem is not concave, so it runs from several starts and keeps the best: A clipped into the
-box, every entry at the geometric middle of its interval, and ``starts`` log-uniform random points
-in the box (16 by default; every second one with entries that may be 0 switched off at random;
-seeded: the result is deterministic). Where A already lies inside the box it is the answer (the
-continuous optimum is the best over a larger set), once its gradient is checked to vanish there;
-any other A is a start like the others, and the result is never below it. (16, not 8: on 400 test
-designs, n = 3..6, limits cutting into the optimum, 8 random starts missed the best maximum found
-on 1 or 2 depending on the draws, by up to 0.17 in log A.C.; 16 and more missed none.)
+The problem is not concave, so it runs from several starts and keeps the best: A clipped into the box,
+every entry at the geometric middle of its interval, and ``starts`` log-uniform random points in the
+box (24 by default; every second one with entries that may be 0 switched off at random, and half of
+them with random signs on the entries that may change sign; seeded: the result is deterministic; the
+result's columns are signed as `gearcap.optimize` signs them, largest-magnitude entry positive). Where
+A already lies inside the box it is the answer (the continuous optimum is the best over a larger set),
+once its gradient is checked to vanish there; any other A is a start like the others, and the result is
+never below it. (24: on 400 test designs, n = 3..6, limits cutting into the optimum, with A's signs
+kept 8 random starts missed the best maximum found on 1 or 2, by up to 0.17 in log A.C., and 16 none;
+with the signs free as well, 16 starts missed it on 1 to 4 designs depending on which starts draw signs
+(by up to 0.19), 24 on none, 32 and 64 on 1 by 0.003.)
 
 With K postures (Mm, JtWJ of shape (K, n, n)) it maximizes the weighted mean of log A.C.
 (``objective="mean_log"``), or the smallest A.C. ("worst") or A.C./bound ("worst_ratio") over the
@@ -134,7 +138,8 @@ def limits_spec(lim: np.ndarray):
 
 def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
                    weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> BoundedResult:
-    """The best structure matrix with A's pattern and signs whose entries' magnitudes lie within the limits.
+    """The best structure matrix with A's pattern whose entries' magnitudes lie within the limits (entries
+    with a floor keep A's signs; the others may change theirs).
 
     ``ratio_max`` / ``ratio_min``: a number, ``{"diagonal": x, "off_diagonal": y}``, n numbers (one per
     joint) or an (n, n) matrix (`parse_limits`); magnitudes, inf / 0 for none. ``A``: the continuous
@@ -167,7 +172,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     mm, jj, multi = design_inputs(Mm, JtWJ, objective, weights, n, "A")
     maxmin = objective != "mean_log"
     if starts is None:  # the max-min within a box has more maxima than the mean (module docstring)
-        starts = 24 if maxmin else 16
+        starts = 24
     if ratio_max is None and ratio_min is None:
         raise GearcapError("ratio_max, ratio_min: give at least one limit (without limits use gearcap.optimize)")
     for v, nm in ((starts, "starts"), (seed, "seed")):
@@ -215,10 +220,14 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     C = mmk / s[None, :, None] / s[None, None, :]
     to_y = np.sqrt(rot)[:, None, :] / s[None, :, None]  # (B, n, n): y = a * to_y, entry by entry
     sign = np.where(a < 0, -1.0, 1.0)
-    # each box in y, oriented by A's signs: lower <= y <= upper (0 off the pattern)
+    # each box in y: lower <= y <= upper (0 off the pattern). An entry that may be 0 (ratio_min 0) may take
+    # either sign, [-max, max]: the limits are on magnitudes, and within them the best signs need not be the
+    # continuous optimum's (scipy over the signed box found up to 0.37 more log A.C. on cyclic bands and
+    # some upper patterns, n = 3-4, cap at the 60 % quantile of |A|). One with a floor keeps A's sign.
     m_lo, m_hi = np.where(free, lo * to_y, 0.0), np.where(free, hi * to_y, 0.0)
-    L = np.where(sign > 0, m_lo, -m_hi)
-    U = np.where(sign > 0, m_hi, -m_lo)
+    either = free & (lo == 0)
+    L = np.where(either, -m_hi, np.where(sign > 0, m_lo, -m_hi))
+    U = np.where(either, m_hi, np.where(sign > 0, m_hi, -m_lo))
     y0 = a * to_y
     inside = np.all((y0 >= L) & (y0 <= U), axis=(1, 2))
     Cb = np.ascontiguousarray(np.broadcast_to(C, (B,) + C.shape))
@@ -239,7 +248,8 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     gnorm = np.zeros(B)
     iters = np.zeros(B, np.int64)
     if todo.size:
-        Y0 = _start_points(y0[todo], L[todo], U[todo], sign[todo], free[todo], starts, seed)
+        Y0 = _start_points(y0[todo], L[todo], U[todo], m_lo[todo], m_hi[todo], sign[todo], free[todo], either[todo],
+                           starts, seed)
         offsets = None
         if maxmin:
             # per-design offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
@@ -254,7 +264,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             if not math.isfinite(fs[q, k]):
                 raise GearcapError(f"ratio_max, ratio_min: no start within the limits gives an invertible A (A.C. > 0)"
                                    f"{f' for design {b}' if B > 1 else ''}; widen the limits")
-            A_best[b] = np.where(free[b], ys[q, k] / to_y[b], 0.0)
+            A_best[b] = _canonical_columns(np.where(free[b], ys[q, k] / to_y[b], 0.0))
             conv[b], gnorm[b], iters[b] = convs[q, k], pgs[q, k], its[q].sum()
     lac = log_ac_of(A_best)
     sc = score(lac)
@@ -293,24 +303,36 @@ def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
     return best
 
 
-def _start_points(y0, L, U, sign, free, starts: int, seed: int) -> np.ndarray:
+def _canonical_columns(A: np.ndarray) -> np.ndarray:
+    """A with each column's sign flipped where its largest-magnitude entry is negative (as `gearcap.optimize`
+    reports A): A.C. does not change, and the limits are on magnitudes, so the design stays within them."""
+    n = A.shape[0]
+    big = A[np.argmax(np.abs(A), axis=0), np.arange(n)]
+    return A * np.where(big < 0, -1.0, 1.0)[None, :]
+
+
+def _start_points(y0, L, U, m_lo, m_hi, sign, free, either, starts: int, seed: int) -> np.ndarray:
     """(B, starts + 2, n, n) starts: A clipped into the box; every entry at the (geometric) middle of its
-    interval; random log-uniform points, where every second one also switches off (sets to 0) each entry
-    that may be 0 (ratio_min 0) with probability 1/2: a maximum with an entry at 0 is a sparser gearing,
-    whose basin log-uniform points never reach. The random draws depend only on ``seed`` and n (the same
-    for every design), so a design's starts do not depend on the batch it comes in."""
-    mag_lo = np.where(sign > 0, L, -U)
-    mag_hi = np.where(sign > 0, U, -L)
+    magnitudes' interval with A's sign; random log-uniform magnitudes, where every second start also
+    switches off (sets to 0) each entry that may be 0 (ratio_min 0) with probability 1/2 (a maximum with an
+    entry at 0 is a sparser gearing, whose basin log-uniform points never reach), and every other pair of
+    random starts gives each entry that may take either sign (``either``) a random sign. ``L``, ``U``: the box in y;
+    ``m_lo``, ``m_hi``: the magnitudes' limits in y. The random draws depend only on ``seed`` and n (the
+    same for every design), so a design's starts do not depend on the batch it comes in."""
     # an open end: at most a factor e^3 beyond the other end (or beyond A's own entry)
-    top = np.where(np.isfinite(mag_hi), mag_hi, np.maximum(mag_lo, np.abs(y0)) * math.e ** 3)
-    bottom = np.where(mag_lo > 0, mag_lo, np.minimum(top, np.abs(y0)) * math.e ** -3)
+    top = np.where(np.isfinite(m_hi), m_hi, np.maximum(m_lo, np.abs(y0)) * math.e ** 3)
+    bottom = np.where(m_lo > 0, m_lo, np.minimum(top, np.abs(y0)) * math.e ** -3)
     n = y0.shape[-1]
     rng = np.random.default_rng(seed)
     u = rng.random((starts, n, n))
     off = (rng.random((starts, n, n)) < 0.5) & (np.arange(starts) % 2 == 1)[:, None, None]
+    # half the random starts (k mod 4 in 2, 3: with and without entries off) draw random signs, the other
+    # half keep A's: with every start's signs random, one of the 400 test designs lost the best maximum
+    flip = np.where((rng.random((starts, n, n)) < 0.5) & (np.arange(starts) % 4 >= 2)[:, None, None], -1.0, 1.0)
+    sgn = np.where(either[:, None], flip[None] * sign[:, None], sign[:, None])  # (B, starts, n, n)
     open_ = free & (bottom > 0)  # an entry limited to exactly 0 stays there
     lb, lt = np.log(np.where(open_, bottom, 1.0)), np.log(np.where(open_, top, 1.0))
-    rand = np.where(open_[:, None], sign[:, None] * np.exp(lb[:, None] + u[None] * (lt - lb)[:, None]), 0.0)
-    rand = np.where(off[None] & (mag_lo == 0)[:, None], 0.0, rand)
+    rand = np.where(open_[:, None], sgn * np.exp(lb[:, None] + u[None] * (lt - lb)[:, None]), 0.0)
+    rand = np.where(off[None] & (m_lo == 0)[:, None], 0.0, rand)
     middle = np.where(free, sign * np.sqrt(bottom * top), 0.0)
     return np.concatenate([np.clip(y0, L, U)[:, None], middle[:, None], rand], axis=1)
