@@ -40,7 +40,7 @@ def _limits(rng, A):
 
 
 def part_a(designs: int, seed: int) -> None:
-    print("(a) bounded_design against scipy L-BFGS-B (18 starts each), per design")
+    print("(a) bounded_design against scipy L-BFGS-B (26 starts each: as many as gearcap runs), per design")
     print(f"{'n':>2} {'pattern':>9} {'gearcap ms':>10} {'scipy ms':>9} {'ratio':>6} {'sp better':>9} {'max sp gain':>11} "
           f"{'gc better':>9} {'max gc gain':>11}")
     for n in (3, 6):
@@ -57,7 +57,7 @@ def part_a(designs: int, seed: int) -> None:
                 res = gearcap.bounded_design(Mm, J, rot, A, ratio_max=hi, ratio_min=lo)
                 t_gc += time.perf_counter() - t
                 t = time.perf_counter()
-                ref = scipy_box(Mm, J, rot, A, lo, hi, starts=17, seed=int(rng.integers(1 << 30)))
+                ref = scipy_box(Mm, J, rot, A, lo, hi, starts=25, seed=int(rng.integers(1 << 30)))
                 t_sp += time.perf_counter() - t
                 d = ref - res.log_score
                 if d > 1e-9:
@@ -121,7 +121,7 @@ def part_c(seed: int) -> None:
             # the baseline: scipy within the same limits for three of the patterns solved
             t = time.perf_counter()
             for des in designs[:3]:
-                scipy_box(Mm, J, rot, np.asarray(des["A"]), prob.ratio_min, prob.ratio_max, starts=17)
+                scipy_box(Mm, J, rot, np.asarray(des["A"]), prob.ratio_min, prob.ratio_max, starts=25)
             t_sp = (time.perf_counter() - t) / 3
             print(f"{n:>2} {family:>7} {floor:>5g} {summ.patterns:>8} {t_sweep:>7.2f} {lim['examined']:>8} "
                   f"{str(lim['exhaustive']):>10} {100 * np.expm1(lim['gap'] or 0.0):>6.2f} {t_lim:>8.2f} {1e3 * t_lim / lim['examined']:>10.2f} {new:>13} "
