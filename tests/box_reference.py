@@ -46,22 +46,37 @@ def _box(A, lo, hi, starts, seed):
     return design, xl, xh, x0s, [(a, b if np.isfinite(b) else None) for a, b in zip(np.where(np.isfinite(xl), xl, -np.inf), xh)]
 
 
+def sign_choices(A, lo):
+    """A with every choice of signs of its entries with a floor (lo > 0), up to flipping whole columns
+    (which leaves A.C. unchanged): such an entry cannot pass through 0, so each choice is its own box."""
+    out = []
+    floored = (A != 0) & (lo > 0)
+    flippable = np.argwhere(floored & (np.cumsum(floored, axis=0) > 1))
+    for code in range(2 ** len(flippable)):
+        B = A.copy()
+        for bit, (i, j) in enumerate(flippable):
+            if code >> bit & 1:
+                B[i, j] = -B[i, j]
+        out.append(B)
+    return out
+
+
 def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None):
-    """max of eq. (14) over A's free entries with |entry| in [lo, hi] (A's signs where lo > 0, either sign
-    elsewhere; L-BFGS-B, random starts)."""
-    design, _, _, x0s, bounds = _box(A, lo, hi, starts, seed)
+    """max of eq. (14) over A's free entries with |entry| in [lo, hi] (either sign; an entry with a floor
+    keeps one sign per box, and every choice of them is searched: `sign_choices`; L-BFGS-B, random starts)."""
+    best = -np.inf
+    for As in sign_choices(np.asarray(A, float), lo):
+        design, _, _, x0s, bounds = _box(As, lo, hi, starts, seed)
 
-    def f(m):
-        v = score(Mm, J, rot, design(m), weights, w_phi)
-        return -v if np.isfinite(v) else 1e300
+        def f(m):
+            v = score(Mm, J, rot, design(m), weights, w_phi)
+            return -v if np.isfinite(v) else 1e300
 
-    best = None
-    for x0 in x0s:
-        o = minimize(f, x0, method="L-BFGS-B", bounds=bounds,
-                     options=dict(ftol=1e-15, gtol=1e-11, maxiter=20000))
-        if best is None or o.fun < best.fun:
-            best = o
-    return -best.fun
+        for x0 in x0s:
+            o = minimize(f, x0, method="L-BFGS-B", bounds=bounds,
+                         options=dict(ftol=1e-15, gtol=1e-11, maxiter=20000))
+            best = max(best, -o.fun)
+    return best
 
 
 def scipy_box_maxmin(Mm, J, rot, A, lo, hi, ratio=False, starts=12, seed=1):

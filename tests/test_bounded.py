@@ -99,12 +99,6 @@ def test_random_limits_against_scipy_multistart(n, pattern, seed):
     m = np.abs(res.A)[free]
     assert np.all(m <= hi[free] * (1 + 1e-12)) and np.all(m >= lo[free] * (1 - 1e-12))
     assert np.all(res.A[~free] == 0)
-    # an entry with a floor keeps A's sign, up to its column's sign (a column may be flipped as a whole:
-    # A.C. does not change); the others may change theirs
-    floored = free & (lo > 0)
-    for j in range(n):
-        rel = np.sign(res.A[floored[:, j], j]) * np.sign(A[floored[:, j], j])
-        assert np.all(rel == rel[:1]), (j, res.A, A)
     assert res.log_score <= res.log_score_continuous + 1e-12
 
 
@@ -581,3 +575,30 @@ def test_tables_of_a_6dof_family_within_limits_print_every_number(tmp_path, caps
     assert "\u2026" not in narrow
     for d in lim["designs"]:
         assert _fmt_num(d["score"]) in narrow and all(_fmt_num(v) in narrow for v in np.asarray(d["A"]).ravel())
+
+
+@pytest.mark.parametrize("seed", [0, 3, 6, 7])
+def test_floors_above_the_optimum_try_the_other_signs(seed, monkeypatch):
+    """Floors on the couplings at 1.5 times the largest unlimited coupling (n = 3, full pattern): an entry
+    with a floor cannot pass through 0, so each choice of signs is its own box, and the best can be another
+    one than the unlimited optimum's. The result equals scipy over every choice of signs (up to column
+    flips); on seeds 3, 6 and 7 it is above the best design with A's signs (bounded_design limited to one
+    sign variant), so this shows the variants at work."""
+    import gearcap.bounded as gb
+
+    rng = np.random.default_rng(seed)
+    Mm, J, rot = random_mechanism(rng, 3, None, rot_decades=(-4.0, -2.0))
+    A = gearcap.optimize(Mm, J, rot, "full", thorough=True).A
+    off = ~np.eye(3, dtype=bool)
+    lo = np.where(off, 1.5 * np.max(np.abs(A[off])), 0.0)
+    res = bounded_design(Mm, J, rot, A, ratio_min=lo)
+    ref = _scipy_box(Mm, J, rot, A, lo, np.full((3, 3), np.inf), starts=6)
+    assert res.log_score == pytest.approx(ref, abs=1e-7)
+    free = A != 0
+    assert np.all(np.abs(res.A)[free & off] >= lo[free & off] * (1 - 1e-12))
+    monkeypatch.setattr(gb, "_SIGN_VARIANTS", 1)
+    kept = bounded_design(Mm, J, rot, A, ratio_min=lo)
+    if seed == 0:
+        assert res.log_score == pytest.approx(kept.log_score, abs=1e-9)  # A's signs were the best here
+    else:
+        assert res.log_score > kept.log_score + 1e-2

@@ -3,14 +3,16 @@
 The unconstrained optimum can ask for ratios nobody builds: a wrist motor with a tiny rotor inertia
 may want 400:1, and a motor's top speed caps the ratio at (motor speed) / (joint speed needed).
 `bounded_design` takes the continuous optimum A (e.g. ``gearcap.optimize(...).A``) and maximizes log
-A.C. over the free entries of A's pattern, each with a magnitude within its limits (a box: an entry
-whose ratio_min is 0 in [-ratio_max, ratio_max], since within limits the best signs need not be the
-continuous optimum's; one with a floor keeps A's sign), by a projected Newton method (Bertsekas 1982)
-in the solver's well-scaled variables Y = diag(s)^-1 A diag(I)^1/2, s_i = sqrt(M_m,ii)
-(docs/solver.md): the entries at a limit whose gradient pushes outwards are held there, the others take
-a Newton step with the Hessian of docs/solver.md ("Derivatives"), its eigenvalues made negative where
-they are not, and an Armijo search along the projected path. It stops when the projected gradient is
-below ``tol``: a Karush-Kuhn-Tucker point of the box problem.
+A.C. over the free entries of A's pattern, each with a magnitude within its limits and any signs, since
+within limits the best signs need not be the continuous optimum's (a box: an entry whose ratio_min is 0
+in [-ratio_max, ratio_max]; an entry with a floor cannot pass through 0, so each choice of their signs,
+up to flipping whole columns, is its own box: all of them up to `_SIGN_VARIANTS`, else A's and random
+ones), by a projected Newton method (Bertsekas 1982) in the solver's well-scaled variables Y =
+diag(s)^-1 A diag(I)^1/2, s_i = sqrt(M_m,ii) (docs/solver.md): the entries at a limit whose gradient
+pushes outwards are held there, the others take a Newton step with the Hessian of docs/solver.md
+("Derivatives"), its eigenvalues made negative where they are not, and an Armijo search along the
+projected path. It stops when the projected gradient is below ``tol``: a Karush-Kuhn-Tucker point of
+the box problem.
 
 The problem is not concave, so it runs from several starts and keeps the best: A clipped into the box,
 every entry at the geometric middle of its interval, and ``starts`` log-uniform random points in the
@@ -63,7 +65,8 @@ class BoundedResult:
     ``log_score``: log A.C. (one posture) or the log of the posture objective (K postures); ``log_ac``
     a float or (K,). ``at_lower`` / ``at_upper``: (n, n) bool, the entries held at a limit.
     ``grad_norm``: the projected gradient's largest entry in the scaled variables (<= tol when
-    ``converged``). ``runs``: starts run; ``iterations``: Newton iterations over all runs.
+    ``converged``). ``runs``: runs made (starts times sign variants); ``iterations``: Newton iterations
+    over all runs.
     """
 
     A: np.ndarray
@@ -138,8 +141,9 @@ def limits_spec(lim: np.ndarray):
 
 def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
                    weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> BoundedResult:
-    """The best structure matrix with A's pattern whose entries' magnitudes lie within the limits (entries
-    with a floor keep A's signs; the others may change theirs).
+    """The best structure matrix with A's pattern whose entries' magnitudes lie within the limits, with any
+    signs (entries without a floor may pass through 0; those with one are tried in each sign choice, at
+    most `_SIGN_VARIANTS` of them).
 
     ``ratio_max`` / ``ratio_min``: a number, ``{"diagonal": x, "off_diagonal": y}``, n numbers (one per
     joint) or an (n, n) matrix (`parse_limits`); magnitudes, inf / 0 for none. ``A``: the continuous
@@ -223,7 +227,8 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     # each box in y: lower <= y <= upper (0 off the pattern). An entry that may be 0 (ratio_min 0) may take
     # either sign, [-max, max]: the limits are on magnitudes, and within them the best signs need not be the
     # continuous optimum's (scipy over the signed box found up to 0.37 more log A.C. on cyclic bands and
-    # some upper patterns, n = 3-4, cap at the 60 % quantile of |A|). One with a floor keeps A's sign.
+    # some upper patterns, n = 3-4, cap at the 60 % quantile of |A|). One with a floor has A's sign here;
+    # its other sign is another box (`_sign_variants`).
     m_lo, m_hi = np.where(free, lo * to_y, 0.0), np.where(free, hi * to_y, 0.0)
     either = free & (lo == 0)
     L = np.where(either, -m_hi, np.where(sign > 0, m_lo, -m_hi))
@@ -242,30 +247,43 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
                                   max_iter=1)
         stationary[ii] = r0["converged"][:, 0] & (r0["iterations"][:, 0] == 0)
     todo = np.flatnonzero(~stationary)
-    R = starts + 2
     A_best = a.copy()
     conv = np.ones(B, bool)
     gnorm = np.zeros(B)
     iters = np.zeros(B, np.int64)
+    runs = np.zeros(B, np.int64)
     if todo.size:
-        Y0 = _start_points(y0[todo], L[todo], U[todo], m_lo[todo], m_hi[todo], sign[todo], free[todo], either[todo],
-                           starts, seed)
+        # each design once per sign variant of its entries with a floor (`_sign_variants`), every variant
+        # its own box and the same starts with its signs
+        variants = [_sign_variants(sign[b], free[b] & (lo > 0), seed) for b in todo]
+        owner = np.repeat(todo, [len(v) for v in variants])
+        sg = np.concatenate(variants)
+        flipped = sg != sign[owner]
+        Lv = np.where(either[owner], L[owner], np.where(sg > 0, m_lo[owner], -m_hi[owner]))
+        Uv = np.where(either[owner], U[owner], np.where(sg > 0, m_hi[owner], -m_lo[owner]))
+        Y0 = _start_points(np.where(flipped, -y0[owner], y0[owner]), Lv, Uv, m_lo[owner], m_hi[owner], sg, free[owner],
+                           either[owner], starts, seed)
         offsets = None
         if maxmin:
             # per-design offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
-            lac0 = (log_ac_of(a)[todo] - (0.0 if log_bound is None else log_bound[todo])).reshape(todo.size, -1)
-            Yg = y0[todo]
-            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[todo] + (Yg @ np.swapaxes(Yg, -1, -2))[:, None])[1]
+            lac0 = (log_ac_of(a)[owner] - (0.0 if log_bound is None else log_bound[owner])).reshape(owner.size, -1)
+            Yg = y0[owner]
+            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[owner] + (Yg @ np.swapaxes(Yg, -1, -2))[:, None])[1]
             offsets = np.ascontiguousarray(lac0 - F0)
-        out = _core.bounded_newton(Cb[todo], list(wts), pat[todo], Y0, L[todo], U[todo], offsets, tol=tol, max_iter=_MAX_ITER)
+        out = _core.bounded_newton(Cb[owner], list(wts), pat[owner], Y0, Lv, Uv, offsets, tol=tol, max_iter=_MAX_ITER)
         ys, fs, convs, pgs, its = (out[k] for k in ("y", "f", "converged", "grad_norm", "iterations"))
+        first = np.concatenate([[0], np.cumsum([len(v) for v in variants])])
         for q, b in enumerate(todo):
-            k = _best_run(fs[q], convs[q])
-            if not math.isfinite(fs[q, k]):
+            rows = slice(first[q], first[q + 1])  # this design's variants, their runs in order
+            f, c = fs[rows].ravel(), convs[rows].ravel()
+            k = _best_run(f, c)
+            if not math.isfinite(f[k]):
                 raise GearcapError(f"ratio_max, ratio_min: no start within the limits gives an invertible A (A.C. > 0)"
                                    f"{f' for design {b}' if B > 1 else ''}; widen the limits")
-            A_best[b] = _canonical_columns(np.where(free[b], ys[q, k] / to_y[b], 0.0))
-            conv[b], gnorm[b], iters[b] = convs[q, k], pgs[q, k], its[q].sum()
+            y = ys[rows].reshape(-1, n, n)[k]
+            A_best[b] = _canonical_columns(np.where(free[b], y / to_y[b], 0.0))
+            conv[b], gnorm[b], iters[b] = c[k], pgs[rows].ravel()[k], its[rows].sum()
+            runs[b] = f.size
     lac = log_ac_of(A_best)
     sc = score(lac)
     # never below a given design that already lies within the limits (the barrier path ends within K mu of it)
@@ -285,7 +303,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         results.append(BoundedResult(A=A_best[b].copy(), log_score=float(sc[b]),
                                      log_ac=lac[b].copy() if multi else float(lac[b]), log_score_continuous=float(s_cont[b]),
                                      at_lower=at_lo, at_upper=at_hi, converged=bool(conv[b]), grad_norm=float(gnorm[b]),
-                                     iterations=int(iters[b]), runs=0 if stationary[b] else R))
+                                     iterations=int(iters[b]), runs=int(runs[b])))
     return results
 
 
@@ -301,6 +319,34 @@ def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
         elif f[k] > fb:
             best = k
     return best
+
+
+#: at most this many sign variants of a design's entries with a floor (all of them where there are no more)
+_SIGN_VARIANTS = 8
+
+
+def _sign_variants(sign: np.ndarray, floored: np.ndarray, seed: int) -> np.ndarray:
+    """(V, n, n) sign matrices: A's signs first, then those with some entries with a floor flipped. Such an
+    entry cannot pass through 0 on its way to the other sign (its magnitude is at least the floor), so
+    each sign choice is its own box; a floor above the optimum's magnitude can make the other sign the
+    better one (on 24 random n = 2-3 designs with floors on the couplings, scipy over every sign choice
+    beat A's signs on 2, by up to 0.18 in log A.C.). Flipping a whole column changes nothing, so each
+    column's first entry with a floor keeps its sign; the others' 2^m choices are all taken where
+    2^m <= `_SIGN_VARIANTS`, else A's signs and `_SIGN_VARIANTS` - 1 random ones (drawn from ``seed``,
+    n and m only: the same for a design in any batch)."""
+    flippable = floored & (np.cumsum(floored, axis=0) > 1)
+    idx = np.flatnonzero(flippable.ravel())
+    m = idx.size
+    if m == 0:
+        return sign[None].copy()
+    if 2 ** m <= _SIGN_VARIANTS:
+        bits = (np.arange(2 ** m)[:, None] >> np.arange(m)[None]) & 1 == 1
+    else:
+        rng = np.random.default_rng([seed, sign.shape[0], m])
+        bits = np.concatenate([np.zeros((1, m), bool), rng.random((_SIGN_VARIANTS - 1, m)) < 0.5])
+    out = np.repeat(sign.reshape(1, -1), bits.shape[0], axis=0)
+    out[:, idx] = np.where(bits, -out[:, idx], out[:, idx])
+    return out.reshape(-1, *sign.shape)
 
 
 def _canonical_columns(A: np.ndarray) -> np.ndarray:
