@@ -602,3 +602,37 @@ def test_floors_above_the_optimum_try_the_other_signs(seed, monkeypatch):
         assert res.log_score == pytest.approx(kept.log_score, abs=1e-9)  # A's signs were the best here
     else:
         assert res.log_score > kept.log_score + 1e-2
+
+
+def test_enumerate_within_a_cap_is_bounded_by_the_union_of_the_family(tmp_path, capsys, monkeypatch):
+    """A cap only (no floors): every upper pattern's box is the full upper triangle's box with some entries
+    held at 0, so that pattern's limited score bounds them all. With a pool of 2 of the 8 patterns of
+    n = 3, the reported gap is sound against the brute force (scipy over every pattern within the limits)
+    and no wider than the union's brute-force score allows, where the unlimited scores alone would leave
+    the gap to the next pattern's unlimited score."""
+    import gearcap.report_limits as rl
+    from gearcap.enumerate import pattern_from_id, pattern_id
+
+    monkeypatch.setattr(rl, "POOL_BATCH", 1)
+    cfg, Mm, J, rot = _cfg3()
+    A = gearcap.optimize(Mm, J, rot, "upper").A
+    cap = float(np.median(np.abs(A[A != 0])))
+    hi = np.full((3, 3), cap)
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    argv = ["enumerate", str(src), "--family", "upper", "--top", "2", "--no-progress", "--json", "--ratio-max", repr(cap)]
+    assert main(argv + ["--limits-pool", "3"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    lim = doc["limits"]
+    ref = _family_within_limits(Mm, J, rot, "upper", 3, np.zeros((3, 3)), hi)
+    best = sorted(ref.values(), reverse=True)
+    got = [np.log(d["score"]) for d in lim["designs"]]
+    union = ref[pattern_id(np.triu(np.ones((3, 3), bool)))]
+    assert union == pytest.approx(best[0], abs=1e-8)  # the union is the best pattern within a cap
+    if not lim["exhaustive"]:
+        assert best[0] <= got[1] + lim["gap"] + 1e-8  # sound
+        assert lim["gap"] <= union - got[1] + 1e-8  # and bounded by the union
+        unl = sorted((gearcap.optimize(Mm, J, rot, pattern_from_id(p, 3), thorough=True).log_ac for p in ref), reverse=True)
+        assert lim["gap"] < unl[3] - got[1] - 1e-6  # tighter than the 4th pattern's unlimited score allows
+    else:
+        np.testing.assert_allclose(got, best[:2], atol=1e-8)

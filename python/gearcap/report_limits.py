@@ -120,7 +120,32 @@ def render_limits(result: dict, console) -> None:
     print_table(console, t)
 
 
-def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patterns: int):
+def _superset_bound(problem: Problem, union: np.ndarray | None, core: np.ndarray | None, rows, limited, log_bound):
+    """The limited score of ``union`` (every pattern of the family is a subset of it), where it bounds every
+    pattern's limited score: where no entry a pattern may lack (``union`` outside ``core``, the entries
+    every pattern has) has a floor, a pattern's box is the union's box with those entries held at 0, a
+    subset (the signs are free in both). None where it does not bound them. Solved once, unless the union
+    was examined already; at least the best limited score examined (a subset's design is the union's too)."""
+    from .enumerate import pattern_id
+
+    if union is None:
+        return None
+    lo = np.zeros((problem.n, problem.n)) if problem.ratio_min is None else np.asarray(problem.ratio_min, float)
+    if np.any(lo[union & ~core] > 0):
+        return None
+    uid = pattern_id(union.astype(bool))
+    got = [d["log_score"] for r, d in zip(rows, limited) if r["pattern_id"] == uid and d.get("score") is not None]
+    if not got:
+        found = limit_results(problem, top_designs(problem, [{"rank": 0, "pattern_id": uid}]), log_bound)["designs"]
+        got = [d["log_score"] for d in found if d.get("score") is not None]
+        if not got:
+            return None
+    best = max((d["log_score"] for d in limited if d.get("score") is not None), default=-np.inf)
+    return max(got[0], best)
+
+
+def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patterns: int,
+                   union: np.ndarray | None = None, core: np.ndarray | None = None):
     """The limits section of ``gearcap enumerate``: the ``top`` best patterns of a family by their designs
     within the ratio limits. ``pool``: the family's best rows by unlimited score (`RankingSummary.top`,
     best first; ``patterns``: the family's size, so that a pool that holds every pattern is known to).
@@ -129,24 +154,46 @@ def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patte
     patterns are examined best-unlimited first, `POOL_BATCH` at a time (each optimized again with the
     thorough search, then within the limits), until the ``top``-th best limited score is at least the
     next pattern's unlimited score: no pattern not examined can enter the ranking, which is then
-    exhaustive (relative to the optima found). Otherwise (the pool ran out first) ``gap`` bounds, in log
-    A.C., what a pattern not examined could have above the ``top``-th. Returns the section (its designs
-    in limited order, at most ``top``), their ranking rows and their unlimited designs."""
+    exhaustive (relative to the optima found). ``union``, ``core``: (n, n) bool, the entries of the
+    family's patterns together and those in every one; where the entries a pattern may lack have no floor,
+    the union's own limited score bounds every pattern's too (`_superset_bound`), and the ranking is also
+    exhaustive once the ``top``-th is at least that (the unlimited score bounds little where many patterns
+    attain eq. (42), e.g. the upper family at n = 6). Otherwise (the pool ran out first) ``gap`` bounds, in
+    log A.C., what a pattern not examined could have above the ``top``-th (the smaller of the two bounds).
+    Returns the section (its designs in limited order, at most ``top``), their ranking rows and their
+    unlimited designs."""
     from .capacity import log_capacity_bound
 
     log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
     rows, designs, limited = [], [], []
-    examined, exhaustive, nxt = 0, False, -np.inf
+    examined, exhaustive, gap = 0, False, None
+    cap, capped = None, False  # the union's bound (`_superset_bound`), asked for once the top is full
+
+    def log_unlimited(row) -> float:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return float(np.log(row["score"]))  # -inf or NaN where no design at all
+
     while True:
         got = sorted((d["log_score"] for d in limited if d.get("score") is not None), reverse=True)
         kth = got[top - 1] if len(got) >= top else -np.inf
-        if examined >= len(pool):
-            exhaustive = len(pool) >= patterns
+        if np.isfinite(kth):
+            if not capped:
+                cap, capped = _superset_bound(problem, union, core, rows, limited, log_bound), True
+            elif cap is not None:
+                cap = max(cap, got[0])
+        if examined >= len(pool) and len(pool) >= patterns:
+            exhaustive = True  # every pattern examined
             break
-        with np.errstate(divide="ignore", invalid="ignore"):
-            nxt = float(np.log(pool[examined]["score"]))
-        if not nxt > kth:  # also where the rest failed (score 0 or NaN: no design at all)
+        # what a pattern not examined can score within the limits: at most its unlimited score, which is at
+        # most the next row's (or, past the pool, its last row's), and at most the union's limited score
+        rest = log_unlimited(pool[examined] if examined < len(pool) else pool[-1]) if pool else -np.inf
+        if cap is not None:
+            rest = min(rest, cap)
+        if not rest > kth:  # also where the rest failed (score 0 or NaN)
             exhaustive = True
+            break
+        if examined >= len(pool):  # the candidates ran out first
+            gap = max(0.0, rest - kth) if np.isfinite(kth) else None
             break
         batch = pool[examined:examined + POOL_BATCH]
         found = top_designs(problem, batch)
@@ -165,7 +212,9 @@ def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patte
         "examined": examined,
         "patterns": patterns,
         "exhaustive": exhaustive,
-        "gap": None if exhaustive or not np.isfinite(kth) else max(0.0, nxt - kth),
+        "gap": gap,
+        # the union's limited score where it bounds the patterns' (`_superset_bound`), else None
+        "union_score": None if cap is None else float(np.exp(cap)),
     }, [rows[k] for k in keep], [designs[k] for k in keep])
 
 
@@ -195,9 +244,13 @@ def render_limits_top(lim: dict[str, Any], score_name: str, console) -> None:
                   f"{-100 * d['loss']:+.3f} %", _held(d))
     print_table(console, t)
     if "examined" in lim:
-        how = (f"no other pattern can rank among them (each pattern's unlimited {score_name} bounds its limited one)"
+        union = lim.get("union_score")
+        why = f"each pattern's unlimited {score_name} bounds its limited one" + (
+            f", and so does the limited {score_name} of the family's union of entries, {_fmt_num(union)}, where no "
+            "entry a pattern may lack has a floor" if union is not None else "")
+        how = (f"no other pattern can rank among them ({why})"
                if lim["exhaustive"] else
                f"not exhaustive: a pattern not examined could lie up to {100 * math.expm1(lim['gap'] or math.inf):.3g} % "
-               f"above the last one shown (--limits-pool {lim['patterns']} examines every pattern)")
+               f"above the last one shown ({why}; --limits-pool {lim['patterns']} examines every pattern)")
         console.print(f"{lim['examined']} of {lim['patterns']} patterns solved within the limits, best unlimited first; {how}",
                       highlight=False)

@@ -231,7 +231,10 @@ def cmd_enumerate(args) -> int:
         if limited:
             # the best patterns within the limits (not only the unlimited ranking's top ones); a catalog and
             # the motors then start from their designs within the limits
-            limits, rows, top = limits_ranking(problem, pool, args.top, summary.patterns)
+            # every pattern of the family lies within the union of its entries; the diagonal is in every upper one
+            union = np.triu(np.ones((n, n), bool)) if args.family == "upper" else np.ones((n, n), bool)
+            core = np.eye(n, dtype=bool) if args.family == "upper" else np.zeros((n, n), bool)
+            limits, rows, top = limits_ranking(problem, pool, args.top, summary.patterns, union, core)
             designs = limited_designs(limits, top)
         else:
             top = designs = top_designs(problem, rows)  # the top patterns again, with the thorough search
