@@ -636,3 +636,29 @@ def test_enumerate_within_a_cap_is_bounded_by_the_union_of_the_family(tmp_path, 
         assert lim["gap"] < unl[3] - got[1] - 1e-6  # tighter than the 4th pattern's unlimited score allows
     else:
         np.testing.assert_allclose(got, best[:2], atol=1e-8)
+
+
+def test_merging_columns_keeps_apart_columns_the_limits_tell_apart(tmp_path, capsys):
+    """Equal rotor inertias make columns interchangeable, but {diagonal, off_diagonal} limits do not treat
+    a column's entries alike after a permutation (the diagonal moves off it): --merge-symmetric then merges
+    nothing, and the ranking within the limits is the unmerged one. Limits per joint (per row) are the same
+    in every column, and merging goes ahead."""
+    rng = np.random.default_rng(8)
+    Mm, J, _ = _mechanism(rng, 3)
+    cfg = {"name": "3-DOF", "mechanism": {"inertia": Mm.tolist(), "jtwj": J.tolist()},
+           "motors": {"rotor_inertia": [1e-3, 1e-3, 1e-3]}}
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": cfg}))
+    base = ["enumerate", str(src), "--family", "general", "--top", "4", "--no-progress", "--json"]
+
+    def run(*extra):
+        assert main(base + list(extra)) == 0
+        return json.loads(capsys.readouterr().out)
+
+    cap = ["--ratio-max", "20,20,20"]  # a number per joint: every column has the same limits
+    assert run("--merge-symmetric", *cap)["summary"]["patterns"] < run(*cap)["summary"]["patterns"]
+    cfg["gearing"] = {"ratio_max": {"diagonal": 30, "off_diagonal": 5}}
+    src.write_text(json.dumps({"inputs": cfg}))
+    merged, plain = run("--merge-symmetric"), run()
+    assert merged["summary"]["patterns"] == plain["summary"]["patterns"] == 247
+    assert [d["log_score"] for d in merged["limits"]["designs"]] == [d["log_score"] for d in plain["limits"]["designs"]]

@@ -168,7 +168,7 @@ def cmd_enumerate(args) -> int:
         problem = with_limits(problem, args.ratio_max, args.ratio_min)
     name, Mm, JtWJ, rotor, w_phi = problem.name, problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     n = problem.n
-    groups = interchangeable_columns(rotor, w_phi) if args.merge_symmetric else ()
+    groups = _interchangeable(problem, interchangeable_columns(rotor, w_phi)) if args.merge_symmetric else ()
     limited = problem.ratio_max is not None or problem.ratio_min is not None
     # rows the sweep keeps: with limits, the candidates of the ranking within them (see limits_ranking)
     # (the max-min objectives' limited designs take 10-200 ms each: fewer candidates by default)
@@ -264,6 +264,25 @@ def cmd_enumerate(args) -> int:
         print(f"gearcap: the theory check failed for {summary.theory_violation_count} pattern(s)", file=sys.stderr)
         return 1
     return 0
+
+
+def _interchangeable(problem, groups) -> tuple[tuple[int, ...], ...]:
+    """``groups`` (columns with equal rotor inertias and W_phi) split where the rest of the study tells the
+    columns apart: the ratio limits' columns (permuting columns j and k moves entry (i, j) to (i, k), under
+    the other column's limits; with {diagonal, off_diagonal} limits no two columns agree) and the motors
+    allowed per line. Merged patterns then have the same designs within the limits and the same motors."""
+    keys = []
+    for j in range(problem.n):
+        keys.append((None if problem.ratio_max is None else tuple(np.asarray(problem.ratio_max, float)[:, j]),
+                     None if problem.ratio_min is None else tuple(np.asarray(problem.ratio_min, float)[:, j]),
+                     None if problem.motor_allowed is None else tuple(problem.motor_allowed[j])))
+    out = []
+    for g in groups:
+        parts: dict = {}
+        for j in g:
+            parts.setdefault(keys[j], []).append(j)
+        out += [tuple(p) for p in parts.values() if len(p) >= 2]
+    return tuple(sorted(out))
 
 
 def _int_at_least(lo: int, what: str):
