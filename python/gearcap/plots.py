@@ -149,6 +149,8 @@ def fig_capacity_slice(Mm, JtWJ, rotor_inertia, A_opt, w_phi=None, A_built=None,
             continue
         same = np.allclose(other[others], A_opt[others], rtol=1e-9, atol=0)
         note = "" if same else "; its other entries differ"
+        if np.sign(other[e1]) != np.sign(A_opt[e1]) or np.sign(other[e2]) != np.sign(A_opt[e2]):
+            note += "; off the slice: other signs"  # (a design within limits may change signs)
         ax.plot([abs(other[e1])], [abs(other[e2])], marker, color=color, mec="black", ms=9, gid=name.replace(" ", "_"),
                 label=f"{name} ({value_name} = {float(value(other)):.5g}{note})")
     ax.set_xscale("log")
