@@ -543,7 +543,8 @@ def test_tables_of_a_6dof_family_within_limits_print_every_number(tmp_path, caps
 
     monkeypatch.setenv("COLUMNS", "80")
     Mm, J, rot = _mechanism(np.random.default_rng(5), 6)
-    cfg = {"name": "6-DOF", "mechanism": {"inertia": Mm.tolist(), "jtwj": J.tolist()},
+    # (J^T J scaled up: A.C. near 1e9 and above, printed as 10-character words like 1.0518e+09)
+    cfg = {"name": "6-DOF", "mechanism": {"inertia": Mm.tolist(), "jtwj": (J * 1e6).tolist()},
            "motors": {"rotor_inertia": rot.tolist()}}
     A = gearcap.optimize(Mm, J, rot, "upper").A
     cap = float(np.median(np.abs(np.diag(A))))  # the larger half of the diagonal ratios is cut
@@ -567,6 +568,7 @@ def test_tables_of_a_6dof_family_within_limits_print_every_number(tmp_path, caps
 
     from rich.console import Console
 
+    from gearcap.report import render
     from gearcap.report_limits import render_limits_top
 
     buf = io.StringIO()
@@ -575,6 +577,21 @@ def test_tables_of_a_6dof_family_within_limits_print_every_number(tmp_path, caps
     assert "\u2026" not in narrow
     for d in lim["designs"]:
         assert _fmt_num(d["score"]) in narrow and all(_fmt_num(v) in narrow for v in np.asarray(d["A"]).ravel())
+    # gearcap optimize's tables of the same mechanism (four patterns and their designs within the cap)
+    cfg["gearing"] = {"pattern": ["diagonal", "upper", "lower", "full"], "ratio_max": cap}
+    src.write_text(json.dumps({"inputs": cfg}))
+    assert main(["optimize", str(src), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    res = doc["results"]
+    assert main(["optimize", str(src)]) == 0
+    text = capsys.readouterr().out
+    buf = io.StringIO()
+    render(doc, Console(file=buf, width=60))  # and to a file narrower than the tables
+    for out in (text, buf.getvalue()):
+        assert "\u2026" not in out
+        for d in res["designs"] + res["limits"]["designs"]:
+            assert _fmt_num(d["ac"] if "ac" in d and not isinstance(d["ac"], list) else d["score"]) in out
+            assert all(_fmt_num(v) in out for v in np.asarray(d["A"]).ravel())
 
 
 @pytest.mark.parametrize("seed", [0, 3, 6, 7])

@@ -261,25 +261,29 @@ def _fmt_matrix(M) -> str:
 
 
 def print_table(console, table) -> None:
-    """Print a rich table without dropping a character: every column folds what does not fit onto
-    the next line instead of cutting it to "..." (a 6-DOF structure matrix beside the scores is wider
-    than a terminal, and rich cut the scores first), and a file or pipe gets the table's full width."""
+    """Print a rich table without dropping a character (a 6-DOF structure matrix beside the scores is
+    wider than a terminal, and rich had cut the scores to "1.2915e..."): every column folds what does not
+    fit onto the next line instead of cutting it. To a file or a pipe, every column is also at least as
+    wide as its longest word, and a matrix or a pattern grid (no_wrap) as its longest line, and the
+    table may be wider than the console's width (rich's layout shrinks columns below their words when
+    the table is too wide: "1.0518e+0" over "9")."""
     from rich.measure import Measurement
 
-    wide = console.options.update(width=10_000)
     for col in table.columns:
         col.overflow = "fold"
-        if col.no_wrap:  # a matrix or a pattern grid keeps its lines whole: the column is at least that wide
-            col.min_width = max([col.min_width or 0] + [Measurement.get(console, wide, c).maximum for c in col.cells])
     if console.is_terminal:
         console.print(table)
         return
-    # the narrowest width at which no word and no no_wrap cell is broken; other text wraps as before
-    need = Measurement.get(console, wide, table).minimum
+    wide = console.options.update(width=10_000)
+    for col in table.columns:
+        cells = [col.header, *col.cells]
+        need = [Measurement.get(console, wide, c).maximum if col.no_wrap else Measurement.get(console, wide, c).minimum
+                for c in cells]
+        col.min_width = max([col.min_width or 0] + need)  # (rich adds the padding to it)
     width = console.width
-    console.width = max(width, need)  # (print's own width= cannot exceed the console's)
+    console.width = max(width, Measurement.get(console, wide, table).minimum)  # (print's width= cannot exceed it)
     try:
-        console.print(table)
+        console.print(table, crop=False)  # the columns' minimum widths win over the console's width
     finally:
         console.width = width
 
