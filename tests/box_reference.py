@@ -82,34 +82,34 @@ def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None
 def scipy_box_maxmin(Mm, J, rot, A, lo, hi, ratio=False, starts=12, seed=1):
     """max over the same box of min_k log A.C._k (or of min_k log(A.C._k / bound_k) with ``ratio``):
     SLSQP on the epigraph form (max t s.t. log A.C._k >= t) from the clipped A and random starts, each
-    polished by Nelder-Mead on the min itself (clipped into the box)."""
+    polished by Nelder-Mead on the min itself (clipped into the box); every choice of signs of the
+    entries with a floor (`sign_choices`)."""
     from posture_reference import log_bound_np
 
     Mm = np.asarray(Mm, float)
     J = np.broadcast_to(np.asarray(J, float), Mm.shape)
-    design, l, h, x0s, bounds = _box(A, lo, hi, starts, seed)
     shift = log_bound_np(Mm, J, rot) if ratio else 0.0
-
-    def lac(m):
-        return log_ac_np(Mm, J, rot, design(m)) - shift
-
-    def worst(m):
-        v = lac(m)
-        return float(np.min(v)) if np.all(np.isfinite(v)) else -1e300
-
     best_v = -np.inf
-    bounds = bounds + [(None, None)]  # and t
-    for x0 in x0s:
-        z0 = np.append(x0, worst(x0) - 1e-3)
-        cons = {"type": "ineq", "fun": lambda z: lac(z[:-1]) - z[-1]}
-        r = minimize(lambda z: -z[-1], z0, method="SLSQP", bounds=bounds, constraints=[cons],
-                     options={"ftol": 1e-15, "maxiter": 2000})
-        m = np.clip(r.x[:-1], l, h)
-        # polish the min directly (SLSQP stops at its tolerance on the epigraph), clipped into the box
-        p = minimize(lambda u: -worst(np.clip(u, l, h)), m, method="Nelder-Mead",
-                     options={"xatol": 1e-12, "fatol": 1e-15, "maxiter": 20000, "maxfev": 40000})
-        for cand in (m, np.clip(p.x, l, h)):
-            v = worst(cand)
-            if v > best_v:
-                best_v = v
+    for As in sign_choices(np.asarray(A, float), lo):
+        design, l, h, x0s, bounds = _box(As, lo, hi, starts, seed)
+
+        def lac(m):
+            return log_ac_np(Mm, J, rot, design(m)) - shift
+
+        def worst(m):
+            v = lac(m)
+            return float(np.min(v)) if np.all(np.isfinite(v)) else -1e300
+
+        bounds = bounds + [(None, None)]  # and t
+        for x0 in x0s:
+            z0 = np.append(x0, worst(x0) - 1e-3)
+            cons = {"type": "ineq", "fun": lambda z: lac(z[:-1]) - z[-1]}
+            r = minimize(lambda z: -z[-1], z0, method="SLSQP", bounds=bounds, constraints=[cons],
+                         options={"ftol": 1e-15, "maxiter": 2000})
+            m = np.clip(r.x[:-1], l, h)
+            # polish the min directly (SLSQP stops at its tolerance on the epigraph), clipped into the box
+            p = minimize(lambda u: -worst(np.clip(u, l, h)), m, method="Nelder-Mead",
+                         options={"xatol": 1e-12, "fatol": 1e-15, "maxiter": 20000, "maxfev": 40000})
+            for cand in (m, np.clip(p.x, l, h)):
+                best_v = max(best_v, worst(cand))
     return best_v
