@@ -101,3 +101,26 @@ def test_connect_to_a_running_scheduler_by_address(cluster):
     assert len(got) == len(want) == 3
     assert all(a.equals(b) for a, b in zip(got, want))
     assert cluster.client.status == "running"  # closing the connection leaves the cluster up
+
+
+def test_ranking_within_limits_on_the_cluster_is_the_local_one(cluster, monkeypatch):
+    """`limits_ranking` with the cluster: its batches (here 1 pattern each, so several are in flight and
+    some solved past the stop) run on the workers, are taken in order with the same stopping test, and give
+    the local section exactly; the workers did the solving."""
+    import gearcap.report_limits as rl
+    from gearcap.config import parse_config
+    from gearcap.sweep import sweep as run_sweep
+
+    monkeypatch.setattr(rl, "POOL_BATCH", 1)
+    Mm, JtJ, I = mechanism(3, 5)
+    for gearing in ({"ratio_max": {"diagonal": 3.0, "off_diagonal": 1.0}}, {"ratio_min": {"diagonal": 0.0, "off_diagonal": 2.0}}):
+        problem = parse_config({"mechanism": {"inertia": Mm.tolist(), "jtwj": JtJ.tolist()},
+                                "motors": {"rotor_inertia": I.tolist()}, "gearing": gearing})
+        pool = run_sweep(Mm, JtJ, I, "upper", top=8).summary().top
+        union, core = np.triu(np.ones((3, 3), bool)), np.eye(3, dtype=bool)
+        local = rl.limits_ranking(problem, pool, 2, 8, union, core)
+        before = sum(cluster.client.run(lambda dask_worker: dask_worker.state.executed_count).values())
+        remote = rl.limits_ranking(problem, pool, 2, 8, union, core, cluster)
+        after = sum(cluster.client.run(lambda dask_worker: dask_worker.state.executed_count).values())
+        assert json.dumps(remote, sort_keys=True) == json.dumps(local, sort_keys=True)
+        assert after - before >= remote[0]["examined"]  # one task per batch examined, at least

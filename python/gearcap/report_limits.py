@@ -144,8 +144,18 @@ def _superset_bound(problem: Problem, union: np.ndarray | None, core: np.ndarray
     return max(got[0], best)
 
 
+def _solve_batch(problem: Problem, index: int, rows: list[dict[str, Any]]):
+    """One batch of `limits_ranking`'s candidates: their thorough designs and their designs within the
+    limits. A plain function of its arguments, so that a Dask worker computes what this process would."""
+    from .capacity import log_capacity_bound
+
+    log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
+    found = top_designs(problem, rows)
+    return found, limit_results(problem, found, log_bound)["designs"]
+
+
 def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patterns: int,
-                   union: np.ndarray | None = None, core: np.ndarray | None = None):
+                   union: np.ndarray | None = None, core: np.ndarray | None = None, executor=None):
     """The limits section of ``gearcap enumerate``: the ``top`` best patterns of a family by their designs
     within the ratio limits. ``pool``: the family's best rows by unlimited score (`RankingSummary.top`,
     best first; ``patterns``: the family's size, so that a pool that holds every pattern is known to).
@@ -160,11 +170,26 @@ def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patte
     exhaustive once the ``top``-th is at least that (the unlimited score bounds little where many patterns
     attain eq. (42), e.g. the upper family at n = 6). Otherwise (the pool ran out first) ``gap`` bounds, in
     log A.C., what a pattern not examined could have above the ``top``-th (the smaller of the two bounds).
-    Returns the section (its designs in limited order, at most ``top``), their ranking rows and their
-    unlimited designs."""
+    ``executor`` (a `gearcap.distributed.DaskExecutor`): the batches run on its workers, a few ahead of
+    the one awaited; they are taken in order and the same stopping test is applied, so the result is the
+    one computed here (batches solved ahead past the stop are dropped). Returns the section (its designs
+    in limited order, at most ``top``), their ranking rows and their unlimited designs."""
     from .capacity import log_capacity_bound
+    from .sweep import LocalExecutor
 
     log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
+    batches = ((k, pool[start:start + POOL_BATCH]) for k, start in enumerate(range(0, len(pool), POOL_BATCH)))
+    results = (executor or LocalExecutor()).map(_solve_batch, problem, batches)
+    try:
+        examined, exhaustive, gap, cap, rows, designs, limited = _rank(problem, pool, top, patterns, union, core,
+                                                                       results, log_bound)
+    finally:
+        results.close()  # (batches still in flight on a cluster are cancelled)
+    return _section(problem, pool, top, patterns, examined, exhaustive, gap, cap, rows, designs, limited)
+
+
+def _rank(problem, pool, top, patterns, union, core, results, log_bound):
+    """`limits_ranking`'s loop: batches taken from ``results`` in order until the stopping test holds."""
     rows, designs, limited = [], [], []
     examined, exhaustive, gap = 0, False, None
     cap, capped = None, False  # the union's bound (`_superset_bound`), asked for once the top is full
@@ -196,11 +221,16 @@ def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patte
             gap = max(0.0, rest - kth) if np.isfinite(kth) else None
             break
         batch = pool[examined:examined + POOL_BATCH]
-        found = top_designs(problem, batch)
-        limited += limit_results(problem, found, log_bound)["designs"]
+        found, lim = next(results)
+        limited += lim
         rows += batch
         designs += found
         examined += len(batch)
+    return examined, exhaustive, gap, cap, rows, designs, limited
+
+
+def _section(problem, pool, top, patterns, examined, exhaustive, gap, cap, rows, designs, limited):
+    """`limits_ranking`'s result from what `_rank` examined."""
     section = rank_again({"designs": limited}, rows)
     keep = section["order"][:top]
     return ({

@@ -160,13 +160,12 @@ def cmd_enumerate(args) -> int:
     from ..config import load_config
     from ..enumerate import PatternFamily, interchangeable_columns
     from ..report_limits import POOL, POOL_MAXMIN
-    from ..sweep import ResultStore, sweep
     from ._study import with_limits, with_objective
 
     problem = with_objective(load_config(args.config), args.objective)
     if args.ratio_max is not None or args.ratio_min is not None:
         problem = with_limits(problem, args.ratio_max, args.ratio_min)
-    name, Mm, JtWJ, rotor, w_phi = problem.name, problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
+    rotor, w_phi = problem.rotor_inertia, problem.w_phi
     n = problem.n
     groups = _interchangeable(problem, interchangeable_columns(rotor, w_phi)) if args.merge_symmetric else ()
     limited = problem.ratio_max is not None or problem.ratio_min is not None
@@ -176,6 +175,20 @@ def cmd_enumerate(args) -> int:
     ranked = max(args.top, args.limits_pool or (POOL_MAXMIN if maxmin else POOL)) if limited else args.top
     fam = PatternFamily(n, args.family, args.min_nonzeros, args.max_nonzeros, groups)
     t0 = time.perf_counter()
+    holder: list = []  # the Dask executor, once connected: it serves the sweep and the ranking within the limits
+    try:
+        return _sweep_and_report(args, problem, fam, ranked, limited, t0, holder)
+    finally:
+        for executor in holder:
+            executor.close()
+
+
+def _sweep_and_report(args, problem, fam, ranked: int, limited: bool, t0: float, holder: list) -> int:
+    """The sweep (locally or on Dask; the executor goes into ``holder`` for the caller to close), its
+    results file, then `_after_sweep`."""
+    from ..sweep import ResultStore, sweep
+
+    Mm, JtWJ, rotor, w_phi = problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi
     executor = store = None
     bar = None
     try:
@@ -183,6 +196,7 @@ def cmd_enumerate(args) -> int:
             from ..distributed import connect
 
             executor = connect(args.dask, n_workers=args.workers)
+            holder.append(executor)
         total = fam.count()
         bar = _Progress(total, not args.no_progress and not args.json)
         # several postures in the config: one design per pattern for all of them (its objective and weights)
@@ -218,8 +232,13 @@ def cmd_enumerate(args) -> int:
     finally:
         if bar:
             bar.close()
-        if executor is not None:
-            executor.close()
+    return _after_sweep(args, problem, summary, fam, out, store, executor, limited, t0)
+
+
+def _after_sweep(args, problem, summary, fam, out, store, executor, limited: bool, t0: float) -> int:
+    """What ``gearcap enumerate`` computes from the sweep's ranking (within limits, on ``executor``'s workers
+    when there is one; the catalog; the motors), then the report."""
+    n, name = problem.n, problem.name
     catalog = limits = motors = None
     if limited:  # the candidates for the ranking within the limits: more than the unlimited ranking shows
         pool, summary = summary.top, dataclasses.replace(summary, top=summary.top[:args.top])
@@ -234,7 +253,7 @@ def cmd_enumerate(args) -> int:
             # every pattern of the family lies within the union of its entries; the diagonal is in every upper one
             union = np.triu(np.ones((n, n), bool)) if args.family == "upper" else np.ones((n, n), bool)
             core = np.eye(n, dtype=bool) if args.family == "upper" else np.zeros((n, n), bool)
-            limits, rows, top = limits_ranking(problem, pool, args.top, summary.patterns, union, core)
+            limits, rows, top = limits_ranking(problem, pool, args.top, summary.patterns, union, core, executor)
             designs = limited_designs(limits, top)
         else:
             top = designs = top_designs(problem, rows)  # the top patterns again, with the thorough search
