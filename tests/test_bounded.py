@@ -9,6 +9,7 @@ finite differences of that numpy A.C. for the optimality conditions; never gearc
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -679,3 +680,47 @@ def test_merging_columns_keeps_apart_columns_the_limits_tell_apart(tmp_path, cap
     merged, plain = run("--merge-symmetric"), run()
     assert merged["summary"]["patterns"] == plain["summary"]["patterns"] == 247
     assert [d["log_score"] for d in merged["limits"]["designs"]] == [d["log_score"] for d in plain["limits"]["designs"]]
+
+
+def test_rank_within_limits_from_python(tmp_path, capsys):
+    """`gearcap.rank_within_limits`: the n = 3 upper family with a floor on the couplings is the scipy brute
+    force over every pattern, and the section is the one `gearcap enumerate` prints (bit for bit); one
+    design over two postures (mean of log A.C.) is the brute force of that objective too."""
+    cfg, Mm, J, rot = _cfg3()
+    lo = {"diagonal": 0.0, "off_diagonal": 10.0}
+    sec = gearcap.rank_within_limits(Mm, J, rot, "upper", ratio_min=lo, top=3)
+    ref = _family_within_limits(Mm, J, rot, "upper", 3, parse_limits(lo, 3, "x", 0.0), np.full((3, 3), np.inf))
+    assert sec["exhaustive"] and sec["patterns"] == 8
+    np.testing.assert_allclose([d["log_score"] for d in sec["designs"]], sorted(ref.values(), reverse=True)[:3], atol=1e-8)
+    src = tmp_path / "c.json"
+    src.write_text(json.dumps({"inputs": {**cfg, "gearing": {"ratio_min": lo}}}))
+    assert main(["enumerate", str(src), "--top", "3", "--no-progress", "--json"]) == 0
+    assert json.dumps(json.loads(capsys.readouterr().out)["limits"], sort_keys=True) == json.dumps(sec, sort_keys=True)
+    # two postures, one design each pattern: the weighted mean of log A.C. within a cap
+    rng = np.random.default_rng(12)
+    MmK, JK, rotK = _mechanism(rng, 3, 2)
+    w = np.array([2.0, 1.0])
+    A = gearcap.optimize_over_postures(MmK, JK, rotK, "upper", weights=w).A
+    cap = float(np.median(np.abs(A[A != 0])))
+    sec = gearcap.rank_within_limits(MmK, JK, rotK, "upper", ratio_max=cap, objective="mean_log", weights=w, top=2)
+    from gearcap.enumerate import enumerate_pattern_ids, pattern_from_id
+
+    ref = []
+    for pid in enumerate_pattern_ids(3, "upper"):
+        Ap = gearcap.optimize_over_postures(MmK, JK, rotK, pattern_from_id(pid, 3), weights=w, thorough=True).A
+        ref.append(_scipy_box(MmK, JK, rotK, Ap, np.zeros((3, 3)), np.full((3, 3), cap), weights=w, starts=8))
+    np.testing.assert_allclose([d["log_score"] for d in sec["designs"]], sorted(ref, reverse=True)[:2], atol=1e-8)
+
+
+def test_rank_within_limits_bad_input():
+    Mm, J, rot = MM, JJ, ROT
+    for kw, msg in (({}, "ratio_max, ratio_min: give at least one limit"),
+                    ({"ratio_max": 50, "objective": "best"}, "objective: expected one of"),
+                    ({"ratio_max": 50, "top": 0}, "top: expected a positive integer"),
+                    ({"ratio_max": 50, "pool": 1.5}, "pool: expected a positive integer"),
+                    ({"ratio_max": 10, "ratio_min": 20}, "ratio_min: entry (0, 0) is 20, above its ratio_max 10"),
+                    ({"ratio_max": 50, "family": gearcap.PatternFamily(3, "upper")}, "family: a family of n = 3")):
+        with pytest.raises(GearcapError, match=re.escape(msg)):
+            gearcap.rank_within_limits(Mm, J, rot, **kw)
+    with pytest.raises(GearcapError, match="objective: several postures"):
+        gearcap.rank_within_limits(np.stack([Mm, Mm]), J, rot, ratio_max=50)

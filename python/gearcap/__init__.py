@@ -37,6 +37,7 @@ from .enumerate import (
     structurally_nonsingular,
 )
 from .sweep import RankingSummary, ResultStore, Sweep, SweepTable, contains_full_triangle, sweep
+from .family_limits import rank_within_limits
 
 __all__ = [
     "BoundedResult",
@@ -79,6 +80,7 @@ __all__ = [
     "named_pattern",
     "optimize",
     "optimize_over_postures",
+    "rank_within_limits",
     "reflected_inertia",
     "select_motors",
 ]

@@ -243,6 +243,7 @@ def _after_sweep(args, problem, summary, fam, out, store, executor, limited: boo
     if limited:  # the candidates for the ranking within the limits: more than the unlimited ranking shows
         pool, summary = summary.top, dataclasses.replace(summary, top=summary.top[:args.top])
     if (limited or problem.catalog is not None or problem.motor_candidates is not None) and summary.top:
+        from ..family_limits import family_union
         from ..report_catalog import catalog_top, rank_again, top_designs
         from ..report_limits import limited_designs, limits_ranking
 
@@ -250,9 +251,7 @@ def _after_sweep(args, problem, summary, fam, out, store, executor, limited: boo
         if limited:
             # the best patterns within the limits (not only the unlimited ranking's top ones); a catalog and
             # the motors then start from their designs within the limits
-            # every pattern of the family lies within the union of its entries; the diagonal is in every upper one
-            union = np.triu(np.ones((n, n), bool)) if args.family == "upper" else np.ones((n, n), bool)
-            core = np.eye(n, dtype=bool) if args.family == "upper" else np.zeros((n, n), bool)
+            union, core = family_union(args.family, n)
             limits, rows, top = limits_ranking(problem, pool, args.top, summary.patterns, union, core, executor)
             designs = limited_designs(limits, top)
         else:
