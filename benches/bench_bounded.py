@@ -4,8 +4,9 @@
 
 (a) `gearcap.bounded_design` on random mechanisms (n = 3 and 6; diagonal, upper, cyclic) with limits
     that cut into the optimum (caps at 30-90 % of some entries, floors above others), against scipy's
-    L-BFGS-B from the same number of starts (the clipped optimum and random points in the box, eq. 14
-    in numpy) in the same run: time per design, and how often / by how much either is better.
+    L-BFGS-B from the same number of starts in each of the same sign choices (the clipped optimum and
+    random points in the box, eq. 14 in numpy) in the same run: time per design, and how often / by how
+    much either is better.
 (b) `gearcap.select_motors` with 4-5 candidate motors per line and a ratio cap: combinations, limited
     solves, time, and how much the best set beats each line's largest W_phi / I.
 (c) a whole family ranked by its designs within the limits (`gearcap enumerate` with limits): patterns
@@ -29,6 +30,14 @@ from box_reference import scipy_box, scipy_box_maxmin  # noqa: E402
 from posture_reference import random_mechanism  # noqa: E402
 
 import gearcap  # noqa: E402
+
+
+def _choices(A, lo):
+    """A with the sign choices gearcap solves for its entries with a floor (`gearcap.bounded._sign_variants`:
+    all of them up to 8, else 8 of them), so that scipy searches the same boxes as gearcap, no more."""
+    from gearcap.bounded import _sign_variants
+
+    return [np.abs(A) * s for s in _sign_variants(np.where(A < 0, -1.0, 1.0), (A != 0) & (lo > 0), 0)]
 
 
 def _limits(rng, A):
@@ -57,7 +66,7 @@ def part_a(designs: int, seed: int) -> None:
                 res = gearcap.bounded_design(Mm, J, rot, A, ratio_max=hi, ratio_min=lo)
                 t_gc += time.perf_counter() - t
                 t = time.perf_counter()
-                ref = scipy_box(Mm, J, rot, A, lo, hi, starts=25, seed=int(rng.integers(1 << 30)))
+                ref = scipy_box(Mm, J, rot, A, lo, hi, starts=25, seed=int(rng.integers(1 << 30)), choices=_choices(A, lo))
                 t_sp += time.perf_counter() - t
                 d = ref - res.log_score
                 if d > 1e-9:
@@ -121,7 +130,8 @@ def part_c(seed: int) -> None:
             # the baseline: scipy within the same limits for three of the patterns solved
             t = time.perf_counter()
             for des in designs[:3]:
-                scipy_box(Mm, J, rot, np.asarray(des["A"]), prob.ratio_min, prob.ratio_max, starts=25)
+                Ad = np.asarray(des["A"])
+                scipy_box(Mm, J, rot, Ad, prob.ratio_min, prob.ratio_max, starts=25, choices=_choices(Ad, prob.ratio_min))
             t_sp = (time.perf_counter() - t) / 3
             print(f"{n:>2} {family:>7} {floor:>5g} {summ.patterns:>8} {t_sweep:>7.2f} {lim['examined']:>8} "
                   f"{str(lim['exhaustive']):>10} {100 * np.expm1(lim['gap'] or 0.0):>6.2f} {t_lim:>8.2f} {1e3 * t_lim / lim['examined']:>10.2f} {new:>13} "

@@ -61,11 +61,12 @@ def sign_choices(A, lo):
     return out
 
 
-def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None):
+def scipy_box(Mm, J, rot, A, lo, hi, weights=None, starts=24, seed=1, w_phi=None, choices=None):
     """max of eq. (14) over A's free entries with |entry| in [lo, hi] (either sign; an entry with a floor
-    keeps one sign per box, and every choice of them is searched: `sign_choices`; L-BFGS-B, random starts)."""
+    keeps one sign per box, and every choice of them is searched: `sign_choices`, or the structure matrices
+    ``choices`` with the signs to search; L-BFGS-B, random starts)."""
     best = -np.inf
-    for As in sign_choices(np.asarray(A, float), lo):
+    for As in sign_choices(np.asarray(A, float), lo) if choices is None else choices:
         design, _, _, x0s, bounds = _box(As, lo, hi, starts, seed)
 
         def f(m):

@@ -146,7 +146,8 @@ def _superset_bound(problem: Problem, union: np.ndarray | None, core: np.ndarray
 
 def _solve_batch(problem: Problem, index: int, rows: list[dict[str, Any]]):
     """One batch of `limits_ranking`'s candidates: their thorough designs and their designs within the
-    limits. A plain function of its arguments, so that a Dask worker computes what this process would."""
+    limits. A plain function of its arguments, so that a Dask worker computes what this process would
+    (``index``, the batch's position, names its task)."""
     from .capacity import log_capacity_bound
 
     log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
