@@ -53,7 +53,7 @@ from ._core import GearcapError
 from .capacity import log_acceleration_capacity, log_capacity_bound
 from .postures import design_inputs, posture_weights
 
-__all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "limits_spec"]
+__all__ = ["BoundedResult", "bounded_design", "bounded_designs", "parse_limits", "parse_limit_pair", "limits_spec"]
 
 _MAX_ITER = 200
 
@@ -124,6 +124,18 @@ def _limit(x, where: str) -> float:
     return float(x)
 
 
+def parse_limit_pair(ratio_max, ratio_min, n: int, entries: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(hi, lo): both limits as (n, n) arrays (`parse_limits`; inf and 0 where not given), checked for
+    ratio_min <= ratio_max on ``entries`` ((n, n) bool; every entry when None)."""
+    hi = parse_limits(ratio_max, n, "ratio_max", math.inf)
+    lo = parse_limits(ratio_min, n, "ratio_min", 0.0)
+    bad = np.argwhere((lo > hi) if entries is None else (entries & (lo > hi)))
+    if bad.size:
+        i, j = (int(x) for x in bad[0])
+        raise GearcapError(f"ratio_min: entry ({i}, {j}) is {lo[i, j]:g}, above its ratio_max {hi[i, j]:g}")
+    return hi, lo
+
+
 def limits_spec(lim: np.ndarray):
     """The most compact of `parse_limits`' forms that gives ``lim`` (for result files and configs; inf as "inf")."""
     n = lim.shape[0]
@@ -184,12 +196,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             raise GearcapError(f"{nm}: expected an integer >= 0; got {v!r}")
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 < tol < 1):
         raise GearcapError(f"tol: expected a number in (0, 1); got {tol!r}")
-    hi = parse_limits(ratio_max, n, "ratio_max", math.inf)
-    lo = parse_limits(ratio_min, n, "ratio_min", 0.0)
-    bad = np.argwhere(free.any(axis=0) & (lo > hi))
-    if bad.size:
-        i, j = (int(x) for x in bad[0])
-        raise GearcapError(f"ratio_min: entry ({i}, {j}) is {lo[i, j]:g}, above its ratio_max {hi[i, j]:g}")
+    hi, lo = parse_limit_pair(ratio_max, ratio_min, n, free.any(axis=0))
     rot = as_float_array(rotor_inertia, "rotor_inertia", min_ndim=2, what="a (B, n) array")
     if rot.shape != (B, n) or not np.all(np.isfinite(rot) & (rot > 0)):
         raise GearcapError(f"rotor_inertia: expected ({B}, {n}) finite values > 0; got shape {rot.shape}")
@@ -231,8 +238,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     # its other sign is another box (`_sign_variants`).
     m_lo, m_hi = np.where(free, lo * to_y, 0.0), np.where(free, hi * to_y, 0.0)
     either = free & (lo == 0)
-    L = np.where(either, -m_hi, np.where(sign > 0, m_lo, -m_hi))
-    U = np.where(either, m_hi, np.where(sign > 0, m_hi, -m_lo))
+    L, U = _signed_box(sign, either, m_lo, m_hi)
     y0 = a * to_y
     inside = np.all((y0 >= L) & (y0 <= U), axis=(1, 2))
     Cb = np.ascontiguousarray(np.broadcast_to(C, (B,) + C.shape))
@@ -259,8 +265,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         owner = np.repeat(todo, [len(v) for v in variants])
         sg = np.concatenate(variants)
         flipped = sg != sign[owner]
-        Lv = np.where(either[owner], L[owner], np.where(sg > 0, m_lo[owner], -m_hi[owner]))
-        Uv = np.where(either[owner], U[owner], np.where(sg > 0, m_hi[owner], -m_lo[owner]))
+        Lv, Uv = _signed_box(sg, either[owner], m_lo[owner], m_hi[owner])
         Y0 = _start_points(np.where(flipped, -y0[owner], y0[owner]), Lv, Uv, m_lo[owner], m_hi[owner], sg, free[owner],
                            either[owner], starts, seed)
         offsets = None
@@ -319,6 +324,13 @@ def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
         elif f[k] > fb:
             best = k
     return best
+
+
+def _signed_box(sign, either, m_lo, m_hi):
+    """(lower, upper) in y: [-max, max] where an entry may take either sign, else the magnitudes' interval
+    on the side of ``sign``."""
+    return (np.where(either, -m_hi, np.where(sign > 0, m_lo, -m_hi)),
+            np.where(either, m_hi, np.where(sign > 0, m_hi, -m_lo)))
 
 
 #: at most this many sign variants of a design's entries with a floor (all of them where there are no more)

@@ -9,14 +9,13 @@ pattern may lack has a floor, at most the limited score of the family's union of
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
 from ._arrays import as_float_array
 from ._core import GearcapError
-from .bounded import parse_limits
+from .bounded import parse_limit_pair
 from .enumerate import PatternFamily
 
 __all__ = ["rank_within_limits", "family_union"]
@@ -69,11 +68,7 @@ def rank_within_limits(Mm, JtWJ, rotor_inertia, family: str = "upper", *, ratio_
         mm, jj = np.broadcast_to(mm, (K, n, n)).copy(), np.broadcast_to(jj, (K, n, n)).copy()
     if ratio_max is None and ratio_min is None:
         raise GearcapError("ratio_max, ratio_min: give at least one limit (without limits use gearcap.sweep)")
-    hi = parse_limits(ratio_max, n, "ratio_max", math.inf)
-    lo = parse_limits(ratio_min, n, "ratio_min", 0.0)
-    if np.any(lo > hi):
-        i, j = (int(x) for x in np.argwhere(lo > hi)[0])
-        raise GearcapError(f"ratio_min: entry ({i}, {j}) is {lo[i, j]:g}, above its ratio_max {hi[i, j]:g}")
+    hi, lo = parse_limit_pair(ratio_max, ratio_min, n)
     for v, name in ((top, "top"), (pool, "pool")):
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1):
             raise GearcapError(f"{name}: expected a positive integer; got {v!r}")

@@ -144,13 +144,10 @@ def _superset_bound(problem: Problem, union: np.ndarray | None, core: np.ndarray
     return max(got[0], best)
 
 
-def _solve_batch(problem: Problem, index: int, rows: list[dict[str, Any]]):
+def _solve_batch(problem: Problem, index: int, rows: list[dict[str, Any]], log_bound):
     """One batch of `limits_ranking`'s candidates: their thorough designs and their designs within the
     limits. A plain function of its arguments, so that a Dask worker computes what this process would
     (``index``, the batch's position, names its task)."""
-    from .capacity import log_capacity_bound
-
-    log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
     found = top_designs(problem, rows)
     return found, limit_results(problem, found, log_bound)["designs"]
 
@@ -179,7 +176,7 @@ def limits_ranking(problem: Problem, pool: list[dict[str, Any]], top: int, patte
     from .sweep import LocalExecutor
 
     log_bound = log_capacity_bound(problem.Mm, problem.JtWJ, problem.rotor_inertia, problem.w_phi)
-    batches = ((k, pool[start:start + POOL_BATCH]) for k, start in enumerate(range(0, len(pool), POOL_BATCH)))
+    batches = ((k, pool[start:start + POOL_BATCH], log_bound) for k, start in enumerate(range(0, len(pool), POOL_BATCH)))
     results = (executor or LocalExecutor()).map(_solve_batch, problem, batches)
     try:
         examined, exhaustive, gap, cap, rows, designs, limited = _rank(problem, pool, top, patterns, union, core,
