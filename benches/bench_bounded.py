@@ -34,10 +34,14 @@ import gearcap  # noqa: E402
 
 def _choices(A, lo):
     """A with the sign choices gearcap solves for its entries with a floor (`gearcap.bounded._sign_variants`:
-    all of them up to 8, else 8 of them), so that scipy searches the same boxes as gearcap, no more."""
+    all of them up to 1024, else those of the 10 entries pressed hardest against their floor), so that
+    scipy searches the same boxes as gearcap, no more; of more than 64 (where gearcap screens them), the
+    first 64."""
     from gearcap.bounded import _sign_variants
 
-    return [np.abs(A) * s for s in _sign_variants(np.where(A < 0, -1.0, 1.0), (A != 0) & (lo > 0), 0)]
+    free = A != 0
+    press = lo / np.where(free, np.abs(A), 1.0)
+    return [np.abs(A) * s for s in _sign_variants(np.where(A < 0, -1.0, 1.0), free & (lo > 0), press)[:64]]
 
 
 def _limits(rng, A):

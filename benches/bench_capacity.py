@@ -73,8 +73,8 @@ def main(argv=None) -> int:
         A = rng.normal(size=(args.count, n, n)) * scale
 
         gearcap.acceleration_capacity(Mm, JtWJ, rotor, A[:1000])  # warm up the thread pool
-        t_gc, ac = best_time(lambda: gearcap.acceleration_capacity(Mm, JtWJ, rotor, A), args.repeat)
-        t_np, base = best_time(lambda: numpy_baseline(Mm, JtWJ, rotor, A), max(2, args.repeat // 2))
+        t_gc, ac = best_time(lambda A=A: gearcap.acceleration_capacity(Mm, JtWJ, rotor, A), args.repeat)
+        t_np, base = best_time(lambda A=A: numpy_baseline(Mm, JtWJ, rotor, A), max(2, args.repeat // 2))
 
         # correctness: the whole batch against the numpy baseline, and a sample against slogdet
         relerr = np.abs(ac - base) / np.abs(base)

@@ -22,7 +22,7 @@ from posture_reference import random_mechanism
 
 import gearcap
 from gearcap import GearcapError
-from gearcap.bounded import bounded_design, limits_spec, parse_limits
+from gearcap.bounded import bounded_design, bounded_designs, limits_spec, parse_limits
 from gearcap.cli import main
 from gearcap.config import parse_config
 
@@ -620,6 +620,65 @@ def test_floors_above_the_optimum_try_the_other_signs(seed, monkeypatch):
         assert res.log_score == pytest.approx(kept.log_score, abs=1e-9)  # A's signs were the best here
     else:
         assert res.log_score > kept.log_score + 1e-2
+
+
+def test_every_sign_choice_of_the_entries_pressed_against_their_floor_against_scipy(monkeypatch):
+    """n = 4 cyclic band with floors on every entry (couplings at 3 times their median, reducers at 1.2 times
+    the optimum's): every entry is pressed against its floor, so 2^4 = 16 sign choices up to column flips.
+    The result equals scipy over all 16; solving only the 8 choices of the 3 entries pressed hardest
+    (`_SIGN_VARIANTS` 8) gives less, so the fourth entry's choices are at work."""
+    import gearcap.bounded as gb
+    from box_reference import sign_choices
+
+    band = np.eye(4, dtype=bool) | np.roll(np.eye(4, dtype=bool), 1, axis=1)
+    Mm, J, rot = random_mechanism(np.random.default_rng(7), 4, None, rot_decades=(-4.0, -2.0))
+    A = gearcap.optimize(Mm, J, rot, band, thorough=True).A
+    off = ~np.eye(4, dtype=bool)
+    lo = np.where(off, 3.0 * np.median(np.abs(A[off & band])), 1.2 * np.abs(np.diag(A)))
+    assert len(sign_choices(A, lo)) == 16
+    res = bounded_design(Mm, J, rot, A, ratio_min=lo)
+    ref = _scipy_box(Mm, J, rot, A, lo, np.full((4, 4), np.inf), starts=4)
+    assert res.log_score == pytest.approx(ref, abs=1e-7)
+    assert res.runs == 16 * 26
+    monkeypatch.setattr(gb, "_SIGN_VARIANTS", 8)
+    assert bounded_design(Mm, J, rot, A, ratio_min=lo).log_score < res.log_score - 1e-3
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_many_sign_choices_are_screened_without_losing_the_best(seed, monkeypatch):
+    """n = 5 upper with floors on the couplings (1.5 times their median) and the reducers (0.8 times the
+    optimum's): 256-512 sign choices, more than `_FULL_VARIANTS`, so each runs its first 8 starts and the
+    64 best the others. Same result as every start on every choice (the brute force over the screening),
+    in fewer runs; and in a batch with a design that is not screened, each design's result is its own."""
+    import gearcap.bounded as gb
+
+    Mm, J, rot = random_mechanism(np.random.default_rng(seed), 5, None, rot_decades=(-4.0, -2.0))
+    A = gearcap.optimize(Mm, J, rot, "upper").A
+    off = ~np.eye(5, dtype=bool)
+    lo = np.where(off, 1.5 * np.median(np.abs(A[off & (A != 0)])), 0.8 * np.abs(np.diag(A)))
+    res = bounded_design(Mm, J, rot, A, ratio_min=lo)
+    Ad = gearcap.optimize(Mm, J, rot, "diagonal").A
+    both = bounded_designs(Mm, J, np.stack([rot, rot]), np.stack([Ad, A]), ratio_min=lo)
+    alone = bounded_design(Mm, J, rot, Ad, ratio_min=lo)
+    assert np.array_equal(both[1].A, res.A) and both[1].runs == res.runs
+    assert np.array_equal(both[0].A, alone.A) and both[0].runs == alone.runs == 26
+    monkeypatch.setattr(gb, "_FULL_VARIANTS", 10 ** 6)
+    full = bounded_design(Mm, J, rot, A, ratio_min=lo)
+    assert full.runs >= 256 * 26 and res.runs < full.runs / 2
+    assert res.log_score == pytest.approx(full.log_score, abs=1e-9)
+
+
+def test_entries_clear_of_their_floor_keep_their_sign():
+    """A floor below half the continuous optimum's magnitude leaves the entry's sign as it is (one run per
+    start: no sign choices), one at or above it gives two (the paper's arm, upper pattern, a_11 capped at
+    80: a floor on the coupling a_12 and a low one on a_22, which holds column 2's sign, so a_12's sign
+    is a choice only where its floor presses on it)."""
+    A = gearcap.optimize(MM, JJ, ROT, "upper").A
+    mag = np.abs(A)
+    cap = np.array([[80.0, np.inf], [np.inf, np.inf]])
+    for frac, runs in ((0.4, 26), (0.6, 52)):
+        lo = np.array([[0.0, frac * mag[0, 1]], [0.0, 0.3 * mag[1, 1]]])
+        assert bounded_design(MM, JJ, ROT, A, ratio_max=cap, ratio_min=lo).runs == runs
 
 
 def test_enumerate_within_a_cap_is_bounded_by_the_union_of_the_family(tmp_path, capsys, monkeypatch):

@@ -6,8 +6,7 @@ may want 400:1, and a motor's top speed caps the ratio at (motor speed) / (joint
 A.C. over the free entries of A's pattern, each with a magnitude within its limits and any signs, since
 within limits the best signs need not be the continuous optimum's (a box: an entry whose ratio_min is 0
 in [-ratio_max, ratio_max]; an entry with a floor cannot pass through 0, so each choice of their signs,
-up to flipping whole columns, is its own box: all of them up to `_SIGN_VARIANTS`, else A's and random
-ones), by a projected Newton method (Bertsekas 1982) in the solver's well-scaled variables Y =
+up to flipping whole columns, is its own box: `_sign_variants`), by a projected Newton method (Bertsekas 1982) in the solver's well-scaled variables Y =
 diag(s)^-1 A diag(I)^1/2, s_i = sqrt(M_m,ii) (docs/solver.md): the entries at a limit whose gradient
 pushes outwards are held there, the others take a Newton step with the Hessian of docs/solver.md
 ("Derivatives"), its eigenvalues made negative where they are not, and an Armijo search along the
@@ -25,6 +24,20 @@ never below it. (24: on 400 test designs, n = 3..6, limits cutting into the opti
 kept 8 random starts missed the best maximum found on 1 or 2, by up to 0.17 in log A.C., and 16 none;
 with the signs free as well, 16 starts missed it on 1 to 4 designs depending on which starts draw signs
 (by up to 0.19), 24 on none, 32 and 64 on 1 by 0.003.)
+
+Sign choices (`_sign_variants`): the entries with a floor pressed against it, floor >= `_PRESSED` (1/2)
+times the continuous optimum's magnitude, are tried with each sign (up to column flips; the others keep
+A's sign: at the continuous optimum they are well clear of their floor); every choice where there are at
+most `_SIGN_VARIANTS` (1024), else every choice of the 10 entries pressed hardest. Up to `_FULL_VARIANTS`
+(64) choices run every start; of more, each runs its first `_SCREEN_STARTS` (8) starts and the 64 best
+over those the others. Measured (session 43, the gearcap solver over every sign choice with every start
+as the reference): n = 5 "upper" with floors on the couplings at 1.5 times their median (64 choices), the
+earlier rule (A's signs and 7 random choices) missed the best on 14 of 30 designs, by up to 0.26 in log
+A.C., and a local search over single sign flips from its best on 4; on 200 mixed designs (n = 2-5, caps,
+floors on couplings and reducers, one and 3 postures, max-min too) this rule equals the reference on all
+200, at 823 runs per design against 1 439 (the earlier rule: 17 lower, by up to 0.29, at 91 runs).
+Screening, simulated on the reference's runs of 60 n = 5 designs: it would have missed 1 to 2 of them by
+up to 0.06 had it applied at 64 choices; so it applies only above that.
 
 With K postures (Mm, JtWJ of shape (K, n, n)) it maximizes the weighted mean of log A.C.
 (``objective="mean_log"``), or the smallest A.C. ("worst") or A.C./bound ("worst_ratio") over the
@@ -65,8 +78,8 @@ class BoundedResult:
     ``log_score``: log A.C. (one posture) or the log of the posture objective (K postures); ``log_ac``
     a float or (K,). ``at_lower`` / ``at_upper``: (n, n) bool, the entries held at a limit.
     ``grad_norm``: the projected gradient's largest entry in the scaled variables (<= tol when
-    ``converged``). ``runs``: runs made (starts times sign variants); ``iterations``: Newton iterations
-    over all runs.
+    ``converged``). ``runs``: runs made (over every start and sign choice; `_sign_variants`);
+    ``iterations``: Newton iterations over all runs.
     """
 
     A: np.ndarray
@@ -154,8 +167,8 @@ def limits_spec(lim: np.ndarray):
 def bounded_design(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=None, w_phi=None, objective="mean_log",
                    weights=None, starts: int | None = None, seed: int = 0, tol: float = 1e-9) -> BoundedResult:
     """The best structure matrix with A's pattern whose entries' magnitudes lie within the limits, with any
-    signs (entries without a floor may pass through 0; those with one are tried in each sign choice, at
-    most `_SIGN_VARIANTS` of them).
+    signs (entries without a floor may pass through 0; those with one pressed against it are tried in
+    each sign choice, `_sign_variants`).
 
     ``ratio_max`` / ``ratio_min``: a number, ``{"diagonal": x, "off_diagonal": y}``, n numbers (one per
     joint) or an (n, n) matrix (`parse_limits`); magnitudes, inf / 0 for none. ``A``: the continuous
@@ -259,36 +272,55 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
     iters = np.zeros(B, np.int64)
     runs = np.zeros(B, np.int64)
     if todo.size:
-        # each design once per sign variant of its entries with a floor (`_sign_variants`), every variant
-        # its own box and the same starts with its signs
-        variants = [_sign_variants(sign[b], free[b] & (lo > 0), seed) for b in todo]
-        owner = np.repeat(todo, [len(v) for v in variants])
-        sg = np.concatenate(variants)
-        flipped = sg != sign[owner]
-        Lv, Uv = _signed_box(sg, either[owner], m_lo[owner], m_hi[owner])
-        Y0 = _start_points(np.where(flipped, -y0[owner], y0[owner]), Lv, Uv, m_lo[owner], m_hi[owner], sg, free[owner],
-                           either[owner], starts, seed)
         offsets = None
         if maxmin:
             # per-design offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
-            lac0 = (log_ac_of(a)[owner] - (0.0 if log_bound is None else log_bound[owner])).reshape(owner.size, -1)
-            Yg = y0[owner]
-            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[owner] + (Yg @ np.swapaxes(Yg, -1, -2))[:, None])[1]
-            offsets = np.ascontiguousarray(lac0 - F0)
-        out = _core.bounded_newton(Cb[owner], list(wts), pat[owner], Y0, Lv, Uv, offsets, tol=tol, max_iter=_MAX_ITER)
-        ys, fs, convs, pgs, its = (out[k] for k in ("y", "f", "converged", "grad_norm", "iterations"))
-        first = np.concatenate([[0], np.cumsum([len(v) for v in variants])])
-        for q, b in enumerate(todo):
-            rows = slice(first[q], first[q + 1])  # this design's variants, their runs in order
-            f, c = fs[rows].ravel(), convs[rows].ravel()
-            k = _best_run(f, c)
-            if not math.isfinite(f[k]):
+            lac0 = (log_ac_of(a)[todo] - (0.0 if log_bound is None else log_bound[todo])).reshape(todo.size, -1)
+            Yg = y0[todo]
+            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[todo] + (Yg @ np.swapaxes(Yg, -1, -2))[:, None])[1]
+            offsets = np.zeros((B, lac0.shape[1]))
+            offsets[todo] = lac0 - F0
+
+        def solve(owner, sg, cols):
+            """The starts ``cols`` of each (design ``owner[v]``, signs ``sg[v]``) box: y, f, converged,
+            grad_norm, iterations, each (V, S, ...)."""
+            flipped = sg != sign[owner]
+            Lv, Uv = _signed_box(sg, either[owner], m_lo[owner], m_hi[owner])
+            Y0 = _start_points(np.where(flipped, -y0[owner], y0[owner]), Lv, Uv, m_lo[owner], m_hi[owner], sg,
+                               free[owner], either[owner], starts, seed)[:, cols]
+            off = None if offsets is None else np.ascontiguousarray(offsets[owner])
+            out = _core.bounded_newton(Cb[owner], list(wts), pat[owner], np.ascontiguousarray(Y0), Lv, Uv, off, tol=tol,
+                                       max_iter=_MAX_ITER)
+            return [out[k] for k in ("y", "f", "converged", "grad_norm", "iterations")]
+
+        # each design once per sign variant of its entries with a floor (`_sign_variants`), every variant
+        # its own box and the same starts with its signs. Where a design has more than `_FULL_VARIANTS`,
+        # every variant runs its first `_SCREEN_STARTS` starts and the `_FULL_VARIANTS` best variants the
+        # others (a variant's best run over its first starts ranks the variants well, module docstring)
+        variants = [_sign_variants(sign[b], free[b] & (lo > 0), lo / np.where(free[b], np.abs(a[b]), 1.0)) for b in todo]
+        counts = np.array([len(v) for v in variants])
+        owner = np.repeat(todo, counts)
+        sg = np.concatenate(variants)
+        total = starts + 2
+        screen = np.repeat(counts > _FULL_VARIANTS, counts) & (total > _SCREEN_STARTS)
+        best = _Best(B, n, conv, gnorm, iters, runs)
+        if not screen.all():
+            best.take(owner[~screen], solve(owner[~screen], sg[~screen], slice(None)))
+        if screen.any():
+            rows = np.flatnonzero(screen)
+            first = solve(owner[rows], sg[rows], slice(0, _SCREEN_STARTS))
+            best.take(owner[rows], first)
+            top = np.max(first[1], axis=1)  # each variant's best over its first starts
+            pos = np.split(np.arange(rows.size), np.flatnonzero(np.diff(owner[rows])) + 1)  # per design
+            keep = np.sort(np.concatenate([p[np.argsort(-top[p], kind="stable")[:_FULL_VARIANTS]] for p in pos]))
+            keep = rows[keep]
+            best.take(owner[keep], solve(owner[keep], sg[keep], slice(_SCREEN_STARTS, None)))
+        best_f, best_y = best.f, best.y
+        for b in todo:
+            if not math.isfinite(best_f[b]):
                 raise GearcapError(f"ratio_max, ratio_min: no start within the limits gives an invertible A (A.C. > 0)"
                                    f"{f' for design {b}' if B > 1 else ''}; widen the limits")
-            y = ys[rows].reshape(-1, n, n)[k]
-            A_best[b] = _canonical_columns(np.where(free[b], y / to_y[b], 0.0))
-            conv[b], gnorm[b], iters[b] = c[k], pgs[rows].ravel()[k], its[rows].sum()
-            runs[b] = f.size
+            A_best[b] = _canonical_columns(np.where(free[b], best_y[b] / to_y[b], 0.0))
     lac = log_ac_of(A_best)
     sc = score(lac)
     # never below a given design that already lies within the limits (the barrier path ends within K mu of it)
@@ -310,6 +342,36 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
                                      at_lower=at_lo, at_upper=at_hi, converged=bool(conv[b]), grad_norm=float(gnorm[b]),
                                      iterations=int(iters[b]), runs=int(runs[b])))
     return results
+
+
+class _Best:
+    """Each design's best run so far, over batches of runs taken in order (`_best_run`: an earlier run
+    wins ties), with its converged flag and grad_norm, and the runs and iterations counted; ``conv``,
+    ``gnorm``, ``iters``, ``runs``: the (B,) arrays it writes to."""
+
+    def __init__(self, B: int, n: int, conv, gnorm, iters, runs):
+        self.f = np.full(B, -np.inf)
+        self.y = np.zeros((B, n, n))
+        self.seen = np.zeros(B, bool)
+        self.conv, self.gnorm, self.iters, self.runs = conv, gnorm, iters, runs
+
+    def take(self, owner: np.ndarray, res) -> None:
+        """``res``: y, f, converged, grad_norm, iterations of runs (V, S, ...), variant v of design owner[v]."""
+        ys, fs, cs, pgs, its = res
+        for rows in np.split(np.arange(owner.size), np.flatnonzero(np.diff(owner)) + 1):
+            if rows.size == 0:
+                continue
+            b, S = owner[rows[0]], fs.shape[1]
+            f, c = fs[rows].ravel(), cs[rows].ravel()
+            if self.seen[b]:  # the incumbent first: a new run must beat it
+                f, c = np.concatenate([[self.f[b]], f]), np.concatenate([[self.conv[b]], c])
+            k = _best_run(f, c) - int(self.seen[b])
+            self.iters[b] += its[rows].sum()
+            self.runs[b] += fs[rows].size
+            if k >= 0:
+                v, r = rows[k // S], k % S
+                self.f[b], self.y[b], self.conv[b], self.gnorm[b] = fs[v, r], ys[v, r], cs[v, r], pgs[v, r]
+            self.seen[b] = True
 
 
 def _best_run(f: np.ndarray, conv: np.ndarray) -> int:
@@ -334,28 +396,35 @@ def _signed_box(sign, either, m_lo, m_hi):
 
 
 #: at most this many sign variants of a design's entries with a floor (all of them where there are no more)
-_SIGN_VARIANTS = 8
+_SIGN_VARIANTS = 1024
+#: up to this many sign variants run every start; of more, each runs its first `_SCREEN_STARTS` starts,
+#: and this many of them, the best over those, the others
+_FULL_VARIANTS = 64
+_SCREEN_STARTS = 8
+#: an entry's sign is varied where its floor is at least this fraction of the continuous optimum's magnitude
+_PRESSED = 0.5
 
 
-def _sign_variants(sign: np.ndarray, floored: np.ndarray, seed: int) -> np.ndarray:
+def _sign_variants(sign: np.ndarray, floored: np.ndarray, press: np.ndarray) -> np.ndarray:
     """(V, n, n) sign matrices: A's signs first, then those with some entries with a floor flipped. Such an
     entry cannot pass through 0 on its way to the other sign (its magnitude is at least the floor), so
-    each sign choice is its own box; a floor above the optimum's magnitude can make the other sign the
-    better one (on 24 random n = 2-3 designs with floors on the couplings, scipy over every sign choice
-    beat A's signs on 2, by up to 0.18 in log A.C.). Flipping a whole column changes nothing, so each
-    column's first entry with a floor keeps its sign; the others' 2^m choices are all taken where
-    2^m <= `_SIGN_VARIANTS`, else A's signs and `_SIGN_VARIANTS` - 1 random ones (drawn from ``seed``,
-    n and m only: the same for a design in any batch)."""
-    flippable = floored & (np.cumsum(floored, axis=0) > 1)
-    idx = np.flatnonzero(flippable.ravel())
-    m = idx.size
-    if m == 0:
+    each sign choice is its own box, and a floor above the optimum's magnitude can make another choice
+    the better one. ``press``: floor / the continuous optimum's magnitude; the entries with press >=
+    `_PRESSED` are varied; all 2^m choices where 2^m <= `_SIGN_VARIANTS`, else those of the
+    log2(`_SIGN_VARIANTS`) entries pressed hardest (the first in row-major order on ties), the others
+    keeping A's signs (module docstring: measured)."""
+    varied = floored & (press >= _PRESSED)
+    # flipping a whole column changes nothing: where every entry of a column with a floor is varied, its
+    # first keeps its sign; else those that are not varied hold the column's sign
+    anchor = varied & (np.cumsum(varied, axis=0) == 1) & np.all(varied == floored, axis=0)[None, :]
+    idx = np.flatnonzero((varied & ~anchor).ravel())
+    if idx.size == 0:
         return sign[None].copy()
-    if 2 ** m <= _SIGN_VARIANTS:
-        bits = (np.arange(2 ** m)[:, None] >> np.arange(m)[None]) & 1 == 1
-    else:
-        rng = np.random.default_rng([seed, sign.shape[0], m])
-        bits = np.concatenate([np.zeros((1, m), bool), rng.random((_SIGN_VARIANTS - 1, m)) < 0.5])
+    most = int(math.log2(_SIGN_VARIANTS))
+    if idx.size > most:
+        idx = np.sort(idx[np.argsort(-press.ravel()[idx], kind="stable")[:most]])
+    m = idx.size
+    bits = (np.arange(2 ** m)[:, None] >> np.arange(m)[None]) & 1 == 1
     out = np.repeat(sign.reshape(1, -1), bits.shape[0], axis=0)
     out[:, idx] = np.where(bits, -out[:, idx], out[:, idx])
     return out.reshape(-1, *sign.shape)

@@ -46,7 +46,7 @@ from .postures import design_inputs, log_score, optimize_over_postures
 __all__ = ["Motor", "MotorSelection", "parse_motors", "select_motors"]
 
 _MOTOR_KEYS = {"name", "rotor_inertia", "w_phi", "torque"}
-#: combinations solved within the limits per batch (each runs `bounded_design`'s 26 starts, per sign variant)
+#: combinations solved within the limits per batch (each runs `bounded_design`'s 26 starts, per sign choice)
 _BATCH = 64
 
 
