@@ -131,12 +131,12 @@ def part_c(seed: int) -> None:
             lim, _, designs = limits_ranking(prob, summ.top, 10, summ.patterns)
             t_lim = time.perf_counter() - t
             new = len({d["pattern_id"] for d in lim["designs"]} - {r["pattern_id"] for r in summ.top[:10]})
-            # the baseline: scipy within the same limits for three of the patterns solved
+            # the baseline: scipy within the same limits for the best pattern within them (over the same sign
+            # choices: up to 64 at 26 starts each, which takes scipy minutes at n = 6)
             t = time.perf_counter()
-            for des in designs[:3]:
-                Ad = np.asarray(des["A"])
-                scipy_box(Mm, J, rot, Ad, prob.ratio_min, prob.ratio_max, starts=25, choices=_choices(Ad, prob.ratio_min))
-            t_sp = (time.perf_counter() - t) / 3
+            Ad = np.asarray(designs[0]["A"])
+            scipy_box(Mm, J, rot, Ad, prob.ratio_min, prob.ratio_max, starts=25, choices=_choices(Ad, prob.ratio_min))
+            t_sp = time.perf_counter() - t
             print(f"{n:>2} {family:>7} {floor:>5g} {summ.patterns:>8} {t_sweep:>7.2f} {lim['examined']:>8} "
                   f"{str(lim['exhaustive']):>10} {100 * np.expm1(lim['gap'] or 0.0):>6.2f} {t_lim:>8.2f} {1e3 * t_lim / lim['examined']:>10.2f} {new:>13} "
                   f"{1e3 * t_sp:>16.0f}", flush=True)

@@ -662,6 +662,8 @@ def test_many_sign_choices_are_screened_without_losing_the_best(seed, monkeypatc
     alone = bounded_design(Mm, J, rot, Ad, ratio_min=lo)
     assert np.array_equal(both[1].A, res.A) and both[1].runs == res.runs
     assert np.array_equal(both[0].A, alone.A) and both[0].runs == alone.runs == 26
+    monkeypatch.setattr(gb, "_CHUNK", 100)  # the boxes solved in several calls: the same bits
+    assert np.array_equal(bounded_design(Mm, J, rot, A, ratio_min=lo).A, res.A)
     monkeypatch.setattr(gb, "_FULL_VARIANTS", 10 ** 6)
     full = bounded_design(Mm, J, rot, A, ratio_min=lo)
     assert full.runs >= 256 * 26 and res.runs < full.runs / 2

@@ -283,7 +283,12 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
 
         def solve(owner, sg, cols):
             """The starts ``cols`` of each (design ``owner[v]``, signs ``sg[v]``) box: y, f, converged,
-            grad_norm, iterations, each (V, S, ...)."""
+            grad_norm, iterations, each (V, S, ...); `_CHUNK` boxes at a time (memory: a batch of designs
+            with 1024 sign choices each)."""
+            parts = [solve_part(owner[i:i + _CHUNK], sg[i:i + _CHUNK], cols) for i in range(0, owner.size, _CHUNK)]
+            return [np.concatenate([p[k] for p in parts]) for k in range(5)]
+
+        def solve_part(owner, sg, cols):
             flipped = sg != sign[owner]
             Lv, Uv = _signed_box(sg, either[owner], m_lo[owner], m_hi[owner])
             Y0 = _start_points(np.where(flipped, -y0[owner], y0[owner]), Lv, Uv, m_lo[owner], m_hi[owner], sg,
@@ -403,6 +408,8 @@ _FULL_VARIANTS = 64
 _SCREEN_STARTS = 8
 #: an entry's sign is varied where its floor is at least this fraction of the continuous optimum's magnitude
 _PRESSED = 0.5
+#: sign-choice boxes solved per call of the kernel
+_CHUNK = 2048
 
 
 def _sign_variants(sign: np.ndarray, floored: np.ndarray, press: np.ndarray) -> np.ndarray:
