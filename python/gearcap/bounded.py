@@ -6,12 +6,12 @@ may want 400:1, and a motor's top speed caps the ratio at (motor speed) / (joint
 A.C. over the free entries of A's pattern, each with a magnitude within its limits and any signs, since
 within limits the best signs need not be the continuous optimum's (a box: an entry whose ratio_min is 0
 in [-ratio_max, ratio_max]; an entry with a floor cannot pass through 0, so each choice of their signs,
-up to flipping whole columns, is its own box: `_sign_variants`), by a projected Newton method (Bertsekas 1982) in the solver's well-scaled variables Y =
-diag(s)^-1 A diag(I)^1/2, s_i = sqrt(M_m,ii) (docs/solver.md): the entries at a limit whose gradient
-pushes outwards are held there, the others take a Newton step with the Hessian of docs/solver.md
-("Derivatives"), its eigenvalues made negative where they are not, and an Armijo search along the
-projected path. It stops when the projected gradient is below ``tol``: a Karush-Kuhn-Tucker point of
-the box problem.
+up to flipping whole columns, is its own box: `_sign_variants`), by a projected Newton method
+(Bertsekas 1982) in the solver's well-scaled variables Y = diag(s)^-1 A diag(I)^1/2, s_i =
+sqrt(M_m,ii) (docs/solver.md): the entries at a limit whose gradient pushes outwards are held there,
+the others take a Newton step with the Hessian of docs/solver.md ("Derivatives"), its eigenvalues made
+negative where they are not, and an Armijo search along the projected path. It stops when the
+projected gradient is below ``tol``: a Karush-Kuhn-Tucker point of the box problem.
 
 The problem is not concave, so it runs from several starts and keeps the best: A clipped into the box,
 every entry at the geometric middle of its interval, and ``starts`` log-uniform random points in the
@@ -30,12 +30,13 @@ times the continuous optimum's magnitude, are tried with each sign (up to column
 A's sign: at the continuous optimum they are well clear of their floor); every choice where there are at
 most `_SIGN_VARIANTS` (1024), else every choice of the 10 entries pressed hardest. Up to `_FULL_VARIANTS`
 (64) choices run every start; of more, each runs its first `_SCREEN_STARTS` (8) starts and the 64 best
-over those the others. Measured (session 43, the gearcap solver over every sign choice with every start
-as the reference): n = 5 "upper" with floors on the couplings at 1.5 times their median (64 choices), the
-earlier rule (A's signs and 7 random choices) missed the best on 14 of 30 designs, by up to 0.26 in log
-A.C., and a local search over single sign flips from its best on 4; on 200 mixed designs (n = 2-5, caps,
-floors on couplings and reducers, one and 3 postures, max-min too) this rule equals the reference on all
-200, at 823 runs per design against 1 439 (the earlier rule: 17 lower, by up to 0.29, at 91 runs).
+over those the others. Measured (session 43): n = 5 "upper" with floors on the couplings at 1.5 times
+their median (64 choices), against this solver over every choice with every start, the earlier rule (A's
+signs and 7 random choices) missed the best on 14 of 30 designs, by up to 0.26 in log A.C., and a local
+search over single sign flips from its best on 4; on 200 mixed designs (n = 2-5, caps, floors on
+couplings and reducers, one and 3 postures, max-min too) this rule equals the same search with every
+floored entry's sign varied (no `_PRESSED` filter) on all 200, at 823 runs per design against 1 439
+(the earlier rule: 17 lower, by up to 0.29, at 91 runs).
 Screening, simulated on the reference's runs of 60 n = 5 designs: it would have missed 1 to 2 of them by
 up to 0.06 had it applied at 64 choices; so it applies only above that.
 
@@ -277,7 +278,8 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
             # per-design offsets o_k: log A.C._k (or log A.C._k / bound_k) = F_k(y) + o_k, constant in y
             lac0 = (log_ac_of(a)[todo] - (0.0 if log_bound is None else log_bound[todo])).reshape(todo.size, -1)
             Yg = y0[todo]
-            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[todo] + (Yg @ np.swapaxes(Yg, -1, -2))[:, None])[1]
+            YYt = (Yg @ np.swapaxes(Yg, -1, -2))[:, None]
+            F0 = np.linalg.slogdet(Yg)[1][:, None] - np.linalg.slogdet(Cb[todo] + YYt)[1]
             offsets = np.zeros((B, lac0.shape[1]))
             offsets[todo] = lac0 - F0
 
@@ -302,7 +304,8 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         # its own box and the same starts with its signs. Where a design has more than `_FULL_VARIANTS`,
         # every variant runs its first `_SCREEN_STARTS` starts and the `_FULL_VARIANTS` best variants the
         # others (a variant's best run over its first starts ranks the variants well, module docstring)
-        variants = [_sign_variants(sign[b], free[b] & (lo > 0), lo / np.where(free[b], np.abs(a[b]), 1.0)) for b in todo]
+        press = lo / np.where(free, np.abs(a), 1.0)  # (B, n, n): floor / the continuous optimum's magnitude
+        variants = [_sign_variants(sign[b], free[b] & (lo > 0), press[b]) for b in todo]
         counts = np.array([len(v) for v in variants])
         owner = np.repeat(todo, counts)
         sg = np.concatenate(variants)
