@@ -37,11 +37,9 @@ def _choices(A, lo):
     all of them up to 1024, else those of the 10 entries pressed hardest against their floor), so that
     scipy searches the same boxes as gearcap, no more; of more than 64 (where gearcap screens them), the
     first 64."""
-    from gearcap.bounded import _sign_variants
+    from gearcap.bounded import _press, _sign_variants
 
-    free = A != 0
-    press = lo / np.where(free, np.abs(A), 1.0)
-    return [np.abs(A) * s for s in _sign_variants(np.where(A < 0, -1.0, 1.0), free & (lo > 0), press)[:64]]
+    return [np.abs(A) * s for s in _sign_variants(np.where(A < 0, -1.0, 1.0), (A != 0) & (lo > 0), _press(A, lo))[:64]]
 
 
 def _limits(rng, A):

@@ -37,8 +37,8 @@ search over single sign flips from its best on 4; on 200 mixed designs (n = 2-5,
 couplings and reducers, one and 3 postures, max-min too) this rule equals the same search with every
 floored entry's sign varied (no `_PRESSED` filter) on all 200, at 823 runs per design against 1 439
 (the earlier rule: 17 lower, by up to 0.29, at 91 runs).
-Screening, simulated on the reference's runs of 60 n = 5 designs: it would have missed 1 to 2 of them by
-up to 0.06 had it applied at 64 choices; so it applies only above that.
+Screening, simulated on the reference's runs of 60 n = 5 designs with 64 choices: keeping the 16 or 32
+best after 8 starts would have missed 1 to 2 of them, by up to 0.065; so it applies only above 64.
 
 With K postures (Mm, JtWJ of shape (K, n, n)) it maximizes the weighted mean of log A.C.
 (``objective="mean_log"``), or the smallest A.C. ("worst") or A.C./bound ("worst_ratio") over the
@@ -304,7 +304,7 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         # its own box and the same starts with its signs. Where a design has more than `_FULL_VARIANTS`,
         # every variant runs its first `_SCREEN_STARTS` starts and the `_FULL_VARIANTS` best variants the
         # others (a variant's best run over its first starts ranks the variants well, module docstring)
-        press = lo / np.where(free, np.abs(a), 1.0)  # (B, n, n): floor / the continuous optimum's magnitude
+        press = _press(a, lo)
         variants = [_sign_variants(sign[b], free[b] & (lo > 0), press[b]) for b in todo]
         counts = np.array([len(v) for v in variants])
         owner = np.repeat(todo, counts)
@@ -413,6 +413,11 @@ _SCREEN_STARTS = 8
 _PRESSED = 0.5
 #: sign-choice boxes solved per call of the kernel
 _CHUNK = 2048
+
+
+def _press(A: np.ndarray, lo: np.ndarray) -> np.ndarray:
+    """How hard each entry's floor presses on it: floor / the continuous optimum's magnitude (0 off the pattern)."""
+    return lo / np.where(A != 0, np.abs(A), 1.0)
 
 
 def _sign_variants(sign: np.ndarray, floored: np.ndarray, press: np.ndarray) -> np.ndarray:
