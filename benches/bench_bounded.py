@@ -7,8 +7,10 @@
     L-BFGS-B from the same number of starts in each of the same sign choices (the clipped optimum and
     random points in the box, eq. 14 in numpy) in the same run: time per design, and how often / by how
     much either is better.
-(b) `gearcap.select_motors` with 4-5 candidate motors per line and a ratio cap: combinations, limited
-    solves, time, and how much the best set beats each line's largest W_phi / I.
+(b) `gearcap.select_motors` with 4-5 candidate motors per line and a ratio cap, or ("upper") floors on the
+    couplings at 1.5 times their median (nearly every coupling pressed against its floor, so up to 1 024
+    sign choices per set): combinations, limited solves, time, and how much the best set beats each
+    line's largest W_phi / I.
 (c) a whole family ranked by its designs within the limits (`gearcap enumerate` with limits): patterns
     solved within the limits until no other can enter the top 10, time per pattern against scipy's, and
     how many of the top 10 within the limits are not in the unlimited top 10.
@@ -82,9 +84,10 @@ def part_a(designs: int, seed: int) -> None:
 
 
 def part_b(seed: int) -> None:
-    print("(b) select_motors with a ratio cap (the cap: the median optimal ratio for the middle rotor inertia)")
-    print(f"{'n':>2} {'motors':>6} {'pattern':>9} {'combinations':>12} {'solves':>6} {'exhaustive':>10} {'s':>6} "
-          f"{'gain over W_phi/I rule':>22}")
+    print("(b) select_motors with a ratio cap (the median optimal ratio for the middle rotor inertia), or floors on the "
+          "couplings (1.5 times their median)")
+    print(f"{'n':>2} {'motors':>6} {'pattern':>9} {'limit':>5} {'combinations':>12} {'solves':>6} {'exhaustive':>10} "
+          f"{'s':>6} {'gain over W_phi/I rule':>22}")
     rng = np.random.default_rng(seed)
     for n, k in ((3, 5), (6, 4)):
         for trial in range(2):
@@ -95,12 +98,16 @@ def part_b(seed: int) -> None:
             mid = float(np.median([m["rotor_inertia"] for m in motors]))
             for pat in ("diagonal", "upper"):
                 A1 = gearcap.optimize(Mm, J, np.full(n, mid), pat).A
-                cap = float(np.median(np.abs(A1[A1 != 0])))
-                t = time.perf_counter()
-                sel = gearcap.select_motors(Mm, J, pat, motors, ratio_max=cap)
-                dt = time.perf_counter() - t
-                print(f"{n:>2} {k:>6} {pat:>9} {sel.combinations:>12} {sel.solves:>6} {str(sel.exhaustive):>10} {dt:>6.2f} "
-                      f"{100 * sel.gain_over_rule:>21.1f}%", flush=True)
+                limits = [("cap", dict(ratio_max=float(np.median(np.abs(A1[A1 != 0])))))]
+                off = ~np.eye(n, dtype=bool) & (A1 != 0)
+                if off.any():
+                    limits.append(("floor", dict(ratio_min=np.where(off, 1.5 * float(np.median(np.abs(A1[off]))), 0.0))))
+                for name, kw in limits:
+                    t = time.perf_counter()
+                    sel = gearcap.select_motors(Mm, J, pat, motors, **kw)
+                    dt = time.perf_counter() - t
+                    print(f"{n:>2} {k:>6} {pat:>9} {name:>5} {sel.combinations:>12} {sel.solves:>6} {str(sel.exhaustive):>10} "
+                          f"{dt:>6.2f} {100 * sel.gain_over_rule:>21.1f}%", flush=True)
 
 
 def part_c(seed: int) -> None:

@@ -22,7 +22,7 @@ from posture_reference import random_mechanism
 
 import gearcap
 from gearcap import GearcapError
-from gearcap.bounded import bounded_design, bounded_designs, limits_spec, parse_limits
+from gearcap.bounded import bounded_design, bounded_designs, limits_spec, parse_limits, planned_runs
 from gearcap.cli import main
 from gearcap.config import parse_config
 
@@ -668,6 +668,10 @@ def test_many_sign_choices_are_screened_without_losing_the_best(seed, monkeypatc
     full = bounded_design(Mm, J, rot, A, ratio_min=lo)
     assert full.runs >= 256 * 26 and res.runs < full.runs / 2
     assert res.log_score == pytest.approx(full.log_score, abs=1e-9)
+    # the count callers size their batches by is the count of runs made, with and without the screening
+    assert planned_runs(A[None], lo)[0] == full.runs
+    monkeypatch.setattr(gb, "_FULL_VARIANTS", 64)
+    assert planned_runs(np.stack([Ad, A]), lo).tolist() == [26, res.runs]
 
 
 def test_entries_clear_of_their_floor_keep_their_sign():
@@ -681,6 +685,7 @@ def test_entries_clear_of_their_floor_keep_their_sign():
     for frac, runs in ((0.4, 26), (0.6, 52)):
         lo = np.array([[0.0, frac * mag[0, 1]], [0.0, 0.3 * mag[1, 1]]])
         assert bounded_design(MM, JJ, ROT, A, ratio_max=cap, ratio_min=lo).runs == runs
+        assert planned_runs(A[None], lo)[0] == runs
 
 
 def test_enumerate_within_a_cap_is_bounded_by_the_union_of_the_family(tmp_path, capsys, monkeypatch):

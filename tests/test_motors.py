@@ -290,6 +290,36 @@ def test_the_bounds_prune_without_losing_the_ranking(pattern, floor, monkeypatch
     assert sel.exhaustive and sel.solves < sel.combinations == 125
 
 
+def test_combinations_with_many_sign_choices_are_solved_a_few_at_a_time():
+    """Floors pressed on the couplings (n = 3 "upper", 1.5 times their median): every combination has several
+    sign choices, so a batch holds fewer combinations than `_BATCH` (the runs add up to `_BATCH_RUNS`), and
+    the search stops before it has solved all 64 combinations, as one batch of 64 did. The ranking equals
+    every combination solved within the limits one by one."""
+    from gearcap.bounded import bounded_design, planned_runs
+
+    rng = np.random.default_rng(7)
+    n = 3
+    Mm, J, _ = random_mechanism(rng, n)
+    tr = float(np.trace(Mm))
+    motors = [dict(name=f"m{k}", rotor_inertia=tr * 10 ** rng.uniform(-4, -2), torque=float(10 ** rng.uniform(-0.3, 0.3)))
+              for k in range(4)]
+    A1 = gearcap.optimize(Mm, J, np.full(n, np.median([m["rotor_inertia"] for m in motors])), "upper").A
+    off = ~np.eye(n, dtype=bool) & (A1 != 0)
+    lo = np.where(off, 1.5 * np.median(np.abs(A1[off])), 0.0)
+    sel = select_motors(Mm, J, "upper", motors, ratio_min=lo, top=3)
+    cat = parse_motors(motors)
+    every, runs = {}, []
+    for combo in itertools.product(range(4), repeat=n):
+        rot = np.array([cat[k].rotor_inertia for k in combo])
+        w = np.array([cat[k].w_phi for k in combo])
+        A = gearcap.optimize(Mm, J, rot, "upper").A
+        every[combo] = bounded_design(Mm, J, rot, A, ratio_min=lo, w_phi=w).log_score
+        runs.append(int(planned_runs(A[None], lo)[0]))
+    assert min(runs) > 26  # every combination has sign choices
+    np.testing.assert_allclose(sel.log_score, sorted(every.values(), reverse=True)[:3], atol=1e-9)
+    assert sel.exhaustive and sel.solves < sel.combinations == 64
+
+
 def test_one_joint_against_the_1dof_principle():
     """n = 1: A.C. = tau g / (I_L + I g^2) (eqs. 5-7 with W_phi = tau^2, J = 1), best at g* = sqrt(I_L / I)
     and increasing below it, so with a cap the ratio is min(g*, cap); the ranking follows in closed form."""

@@ -445,6 +445,21 @@ def _sign_variants(sign: np.ndarray, floored: np.ndarray, press: np.ndarray) -> 
     return out.reshape(-1, *sign.shape)
 
 
+def planned_runs(A: np.ndarray, lo: np.ndarray, starts: int = 24) -> np.ndarray:
+    """(B,) the runs `bounded_designs` makes for each design of ``A`` (B, n, n) with the floors ``lo`` ((n, n),
+    as `parse_limits` gives them) and ``starts``, where its continuous optimum does not already solve the
+    box: ``starts`` + 2 per sign choice (`_sign_variants`), or, of more than `_FULL_VARIANTS` choices,
+    `_SCREEN_STARTS` each and the rest for `_FULL_VARIANTS` of them. For callers that size their batches."""
+    a = np.asarray(A, float)
+    sign, free, press = np.where(a < 0, -1.0, 1.0), a != 0, _press(a, lo)
+    counts = np.array([len(_sign_variants(sign[b], free[b] & (lo > 0), press[b])) for b in range(a.shape[0])])
+    total = starts + 2
+    if total <= _SCREEN_STARTS:
+        return counts * total
+    return np.where(counts > _FULL_VARIANTS, counts * _SCREEN_STARTS + _FULL_VARIANTS * (total - _SCREEN_STARTS),
+                    counts * total)
+
+
 def _canonical_columns(A: np.ndarray) -> np.ndarray:
     """A with each column's sign flipped where its largest-magnitude entry is negative (as `gearcap.optimize`
     reports A): A.C. does not change, and the limits are on magnitudes, so the design stays within them."""

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._core import GearcapError
-from .bounded import bounded_designs, parse_limits
+from .bounded import bounded_designs, parse_limits, planned_runs
 from .capacity import log_acceleration_capacity, log_capacity_bound
 from .optimize import optimize
 from .patterns import pattern_array
@@ -46,8 +46,14 @@ from .postures import design_inputs, log_score, optimize_over_postures
 __all__ = ["Motor", "MotorSelection", "parse_motors", "select_motors"]
 
 _MOTOR_KEYS = {"name", "rotor_inertia", "w_phi", "torque"}
-#: combinations solved within the limits per batch (each runs `bounded_design`'s 26 starts, per sign choice)
+#: at most this many combinations solved within the limits per batch (each runs `bounded_design`'s 26 starts
+#: per sign choice of its entries with a floor)
 _BATCH = 64
+#: and at most this many runs per batch (`bounded.planned_runs`), at least one combination: a batch of `_BATCH`
+#: combinations of one sign choice each. Floors pressed on the couplings give a combination up to 1 024 sign
+#: choices (about 9 000 runs); a batch of 64 of them had solved many more than the ranking needed
+#: (README, "Choosing motors": n = 6 "upper", 84 solves in 54 s against 27 in 11 s, the same ranking)
+_BATCH_RUNS = _BATCH * 26
 
 
 @dataclass(frozen=True)
@@ -248,6 +254,12 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
                                ratio_max=hi, ratio_min=lo, w_phi=np.array([wphi[list(r)] for r in rs]),
                                objective=objective if multi else "mean_log", weights=weights if multi else None)
 
+    def batch_size(flats, missing: int) -> int:
+        """How many of the combinations ``flats`` (in search order) the next batch takes: those whose runs
+        add up to at most `_BATCH_RUNS`, at least one and at least ``missing`` (to fill the ranking)."""
+        runs = planned_runs(np.array([design(rows(f)) for f in flats]), lo_all)
+        return max(1, missing, int(np.searchsorted(np.cumsum(runs), _BATCH_RUNS, side="right")))
+
     def limited_designs(flats) -> list[tuple[float, int, np.ndarray]]:
         return [(x.log_score, int(f), x.A) for x, f in zip(solve_within(flats, ratio_max, ratio_min), flats)]
 
@@ -268,7 +280,8 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
         hi_all = parse_limits(ratio_max, n, "ratio_max", math.inf)
         lo_all = parse_limits(ratio_min, n, "ratio_min", 0.0)
         heavy = flat_of(tuple(max(c, key=lambda k: (inertia[k], -k)) for c in cand))
-        bounds_pay = total > max(top, _BATCH)  # else the first batch solves every combination anyway
+        # else the first batch solves every combination anyway
+        bounds_pay = total > max(top, batch_size(order[:_BATCH], top))
         use_heavy = bounds_pay and not np.any((lo_all > 0) & (P != 0))
         if use_heavy:
             found += limited_designs([heavy])
@@ -298,8 +311,8 @@ def select_motors(Mm, JtWJ, pattern, motors, *, allowed=None, ratio_max=None, ra
                 exhaustive = False
                 gap = max(0.0, float(bound[order[pos]]) - max(f[0] for f in found))
                 break
-            # the next combinations that can still rank, a batch at a time (the first batch: enough to fill top)
-            size = min(max(top, _BATCH), max_solves - solves, total - pos)
+            # the next combinations that can still rank, a batch at a time (at least enough to fill top)
+            size = min(batch_size(order[pos:pos + _BATCH], top - len(found)), max_solves - solves, total - pos)
             chunk = [int(f) for f in order[pos:pos + size] if bound[f] >= kth and not (use_heavy and f == heavy)]
             if chunk:
                 found += limited_designs(chunk)
