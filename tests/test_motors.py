@@ -261,15 +261,10 @@ def test_the_bounds_prune_without_losing_the_ranking(pattern, floor, monkeypatch
     solved within the limits one by one (the pruning is what is tested here; the solver itself is
     checked against scipy above), with fewer solves than combinations."""
     import gearcap.motors as motors_module
-    from gearcap.bounded import bounded_design
 
     monkeypatch.setattr(motors_module, "_BATCH", 4)  # small batches: the bounds decide what is solved
-    rng = np.random.default_rng(42)
     n = 3
-    Mm, J, _ = random_mechanism(rng, n)
-    tr = float(np.trace(Mm))
-    motors = [dict(name=f"m{k}", rotor_inertia=tr * 10 ** rng.uniform(-4, -2), torque=float(10 ** rng.uniform(-0.3, 0.3)))
-              for k in range(5)]
+    Mm, J, motors, tr = _random_motors(np.random.default_rng(42), n, 5)
     A1 = gearcap.optimize(Mm, J, np.ones(n), pattern).A
     cap = float(np.median(np.abs(A1[A1 != 0]))) / np.sqrt(tr * 1e-3)
     # a floor on the reducers: with it a heavier motor's box is no superset (the heaviest motors' bound
@@ -278,45 +273,49 @@ def test_the_bounds_prune_without_losing_the_ranking(pattern, floor, monkeypatch
     if floor == "floor only":
         cap = None
     sel = select_motors(Mm, J, pattern, motors, ratio_max=cap, ratio_min=lo, top=5)
-    cat = parse_motors(motors)
-    every = {}
-    for combo in itertools.product(range(5), repeat=n):
-        rot = np.array([cat[k].rotor_inertia for k in combo])
-        w = np.array([cat[k].w_phi for k in combo])
-        A = gearcap.optimize(Mm, J, rot, pattern).A
-        every[combo] = bounded_design(Mm, J, rot, A, ratio_max=cap, ratio_min=lo, w_phi=w).log_score
-    ranked = sorted(every.values(), reverse=True)
+    ranked = sorted((x.log_score for x in _every_combination(Mm, J, pattern, motors, ratio_max=cap, ratio_min=lo)),
+                    reverse=True)
     np.testing.assert_allclose(sel.log_score, ranked[:5], atol=1e-9)
     assert sel.exhaustive and sel.solves < sel.combinations == 125
 
 
+def _random_motors(rng, n: int, k: int):
+    """A random mechanism (Mm, J), k random motors for it, and trace(Mm)."""
+    Mm, J, _ = random_mechanism(rng, n)
+    tr = float(np.trace(Mm))
+    motors = [dict(name=f"m{i}", rotor_inertia=tr * 10 ** rng.uniform(-4, -2), torque=float(10 ** rng.uniform(-0.3, 0.3)))
+              for i in range(k)]
+    return Mm, J, motors, tr
+
+
+def _every_combination(Mm, J, pattern, motors, **limits) -> list:
+    """The brute force: every combination of the motors solved within the limits on its own (`bounded_design`)."""
+    from gearcap.bounded import bounded_design
+
+    cat = parse_motors(motors)
+    out = []
+    for combo in itertools.product(range(len(cat)), repeat=Mm.shape[-1]):
+        rot = np.array([cat[k].rotor_inertia for k in combo])
+        w = np.array([cat[k].w_phi for k in combo])
+        out.append(bounded_design(Mm, J, rot, gearcap.optimize(Mm, J, rot, pattern).A, w_phi=w, **limits))
+    return out
+
+
 def test_combinations_with_many_sign_choices_are_solved_a_few_at_a_time():
-    """Floors pressed on the couplings (n = 3 "upper", 1.5 times their median): every combination has several
+    """Floors pressed on the couplings (n = 3 "upper", 1.5 times their median): most combinations have two
     sign choices, so a batch holds fewer combinations than `_BATCH` (the runs add up to `_BATCH_RUNS`), and
     the search stops before it has solved all 64 combinations, as one batch of 64 did. The ranking equals
     every combination solved within the limits one by one."""
-    from gearcap.bounded import bounded_design, planned_runs
-
-    rng = np.random.default_rng(7)
     n = 3
-    Mm, J, _ = random_mechanism(rng, n)
-    tr = float(np.trace(Mm))
-    motors = [dict(name=f"m{k}", rotor_inertia=tr * 10 ** rng.uniform(-4, -2), torque=float(10 ** rng.uniform(-0.3, 0.3)))
-              for k in range(4)]
+    Mm, J, motors, _ = _random_motors(np.random.default_rng(7), n, 4)
     A1 = gearcap.optimize(Mm, J, np.full(n, np.median([m["rotor_inertia"] for m in motors])), "upper").A
     off = ~np.eye(n, dtype=bool) & (A1 != 0)
     lo = np.where(off, 1.5 * np.median(np.abs(A1[off])), 0.0)
     sel = select_motors(Mm, J, "upper", motors, ratio_min=lo, top=3)
-    cat = parse_motors(motors)
-    every, runs = {}, []
-    for combo in itertools.product(range(4), repeat=n):
-        rot = np.array([cat[k].rotor_inertia for k in combo])
-        w = np.array([cat[k].w_phi for k in combo])
-        A = gearcap.optimize(Mm, J, rot, "upper").A
-        every[combo] = bounded_design(Mm, J, rot, A, ratio_min=lo, w_phi=w).log_score
-        runs.append(int(planned_runs(A[None], lo)[0]))
-    assert min(runs) > 26  # every combination has sign choices
-    np.testing.assert_allclose(sel.log_score, sorted(every.values(), reverse=True)[:3], atol=1e-9)
+    every = _every_combination(Mm, J, "upper", motors, ratio_min=lo)
+    # most combinations have two sign choices (52 runs; the others' optimum lies within the limits: no run)
+    assert sum(x.runs >= 52 for x in every) >= 40
+    np.testing.assert_allclose(sel.log_score, sorted((x.log_score for x in every), reverse=True)[:3], atol=1e-9)
     assert sel.exhaustive and sel.solves < sel.combinations == 64
 
 
