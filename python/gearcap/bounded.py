@@ -10,7 +10,9 @@ up to flipping whole columns, is its own box: `_sign_variants`), by a projected 
 (Bertsekas 1982) in the solver's well-scaled variables Y = diag(s)^-1 A diag(I)^1/2, s_i =
 sqrt(M_m,ii) (docs/solver.md): the entries at a limit whose gradient pushes outwards are held there,
 the others take a Newton step with the Hessian of docs/solver.md ("Derivatives"), its eigenvalues made
-negative where they are not, and an Armijo search along the projected path. It stops when the
+negative where they are not (by Cholesky where the free block is safely definite, else from the free
+block's eigendecomposition: `rust/src/optimize/bounded_step.rs`), and an Armijo search along the
+projected path. It stops when the
 projected gradient is below ``tol``: a Karush-Kuhn-Tucker point of the box problem.
 
 The problem is not concave, so it runs from several starts and keeps the best: A clipped into the box,

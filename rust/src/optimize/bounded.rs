@@ -12,7 +12,8 @@
 //! An iteration: the entries at a limit whose gradient points out of the box are held (moved
 //! along the gradient, and so kept at the limit by the projection); the others take a Newton step
 //! with the Hessian of their block, its eigenvalues replaced by their magnitudes (floored at 1e-8
-//! of the largest) so that the step ascends; an Armijo search along the projection arc. A run stops
+//! of the largest) so that the step ascends (`bounded_step`: by Cholesky where the block is safely
+//! definite, the eigen-solve otherwise); an Armijo search along the projection arc. A run stops
 //! at a Karush-Kuhn-Tucker point (projected gradient <= tol), or when no step is measurable (then
 //! converged if the projected gradient is at rounding level, 1e-7).
 //!
@@ -22,9 +23,10 @@
 //! the results with scipy: L-BFGS-B on the same boxes, and SLSQP on the max-min's epigraph form
 //! (`tests/test_bounded.py`).
 
-use nalgebra::{allocator::Allocator, DMatrix, DefaultAllocator, SymmetricEigen};
+use nalgebra::{allocator::Allocator, DefaultAllocator};
 use rayon::prelude::*;
 
+use super::bounded_step::{newton_direction, StepWork};
 use super::objective::{self, YWork};
 use crate::error::{Error, Result};
 use crate::linalg::{load_row_major, zeros, Mat, Size};
@@ -496,7 +498,7 @@ where
     let mut held = vec![false; m];
     let mut dir = vec![0.0; m];
     let mut zt = vec![0.0; m];
-    let mut hm = DMatrix::<f64>::zeros(m, m);
+    let mut sw = StepWork::new(m);
     for _ in 0..task.max_iter {
         if !derivatives(free, obj, z, true, w) {
             break;
@@ -514,44 +516,8 @@ where
             held[a] = (z[a] <= lo[a] + eps * width && g < 0.0)
                 || (z[a] >= hi[a] - eps * width && g > 0.0);
         }
-        // -H on the free block, the identity on the held entries: its eigenvalues made positive
-        for a in 0..m {
-            for b in 0..m {
-                hm[(a, b)] = if held[a] || held[b] {
-                    if a == b {
-                        1.0
-                    } else {
-                        0.0
-                    }
-                } else {
-                    -w.h[a * m + b]
-                };
-            }
-        }
-        let eig = SymmetricEigen::<f64, nalgebra::Dyn>::new(hm.clone());
-        let top = eig
-            .eigenvalues
-            .iter()
-            .fold(0.0f64, |s, v| s.max(v.abs()))
-            .max(1.0);
-        let floor = 1e-8 * top;
-        // dir = V |Lambda|^-1 V^T g_free
-        for a in 0..m {
-            dir[a] = 0.0;
-        }
-        for (q, &ev) in eig.eigenvalues.iter().enumerate() {
-            let v = eig.eigenvectors.column(q);
-            let mut p = 0.0;
-            for a in 0..m {
-                if !held[a] {
-                    p += v[a] * w.g[a];
-                }
-            }
-            let s = p / ev.abs().max(floor);
-            for a in 0..m {
-                dir[a] += s * v[a];
-            }
-        }
+        // the Newton direction of -H made positive definite on the entries not held (`bounded_step`)
+        newton_direction(&w.h, &w.g, &held, &mut dir, &mut sw);
         let mut slope = 0.0;
         for a in 0..m {
             if held[a] {

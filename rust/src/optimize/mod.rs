@@ -5,6 +5,7 @@
 pub mod band;
 mod band_scaling;
 pub mod bounded;
+mod bounded_step;
 mod cycle3;
 pub mod diagonal;
 pub mod lockstep;
