@@ -383,9 +383,15 @@ where
             *g += a1 * gk;
         }
         if hess {
+            // row by row over slices: the same operations, in the same order, as indexing h[a nz + b],
+            // which had kept the bounds checks in the loop (22 % of the samples of an n = 6 max-min
+            // solve over 4 postures; that solve 9.7-11.0 s -> 7.7-7.9 s, the same bits)
+            let (h, hk, gk) = (&mut w.h, &w.hk, &w.gk[..m]);
             for a in 0..m {
-                for b in 0..m {
-                    w.h[a * nz + b] += a1 * w.hk[a * m + b] - a2 * w.gk[a] * w.gk[b];
+                let ga = a2 * gk[a];
+                let row = &mut h[a * nz..a * nz + m];
+                for ((x, hab), gb) in row.iter_mut().zip(&hk[a * m..(a + 1) * m]).zip(gk) {
+                    *x += a1 * hab - ga * gb;
                 }
             }
         }
