@@ -52,7 +52,8 @@ _BATCH = 64
 #: and at most this many runs per batch (`bounded.planned_runs`), at least one combination: a batch of `_BATCH`
 #: combinations of one sign choice each. Floors pressed on the couplings give a combination up to 1 024 sign
 #: choices (about 9 000 runs); a batch of 64 of them had solved many more than the ranking needed
-#: (README, "Choosing motors": n = 6 "upper", 84 solves in 54 s against 27 in 11 s, the same ranking)
+#: (README, "Gear ratios within limits": n = 6 "upper", 84 sets solved in 9.5 s and 25.8 s against 25 and 27
+#: in 0.9 s and 2.9 s, the same rankings)
 _BATCH_RUNS = _BATCH * 26
 
 

@@ -42,15 +42,14 @@ impl StepWork {
 pub fn newton_direction(h: &[f64], g: &[f64], held: &[bool], dir: &mut [f64], w: &mut StepWork) {
     let m = g.len();
     dir.iter_mut().for_each(|d| *d = 0.0);
-    if by_cholesky(h, g, held, dir, w) {
-        return;
+    // (`by_cholesky` writes dir only where it keeps its step)
+    if !by_cholesky(h, g, held, dir, w) {
+        by_eigen(h, g, held, m, dir, w);
     }
-    dir.iter_mut().for_each(|d| *d = 0.0);
-    by_eigen(h, g, held, m, dir, w);
 }
 
-/// (-H)^-1 g on the free block by Cholesky; false (dir undefined) where a pivot is not above the
-/// floor or the step is longer than the floor allows.
+/// (-H)^-1 g on the free block by Cholesky into dir; false (dir untouched) where a pivot is not
+/// above the floor or the step is longer than the floor allows.
 fn by_cholesky(h: &[f64], g: &[f64], held: &[bool], dir: &mut [f64], w: &mut StepWork) -> bool {
     let m = g.len();
     w.idx.clear();
