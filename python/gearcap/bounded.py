@@ -306,13 +306,12 @@ def bounded_designs(Mm, JtWJ, rotor_inertia, A, *, ratio_max=None, ratio_min=Non
         # its own box and the same starts with its signs. Where a design has more than `_FULL_VARIANTS`,
         # every variant runs its first `_SCREEN_STARTS` starts and the `_FULL_VARIANTS` best variants the
         # others (a variant's best run over its first starts ranks the variants well, module docstring)
-        press = _press(a, lo)
-        variants = [_sign_variants(sign[b], free[b] & (lo > 0), press[b]) for b in todo]
+        variants = _design_variants(a, lo, todo)
         counts = np.array([len(v) for v in variants])
         owner = np.repeat(todo, counts)
         sg = np.concatenate(variants)
         total = starts + 2
-        screen = np.repeat(counts > _FULL_VARIANTS, counts) & (total > _SCREEN_STARTS)
+        screen = np.repeat(_screened(counts, total), counts)
         best = _Best(B, n, conv, gnorm, iters, runs)
         if not screen.all():
             best.take(owner[~screen], solve(owner[~screen], sg[~screen], slice(None)))
@@ -453,13 +452,23 @@ def planned_runs(A: np.ndarray, lo: np.ndarray, starts: int = 24) -> np.ndarray:
     box: ``starts`` + 2 per sign choice (`_sign_variants`), or, of more than `_FULL_VARIANTS` choices,
     `_SCREEN_STARTS` each and the rest for `_FULL_VARIANTS` of them. For callers that size their batches."""
     a = np.asarray(A, float)
-    sign, free, press = np.where(a < 0, -1.0, 1.0), a != 0, _press(a, lo)
-    counts = np.array([len(_sign_variants(sign[b], free[b] & (lo > 0), press[b])) for b in range(a.shape[0])])
+    counts = np.array([len(v) for v in _design_variants(a, lo, range(a.shape[0]))])
     total = starts + 2
-    if total <= _SCREEN_STARTS:
-        return counts * total
-    return np.where(counts > _FULL_VARIANTS, counts * _SCREEN_STARTS + _FULL_VARIANTS * (total - _SCREEN_STARTS),
+    return np.where(_screened(counts, total), counts * _SCREEN_STARTS + _FULL_VARIANTS * (total - _SCREEN_STARTS),
                     counts * total)
+
+
+def _design_variants(a: np.ndarray, lo: np.ndarray, designs) -> list[np.ndarray]:
+    """The sign variants (`_sign_variants`) of each of ``designs`` (indices into ``a``, (B, n, n)) with the
+    floors ``lo``."""
+    sign, floored, press = np.where(a < 0, -1.0, 1.0), (a != 0) & (lo > 0), _press(a, lo)
+    return [_sign_variants(sign[b], floored[b], press[b]) for b in designs]
+
+
+def _screened(counts: np.ndarray, total: int) -> np.ndarray:
+    """Where a design's ``counts`` sign variants are screened (each its first `_SCREEN_STARTS` of ``total``
+    starts, the `_FULL_VARIANTS` best the others) rather than all run with every start."""
+    return (counts > _FULL_VARIANTS) & (total > _SCREEN_STARTS)
 
 
 def _canonical_columns(A: np.ndarray) -> np.ndarray:

@@ -42,18 +42,18 @@ impl StepWork {
 pub fn newton_direction(h: &[f64], g: &[f64], held: &[bool], dir: &mut [f64], w: &mut StepWork) {
     let m = g.len();
     dir.iter_mut().for_each(|d| *d = 0.0);
+    w.idx.clear();
+    w.idx.extend((0..m).filter(|&a| !held[a]));
     // (`by_cholesky` writes dir only where it keeps its step)
-    if !by_cholesky(h, g, held, dir, w) {
-        by_eigen(h, g, held, m, dir, w);
+    if !by_cholesky(h, g, dir, w) {
+        by_eigen(h, g, m, dir, w);
     }
 }
 
-/// (-H)^-1 g on the free block by Cholesky into dir; false (dir untouched) where a pivot is not
-/// above the floor or the step is longer than the floor allows.
-fn by_cholesky(h: &[f64], g: &[f64], held: &[bool], dir: &mut [f64], w: &mut StepWork) -> bool {
+/// (-H)^-1 g on the free block (`w.idx`: the entries not held) by Cholesky into dir; false (dir
+/// untouched) where a pivot is not above the floor or the step is longer than the floor allows.
+fn by_cholesky(h: &[f64], g: &[f64], dir: &mut [f64], w: &mut StepWork) -> bool {
     let m = g.len();
-    w.idx.clear();
-    w.idx.extend((0..m).filter(|&a| !held[a]));
     let k = w.idx.len();
     if k == 0 {
         return true;
@@ -115,14 +115,12 @@ fn by_cholesky(h: &[f64], g: &[f64], held: &[bool], dir: &mut [f64], w: &mut Ste
     true
 }
 
-/// V |Lambda|^-1 V^T g on the free block (-H there), each eigenvalue's magnitude floored at `FLOOR` of
+/// V |Lambda|^-1 V^T g on the free block (`w.idx`; -H there), each eigenvalue's magnitude floored at `FLOOR` of
 /// the largest (at least 1). The block alone is decomposed: with the identity on the held entries
 /// (as before) the matrix is block diagonal, with the same eigenvectors on the free block and
 /// eigenvalues 1 on the held ones, which the floor's "at least 1" covers; the smaller matrix costs
 /// (k / m)^3 as much, and entries at their floors are often held.
-fn by_eigen(h: &[f64], g: &[f64], held: &[bool], m: usize, dir: &mut [f64], w: &mut StepWork) {
-    w.idx.clear();
-    w.idx.extend((0..m).filter(|&a| !held[a]));
+fn by_eigen(h: &[f64], g: &[f64], m: usize, dir: &mut [f64], w: &mut StepWork) {
     let idx = &w.idx;
     let k = idx.len();
     if k == 0 {
@@ -179,11 +177,11 @@ mod tests {
         let m = g.len();
         let mut w = StepWork::new(m);
         let mut d = vec![0.0; m];
-        newton_direction(h, g, held, &mut d, &mut w);
+        newton_direction(h, g, held, &mut d, &mut w); // (sets w.idx from held)
         let mut e = vec![0.0; m];
-        by_eigen(h, g, held, m, &mut e, &mut w);
+        by_eigen(h, g, m, &mut e, &mut w);
         let mut c = vec![0.0; m];
-        let chol = by_cholesky(h, g, held, &mut c, &mut w);
+        let chol = by_cholesky(h, g, &mut c, &mut w);
         (d, e, chol)
     }
 
